@@ -1,0 +1,479 @@
+"""Recorder node: every topic of the suite, raw CDR, into a rosbag2 MCAP bag.
+
+Executable ``recorder_node`` (DESIGN §2). It behaves like ``ros2 bag record`` with the
+MCAP storage, within what the suite needs:
+
+- Topics: the ``topics`` parameter, or, when it is empty, every topic discovered at start
+  and as topics appear (a timer calls ``get_topic_names_and_types`` every
+  ``discovery_period``). Hidden topics (a name segment starting with '_') are skipped as
+  rosbag2 does unless ``include_hidden_topics``. A topic is subscribed once it has a
+  publisher other than this node, so ``/rosout``, ``/parameter_events`` and
+  ``/diagnostics`` are recorded when other nodes publish them (as ``ros2 bag record -a``
+  does) but this node's own publications alone never make a topic.
+- QoS: the subscription adapts to the publishers as rosbag2 does: reliable if every
+  publisher is reliable, else best effort (``/clock``); transient local if every publisher
+  is, so a latched ``trajectory`` published before the recorder started is still
+  recorded. The publishers' offered profiles go into the channel metadata and
+  metadata.yaml, for playback with the same QoS.
+- Times: log time = publish time = receive time on this node's clock (wall time, or sim
+  time with ``use_sim_time``), as rosbag2 records them.
+- Loss: messages the middleware reports lost (message-lost event, where the RMW supports
+  it) and messages the writer could not keep are counted; ``/diagnostics`` carries the
+  counts at 1 Hz.
+- Shutdown: SIGINT and SIGTERM stop spinning, close the MCAP (summary, footer) and write
+  the final metadata.yaml; the process exits 0. Killed hard, the bag keeps every complete
+  chunk and a provisional metadata.yaml (see :mod:`crosshead_bringup.bag_writer`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import importlib
+import signal
+import sys
+import threading
+import time
+from functools import partial
+from pathlib import Path
+from typing import Sequence
+
+import rclpy
+import rclpy.exceptions
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType)
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from crosshead_bringup.bag_writer import BagWriter, BagWriterError, OfferedQos
+from crosshead_bringup.message_definitions import MessageDefinitionError
+
+NODE_NAME = 'recorder_node'
+DIAGNOSTICS_TOPIC = '/diagnostics'
+
+
+class RecorderConfigError(ValueError):
+    """A recorder parameter makes recording impossible (e.g. an existing bag directory)."""
+
+
+def message_class(type_name: str):
+    """Import the Python class of a ROS message type.
+
+    Args:
+        type_name: 'pkg/msg/Type'.
+
+    Raises:
+        MessageDefinitionError: the name is not a message type or its package is missing.
+    """
+    parts = type_name.split('/')
+    if len(parts) != 3 or parts[1] != 'msg':
+        raise MessageDefinitionError(f"expected a message type 'pkg/msg/Type', got {type_name!r}")
+    try:
+        return getattr(importlib.import_module(f'{parts[0]}.msg'), parts[2])
+    except (ImportError, AttributeError) as error:
+        raise MessageDefinitionError(
+            f'message type {type_name!r} is not installed: {error}') from None
+
+
+def offered_qos_from_profile(profile: QoSProfile) -> OfferedQos:
+    """Convert an rclpy QoS profile (as discovery reports it) to the bag's form."""
+    return OfferedQos(
+        history=int(profile.history),
+        depth=int(profile.depth),
+        reliability=int(profile.reliability),
+        durability=int(profile.durability),
+        deadline_ns=int(profile.deadline.nanoseconds),
+        lifespan_ns=int(profile.lifespan.nanoseconds),
+        liveliness=int(profile.liveliness),
+        liveliness_lease_duration_ns=int(profile.liveliness_lease_duration.nanoseconds),
+        avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions),
+    )
+
+
+def adapt_request_to_offers(profiles: Sequence[QoSProfile], depth: int) -> QoSProfile:
+    """Choose a subscription QoS that connects to every publisher (rosbag2's rule).
+
+    Args:
+        profiles: the offered profiles of the topic's publishers.
+        depth: history depth of the subscription.
+
+    Returns:
+        Keep-last ``depth``; reliable only if every publisher is reliable; transient local
+        only if every publisher is.
+    """
+    reliable = bool(profiles) and all(
+        p.reliability == ReliabilityPolicy.RELIABLE for p in profiles)
+    transient_local = bool(profiles) and all(
+        p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in profiles)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if transient_local
+                    else DurabilityPolicy.VOLATILE))
+
+
+def is_hidden_topic(name: str) -> bool:
+    """True if a segment of the topic name starts with '_' (ROS hidden topic)."""
+    return any(segment.startswith('_') for segment in name.split('/') if segment)
+
+
+def default_bag_name(now: datetime.datetime | None = None) -> str:
+    """rosbag2's default bag directory name, rosbag2_YYYY_MM_DD-HH_MM_SS."""
+    now = now or datetime.datetime.now()
+    return now.strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
+
+
+def _descriptor(description: str, *, kind: int, read_only: bool = True,
+                integer_range: tuple[int, int] | None = None,
+                float_range: tuple[float, float] | None = None) -> ParameterDescriptor:
+    descriptor = ParameterDescriptor(description=description, type=kind, read_only=read_only)
+    if integer_range is not None:
+        descriptor.integer_range = [IntegerRange(
+            from_value=integer_range[0], to_value=integer_range[1], step=0)]
+    if float_range is not None:
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=float_range[0], to_value=float_range[1], step=0.0)]
+    return descriptor
+
+
+class RecorderNode(Node):
+    """The recorder: discovers topics, subscribes raw, writes a bag.
+
+    Parameters (read-only once the node runs; an out-of-range value is refused at start):
+        output (string): bag directory; must not exist or be empty; '' = rosbag2's
+            default name in the working directory.
+        topics (string[]): topics to record (relative names resolved in the node's
+            namespace); empty = every topic discovered.
+        exclude_topics (string[]): topics never recorded.
+        include_hidden_topics (bool): also record hidden topics when recording all.
+        discovery_period (double) [s]: how often the graph is searched for new topics.
+        chunk_size (int) [bytes]: uncompressed MCAP chunk size.
+        compression (string): 'zstd', 'lz4' or 'none'.
+        flush_period (double) [s]: close the open chunk at least this often, bounding what
+            a hard kill can lose; 0 = only when a chunk is full.
+        queue_depth (int): history depth of each subscription.
+        diagnostics_period (double) [s]: period of the /diagnostics status.
+
+    Raises:
+        RecorderConfigError: the output directory cannot be used.
+    """
+
+    def __init__(self, **kwargs):
+        super().__init__(NODE_NAME, **kwargs)
+        string_array = ParameterType.PARAMETER_STRING_ARRAY
+        self.declare_parameter('output', '', _descriptor(
+            'bag directory; must not exist or be empty', kind=ParameterType.PARAMETER_STRING))
+        self.declare_parameter('topics', [], _descriptor(
+            'topics to record; empty = all discovered', kind=string_array))
+        self.declare_parameter('exclude_topics', [], _descriptor(
+            'topics never recorded', kind=string_array))
+        self.declare_parameter('include_hidden_topics', False, _descriptor(
+            'record hidden topics too when recording all', kind=ParameterType.PARAMETER_BOOL))
+        self.declare_parameter('discovery_period', 0.5, _descriptor(
+            'period of topic discovery [s]', kind=ParameterType.PARAMETER_DOUBLE,
+            float_range=(0.01, 60.0)))
+        self.declare_parameter('chunk_size', 1 << 20, _descriptor(
+            'uncompressed MCAP chunk size [bytes]', kind=ParameterType.PARAMETER_INTEGER,
+            integer_range=(1, 1 << 30)))
+        self.declare_parameter('compression', 'zstd', _descriptor(
+            "chunk compression: 'zstd', 'lz4' or 'none'", kind=ParameterType.PARAMETER_STRING))
+        self.declare_parameter('flush_period', 5.0, _descriptor(
+            'close the open chunk at least this often [s]; 0 = only when full',
+            kind=ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 3600.0)))
+        self.declare_parameter('queue_depth', 100, _descriptor(
+            'history depth of each subscription', kind=ParameterType.PARAMETER_INTEGER,
+            integer_range=(1, 100000)))
+        self.declare_parameter('diagnostics_period', 1.0, _descriptor(
+            'period of the /diagnostics status [s]', kind=ParameterType.PARAMETER_DOUBLE,
+            float_range=(0.1, 60.0)))
+
+        output = self.get_parameter('output').value or default_bag_name()
+        self._wanted = {self.resolve_topic_name(name)
+                        for name in (self.get_parameter('topics').value or [])}
+        self._excluded = {self.resolve_topic_name(name)
+                          for name in (self.get_parameter('exclude_topics').value or [])}
+        self._include_hidden = bool(self.get_parameter('include_hidden_topics').value)
+        self._queue_depth = int(self.get_parameter('queue_depth').value)
+        compression = self.get_parameter('compression').value
+        try:
+            self.writer = BagWriter(output, chunk_size=int(self.get_parameter('chunk_size').value),
+                                    compression=compression,
+                                    library='crosshead_bringup recorder_node')
+        except (BagWriterError, OSError) as error:
+            raise RecorderConfigError(f'recorder cannot write to output {output!r}: {error}') \
+                from None
+
+        self._subscriptions_by_topic: dict = {}
+        self._skipped_topics: dict[str, str] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+
+        from diagnostic_msgs.msg import DiagnosticArray
+        self._diagnostics_publisher = self.create_publisher(
+            DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self._discovery_timer = self.create_timer(
+            float(self.get_parameter('discovery_period').value), self.discover)
+        self._diagnostics_timer = self.create_timer(
+            float(self.get_parameter('diagnostics_period').value), self.publish_diagnostics)
+        flush_period = float(self.get_parameter('flush_period').value)
+        self._flush_timer = (self.create_timer(flush_period, self.writer.flush)
+                             if flush_period > 0.0 else None)
+        self.get_logger().info(
+            f'recording to {self.writer.bag_dir} '
+            f'({"topics " + ", ".join(sorted(self._wanted)) if self._wanted else "all topics"})')
+        self.discover()
+
+    # -------------------------------------------------------------- discovery
+
+    def _is_wanted(self, name: str) -> bool:
+        if name in self._excluded:
+            return False
+        if self._wanted:
+            return name in self._wanted
+        return self._include_hidden or not is_hidden_topic(name)
+
+    def discover(self) -> None:
+        """Subscribe to every wanted topic that has a publisher other than this node."""
+        if self._closed:
+            return
+        own = (self.get_name(), self.get_namespace())
+        for name, types in self.get_topic_names_and_types():
+            if name in self._subscriptions_by_topic or not self._is_wanted(name):
+                continue
+            if len(types) != 1:
+                self._skip(name, f'has {len(types)} types {types}; rosbag2 records one type')
+                continue
+            publishers = [info for info in self.get_publishers_info_by_topic(name)
+                          if (info.node_name, info.node_namespace) != own]
+            if not publishers:
+                continue
+            self._subscribe(name, types[0], publishers)
+
+    def _skip(self, name: str, reason: str) -> None:
+        if self._skipped_topics.get(name) != reason:
+            self._skipped_topics[name] = reason
+            self.get_logger().warning(f'not recording {name}: {reason}')
+
+    def _subscribe(self, name: str, type_name: str, publishers) -> None:
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        try:
+            msg_type = message_class(type_name)
+            profiles = [info.qos_profile for info in publishers]
+            offered = [offered_qos_from_profile(profile) for profile in profiles]
+            type_hash = str(publishers[0].topic_type_hash)
+            if not type_hash.startswith('RIHS01_'):
+                type_hash = None  # let the writer read the installed type description
+            self.writer.add_topic(name, type_name, offered, type_hash=type_hash)
+        except (MessageDefinitionError, BagWriterError) as error:
+            self._skip(name, str(error))
+            return
+        qos = adapt_request_to_offers(profiles, self._queue_depth)
+        callbacks = SubscriptionEventCallbacks(
+            message_lost=partial(self._on_message_lost, name))
+        subscription = self.create_subscription(
+            msg_type, name, partial(self._on_message, name), qos, raw=True,
+            event_callbacks=callbacks)
+        self._subscriptions_by_topic[name] = subscription
+        self._skipped_topics.pop(name, None)
+        self.get_logger().info(
+            f'recording {name} [{type_name}] '
+            f'{qos.reliability.name.lower()}/{qos.durability.name.lower()} '
+            f'from {len(publishers)} publisher(s)')
+
+    # -------------------------------------------------------------- callbacks
+
+    def _on_message(self, topic: str, data: bytes) -> None:
+        self.writer.write(topic, data, self.get_clock().now().nanoseconds)
+
+    def _on_message_lost(self, topic: str, info) -> None:
+        self.writer.count_lost(topic, int(getattr(info, 'total_count_change', 1)))
+
+    def publish_diagnostics(self) -> None:
+        """Publish the recorder's status and counters on /diagnostics."""
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+        writer = self.writer
+        status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: bag',
+                                  hardware_id=str(writer.bag_dir))
+        lost = writer.lost_count
+        if writer.last_error:
+            status.level = DiagnosticStatus.ERROR
+            status.message = f'write error: {writer.last_error}'
+        elif lost:
+            status.level = DiagnosticStatus.WARN
+            status.message = f'{lost} message(s) could not be kept'
+        else:
+            status.level = DiagnosticStatus.OK
+            status.message = f'recording {len(self._subscriptions_by_topic)} topic(s)'
+        values = [
+            ('bag', str(writer.bag_dir)),
+            ('topics_recorded', str(len(self._subscriptions_by_topic))),
+            ('messages_written', str(writer.message_count)),
+            ('messages_lost', str(lost)),
+            ('bytes_written', str(writer.bytes_written)),
+            ('chunks_written', str(writer.chunks_written)),
+        ]
+        values += [(f'count {name}', str(record.message_count))
+                   for name, record in sorted(writer.topics.items())]
+        values += [(f'lost {name}', str(count))
+                   for name, count in sorted(writer.lost_by_topic.items())]
+        status.values = [KeyValue(key=key, value=value) for key, value in values]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diagnostics_publisher.publish(array)
+
+    # --------------------------------------------------------------- shutdown
+
+    @property
+    def recorded_topics(self) -> list[str]:
+        """Names of the topics subscribed so far."""
+        return sorted(self._subscriptions_by_topic)
+
+    def close(self) -> None:
+        """Stop recording: drop the subscriptions and timers, finish the bag. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        for timer in (self._discovery_timer, self._diagnostics_timer, self._flush_timer):
+            if timer is not None:
+                self.destroy_timer(timer)
+        for subscription in self._subscriptions_by_topic.values():
+            self.destroy_subscription(subscription)
+        self.writer.close()
+        self.get_logger().info(
+            f'bag {self.writer.bag_dir} closed: {self.writer.message_count} message(s) on '
+            f'{len(self._subscriptions_by_topic)} topic(s), {self.writer.lost_count} lost')
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordSummary:
+    """What a recording produced."""
+
+    bag_dir: Path
+    message_count: int
+    lost_count: int
+    topic_counts: dict[str, int]
+
+
+def record(topics: Sequence[str] = (), output='', *, context=None,
+           stop_event: threading.Event | None = None, duration: float | None = None,
+           discovery_period: float = 0.5, chunk_size: int = 1 << 20,
+           compression: str = 'zstd', flush_period: float = 5.0,
+           namespace: str | None = None, ready_event: threading.Event | None = None,
+           use_sim_time: bool = False) -> RecordSummary:
+    """Record into a bag in this process until told to stop (no signal handling).
+
+    Args:
+        topics: topics to record; empty = all discovered.
+        output: bag directory (must not exist or be empty).
+        context: an initialised rclpy Context; None = a private context initialised here
+            (ROS_DOMAIN_ID from the environment) and shut down at the end.
+        stop_event: recording ends when it is set.
+        duration: recording ends after this many seconds of wall time (None = no limit).
+        discovery_period: [s].
+        chunk_size: [bytes].
+        compression: 'zstd', 'lz4' or 'none'.
+        flush_period: [s], 0 = only full chunks.
+        namespace: node namespace (relative topic names resolve in it).
+        ready_event: set once the recorder node exists and discovered the graph once.
+        use_sim_time: stamp messages with /clock time.
+
+    Returns:
+        The bag directory and its counts.
+
+    Raises:
+        RecorderConfigError: the output cannot be used.
+        ValueError: neither stop_event nor duration given.
+    """
+    if stop_event is None and duration is None:
+        raise ValueError('record() needs a stop_event or a duration, got neither')
+    own_context = context is None
+    if own_context:
+        context = rclpy.context.Context()
+        rclpy.init(args=[], context=context)
+    overrides = [
+        Parameter('output', value=str(output)),
+        Parameter('discovery_period', value=float(discovery_period)),
+        Parameter('chunk_size', value=int(chunk_size)),
+        Parameter('compression', value=str(compression)),
+        Parameter('flush_period', value=float(flush_period)),
+        Parameter('use_sim_time', value=bool(use_sim_time)),
+    ]
+    if topics:
+        overrides.append(Parameter('topics', value=[str(topic) for topic in topics]))
+    node = None
+    executor = SingleThreadedExecutor(context=context)
+    try:
+        kwargs = {'context': context, 'parameter_overrides': overrides}
+        if namespace:
+            kwargs['namespace'] = namespace
+        node = RecorderNode(**kwargs)
+        executor.add_node(node)
+        if ready_event is not None:
+            ready_event.set()
+        deadline = None if duration is None else time.monotonic() + float(duration)
+        while context.ok():
+            if stop_event is not None and stop_event.is_set():
+                break
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            executor.spin_once(timeout_sec=0.05)
+        node.close()
+        return RecordSummary(
+            bag_dir=node.writer.bag_dir, message_count=node.writer.message_count,
+            lost_count=node.writer.lost_count,
+            topic_counts={name: record.message_count
+                          for name, record in node.writer.topics.items()})
+    finally:
+        if node is not None:
+            node.close()
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown(timeout_sec=1.0)
+        if own_context:
+            rclpy.try_shutdown(context=context)
+
+
+def main(args=None) -> int:
+    """Run the recorder until SIGINT or SIGTERM, then close the bag; returns the exit code."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+
+    def request_stop(signum, _frame):
+        stop.set()
+
+    previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    node = None
+    try:
+        try:
+            node = RecorderNode()
+        except (RecorderConfigError, rclpy.exceptions.InvalidParameterValueException,
+                rclpy.exceptions.ParameterException) as error:
+            print(f'recorder_node: {error}', file=sys.stderr)
+            return 2
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        try:
+            while not stop.is_set() and rclpy.ok():
+                executor.spin_once(timeout_sec=0.1)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        node.close()
+        executor.remove_node(node)
+        return 0
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+if __name__ == '__main__':
+    sys.exit(main())
