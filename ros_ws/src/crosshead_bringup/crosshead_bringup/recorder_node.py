@@ -166,9 +166,9 @@ class RecorderNode(Node):
         string_array = ParameterType.PARAMETER_STRING_ARRAY
         self.declare_parameter('output', '', _descriptor(
             'bag directory; must not exist or be empty', kind=ParameterType.PARAMETER_STRING))
-        self.declare_parameter('topics', [], _descriptor(
+        self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, _descriptor(
             'topics to record; empty = all discovered', kind=string_array))
-        self.declare_parameter('exclude_topics', [], _descriptor(
+        self.declare_parameter('exclude_topics', Parameter.Type.STRING_ARRAY, _descriptor(
             'topics never recorded', kind=string_array))
         self.declare_parameter('include_hidden_topics', False, _descriptor(
             'record hidden topics too when recording all', kind=ParameterType.PARAMETER_BOOL))
@@ -192,9 +192,9 @@ class RecorderNode(Node):
 
         output = self.get_parameter('output').value or default_bag_name()
         self._wanted = {self.resolve_topic_name(name)
-                        for name in (self.get_parameter('topics').value or [])}
+                        for name in self._string_array('topics')}
         self._excluded = {self.resolve_topic_name(name)
-                          for name in (self.get_parameter('exclude_topics').value or [])}
+                          for name in self._string_array('exclude_topics')}
         self._include_hidden = bool(self.get_parameter('include_hidden_topics').value)
         self._queue_depth = int(self.get_parameter('queue_depth').value)
         compression = self.get_parameter('compression').value
@@ -225,6 +225,14 @@ class RecorderNode(Node):
             f'recording to {self.writer.bag_dir} '
             f'({"topics " + ", ".join(sorted(self._wanted)) if self._wanted else "all topics"})')
         self.discover()
+
+    def _string_array(self, name: str) -> list[str]:
+        # Declared by type without a default (an empty list would be typed as bytes):
+        # never set means empty.
+        try:
+            return list(self.get_parameter(name).value or [])
+        except rclpy.exceptions.ParameterUninitializedException:
+            return []
 
     # -------------------------------------------------------------- discovery
 
