@@ -25,6 +25,9 @@ import math
 import numpy as np
 from numba import njit
 
+# error_model="numpy": a division by zero gives inf/NaN (caught by the callers' checks) instead
+# of raising from inside compiled code, and the hot loops carry no zero checks.
+
 # -- layout of the packed model array -----------------------------------------------------
 P_BX, P_BY, P_A, P_B, P_PX, P_PY, P_OFF = 0, 4, 8, 12, 16, 20, 24   # the 28-vector
 P_ELBOW = 28          # assembly mode signs
@@ -83,13 +86,13 @@ def pack_model(model, *, spring_stiffness=None, spring_rest=None) -> np.ndarray:
     return p
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def wrap_angle(a):
     """Wrap to [-pi, pi)."""
     return a - TWO_PI * math.floor((a + math.pi) / TWO_PI)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def leg_table(p, q, table):
     """Closed-form inverse kinematics of every leg at pose q (3,); fills table (4, L_SIZE).
 
@@ -111,9 +114,9 @@ def leg_table(p, q, table):
             ok = 0.0
         else:
             cosg = (a * a + d2 - b * b) / (2.0 * a * dist)
-        if cosg > 1.0 or cosg < -1.0:
+        if not (-1.0 <= cosg <= 1.0):   # also catches NaN
             ok = 0.0
-            cosg = min(1.0, max(-1.0, cosg))
+            cosg = min(1.0, max(-1.0, cosg)) if cosg == cosg else 1.0
         raw = math.atan2(dy, dx) + p[P_ELBOW + i] * math.acos(cosg)
         ref = p[P_REF + i]
         arm = ref + wrap_angle(raw - ref)
@@ -137,7 +140,7 @@ def leg_table(p, q, table):
     return bad
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def jacobian_from_table(table, jac):
     """J (4, 3) with phi_dot = J q_dot, from a leg table."""
     for i in range(4):
@@ -150,7 +153,7 @@ def jacobian_from_table(table, jac):
         jac[i, 2] = npsi / den
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def jdot_qdot_from_table(p, table, jac, qd, phid, jdqd):
     """Drive rates phid = J qd and the velocity-product term jdqd = J_dot qd, both (4,)."""
     for i in range(4):
@@ -169,7 +172,7 @@ def jdot_qdot_from_table(p, table, jac, qd, phid, jdqd):
         jdqd[i] = num / table[i, L_DEN]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def jacobian_dot_from_table(p, table, jac, qd, jdot):
     """J_dot (4, 3), the time derivative of J along the velocity qd."""
     for i in range(4):
@@ -192,7 +195,7 @@ def jacobian_dot_from_table(p, table, jac, qd, jdot):
         jdot[i, 2] = (npsi_dot - jac[i, 2] * den_dot) / den
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def dynamics_terms(p, q, qd, table, jac, phid, jdqd, mass, bias, gen_force):
     """Mass matrix M (3,3), velocity term c (3,) and gravity-plus-spring force g (3,).
 
@@ -264,13 +267,13 @@ def dynamics_terms(p, q, qd, table, jac, phid, jdqd, mass, bias, gen_force):
     return bad
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def friction_torque(p, i, rate):
     """Viscous plus tanh-smoothed Coulomb friction of drive i at arm rate [N m]."""
     return p[P_VISC + i] * rate + p[P_COUL + i] * math.tanh(rate / p[P_WIDTH])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def solve3_spd(m, rhs, out):
     """Solve the symmetric positive definite 3x3 system m out = rhs by Cholesky."""
     l00 = math.sqrt(m[0, 0])
@@ -287,7 +290,7 @@ def solve3_spd(m, rhs, out):
     out[0] = (y0 - l10 * out[1] - l20 * out[2]) / l00
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def forward_dynamics_into(p, q, qd, u, qdd, work_rates):
     """q_ddot (3,) for applied drive torques u (4,); work_rates = (u.phid, friction.phid).
 
@@ -318,7 +321,7 @@ def forward_dynamics_into(p, q, qd, u, qdd, work_rates):
     return bad
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _derivative(p, y, u, dy):
     qdd = np.empty(3)
     wr = np.empty(2)
@@ -331,7 +334,7 @@ def _derivative(p, y, u, dy):
     return bad
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def integrate_rk4(p, y, u, dt, substeps):
     """Advance y = (q, q_dot, work of u, friction loss), shape (8,), by dt with RK4 substeps.
 
@@ -361,7 +364,7 @@ def integrate_rk4(p, y, u, dt, substeps):
     return bad
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def inverse_dynamics_batch(p, q, qd, qdd, with_friction, out_u):
     """Minimum-norm drive torques for N samples: q, qd, qdd (N, 3) -> out_u (N, 4).
 
@@ -406,7 +409,7 @@ def inverse_dynamics_batch(p, q, qd, qdd, with_friction, out_u):
     return bad_count
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def forward_kinematics_lm(p, drive, guess, max_iter, tol, pose, resid):
     """Pose from the 4 drive (encoder) angles by Levenberg-Marquardt on all 4 leg equations.
 
@@ -473,7 +476,7 @@ def forward_kinematics_lm(p, drive, guess, max_iter, tol, pose, resid):
     return -max_iter
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _fk_residual(p, q, cx, cy, resid, jr):
     c, s = math.cos(q[2]), math.sin(q[2])
     cost = 0.0
