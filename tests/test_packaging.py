@@ -282,3 +282,17 @@ def test_venv_has_console_scripts_in_bin_and_the_package_in_the_ament_index(
     monkeypatch.setenv('AMENT_PREFIX_PATH', str(venv))
     share = Path(get_package_share_directory(pkg))
     assert (share / 'package.xml').samefile(folder(pkg) / 'package.xml'), hint
+
+
+def test_venv_imports_the_real_packages_from_the_repository_root():
+    # From the root, the folder crosshead_model/ (no __init__.py) could pass for a
+    # namespace package and hide the editable install; ensure_venv's compat mode avoids it.
+    code = ('import importlib, sys\n'
+            'for name in sys.argv[1:]:\n'
+            '    print(name, importlib.import_module(name).__file__)\n')
+    result = subprocess.run([sys.executable, '-c', code, *PACKAGES], cwd=ROOT,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    files = dict(line.split(' ', 1) for line in result.stdout.splitlines())
+    for pkg in PACKAGES:
+        assert Path(files[pkg]) == folder(pkg).resolve() / pkg / '__init__.py', files[pkg]

@@ -17,6 +17,10 @@
 # editable wheel instead, whose console scripts pip writes to .venv/bin itself.
 # `--no-build-isolation` builds with the pinned setuptools/wheel of requirements.txt
 # rather than downloading the newest setuptools for every package.
+# `editable_mode=compat` puts each package folder on sys.path through a .pth file. The
+# default (an import hook run after the normal path search) loses to the repository
+# root on sys.path (python -m pytest from the root): there crosshead_model/, without
+# __init__.py, is picked up as an empty namespace package before the hook is asked.
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -96,7 +100,8 @@ for folder in "${FOLDERS[@]}"; do
 done
 say "installing ${#FOLDERS[@]} suite packages in editable mode"
 run_logged "$VENV/bin/python" -m pip install --disable-pip-version-check --no-deps \
-    --no-build-isolation --use-pep517 "${EDITABLE[@]}"
+    --no-build-isolation --use-pep517 --config-settings editable_mode=compat \
+    "${EDITABLE[@]}"
 
 link_share
 echo "$KEY" >"$STAMP"
