@@ -37,6 +37,8 @@ DOMAIN_IN_PROCESS = 80
 DOMAIN_REFUSE = 81
 DOMAIN_SIGINT = 82
 DOMAIN_SIGKILL = 83
+DOMAIN_LATE_PUBLISHER = 84
+DOMAIN_SIGTERM = 89
 
 SUITE_TYPES = [
     'sensor_msgs/msg/JointState',
@@ -455,7 +457,55 @@ def test_recorder_refuses_an_existing_bag(tmp_path):
         'rosbag2_bagfile_information: {}\n'
 
 
+def test_recorder_warns_about_a_late_incompatible_publisher(tmp_path):
+    """A best-effort publisher joining a topic recorded reliably shows in diagnostics."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+
+    from crosshead_bringup.recorder_node import record
+
+    with ros_helpers.ros_context(DOMAIN_LATE_PUBLISHER) as context:
+        node = rclpy.create_node('first', context=context)
+        seen = []
+        node.create_subscription(DiagnosticArray, '/diagnostics', seen.append, 20)
+        reliable = node.create_publisher(Float64MultiArray, '/estimate', 10)
+        stop, ready = threading.Event(), threading.Event()
+        thread = threading.Thread(target=record, args=(['/estimate'], tmp_path / 'bag'),
+                                  kwargs=dict(context=context, stop_event=stop,
+                                              ready_event=ready, discovery_period=0.1))
+        thread.start()
+        try:
+            with ros_helpers.executor_for(context, node) as executor:
+                assert ready.wait(15.0) and wait_matched([reliable])
+                late = node.create_publisher(
+                    Float64MultiArray, '/estimate',
+                    QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+
+                def warned():
+                    return any(st.level == DiagnosticStatus.WARN and
+                               any(kv.key == 'incompatible publisher /estimate'
+                                   for kv in st.values)
+                               for array_msg in seen for st in array_msg.status)
+                assert ros_helpers.spin_until(executor, warned, timeout_sec=15.0)
+                assert late.get_subscription_count() == 0
+        finally:
+            stop.set()
+            thread.join(20.0)
+
+
 # ------------------------------------------------------------------ recorder as a process
+
+def test_recorder_process_refuses_an_existing_bag_with_exit_code_2(tmp_path):
+    (tmp_path / 'old').mkdir()
+    (tmp_path / 'old' / 'old_0.mcap').write_bytes(b'precious')
+    process = start_recorder_process(tmp_path / 'old', DOMAIN_REFUSE)
+    output, _ = process.communicate(timeout=60.0)
+    assert process.returncode == 2, output
+    assert 'not empty' in output
+    assert (tmp_path / 'old' / 'old_0.mcap').read_bytes() == b'precious'
+
 
 def start_recorder_process(bag_dir, domain_id, *extra):
     env = ros_helpers.ros_env(domain_id)
@@ -500,12 +550,14 @@ def publish_joint_states_to(process, domain_id, count):
     return sent
 
 
-def test_recorder_process_closes_the_bag_on_sigint(tmp_path):
+@pytest.mark.parametrize('stop_signal, domain_id', [(signal.SIGINT, DOMAIN_SIGINT),
+                                                     (signal.SIGTERM, DOMAIN_SIGTERM)])
+def test_recorder_process_closes_the_bag_on_a_stop_signal(tmp_path, stop_signal, domain_id):
     bag_dir = tmp_path / 'sigint_bag'
-    process = start_recorder_process(bag_dir, DOMAIN_SIGINT)
+    process = start_recorder_process(bag_dir, domain_id)
     try:
-        sent = publish_joint_states_to(process, DOMAIN_SIGINT, 40)
-        process.send_signal(signal.SIGINT)
+        sent = publish_joint_states_to(process, domain_id, 40)
+        process.send_signal(stop_signal)
         output, _ = process.communicate(timeout=20.0)
     finally:
         if process.poll() is None:

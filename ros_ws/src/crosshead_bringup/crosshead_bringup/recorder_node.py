@@ -203,11 +203,14 @@ class RecorderNode(Node):
                                     compression=compression,
                                     library='crosshead_bringup recorder_node')
         except (BagWriterError, OSError) as error:
+            self.destroy_node()
             raise RecorderConfigError(f'recorder cannot write to output {output!r}: {error}') \
                 from None
 
         self._subscriptions_by_topic: dict = {}
         self._skipped_topics: dict[str, str] = {}
+        self._requested_qos: dict[str, QoSProfile] = {}
+        self._incompatible_topics: set[str] = set()
         self._lock = threading.Lock()
         self._closed = False
 
@@ -249,7 +252,10 @@ class RecorderNode(Node):
             return
         own = (self.get_name(), self.get_namespace())
         for name, types in self.get_topic_names_and_types():
-            if name in self._subscriptions_by_topic or not self._is_wanted(name):
+            if name in self._subscriptions_by_topic:
+                self._check_new_publishers(name, own)
+                continue
+            if not self._is_wanted(name):
                 continue
             if len(types) != 1:
                 self._skip(name, f'has {len(types)} types {types}; rosbag2 records one type')
@@ -259,6 +265,30 @@ class RecorderNode(Node):
             if not publishers:
                 continue
             self._subscribe(name, types[0], publishers)
+
+    def _check_new_publishers(self, name: str, own) -> None:
+        # A publisher that joined after the subscription was made and cannot match it
+        # (best effort against our reliable, volatile against our transient local) is not
+        # recorded; say so once per topic, as rosbag2 warns about mixed offers.
+        if name in self._incompatible_topics:
+            return
+        requested = self._requested_qos[name]
+        for info in self.get_publishers_info_by_topic(name):
+            if (info.node_name, info.node_namespace) == own:
+                continue
+            offered = info.qos_profile
+            if (requested.reliability == ReliabilityPolicy.RELIABLE and
+                    offered.reliability == ReliabilityPolicy.BEST_EFFORT) or (
+                    requested.durability == DurabilityPolicy.TRANSIENT_LOCAL and
+                    offered.durability == DurabilityPolicy.VOLATILE):
+                self._incompatible_topics.add(name)
+                self.get_logger().warning(
+                    f'{name}: publisher {info.node_namespace.rstrip("/")}/{info.node_name} '
+                    f'offers {offered.reliability.name.lower()}/'
+                    f'{offered.durability.name.lower()}, incompatible with the recording '
+                    f'subscription ({requested.reliability.name.lower()}/'
+                    f'{requested.durability.name.lower()}); its messages are not recorded')
+                return
 
     def _skip(self, name: str, reason: str) -> None:
         if self._skipped_topics.get(name) != reason:
@@ -286,6 +316,7 @@ class RecorderNode(Node):
             msg_type, name, partial(self._on_message, name), qos, raw=True,
             event_callbacks=callbacks)
         self._subscriptions_by_topic[name] = subscription
+        self._requested_qos[name] = qos
         self._skipped_topics.pop(name, None)
         self.get_logger().info(
             f'recording {name} [{type_name}] '
@@ -314,6 +345,10 @@ class RecorderNode(Node):
         elif lost:
             status.level = DiagnosticStatus.WARN
             status.message = f'{lost} message(s) could not be kept'
+        elif self._incompatible_topics:
+            status.level = DiagnosticStatus.WARN
+            status.message = ('publisher(s) with incompatible QoS on '
+                              f'{", ".join(sorted(self._incompatible_topics))}')
         else:
             status.level = DiagnosticStatus.OK
             status.message = f'recording {len(self._subscriptions_by_topic)} topic(s)'
@@ -325,6 +360,8 @@ class RecorderNode(Node):
             ('bytes_written', str(writer.bytes_written)),
             ('chunks_written', str(writer.chunks_written)),
         ]
+        values += [(f'incompatible publisher {name}', 'not recorded')
+                   for name in sorted(self._incompatible_topics)]
         values += [(f'count {name}', str(record.message_count))
                    for name, record in sorted(writer.topics.items())]
         values += [(f'lost {name}', str(count))
