@@ -635,3 +635,25 @@ def test_recorder_process_killed_hard_leaves_a_readable_bag(tmp_path):
     assert len(from_rosbags) == len(received)
     assert connections['/joint_states'].ext.offered_qos_profiles[0].reliability.name == \
         'RELIABLE'
+
+
+def test_recorder_parameters_are_fixed_once_recording(tmp_path):
+    """Changing where or how the bag is written mid-recording is refused with a reason."""
+    from rclpy.parameter import Parameter
+
+    from crosshead_bringup.recorder_node import RecorderNode
+
+    with ros_helpers.ros_context(DOMAIN_REFUSE) as context:
+        node = RecorderNode(context=context,
+                            parameter_overrides=[Parameter('output', value=str(tmp_path / 'b'))])
+        try:
+            results = node.set_parameters([Parameter('chunk_size', value=5),
+                                           Parameter('output', value=str(tmp_path / 'c'))])
+            assert [r.successful for r in results] == [False, False]
+            assert all('read-only' in r.reason for r in results), results
+            assert node.get_parameter('chunk_size').value == 1 << 20
+        finally:
+            node.close()
+            node.destroy_node()
+    assert bag_writer.read_metadata(tmp_path / 'b')['message_count'] == 0
+    assert not (tmp_path / 'c').exists()
