@@ -78,6 +78,7 @@ if [[ -x "$VENV/bin/python" && -f "$STAMP" && "$(cat "$STAMP")" == "$KEY" ]] \
 fi
 
 START=$SECONDS
+WHY="requirements.txt or a package's packaging files changed"
 if [[ -x "$VENV/bin/python" ]] && ! "$VENV/bin/python" -c '' 2>/dev/null; then
     say "$VENV is broken (its python does not start); recreating it"
     rm -rf "$VENV"
@@ -87,10 +88,11 @@ if [[ ! -x "$VENV/bin/python" ]]; then
     "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 10))' || {
         say "need Python >= 3.10, $PYTHON is older; set PYTHON=/path/to/python3.x"; exit 1; }
     "$PYTHON" -m venv "$VENV"
+    WHY="first time: about a minute"
 fi
 : >"$LOG"
 
-say "installing requirements.txt (first time: about a minute; log: .venv/ensure_venv.log)"
+say "installing requirements.txt ($WHY; log: .venv/ensure_venv.log)"
 run_logged "$VENV/bin/python" -m pip install --disable-pip-version-check \
     -r "$ROOT/requirements.txt"
 
