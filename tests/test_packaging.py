@@ -3,6 +3,12 @@
 Each package folder must work both as a ROS 2 ament_python package (colcon build,
 ``ros2 run <pkg> <exe>``) and as an editable pip install in .venv (DESIGN §2).
 The colcon build runs in pytest's tmp_path so the work tree stays clean.
+
+What colcon needs here: colcon-core and colcon-ros (requirements.txt) and setuptools
+below 80 (pinned at 68.1.2, as on Ubuntu 24.04). Neither AMENT_PREFIX_PATH nor
+ament_package: colcon-ros reads package.xml with catkin_pkg and builds ament_python
+packages with plain setuptools (setup.py egg_info/build/install). Dependencies that are
+not in the workspace (rclpy, message packages) are not checked at build time.
 """
 
 import ast
