@@ -32,11 +32,14 @@ PYTHON="${PYTHON:-python3}"
 say() { echo "[ensure_venv] $*"; }
 
 mapfile -t FOLDERS < <("$PYTHON" "$ROOT/tools/suite_packages.py" list)
+if [[ ${#FOLDERS[@]} -eq 0 ]]; then
+    say "found no package folders (tools/suite_packages.py list failed or printed nothing)"
+    exit 1
+fi
 
-# Everything that decides what gets installed, plus the interpreter's version.
+# Everything that decides what gets installed (the stamp lives and dies with .venv).
 stamp_key() {
     {
-        "$PYTHON" -c 'import sys; print(sys.version)'
         for file in "$ROOT/requirements.txt" "$ROOT/tools/ensure_venv.sh" \
                     "$ROOT/tools/suite_packages.py"; do
             sha256sum "$file"
