@@ -1,0 +1,96 @@
+"""The ``crosshead`` command: run the suite, report on a bag, replay it, compare strategies.
+
+    crosshead run [--scenario NAME] [--strategy NAME] [--duration S] [--seed N] [--out DIR]
+    crosshead report BAG [--out DIR]
+    crosshead play BAG [--rate R] [--topics T ...]
+    crosshead compare [--scenario NAME] [--strategies A B ...] [--out DIR]
+    crosshead workspace [--pattern S1 S2 S3 S4] [--out DIR]
+
+Exit codes: 0 success, 1 a run or report failed (the message says why), 2 bad arguments,
+130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+
+def _add_run(sub) -> None:
+    from .suite import SCENARIOS
+    p = sub.add_parser("run", help="run the whole suite on a scenario and record it",
+                       description="Start sim, planner, controller, calibration and recorder on a private "
+                                   "ROS domain, in lockstep; write the bag, report.json and figures.")
+    p.add_argument("--scenario", default="stadium", choices=sorted(SCENARIOS), help="scenario (default stadium)")
+    p.add_argument("--strategy", default=None,
+                   help="control strategy (default: the scenario's, idc; gpc for paper)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="sim time to run [s] (default: the planned trajectory plus its hold)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the plant's deviations (default 1)")
+    p.add_argument("--out", default=None, help="output directory (default runs/<time>-<scenario>-<strategy>)")
+    p.add_argument("--plant", default="", help="plant YAML file (default: the default plant)")
+    p.add_argument("--robot", default="", help="robot YAML the controller and planner use (default nominal)")
+    p.add_argument("--no-calibration", action="store_true", help="do not start the calibration node")
+    p.add_argument("--single-process", action="store_true", help="run every node in this process")
+    p.add_argument("--domain-id", type=int, default=None, help="ROS domain id (default: a random private one)")
+    p.add_argument("--no-report", action="store_true", help="skip report.json and figures")
+
+
+def _add_report(sub) -> None:
+    p = sub.add_parser("report", help="metrics and figures from a recorded bag")
+    p.add_argument("bag", help="bag directory")
+    p.add_argument("--out", default=None, help="where report.json and figures go (default: beside the bag)")
+    p.add_argument("--scenario", default=None, help="scenario name for the report (default: from the run's settings)")
+    p.add_argument("--strategy", default=None, help="strategy name for the report")
+
+
+def _add_compare(sub) -> None:
+    p = sub.add_parser("compare", help="run several strategies on one scenario in-process and compare")
+    p.add_argument("--scenario", default="stadium")
+    p.add_argument("--strategies", nargs="+", default=None, help="default: every registered strategy")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--duration", type=float, default=None)
+    p.add_argument("--out", default=None, help="output directory (default runs/compare-<scenario>)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="crosshead", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_run(sub)
+    _add_report(sub)
+    from .player import add_play_arguments
+    add_play_arguments(sub.add_parser("play", help="republish a bag with its original timing"))
+    _add_compare(sub)
+    ws = sub.add_parser("workspace", help="anti-backlash regions and conditioning maps (PNG)",
+                        add_help=False)
+    ws.add_argument("rest", nargs=argparse.REMAINDER)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["workspace"]:
+        from crosshead_controller.workspace_tool import main as workspace_main
+        return int(workspace_main(argv[1:]) or 0)
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            from .run import run_suite
+            return run_suite(args)
+        if args.command == "report":
+            from .report import report_command
+            return report_command(args)
+        if args.command == "play":
+            from .player import run_play
+            return int(run_play(args) or 0)
+        if args.command == "compare":
+            from .compare import compare_command
+            return compare_command(args)
+    except KeyboardInterrupt:
+        print("\ninterrupted", file=sys.stderr)
+        return 130
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

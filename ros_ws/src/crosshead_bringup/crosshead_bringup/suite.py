@@ -1,0 +1,81 @@
+"""The suite as the bringup composes it: its nodes, the scenarios' run settings, and the
+parameters each node gets for a run (the same names as the launch file's parameters YAML).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from .launcher import NodeSpec
+
+NAMESPACE = "/crosshead"
+
+#: Start order: the recorder first (it must see everything), the sim last (it starts the loop).
+NODES = (
+    NodeSpec("recorder_node", "crosshead_bringup", "recorder_node", "crosshead_bringup.recorder_node"),
+    NodeSpec("calibration_node", "crosshead_calibration", "calibration_node",
+             "crosshead_calibration.calibration_node"),
+    NodeSpec("planner_node", "crosshead_planner", "planner_node", "crosshead_planner.planner_node"),
+    NodeSpec("controller_node", "crosshead_controller", "controller_node", "crosshead_controller.controller_node"),
+    NodeSpec("sim_node", "crosshead_sim", "sim_node", "crosshead_sim.sim_node"),
+)
+
+
+@dataclass(frozen=True)
+class ScenarioSettings:
+    """How a scenario runs: the planner preset, the control period and the default strategy.
+
+    Attributes:
+        name: scenario name (DESIGN §9).
+        planner_scenario: the planner's preset that gives the path and time law.
+        period: control period Ts [s].
+        strategy: default control strategy.
+        controller: extra controller parameters.
+        calibration_apply: let the calibration node apply its estimate during the run.
+        start_time: absolute sim time the trajectory starts at [s].
+    """
+
+    name: str
+    planner_scenario: str
+    period: float = 0.002
+    strategy: str = "idc"
+    controller: dict[str, Any] = field(default_factory=dict)
+    calibration_apply: bool = False
+    start_time: float = 0.2
+    description: str = ""
+
+
+SCENARIOS: dict[str, ScenarioSettings] = {s.name: s for s in (
+    ScenarioSettings("stadium", "stadium", description="two laps of the stadium, torques near 3 N m"),
+    ScenarioSettings("stadium_fast", "stadium_fast",
+                     description="the stadium at the drive limit: time scaling, saturation, constraints"),
+    ScenarioSettings("paper", "stadium", period=0.01, strategy="gpc",
+                     controller={"gpc.horizon": 10, "gpc.lambda_paper": 1e-10},
+                     description="the GPC setting of the source paper: Ts 10 ms, N 10, lambda 1e-10"),
+    ScenarioSettings("calibration", "calibration", calibration_apply=True,
+                     description="motion that excites every identifiable parameter; online calibration"),
+    ScenarioSettings("circle", "circle"),
+    ScenarioSettings("square", "square"),
+    ScenarioSettings("figure_eight", "figure_eight"),
+    ScenarioSettings("hold", "hold"),
+)}
+
+
+def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, duration: float,
+                    bag_dir: str, plant_file: str = "", robot_file: str = "",
+                    calibration_output: str = "") -> dict[str, dict[str, Any]]:
+    """Parameters per node name for one run (``use_sim_time`` everywhere)."""
+    common = {"use_sim_time": True}
+    model = {"robot_file": robot_file} if robot_file else {}
+    controller = {**common, **model, "strategy": strategy, "period": settings.period}
+    controller.update(settings.controller if strategy == settings.strategy else {})
+    return {
+        "recorder_node": {**common, "output": bag_dir},
+        "calibration_node": {**common, "apply": settings.calibration_apply,
+                             **({"output_file": calibration_output} if calibration_output else {})},
+        "planner_node": {**common, **model, "scenario": settings.planner_scenario,
+                         "start_time": settings.start_time, "period": settings.period},
+        "controller_node": controller,
+        "sim_node": {**common, "mode": "lockstep", "period": settings.period, "seed": seed,
+                     "plant_file": plant_file, "duration": duration, "wait_for_subscribers": 3},
+    }
