@@ -1,0 +1,157 @@
+"""Scoring a geometry estimate against the true plant (DESIGN §4 and §7).
+
+Drive angles cannot see 7 gauge freedoms, so an estimate is compared with the truth after
+aligning it over them: a similarity transform of the frame (translation t, rotation alpha,
+scale e^sigma), a change of the platform frame (origin c, rotation beta) and the encoder
+offset shift that the frame rotation implies (o' = o - alpha). With the estimate g and
+transform theta = (t_x, t_y, alpha, sigma, c_x, c_y, beta):
+
+    A' = e^sigma R(alpha) A + t,   a' = e^sigma a,   l' = e^sigma l,
+    b' = e^sigma R(beta)^T (b - c),   o' = o - alpha,
+
+which leaves every encoder reading of every motion unchanged (the poses transform along).
+Errors are taken in metres with encoder offsets as arc lengths (offset x nominal outer
+arm length). The aligned RMS divides the squared error by the 21 = 28 - 7 parameters the
+alignment leaves free (the aligned error vector lives in a 21-dimensional space), so the
+figure is per identifiable parameter. The absolute error (no alignment, over all 28) is
+reported apart: it needs an external reference to be small.
+
+Plain numpy/scipy; no rclpy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from crosshead_model.geometry import Geometry, NUM_DRIVES
+from crosshead_model.kinematics import forward_kinematics, inverse_kinematics
+
+from .identification import NUM_PARAMETERS, OFFSET_INDICES
+
+GAUGE_FREEDOMS = 7
+
+
+def gauge_transform(parameters: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Apply the gauge transform theta (7,) to a 28-vector (see module docstring)."""
+    p = np.asarray(parameters, dtype=float)
+    tx, ty, alpha, sigma, cx, cy, beta = np.asarray(theta, dtype=float)
+    k = np.exp(sigma)
+    ca, sa, cb, sb = np.cos(alpha), np.sin(alpha), np.cos(beta), np.sin(beta)
+    bx, by = p[0:4], p[4:8]
+    px, py = p[16:20] - cx, p[20:24] - cy
+    out = np.empty(NUM_PARAMETERS)
+    out[0:4] = k * (ca * bx - sa * by) + tx
+    out[4:8] = k * (sa * bx + ca * by) + ty
+    out[8:16] = k * p[8:16]
+    out[16:20] = k * (cb * px + sb * py)
+    out[20:24] = k * (-sb * px + cb * py)
+    out[24:28] = p[24:28] - alpha
+    return out
+
+
+def _weights(nominal: Geometry) -> np.ndarray:
+    w = np.ones(NUM_PARAMETERS)
+    w[OFFSET_INDICES] = nominal.outer_length
+    return w
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """Result of aligning an estimate to the truth.
+
+    Attributes:
+        theta: the gauge transform (7,) applied to the estimate.
+        error: aligned error in metres (offsets as arc lengths), (28,).
+        rms: aligned RMS per identifiable parameter [m].
+        absolute_rms: RMS over all 28 without alignment [m].
+    """
+
+    theta: np.ndarray
+    error: np.ndarray
+    rms: float
+    absolute_rms: float
+
+
+def align(estimate: np.ndarray, truth: np.ndarray, nominal: Geometry) -> Alignment:
+    """Align ``estimate`` to ``truth`` over the 7 gauge freedoms, least squares in metres."""
+    w = _weights(nominal)
+    est, tru = np.asarray(estimate, dtype=float), np.asarray(truth, dtype=float)
+
+    def resid(theta):
+        return w * (gauge_transform(est, theta) - tru)
+
+    sol = least_squares(resid, np.zeros(GAUGE_FREEDOMS), xtol=1e-15, ftol=1e-15, gtol=1e-15, method="lm")
+    err = resid(sol.x)
+    rms = float(np.sqrt(np.sum(err ** 2) / (NUM_PARAMETERS - GAUGE_FREEDOMS)))
+    absolute = float(np.sqrt(np.mean((w * (est - tru)) ** 2)))
+    return Alignment(sol.x, err, rms, absolute)
+
+
+def accuracy_ratio(parameter_rms: float, encoder_resolution: float, outer_length: float) -> float:
+    """N of the accuracy ratio 1:N (DESIGN §7): parameter RMS / (one count x outer arm)."""
+    return float(parameter_rms / (encoder_resolution * outer_length))
+
+
+@dataclass(frozen=True)
+class PoseErrors:
+    """Forward-kinematics error on test poses.
+
+    Attributes:
+        position: |FK_xy - true_xy| per pose, (N,) [m].
+        angle: |FK_psi - true_psi| per pose, (N,) [rad].
+    """
+
+    position: np.ndarray
+    angle: np.ndarray
+
+    @property
+    def position_rms(self) -> float:
+        return float(np.sqrt(np.mean(self.position ** 2)))
+
+    @property
+    def position_max(self) -> float:
+        return float(np.max(self.position))
+
+
+def fk_pose_errors(model_geometry: Geometry, plant, poses: np.ndarray,
+                   rng: np.random.Generator | None = None) -> PoseErrors:
+    """FK error of ``model_geometry`` on the plant's encoder readings at true poses (N, 3).
+
+    Args:
+        plant: a crosshead_model.plant.PlantSpec (its ``model.geometry`` is the truth and
+            ``encoder_readings`` the sensor, quantization and all).
+    """
+    truth = plant.model.geometry
+    pos, ang = [], []
+    for q in np.asarray(poses, dtype=float):
+        phi = plant.encoder_readings(inverse_kinematics(truth, q).arm_angles, rng)
+        fk = forward_kinematics(model_geometry, phi, q)
+        pos.append(np.hypot(*(fk.pose[:2] - q[:2])))
+        ang.append(abs(fk.pose[2] - q[2]))
+    return PoseErrors(np.array(pos), np.array(ang))
+
+
+def parameter_report(estimate: np.ndarray, truth: np.ndarray, nominal: Geometry,
+                     encoder_resolution: float) -> dict:
+    """Aligned and absolute RMS before (nominal) and after (estimate), and the ratio N.
+
+    Returns:
+        dict with param_rms_um_before, param_rms_um_after, param_abs_rms_um_before,
+        param_abs_rms_um_after, accuracy_ratio.
+    """
+    before = align(nominal.to_vector(), truth, nominal)
+    after = align(estimate, truth, nominal)
+    outer = float(np.mean(nominal.outer_length))
+    return {
+        "param_rms_um_before": before.rms * 1e6,
+        "param_rms_um_after": after.rms * 1e6,
+        "param_abs_rms_um_before": before.absolute_rms * 1e6,
+        "param_abs_rms_um_after": after.absolute_rms * 1e6,
+        "accuracy_ratio": accuracy_ratio(after.rms, encoder_resolution, outer),
+    }
+
+
+__all__ = ["GAUGE_FREEDOMS", "Alignment", "PoseErrors", "accuracy_ratio", "align", "fk_pose_errors",
+           "gauge_transform", "parameter_report", "NUM_DRIVES"]
