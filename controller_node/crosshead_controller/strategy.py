@@ -47,10 +47,45 @@ class ControlInput:
     preview: Callable[[int, float], tuple[np.ndarray, np.ndarray, np.ndarray]]
     ref_drive_angles: np.ndarray
     ref_drive_rates: np.ndarray
+    ref_drive_accelerations: np.ndarray | None = None
+    torque_limit: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class GainSpec:
+    """One tunable gain of a strategy, mirrored by the ROS parameter ``gains.<strategy>.<name>``.
+
+    Attributes:
+        default: the default value; a tuple for per-axis (3) or per-drive (4) gains.
+        description: what it is, with its unit.
+        low, high: the admissible range (inclusive) of every entry.
+    """
+
+    default: float | tuple[float, ...]
+    description: str
+    low: float = 0.0
+    high: float = float("inf")
+
+    @property
+    def size(self) -> int:
+        return len(self.default) if isinstance(self.default, tuple) else 1
+
+
+#: Settings every strategy receives besides its gains (the controller fills them in):
+#: period [s], torque_limit (4,) [N m], redundancy (a name of
+#: crosshead_model.redundancy_resolution.RESOLUTION_METHODS), antibacklash_sign (4,) of +-1,
+#: antibacklash_min [N m], preload [N m], bumpless_time [s].
+COMMON_SETTINGS = ("period", "torque_limit", "redundancy", "antibacklash_sign", "antibacklash_min",
+                   "preload", "bumpless_time")
 
 
 class Strategy(Protocol):
-    """A control law. Constructed as ``cls(model, settings)`` with a validated settings mapping."""
+    """A control law. Constructed as ``cls(model, settings)`` with a validated settings mapping.
+
+    A strategy class may declare ``GAINS: dict[str, GainSpec]``; the controller node then
+    declares ``gains.<name>.<gain>`` parameters for it and passes their values in
+    ``settings`` beside the ``COMMON_SETTINGS``.
+    """
 
     name: str
 
@@ -72,7 +107,28 @@ def register(name: str, target: str) -> None:
 
 
 def strategy_names() -> list[str]:
+    """The registered strategy names, sorted."""
     return sorted(STRATEGY_CLASSES)
+
+
+def strategy_class(name: str) -> type:
+    """The class registered under ``name`` (imported on first use).
+
+    Raises:
+        ValueError: unknown name (the message lists the valid ones).
+    """
+    if name not in STRATEGY_CLASSES:
+        raise ValueError(f"unknown strategy {name!r}; valid: {', '.join(strategy_names())}")
+    module_name, cls_name = STRATEGY_CLASSES[name].split(":")
+    return getattr(importlib.import_module(module_name), cls_name)
+
+
+def strategy_gains(name: str) -> dict[str, GainSpec]:
+    """The gains a strategy declares (empty when it declares none or fails to import)."""
+    try:
+        return dict(getattr(strategy_class(name), "GAINS", {}) or {})
+    except (ImportError, AttributeError):
+        return {}
 
 
 def make_strategy(name: str, model: RobotModel, settings: Mapping[str, Any] | None = None) -> Strategy:
@@ -81,8 +137,14 @@ def make_strategy(name: str, model: RobotModel, settings: Mapping[str, Any] | No
     Raises:
         ValueError: unknown name (the message lists the valid ones).
     """
-    if name not in STRATEGY_CLASSES:
-        raise ValueError(f"unknown strategy {name!r}; valid: {', '.join(strategy_names())}")
-    module_name, cls_name = STRATEGY_CLASSES[name].split(":")
-    cls = getattr(importlib.import_module(module_name), cls_name)
-    return cls(model, dict(settings or {}))
+    return strategy_class(name)(model, dict(settings or {}))
+
+
+# The built-in strategies (crosshead_controller.strategies) and the predictive one of issue 5.
+register("pid_joint", "crosshead_controller.strategies:PidJointStrategy")
+register("pid_joint_projected", "crosshead_controller.strategies:PidJointProjectedStrategy")
+register("pid_cartesian", "crosshead_controller.strategies:PidCartesianStrategy")
+register("pd_computed_torque", "crosshead_controller.strategies:PdComputedTorqueStrategy")
+register("idc", "crosshead_controller.strategies:IdcStrategy")
+register("smc", "crosshead_controller.strategies:SmcStrategy")
+register("gpc", "crosshead_controller.gpc:GpcStrategy")

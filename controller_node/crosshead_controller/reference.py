@@ -1,0 +1,172 @@
+"""The reference the controller follows: trajectories by absolute start time, and holds.
+
+Rules (DESIGN §3):
+- A trajectory is active from its absolute ``start_time`` on; the latest-starting trajectory
+  whose start has passed wins, so a new plan takes over exactly at its start and a plan
+  received late (start already past) takes over at once.
+- After its end a trajectory holds its last knot (zero velocity and acceleration).
+- Before any trajectory is active the controller holds a pose: the pose it found at
+  power-up (or at the last ``hold``).
+- Soft workspace limits: a reference outside the box is clamped to it (its rates zeroed
+  on the clamped axes) and counted.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from crosshead_model.trajectory import Trajectory
+
+#: Default soft limits [m, m, rad]: the well-conditioned workspace of DESIGN §4 plus margin.
+DEFAULT_LOWER = np.array([-0.12, -0.12, -0.6])
+DEFAULT_UPPER = np.array([0.12, 0.12, 0.6])
+
+
+def sample_one(trajectory: Trajectory, time: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``trajectory.sample(time)`` for one instant, without the vectorised machinery.
+
+    The same quintic Hermite segment as ``Trajectory.sample_many`` (position, velocity and
+    acceleration matched at both knots), evaluated with scalar basis weights: the control
+    loop samples one instant per step, where the array version's overhead dominates.
+    """
+    h = trajectory.knot_period
+    rel = (time - trajectory.start_time) / h
+    last = trajectory.num_knots - 1
+    if rel > last + 1e-9 or last == 0:
+        return trajectory.positions[last].copy(), np.zeros(3), np.zeros(3)
+    if rel < -1e-9:
+        return trajectory.positions[0].copy(), np.zeros(3), np.zeros(3)
+    i = min(max(int(np.floor(rel)), 0), last - 1)
+    s = min(max(rel - i, 0.0), 1.0)
+    p0, p1 = trajectory.positions[i], trajectory.positions[i + 1]
+    v0, v1 = trajectory.velocities[i] * h, trajectory.velocities[i + 1] * h
+    a0, a1 = trajectory.accelerations[i] * (h * h), trajectory.accelerations[i + 1] * (h * h)
+    s2 = s * s
+    s3 = s2 * s
+    s4 = s3 * s
+    s5 = s4 * s
+    pos = ((1 - 10 * s3 + 15 * s4 - 6 * s5) * p0 + (s - 6 * s3 + 8 * s4 - 3 * s5) * v0
+           + (0.5 * s2 - 1.5 * s3 + 1.5 * s4 - 0.5 * s5) * a0 + (10 * s3 - 15 * s4 + 6 * s5) * p1
+           + (-4 * s3 + 7 * s4 - 3 * s5) * v1 + (0.5 * s3 - s4 + 0.5 * s5) * a1)
+    d00 = -30 * s2 + 60 * s3 - 30 * s4
+    vel = (d00 * (p0 - p1) + (1 - 18 * s2 + 32 * s3 - 15 * s4) * v0 + (s - 4.5 * s2 + 6 * s3 - 2.5 * s4) * a0
+           + (-12 * s2 + 28 * s3 - 15 * s4) * v1 + (1.5 * s2 - 4 * s3 + 2.5 * s4) * a1) / h
+    e00 = -60 * s + 180 * s2 - 120 * s3
+    acc = (e00 * (p0 - p1) + (-36 * s + 96 * s2 - 60 * s3) * v0 + (1 - 9 * s + 18 * s2 - 10 * s3) * a0
+           + (-24 * s + 84 * s2 - 60 * s3) * v1 + (3 * s - 12 * s2 + 10 * s3) * a1) / (h * h)
+    return pos, vel, acc
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Reference at one instant: pose, velocity, acceleration (3,) each; clamped axes (3,) bool."""
+
+    pose: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    clamped: np.ndarray
+
+    @property
+    def was_clamped(self) -> bool:
+        return bool(self.clamped.any())
+
+
+class ReferenceFollower:
+    """Chooses and samples the active trajectory.
+
+    Args:
+        lower, upper: soft workspace limits (3,) [m, m, rad].
+        keep: how many queued trajectories to keep at most (older ones are dropped).
+    """
+
+    def __init__(self, lower=DEFAULT_LOWER, upper=DEFAULT_UPPER, *, keep: int = 8):
+        self.set_limits(lower, upper)
+        self.keep = int(keep)
+        self._trajectories: list[Trajectory] = []
+        self._hold: np.ndarray | None = None
+        self.clamped_count = 0
+
+    def set_limits(self, lower, upper) -> None:
+        lo, hi = np.asarray(lower, dtype=float).reshape(3), np.asarray(upper, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+            raise ValueError(f"workspace limits need finite lower < upper, got {lo.tolist()} and {hi.tolist()}")
+        self.lower, self.upper = lo, hi
+
+    # -- inputs --------------------------------------------------------------------------------
+    def add(self, trajectory: Trajectory) -> None:
+        """Queue a trajectory; it becomes active at its start time."""
+        self._trajectories.append(trajectory)
+        self._trajectories.sort(key=lambda tr: tr.start_time)
+        del self._trajectories[:-self.keep]
+
+    def hold(self, pose, *, drop_before: float | None = None) -> None:
+        """Hold ``pose`` while no trajectory is active; optionally drop trajectories starting
+        at or before ``drop_before`` (used after a reset so the robot does not jump back)."""
+        self._hold = np.asarray(pose, dtype=float).reshape(3).copy()
+        if drop_before is not None:
+            self._trajectories = [tr for tr in self._trajectories if tr.start_time > drop_before]
+
+    @property
+    def holding_pose(self) -> np.ndarray | None:
+        return None if self._hold is None else self._hold.copy()
+
+    def active(self, time: float) -> Trajectory | None:
+        """The trajectory in force at ``time`` (None: holding)."""
+        current = None
+        for tr in self._trajectories:
+            if tr.start_time <= time + 1e-12:
+                current = tr
+        return current
+
+    def prune(self, time: float) -> None:
+        """Drop trajectories superseded by one already active at ``time``."""
+        current = self.active(time)
+        if current is not None:
+            self._trajectories = [tr for tr in self._trajectories if tr.start_time >= current.start_time]
+
+    # -- sampling ------------------------------------------------------------------------------
+    def _raw(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = times.size
+        pos = np.empty((n, 3))
+        vel = np.zeros((n, 3))
+        acc = np.zeros((n, 3))
+        pos[:] = np.zeros(3) if self._hold is None else self._hold
+        # later-starting trajectories overwrite earlier ones from their start on
+        for tr in self._trajectories:
+            mask = times >= tr.start_time - 1e-12
+            if mask.any():
+                p, v, a = tr.sample_many(times[mask])
+                pos[mask], vel[mask], acc[mask] = p, v, a
+        return pos, vel, acc
+
+    def sample(self, time: float) -> Reference:
+        """The (clamped) reference at ``time``; counts a clamp."""
+        tr = self.active(time)
+        if tr is None:
+            hold = np.zeros(3) if self._hold is None else self._hold
+            pos, vel, acc = hold.copy(), np.zeros(3), np.zeros(3)
+        else:
+            pos, vel, acc = sample_one(tr, float(time))
+        ref = self._clamp(pos, vel, acc)
+        if ref.was_clamped:
+            self.clamped_count += 1
+        return ref
+
+    def preview(self, time: float, steps: int, step_period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """References at time + k step_period, k = 1..steps: three (steps, 3) arrays, clamped."""
+        times = float(time) + step_period * np.arange(1, int(steps) + 1)
+        pos, vel, acc = self._raw(times)
+        out = (pos < self.lower) | (pos > self.upper)
+        np.clip(pos, self.lower, self.upper, out=pos)
+        vel[out] = 0.0
+        acc[out] = 0.0
+        return pos, vel, acc
+
+    def _clamp(self, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray) -> Reference:
+        out = (pos < self.lower) | (pos > self.upper)
+        if out.any():
+            pos = np.clip(pos, self.lower, self.upper)
+            vel = np.where(out, 0.0, vel)
+            acc = np.where(out, 0.0, acc)
+        return Reference(pos, vel, acc, out)

@@ -1,0 +1,399 @@
+"""The classical and model-based control strategies (paper 001 §3, paper 002).
+
+Every strategy follows the same step (``StrategyBase.step``):
+
+1. ``_command``: the law's desired torques u_des (4,) from the state and the reference;
+   centralized laws compute a platform force F and distribute it with the redundancy
+   resolution of ``crosshead_model.redundancy_resolution`` (setting ``redundancy``).
+2. The bumpless-transfer offset is added (see below) and the command is saturated at the
+   drive limit: decentralized laws clip per drive; the projected PID scales the whole vector
+   (clipping would put torque into the null space, i.e. make the drives fight); centralized
+   laws first use the null space to bring every drive within the limit and only then scale.
+3. ``_update``: error states advance, with back-calculation anti-windup (the integrators are
+   pulled toward the applied command with time constant ``tt``), so no hidden windup
+   survives a saturation.
+
+Bumpless switching: ``reset(inp, last_command)`` initialises the integrators so that the
+next command equals ``last_command`` as far as an integrator can hold it; the rest becomes an
+offset that decays with time constant ``bumpless_time``. The same reset re-initialises the
+error states after a geometry swap.
+
+Sign convention: errors are measured minus reference, e = x - x_ref.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from crosshead_model.dynamics import dynamics_terms, friction
+from crosshead_model.geometry import RobotModel
+from crosshead_model.redundancy_resolution import (RESOLUTION_METHODS, Resolution, check_sign_pattern,
+                                                   min_peak_coordinate, oriented_null_direction, resolve)
+
+from .errors import SettingsError
+from .strategy import COMMON_SETTINGS, ControlInput, GainSpec
+
+DEFAULT_SIGN = (1.0, -1.0, 1.0, -1.0)
+
+
+def _scalar(value: Any, name: str, *, low: float = 0.0, high: float = np.inf, strict_low: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise SettingsError(f"{name} must be a number, got {value!r}") from None
+    if not np.isfinite(v) or v < low or v > high or (strict_low and v == low):
+        rng = f"{'(' if strict_low else '['}{low:g}, {high:g}]"
+        raise SettingsError(f"{name} must be in {rng}, got {v:g}")
+    return v
+
+
+def parse_gain(spec: GainSpec, value: Any, name: str) -> float | np.ndarray:
+    """A gain value checked against its spec: a float, or an array of the spec's size
+    (a single number is broadcast)."""
+    arr = np.atleast_1d(np.asarray(value, dtype=float)) if _is_numeric(value) else None
+    if arr is None:
+        raise SettingsError(f"{name} must be a number or {spec.size} numbers, got {value!r}")
+    if spec.size == 1:
+        if arr.size != 1:
+            raise SettingsError(f"{name} must be one number, got {arr.size}")
+        return _scalar(arr[0], name, low=spec.low, high=spec.high)
+    if arr.size == 1:
+        arr = np.full(spec.size, arr[0])
+    if arr.size != spec.size:
+        raise SettingsError(f"{name} must have {spec.size} entries, got {arr.size}")
+    for v in arr:
+        _scalar(v, name, low=spec.low, high=spec.high)
+    return arr
+
+
+def _is_numeric(value: Any) -> bool:
+    try:
+        np.asarray(value, dtype=float)
+        return True
+    except (TypeError, ValueError):
+        return False
+
+
+class StrategyBase:
+    """Shared settings, saturation, anti-windup plumbing and bumpless transfer.
+
+    Args:
+        model: the controller's robot model.
+        settings: ``COMMON_SETTINGS`` plus this strategy's ``GAINS`` (defaults fill the rest).
+
+    Attributes:
+        saturated: (4,) bool, drives whose desired torque exceeded the limit in the last step.
+        resolution: the last redundancy resolution (centralized strategies), else None.
+    """
+
+    name = ""
+    GAINS: dict[str, GainSpec] = {}
+    #: centralized laws distribute a platform force; decentralized ones work per drive.
+    centralized = True
+
+    def __init__(self, model: RobotModel, settings: Mapping[str, Any]):
+        s = dict(settings)
+        unknown = sorted(set(s) - set(COMMON_SETTINGS) - set(self.GAINS))
+        if unknown:
+            raise SettingsError(f"unknown setting {unknown[0]!r} for strategy {self.name}; valid: "
+                                f"{', '.join(list(COMMON_SETTINGS) + list(self.GAINS))}")
+        self.model = model
+        self.period = _scalar(s.get("period", 0.002), "period", strict_low=True, high=1.0)
+        limit = np.broadcast_to(np.asarray(s.get("torque_limit", model.drives.torque_limit), dtype=float),
+                                (4,)).copy()
+        if not np.all(np.isfinite(limit)) or np.any(limit <= 0):
+            raise SettingsError(f"torque_limit must be positive [N m], got {limit.tolist()}")
+        self.limit = limit
+        self.redundancy = str(s.get("redundancy", "min_norm"))
+        if self.redundancy not in RESOLUTION_METHODS:
+            raise SettingsError(f"redundancy must be one of {', '.join(RESOLUTION_METHODS)}, "
+                                f"got {self.redundancy!r}")
+        try:
+            self.sign = check_sign_pattern(s.get("antibacklash_sign", DEFAULT_SIGN))
+        except ValueError as exc:
+            raise SettingsError(f"antibacklash_sign: {exc}") from None
+        self.min_magnitude = _scalar(s.get("antibacklash_min", 0.5), "antibacklash_min")
+        self.preload = _scalar(s.get("preload", 0.0), "preload", low=-np.inf)
+        self.bumpless_time = _scalar(s.get("bumpless_time", 0.05), "bumpless_time", high=10.0)
+        self.gains = {k: parse_gain(spec, s.get(k, spec.default), f"gains.{self.name}.{k}")
+                      for k, spec in self.GAINS.items()}
+        self._decay = float(np.exp(-self.period / self.bumpless_time)) if self.bumpless_time > 0 else 0.0
+        self._offset = np.zeros(4)
+        self.saturated = np.zeros(4, dtype=bool)
+        self.resolution: Resolution | None = None
+        self._packed = model.packed
+        self._init_states()
+
+    # -- hooks for subclasses -------------------------------------------------------------------
+    def _init_states(self) -> None:
+        """Zero the error states."""
+
+    def _command(self, inp: ControlInput) -> np.ndarray:
+        """Desired torques (4,) before saturation; must not change the error states."""
+        raise NotImplementedError
+
+    def _update(self, inp: ControlInput, desired: np.ndarray, applied: np.ndarray) -> None:
+        """Advance the error states, with anti-windup from desired - applied."""
+
+    def _absorb(self, inp: ControlInput, last_command: np.ndarray) -> None:
+        """Set the integrators so that ``_command`` comes as close to last_command as it can."""
+
+    # -- protocol -------------------------------------------------------------------------------
+    def reset(self, inp: ControlInput, last_command: np.ndarray) -> None:
+        """Re-initialise the error states so that the next command continues from last_command."""
+        last = np.asarray(last_command, dtype=float).reshape(4)
+        self._init_states()
+        self._absorb(inp, last)
+        self._offset = np.zeros(4)
+        self._offset = last - self._command(inp)
+
+    def step(self, inp: ControlInput) -> np.ndarray:
+        """Torques (4,) [N m] for this step, within the drive limits."""
+        desired = self._command(inp) + self._offset
+        applied = self._saturate(inp, desired)
+        self._update(inp, desired, applied)
+        self._offset *= self._decay
+        return applied
+
+    # -- shared pieces --------------------------------------------------------------------------
+    def _saturate(self, inp: ControlInput, desired: np.ndarray) -> np.ndarray:
+        over = np.abs(desired) > self.limit
+        self.saturated = over
+        if not over.any():
+            return desired
+        if self.centralized:
+            # first use the redundancy: the same platform force with a smaller peak
+            n = oriented_null_direction(inp.jacobian, self.sign)
+            t = min_peak_coordinate(desired / self.limit, n / self.limit)
+            shifted = desired + t * n
+            if np.all(np.abs(shifted) <= self.limit):
+                self.saturated = np.zeros(4, dtype=bool)
+                return shifted
+            desired = shifted
+        scale = float(np.min(self.limit / np.maximum(np.abs(desired), 1e-300)))
+        if self.centralized or getattr(self, "scale_on_saturation", False):
+            return desired * min(scale, 1.0)
+        return np.clip(desired, -self.limit, self.limit)
+
+    def _distribute(self, inp: ControlInput, force: np.ndarray, offset: np.ndarray | None) -> np.ndarray:
+        res = resolve(inp.jacobian, force, method=self.redundancy, offset=offset, limit=self.limit,
+                      sign=self.sign, min_magnitude=self.min_magnitude, preload=self.preload)
+        self.resolution = res
+        return res.torques
+
+    def _terms(self, inp: ControlInput):
+        return dynamics_terms(self.model, inp.pose, inp.velocity, packed=self._packed)
+
+    def _friction(self, inp: ControlInput) -> np.ndarray:
+        return friction(self.model, inp.drive_rates)
+
+
+# -- decentralized ---------------------------------------------------------------------------------
+_PID_JOINT_GAINS = {
+    "kp": GainSpec(400.0, "drive position gain [N m/rad]", 0.0, 1e6),
+    "ki": GainSpec(4000.0, "drive integral gain [N m/(rad s)]", 0.0, 1e8),
+    "kd": GainSpec(10.0, "drive rate gain [N m s/rad]", 0.0, 1e4),
+    "tt": GainSpec(0.02, "anti-windup tracking time constant [s]", 1e-4, 10.0),
+}
+
+
+class PidJointStrategy(StrategyBase):
+    """Four independent drive PIDs on IK set-points (the naive decentralized scheme).
+
+    u = -(kp e + kd e_dot) - z, z_dot = ki e - (u_applied - u)/tt, e = phi - phi_ref.
+
+    Kept to show the fighting of paper 001 §3.1: with a model whose geometry differs from the
+    robot's, the four set-points are inconsistent, the unreachable part of e never vanishes
+    and the integrators wind the internal torque up until the drives saturate.
+    """
+
+    name = "pid_joint"
+    GAINS = _PID_JOINT_GAINS
+    centralized = False
+
+    def _init_states(self) -> None:
+        self._z = np.zeros(4)
+
+    def _errors(self, inp: ControlInput) -> tuple[np.ndarray, np.ndarray]:
+        return inp.drive_angles - inp.ref_drive_angles, inp.drive_rates - inp.ref_drive_rates
+
+    def _pd(self, inp: ControlInput) -> np.ndarray:
+        e, ed = self._errors(inp)
+        return -(self.gains["kp"] * e + self.gains["kd"] * ed)
+
+    def _command(self, inp: ControlInput) -> np.ndarray:
+        return self._pd(inp) - self._z
+
+    def _update(self, inp, desired, applied) -> None:
+        e, _ = self._errors(inp)
+        self._z += self.period * (self.gains["ki"] * e - (applied - desired) / self.gains["tt"])
+
+    def _absorb(self, inp, last_command) -> None:
+        if self.gains["ki"] > 0:
+            self._z = self._pd(inp) - last_command
+
+
+class PidJointProjectedStrategy(PidJointStrategy):
+    """The drive PIDs with the null-space transformation of paper 001 §3.2.
+
+    n = J (J^T J)^-1 J^T n_d (eq. 6) keeps only the part of the PIDs' torques that makes a
+    platform force. The same projection is applied to the integrator state every step, so
+    the unreachable part of the drive errors is never integrated (no hidden windup; the
+    laboratory version of Fig. 7 projected the integral part only). On saturation the whole
+    vector is scaled, which keeps it free of internal torque.
+    """
+
+    name = "pid_joint_projected"
+    scale_on_saturation = True
+
+    def _projector(self, inp: ControlInput) -> np.ndarray:
+        j = inp.jacobian
+        return j @ np.linalg.solve(j.T @ j, j.T)
+
+    def _command(self, inp: ControlInput) -> np.ndarray:
+        return self._projector(inp) @ (self._pd(inp) - self._z)
+
+    def _update(self, inp, desired, applied) -> None:
+        super()._update(inp, desired, applied)
+        self._z = self._projector(inp) @ self._z
+
+    def _absorb(self, inp, last_command) -> None:
+        if self.gains["ki"] > 0:
+            self._z = self._projector(inp) @ (self._pd(inp) - last_command)
+
+
+# -- centralized -----------------------------------------------------------------------------------
+class PidCartesianStrategy(StrategyBase):
+    """PID in platform space giving a force F, distributed to the drives (paper 001 Fig. 9).
+
+    F = -(kp e + kd e_dot) - z, z_dot = ki e - J^T (u_applied - u)/tt, e = x - x_ref; then
+    u from the redundancy resolution (min_norm: u = J (J^T J)^-1 F, eq. 7). Model-free.
+    """
+
+    name = "pid_cartesian"
+    GAINS = {
+        "kp": GainSpec((1.2e4, 1.2e4, 100.0), "platform position gain (3,) [N/m, N/m, N m/rad]", 0.0, 1e8),
+        "ki": GainSpec((1.0e5, 1.0e5, 800.0), "platform integral gain (3,) [N/(m s), N/(m s), N m/(rad s)]",
+                       0.0, 1e10),
+        "kd": GainSpec((300.0, 300.0, 2.5), "platform rate gain (3,) [N s/m, N s/m, N m s/rad]", 0.0, 1e6),
+        "tt": GainSpec(0.02, "anti-windup tracking time constant [s]", 1e-4, 10.0),
+    }
+
+    def _init_states(self) -> None:
+        self._z = np.zeros(3)
+
+    def _pd(self, inp: ControlInput) -> np.ndarray:
+        e, ed = inp.pose - inp.ref_pose, inp.velocity - inp.ref_velocity
+        return -(self.gains["kp"] * e + self.gains["kd"] * ed)
+
+    def _command(self, inp: ControlInput) -> np.ndarray:
+        return self._distribute(inp, self._pd(inp) - self._z, None)
+
+    def _update(self, inp, desired, applied) -> None:
+        e = inp.pose - inp.ref_pose
+        self._z += self.period * (self.gains["ki"] * e - inp.jacobian.T @ (applied - desired) / self.gains["tt"])
+
+    def _absorb(self, inp, last_command) -> None:
+        if np.any(self.gains["ki"] > 0):
+            self._z = self._pd(inp) - inp.jacobian.T @ last_command
+
+
+class _AccelerationLaw(StrategyBase):
+    """Base of the laws that command a platform acceleration q and invert the model:
+    F = M q + c - g (minimum-norm inverse dynamics, paper 001 eqs. 8-9), u from the
+    redundancy resolution with the model's friction added on each drive."""
+
+    def _acceleration(self, inp: ControlInput, terms) -> np.ndarray:
+        raise NotImplementedError
+
+    def _command(self, inp: ControlInput) -> np.ndarray:
+        terms = self._terms(inp)
+        self._last_terms = terms
+        q = self._acceleration(inp, terms)
+        force = terms.mass @ q + terms.bias - terms.gravity
+        return self._distribute(inp, force, self._friction(inp))
+
+
+class PdComputedTorqueStrategy(_AccelerationLaw):
+    """Paper 002's PD with model compensation, adapted to the redundant Crosshead.
+
+    Paper 002 controls a non-redundant Delta 3-PRS: three drives, three DOF, so its
+    drive-space law v = phi_ddot_ref - K_D e_dot - K_P e can be fed straight through the
+    drive-space inverse dynamics. Here four drives move three DOF, so the drive-space command
+    v (4,) is first mapped to a platform acceleration by least squares,
+    q = J^+ (v - J_dot q_dot) (this also drops the unreachable, inconsistent part of the drive
+    errors that would otherwise make the drives fight), and the torques come from the
+    minimum-norm inverse dynamics and the redundancy resolution. e = phi - phi_ref.
+    """
+
+    name = "pd_computed_torque"
+    GAINS = {
+        "kp": GainSpec(3600.0, "drive-space position gain (omega^2) [1/s^2]", 0.0, 1e7),
+        "kd": GainSpec(120.0, "drive-space rate gain (2 zeta omega) [1/s]", 0.0, 1e4),
+    }
+
+    def _acceleration(self, inp, terms) -> np.ndarray:
+        e = inp.drive_angles - inp.ref_drive_angles
+        ed = inp.drive_rates - inp.ref_drive_rates
+        ref_acc = inp.ref_drive_accelerations
+        if ref_acc is None:
+            ref_acc = inp.jacobian @ inp.ref_acceleration
+        v = ref_acc - self.gains["kd"] * ed - self.gains["kp"] * e
+        j = inp.jacobian
+        return np.linalg.solve(j.T @ j, j.T @ (v - terms.jdot_qdot))
+
+
+class IdcStrategy(_AccelerationLaw):
+    """Centralized inverse dynamics control (paper 001 eqs. 8-10).
+
+    q = x_ddot_ref - kp e - kd e_dot - z, e = x - x_ref (the closed loop is e_ddot + kd e_dot
+    + kp e = 0 for an exact model), optional integral z_dot = ki e with back-calculation.
+    """
+
+    name = "idc"
+    GAINS = {
+        "kp": GainSpec((3600.0, 3600.0, 3600.0), "position gain (omega^2) per axis (3,) [1/s^2]", 0.0, 1e7),
+        "kd": GainSpec((120.0, 120.0, 120.0), "rate gain (2 zeta omega) per axis (3,) [1/s]", 0.0, 1e4),
+        "ki": GainSpec((0.0, 0.0, 0.0), "integral gain per axis (3,) [1/s^3] (0: none, as in the paper)",
+                       0.0, 1e9),
+        "tt": GainSpec(0.02, "anti-windup tracking time constant [s]", 1e-4, 10.0),
+    }
+
+    def _init_states(self) -> None:
+        self._z = np.zeros(3)
+
+    def _acceleration(self, inp, terms) -> np.ndarray:
+        e, ed = inp.pose - inp.ref_pose, inp.velocity - inp.ref_velocity
+        return inp.ref_acceleration - self.gains["kp"] * e - self.gains["kd"] * ed - self._z
+
+    def _update(self, inp, desired, applied) -> None:
+        ki = self.gains["ki"]
+        if not np.any(ki > 0):
+            return
+        dq = np.linalg.solve(self._last_terms.mass, inp.jacobian.T @ (applied - desired))
+        e = inp.pose - inp.ref_pose
+        self._z += self.period * (ki * e - np.where(ki > 0, dq, 0.0) / self.gains["tt"])
+
+
+class SmcStrategy(_AccelerationLaw):
+    """Sliding mode control with a boundary layer, in platform space.
+
+    s = e_dot + lambda e; q = x_ddot_ref - lambda e_dot - eta sat(s / phi), e = x - x_ref;
+    then the model inversion. Inside the layer |s| < phi the switching term is the linear
+    feedback (eta / phi) s, so the law is smooth there (no chattering); outside it pushes back
+    with the full reaching acceleration eta.
+    """
+
+    name = "smc"
+    GAINS = {
+        "lambda": GainSpec((40.0, 40.0, 40.0), "sliding surface slope (3,) [1/s]", 0.0, 1e4),
+        "eta": GainSpec((2.0, 2.0, 20.0), "reaching acceleration (3,) [m/s^2, m/s^2, rad/s^2]", 0.0, 1e6),
+        "boundary": GainSpec((0.022, 0.022, 0.22), "boundary layer width (3,) [m/s, m/s, rad/s]", 1e-9, 1e3),
+    }
+
+    def _acceleration(self, inp, terms) -> np.ndarray:
+        e, ed = inp.pose - inp.ref_pose, inp.velocity - inp.ref_velocity
+        lam = self.gains["lambda"]
+        s = ed + lam * e
+        return inp.ref_acceleration - lam * ed - self.gains["eta"] * np.clip(s / self.gains["boundary"], -1.0, 1.0)

@@ -1,0 +1,211 @@
+"""The in-process closed loop: plant simulator, reference and controller in one process, no ROS.
+
+One step of ``run`` is one lockstep exchange of DESIGN §3 without the messages: the plant's
+state of step k (stamped t_k) goes to ``Controller.step``, whose torques the plant holds for
+one period. The same loop backs the tests, ``crosshead compare`` and the run report, so the
+numbers agree with a run through the nodes (same algorithms, same stamps).
+
+Example::
+
+    from crosshead_bringup.harness import run
+    from crosshead_bringup.metrics import metrics
+    result = run(load_plant(), trajectory, ControllerSettings(strategy="idc"))
+    print(metrics(result, result.nominal)["tracking"])
+"""
+from __future__ import annotations
+
+import time as _time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from crosshead_controller.controller import Controller, ControllerSettings
+from crosshead_model.geometry import RobotModel
+from crosshead_model.plant import PlantSpec
+from crosshead_model.trajectory import Trajectory
+from crosshead_sim.plant_simulator import PlantError, PlantSimulator
+
+#: (time [s], action(controller)) applied before the step stamped at or after ``time``.
+Event = tuple[float, Callable[[Controller], Any]]
+
+
+@dataclass
+class RunResult:
+    """Time series of one closed-loop run, one row per control step k (stamp t_k).
+
+    Attributes:
+        t: stamps (N,) [s].
+        pose: true platform pose (N, 3) (the sim's ground truth, for evaluation only).
+        reference: reference pose the controller used (N, 3) (NaN where it did not run the law).
+        torques: commanded torques (N, 4) [N m] (as the controller sent them, within the limit).
+        estimated_pose: the controller's FK estimate (N, 3).
+        positions: encoder readings (N, 4) [rad].
+        fk_residual: norm of the controller's FK residual (N,) [m].
+        saturated: drives at the limit (N, 4) bool (the controller's report).
+        compute_time: wall time of each controller step (N,) [s].
+        status: the controller's status per step (N,) (``ok``, ``estop``, ...).
+        period: Ts [s]. strategy: name at the start. settings: the initial settings.
+        nominal: the model the controller started with. plant: the plant.
+        wall_time: total wall time of the loop [s].
+        error: why the run stopped early (the platform left the workspace), else None.
+        events: the event times that were applied.
+    """
+
+    t: np.ndarray
+    pose: np.ndarray
+    reference: np.ndarray
+    torques: np.ndarray
+    estimated_pose: np.ndarray
+    positions: np.ndarray
+    fk_residual: np.ndarray
+    saturated: np.ndarray
+    compute_time: np.ndarray
+    status: np.ndarray
+    period: float
+    strategy: str
+    settings: ControllerSettings
+    nominal: RobotModel
+    plant: PlantSpec
+    wall_time: float
+    error: str | None = None
+    events: list[float] = field(default_factory=list)
+
+    @property
+    def steps(self) -> int:
+        return int(self.t.size)
+
+    @property
+    def duration(self) -> float:
+        """Simulated time covered [s]."""
+        return self.steps * self.period
+
+    def window(self, start: float | None = None, end: float | None = None) -> np.ndarray:
+        """Boolean mask (N,) of the steps with start <= t < end."""
+        mask = np.ones(self.steps, dtype=bool)
+        if start is not None:
+            mask &= self.t >= start - 1e-12
+        if end is not None:
+            mask &= self.t < end - 1e-12
+        return mask
+
+
+def _trajectories(reference) -> list[Trajectory]:
+    """Accept a Trajectory, something with a ``trajectory`` attribute (a planned scenario),
+    a sequence of those, or None (hold the start pose)."""
+    if reference is None:
+        return []
+    if isinstance(reference, Trajectory):
+        return [reference]
+    traj = getattr(reference, "trajectory", None)
+    if isinstance(traj, Trajectory):
+        return [traj]
+    if isinstance(reference, (list, tuple)):
+        out: list[Trajectory] = []
+        for item in reference:
+            out.extend(_trajectories(item))
+        return out
+    raise TypeError(f"reference must be a Trajectory, an object with .trajectory or a list of them, "
+                    f"got {type(reference).__name__}")
+
+
+def run(plant: PlantSpec, reference=None, settings: ControllerSettings | None = None, *,
+        duration: float | None = None, period: float | None = None, nominal: RobotModel | None = None,
+        initial_pose=None, initial_velocity=(0.0, 0.0, 0.0), start_time: float = 0.0,
+        events: Iterable[Event] = (), controller: Controller | None = None,
+        substeps: int | None = None) -> RunResult:
+    """Run the closed loop for ``duration`` seconds of sim time.
+
+    Args:
+        plant: the true robot (e.g. ``crosshead_model.plant.load_plant()``).
+        reference: Trajectory, planned scenario (an object with ``.trajectory``), list of
+            them, or None.
+        settings: controller settings; ``settings.period`` is overridden by ``period`` when
+            given.
+        duration: sim time to run [s]; default: until the last trajectory's end + 0.2 s
+            (0.5 s when holding).
+        period: control period Ts [s]; default ``settings.period``.
+        nominal: the model the controller knows; default the plant's nominal robot.
+        initial_pose: the plant's start pose; default the first trajectory's first knot, or
+            home.
+        start_time: sim time of the first step [s].
+        events: (time, action) pairs, e.g. ``(1.0, lambda c: c.configure(...))``.
+        controller: an existing controller to drive instead of building one.
+        substeps: plant RK4 substeps (default: the stable count).
+
+    Returns:
+        A :class:`RunResult` (``error`` set if the plant left its workspace; the series then
+        stop there).
+    """
+    settings = ControllerSettings() if settings is None else settings
+    if period is not None:
+        settings = settings.replace(period=float(period))
+    period = settings.period
+    nominal = plant.nominal if nominal is None else nominal
+    trajs = _trajectories(reference)
+    if initial_pose is None:
+        initial_pose = trajs[0].positions[0] if trajs else np.zeros(3)
+    if duration is None:
+        duration = (max(tr.end_time for tr in trajs) - start_time + 0.2) if trajs else 0.5
+    steps = int(round(duration / period))
+    ctrl = Controller(nominal, settings) if controller is None else controller
+    for tr in trajs:
+        ctrl.set_trajectory(tr)
+    sim = PlantSimulator(plant, period=period, substeps=substeps, initial_pose=initial_pose,
+                         initial_velocity=initial_velocity)
+    sim.reset(initial_pose, initial_velocity, time=start_time)
+    pending: list[Event] = sorted(events, key=lambda ev: ev[0])
+    applied: list[float] = []
+
+    t = np.empty(steps)
+    pose = np.empty((steps, 3))
+    ref = np.full((steps, 3), np.nan)
+    torques = np.empty((steps, 4))
+    est = np.full((steps, 3), np.nan)
+    positions = np.empty((steps, 4))
+    resid = np.full(steps, np.nan)
+    sat = np.zeros((steps, 4), dtype=bool)
+    ctime = np.empty(steps)
+    status = np.empty(steps, dtype=object)
+    error = None
+    wall0 = _time.perf_counter()
+    k = 0
+    for k in range(steps):
+        stamp = start_time + k * period
+        while pending and pending[0][0] <= stamp + 1e-12:
+            applied.append(pending[0][0])
+            pending.pop(0)[1](ctrl)
+        readings = sim.read()
+        out = ctrl.step(stamp, readings.positions, readings.velocities)
+        t[k] = stamp
+        pose[k] = sim.pose
+        positions[k] = readings.positions
+        torques[k] = out.torques
+        sat[k] = out.saturated
+        ctime[k] = out.compute_time
+        status[k] = out.status
+        if out.reference is not None:
+            ref[k] = out.reference.pose
+        if out.estimate is not None:
+            est[k] = out.estimate.pose
+            resid[k] = out.estimate.residual_norm
+        try:
+            sim.step(out.torques)
+        except PlantError as exc:
+            error = str(exc)
+            k += 1
+            break
+    else:
+        k = steps
+    wall = _time.perf_counter() - wall0
+    n = k
+    return RunResult(t[:n], pose[:n], ref[:n], torques[:n], est[:n], positions[:n], resid[:n], sat[:n],
+                     ctime[:n], status[:n], period, settings.strategy, settings, nominal, plant, wall, error,
+                     applied)
+
+
+def run_many(plant: PlantSpec, reference, strategies: Sequence[str], settings: ControllerSettings | None = None,
+             **kwargs) -> dict[str, RunResult]:
+    """The same run for several strategies (``crosshead compare``): name -> result."""
+    base = ControllerSettings() if settings is None else settings
+    return {name: run(plant, reference, base.replace(strategy=name), **kwargs) for name in strategies}
