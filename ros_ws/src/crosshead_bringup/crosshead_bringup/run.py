@@ -99,7 +99,8 @@ def run_suite(args) -> int:
     write_params_file(params_file, params)
     (out / "run.yaml").write_text(yaml.safe_dump({
         "scenario": args.scenario, "strategy": strategy, "seed": args.seed, "duration_s": duration,
-        "period": settings.period, "mode": "single_process" if args.single_process else "processes"}))
+        "period": settings.period, "plant_file": args.plant, "robot_file": args.robot,
+        "mode": "single_process" if args.single_process else "processes"}))
     print(f"crosshead run: scenario {args.scenario}, strategy {strategy}, {duration:.2f} s sim, output {out}")
     if args.single_process:
         from .single_process import run_single_process

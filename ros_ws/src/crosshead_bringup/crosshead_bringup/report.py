@@ -1,0 +1,293 @@
+"""``crosshead report``: DESIGN §7 metrics and figures from a recorded bag.
+
+Only stamped data is used. The steps of the run are the stamps of ``drive_commands`` (each
+answers the state of that stamp); at each step the ground truth, the encoder readings and
+the command are taken at exactly that stamp, and the reference is the trajectory (by its
+absolute start time) sampled there. The metrics themselves are ``metrics.metrics``, the same
+function the in-process harness reports with, so a bag and a harness run of the same
+scenario give the same figures.
+
+The calibration section needs the true plant: it is rebuilt from the run's ``run.yaml``
+(seed and plant file) when the bag sits in a ``crosshead run`` output folder; otherwise only
+convergence is reported.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from crosshead_model.geometry import RobotModel, load_robot
+from crosshead_model.trajectory import Trajectory
+
+from .bag_data import BagDataError, SuiteBag, read_suite_bag
+from .metrics import fk_poses, internal_torques, metrics
+
+
+@dataclass
+class BagRun:
+    """A recorded run in the shape ``metrics.metrics`` reads (one row per answered state)."""
+
+    t: np.ndarray
+    pose: np.ndarray
+    reference: np.ndarray
+    torques: np.ndarray
+    positions: np.ndarray
+    saturated: np.ndarray
+    compute_time: np.ndarray
+    status: np.ndarray
+    period: float
+    nominal: RobotModel
+    wall_time: float = float("nan")
+
+
+def _reference_at(trajectories: list[Trajectory], t: np.ndarray) -> np.ndarray:
+    """Reference pose at each stamp: the trajectory with the latest start not after it."""
+    ref = np.full((t.size, 3), np.nan)
+    if not trajectories:
+        return ref
+    ordered = sorted(trajectories, key=lambda tr: tr.start_time)
+    starts = np.array([tr.start_time for tr in ordered])
+    which = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(ordered) - 1)
+    for k, tr in enumerate(ordered):
+        sel = which == k
+        if np.any(sel):
+            ref[sel] = tr.sample_many(t[sel])[0]
+    return ref
+
+
+def _at(series, t: np.ndarray) -> np.ndarray:
+    """Rows of a stamped series at exactly the stamps t (NaN where absent)."""
+    out = np.full((t.size, series.values.shape[1] if series.values.ndim == 2 and len(series) else 1), np.nan)
+    if not len(series):
+        return out
+    idx = np.searchsorted(series.t, t)
+    idx = np.clip(idx, 0, len(series) - 1)
+    hit = np.abs(series.t[idx] - t) < 1e-9
+    out[hit] = series.values[idx[hit]]
+    return out
+
+
+def bag_run(bag: SuiteBag, nominal: RobotModel) -> BagRun:
+    if not len(bag.commands):
+        raise BagDataError(f"{bag.path}: no drive_commands recorded; was the controller running?")
+    if not len(bag.ground_truth):
+        raise BagDataError(f"{bag.path}: no ground_truth/pose recorded")
+    t = bag.commands.t
+    pose = _at(bag.ground_truth, t)
+    keep = np.all(np.isfinite(pose), axis=1)
+    t, pose = t[keep], pose[keep]
+    torques = _at(bag.commands, t)
+    positions = _at(bag.joint_positions, t)
+    period = float(np.median(np.diff(t))) if t.size > 1 else 0.002
+    limit = nominal.drives.torque_limit
+    return BagRun(t=t, pose=pose, reference=_reference_at(bag.trajectories, t), torques=torques,
+                  positions=positions, saturated=np.abs(torques) >= limit * (1 - 1e-9),
+                  compute_time=np.full(t.size, np.nan), status=np.full(t.size, "ok"), period=period,
+                  nominal=nominal)
+
+
+def _latest_diagnostics(bag: SuiteBag, name_part: str) -> dict[str, str]:
+    found: dict[str, str] = {}
+    for _, name, values in bag.diagnostics:
+        if name_part in name:
+            found = values
+    return found
+
+
+def _float(values: dict[str, str], *keys: str) -> float | None:
+    for key in keys:
+        if key in values:
+            try:
+                return float(values[key])
+            except ValueError:
+                continue
+    return None
+
+
+@dataclass
+class Report:
+    """report.json's content and where it was written."""
+
+    data: dict[str, Any]
+    path: Path
+    figures: list[Path] = field(default_factory=list)
+
+    def summary(self) -> str:
+        d = self.data
+        tr, tq, lp, cal = d["tracking"], d["torque"], d["loop"], d["calibration"]
+        lines = [
+            f"scenario {d['scenario']}, strategy {d['strategy']}, {d['duration_s']:.2f} s",
+            f"  tracking  e_xy max {tr['e_xy_max_mm']:.4f} mm, rms {tr['e_xy_rms_mm']:.4f} mm; "
+            f"e_psi max {tr['e_psi_max_mrad']:.4f} mrad; kinematic floor {tr['kinematic_floor_mm']:.4f} mm",
+            f"  torque    peak {tq['peak_Nm']:.2f} N m, internal rms {tq['internal_rms_Nm']:.4f} N m, "
+            f"saturated {100 * tq['saturated_fraction']:.1f} %, TV {tq['tv_per_s']:.1f} N m/s",
+            f"  loop      rtf {lp['rtf']:.2f}, controller step p50 {lp['controller_step_us_p50']:.0f} us / "
+            f"p99 {lp['controller_step_us_p99']:.0f} us, missed steps {lp['missed_steps']}",
+        ]
+        if cal.get("converged") is not None:
+            lines.append(f"  calibration converged {cal['converged']}, parameter rms {cal['param_rms_um_before']:.1f} "
+                         f"-> {cal['param_rms_um_after']:.1f} um, FK error {cal['fk_err_um_before']:.1f} -> "
+                         f"{cal['fk_err_um_after']:.1f} um, accuracy 1:{cal['accuracy_ratio']:.1f}")
+        lines.append(f"  report    {self.path}")
+        return "\n".join(lines)
+
+
+def _run_settings(bag_dir: Path) -> dict[str, Any]:
+    path = bag_dir.parent / "run.yaml"
+    if path.exists():
+        try:
+            data = yaml.safe_load(path.read_text())
+            return data if isinstance(data, dict) else {}
+        except yaml.YAMLError:
+            return {}
+    return {}
+
+
+def calibration_section(bag: SuiteBag, run: BagRun, settings: dict[str, Any], nominal: RobotModel) -> dict:
+    """Convergence from the estimates on the bag; errors against the truth when the plant is known."""
+    out: dict[str, Any] = {"converged": False, "param_rms_um_before": float("nan"),
+                           "param_rms_um_after": float("nan"), "fk_err_um_before": float("nan"),
+                           "fk_err_um_after": float("nan"), "accuracy_ratio": float("nan"),
+                           "estimates": len(bag.calibration)}
+    diag = _latest_diagnostics(bag, "calibration")
+    if diag:
+        out["converged"] = str(diag.get("converged", "")).lower() in ("true", "1", "yes")
+        out["status"] = diag.get("status", "")
+    if not len(bag.calibration) or "seed" not in settings:
+        return out
+    from crosshead_model.geometry import Geometry
+    from crosshead_model.plant import load_plant
+    try:
+        from crosshead_calibration.scoring import fk_pose_errors, parameter_report
+    except ImportError:
+        return out
+    overrides = {"seed": int(settings["seed"])}
+    plant = load_plant(settings.get("plant_file") or None, **overrides)
+    estimate = bag.calibration.values[-1, :28]
+    out.update(parameter_report(estimate, plant.model.geometry.to_vector(), nominal.geometry,
+                                nominal.encoder_resolution))
+    poses = run.pose[:: max(1, run.pose.shape[0] // 200)]
+    rng = np.random.default_rng(0)
+    before = fk_pose_errors(nominal.geometry, plant, poses, rng)
+    after = fk_pose_errors(Geometry.from_vector(estimate, elbow=nominal.geometry.elbow), plant, poses, rng)
+    out["fk_err_um_before"] = before.position_rms * 1e6
+    out["fk_err_um_after"] = after.position_rms * 1e6
+    return out
+
+
+def _clean(value):
+    """JSON-safe floats (NaN -> None)."""
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return None if not np.isfinite(value) else float(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def write_report(bag_dir: str | Path, out_dir: str | Path | None = None, *, scenario: str | None = None,
+                 strategy: str | None = None, figures: bool = True) -> Report:
+    """Compute the report of a bag, write report.json (and PNG figures) to out_dir."""
+    bag_dir = Path(bag_dir)
+    out_dir = Path(out_dir) if out_dir is not None else bag_dir.parent
+    out_dir.mkdir(parents=True, exist_ok=True)
+    settings = _run_settings(bag_dir)
+    nominal = load_robot(settings.get("robot_file") or None)
+    bag = read_suite_bag(bag_dir)
+    run = bag_run(bag, nominal)
+    m = metrics(run, nominal)
+    sim = _latest_diagnostics(bag, "sim")
+    rtf = _float(sim, "rtf", "real_time_factor")
+    if rtf is not None:
+        m["loop"]["rtf"] = rtf
+    missed = _float(sim, "republished", "republishes", "missed_steps")
+    if missed is not None:
+        m["loop"]["missed_steps"] = int(missed)
+    ctrl = _latest_diagnostics(bag, "controller")
+    for key, names in (("controller_step_us_p50", ("compute_p50_us", "step_us_p50", "compute_time_p50_us")),
+                       ("controller_step_us_p99", ("compute_p99_us", "step_us_p99", "compute_time_p99_us"))):
+        v = _float(ctrl, *names)
+        if v is not None:
+            m["loop"][key] = v
+    data = {"scenario": scenario or settings.get("scenario", "unknown"),
+            "strategy": strategy or settings.get("strategy", "unknown"),
+            "duration_s": float(run.t[-1] - run.t[0] + run.period) if run.t.size else 0.0,
+            **m, "calibration": calibration_section(bag, run, settings, nominal),
+            "bag": str(bag_dir), "topics": bag.topics}
+    path = out_dir / "report.json"
+    path.write_text(json.dumps(_clean(data), indent=2) + "\n")
+    report = Report(data=data, path=path)
+    if figures:
+        report.figures = write_figures(bag, run, nominal, out_dir)
+    return report
+
+
+def write_figures(bag: SuiteBag, run: BagRun, nominal: RobotModel, out_dir: Path) -> list[Path]:
+    """PNG figures: path against reference, tracking errors, torques, internal torque,
+    calibration convergence."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8))
+    ax = axes[0, 0]
+    ax.plot(run.reference[:, 0] * 1e3, run.reference[:, 1] * 1e3, "k--", lw=1, label="reference")
+    ax.plot(run.pose[:, 0] * 1e3, run.pose[:, 1] * 1e3, lw=1, label="platform (truth)")
+    ax.set(xlabel="x [mm]", ylabel="y [mm]", title="platform path")
+    ax.axis("equal")
+    ax.legend()
+    ax = axes[0, 1]
+    diff = run.pose - run.reference
+    ax.plot(run.t, np.hypot(diff[:, 0], diff[:, 1]) * 1e3, label="e_xy [mm]")
+    ax.plot(run.t, np.abs(diff[:, 2]) * 1e3, label="e_psi [mrad]")
+    fk = fk_poses(nominal, run.positions)
+    ax.plot(run.t, np.hypot(fk[:, 0] - run.pose[:, 0], fk[:, 1] - run.pose[:, 1]) * 1e3, ":",
+            label="kinematic floor [mm]")
+    ax.set(xlabel="t [s]", title="tracking errors")
+    ax.legend()
+    ax = axes[1, 0]
+    for i in range(4):
+        ax.plot(run.t, run.torques[:, i], lw=1, label=f"drive {i + 1}")
+    ax.set(xlabel="t [s]", ylabel="u [N m]", title="drive torques")
+    ax.legend()
+    ax = axes[1, 1]
+    ax.plot(run.t, internal_torques(nominal, fk, run.torques), lw=1)
+    ax.set(xlabel="t [s]", ylabel="|(I - J J+) u| [N m]", title="internal torque")
+    fig.tight_layout()
+    p = out_dir / "report.png"
+    fig.savefig(p, dpi=90)
+    plt.close(fig)
+    paths.append(p)
+    if len(bag.calibration):
+        fig, ax = plt.subplots(figsize=(7, 4))
+        std = bag.calibration.values[:, 28:]
+        ax.semilogy(bag.calibration.t, np.sqrt(np.mean(std[:, :24] ** 2, axis=1)) * 1e6, label="std, lengths [um]")
+        ax.set(xlabel="t [s]", title="calibration convergence")
+        ax.legend()
+        p = out_dir / "calibration.png"
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def report_command(args) -> int:
+    try:
+        report = write_report(args.bag, args.out, scenario=args.scenario, strategy=args.strategy)
+    except (BagDataError, OSError) as exc:
+        print(f"crosshead report: {exc}", file=sys.stderr)
+        return 1
+    print(report.summary())
+    return 0
