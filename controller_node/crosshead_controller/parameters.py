@@ -1,0 +1,147 @@
+"""The controller node's parameters: one table, and their translation into settings.
+
+Plain Python (no rclpy): the node declares every entry of :func:`parameter_specs` as a ROS
+parameter with its description and range, and turns a full set of values into
+``ControllerSettings`` and a geometry with :func:`settings_from_values` on every change, so
+the rules are the core's (``ControllerSettings.validate``) and testable without ROS.
+
+Names:
+- ``strategy``, ``redundancy``, ``period``, ``torque_limit`` (0: the robot file's),
+  ``antibacklash_sign``, ``antibacklash_min``, ``preload``, ``bumpless_time``,
+  ``velocity_source``, ``velocity_filter_time``, ``workspace_lower``, ``workspace_upper``;
+- ``gains.<strategy>.<gain>`` for every strategy that declares ``GAINS`` (e.g.
+  ``gains.idc.kp`` = [kx, ky, kpsi]);
+- ``geometry.<field>`` (DESIGN §3), initialised from ``robot_file``;
+- node-only: ``robot_file``, ``publish_effort_commands``, ``state_timeout``,
+  ``diagnostics_period``, ``compute_window``, ``warn_period``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+from crosshead_model.geometry import GEOMETRY_FIELDS, Geometry, RobotModel
+
+from .controller import ControllerSettings
+from .reference import DEFAULT_LOWER, DEFAULT_UPPER
+from .strategies import DEFAULT_SIGN
+from .strategy import strategy_gains, strategy_names
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One node parameter.
+
+    Attributes:
+        name: the parameter name.
+        default: its default (the Python type fixes the ROS type: float, int, str, bool,
+            list of float).
+        description: what it is, with its unit.
+        low, high: inclusive range of a scalar number (None: no range).
+        read_only: fixed after start-up.
+    """
+
+    name: str
+    default: Any
+    description: str
+    low: float | None = None
+    high: float | None = None
+    read_only: bool = False
+
+
+def _base_specs() -> list[ParameterSpec]:
+    d = ControllerSettings()
+    return [
+        ParameterSpec("strategy", d.strategy, f"control strategy, one of {', '.join(strategy_names())}"),
+        ParameterSpec("redundancy", d.redundancy,
+                      "redundancy resolution of centralized strategies: min_norm, antibacklash, min_peak, preload"),
+        ParameterSpec("period", d.period, "control period Ts [s] (the sim's period)", 1e-4, 1.0),
+        ParameterSpec("torque_limit", 0.0, "drive torque limit [N m]; 0 = the robot file's", 0.0, 1e4),
+        ParameterSpec("antibacklash_sign", [float(v) for v in DEFAULT_SIGN],
+                      "antibacklash sign pattern, 4 entries of +1/-1 (also orients the preload)"),
+        ParameterSpec("antibacklash_min", d.antibacklash_min, "antibacklash minimum |u_i| [N m]", 0.0, 1e4),
+        ParameterSpec("preload", d.preload, "torque along the null space under redundancy=preload [N m]",
+                      -1e4, 1e4),
+        ParameterSpec("bumpless_time", d.bumpless_time,
+                      "decay time of the bumpless-transfer offset after a switch or geometry swap [s]", 0.0, 10.0),
+        ParameterSpec("velocity_source", d.velocity_source,
+                      "rates (least squares on the drive rates) or differenced (filtered FK differences)"),
+        ParameterSpec("velocity_filter_time", d.velocity_filter_time,
+                      "low-pass time constant of differenced velocity [s]", 0.0, 1.0),
+        ParameterSpec("workspace_lower", [float(v) for v in DEFAULT_LOWER],
+                      "soft workspace limits, lower [x m, y m, psi rad]: references beyond are clamped"),
+        ParameterSpec("workspace_upper", [float(v) for v in DEFAULT_UPPER],
+                      "soft workspace limits, upper [x m, y m, psi rad]"),
+        ParameterSpec("robot_file", "", "robot YAML the controller believes in; empty = the default robot",
+                      read_only=True),
+        ParameterSpec("publish_effort_commands", False,
+                      "also publish effort_controller/commands (Float64MultiArray; free-run with ros2_control)",
+                      read_only=True),
+        ParameterSpec("state_timeout", 0.1,
+                      "wall time without joint_states after which the node says so and sends zero torque on "
+                      "effort_controller/commands [s]", 1e-3, 3600.0),
+        ParameterSpec("diagnostics_period", 1.0, "/diagnostics period, wall time [s]", 0.05, 3600.0),
+        ParameterSpec("compute_window", 1000, "steps the compute-time percentiles cover", 10, 1000000,
+                      read_only=True),
+        ParameterSpec("warn_period", 2.0, "least wall time between two warnings of one kind [s]", 0.0, 3600.0),
+    ]
+
+
+def gain_specs() -> list[ParameterSpec]:
+    """``gains.<strategy>.<gain>`` for every registered strategy that declares GAINS."""
+    out = []
+    for name in strategy_names():
+        for gain, spec in strategy_gains(name).items():
+            default = [float(v) for v in spec.default] if isinstance(spec.default, tuple) else float(spec.default)
+            rng = f"; range [{spec.low:g}, {spec.high:g}]"
+            size = f" ({spec.size} entries)" if spec.size > 1 else ""
+            scalar = spec.size == 1
+            out.append(ParameterSpec(f"gains.{name}.{gain}", default, spec.description + size + rng,
+                                     spec.low if scalar else None,
+                                     (spec.high if spec.high != float("inf") else 1e12) if scalar else None))
+    return out
+
+
+def geometry_specs(geometry: Geometry) -> list[ParameterSpec]:
+    """The seven ``geometry.*`` double arrays (DESIGN §3), defaults from ``geometry``."""
+    doc = {
+        "base_x": "drive pivots A_i, x [m]", "base_y": "drive pivots A_i, y [m]",
+        "outer_length": "drive (outer) arm lengths [m]", "inner_length": "passive (inner) arm lengths [m]",
+        "platform_x": "attachment points B_i in the platform frame, x [m]",
+        "platform_y": "attachment points B_i in the platform frame, y [m]",
+        "encoder_offset": "encoder reading minus true arm angle [rad]",
+    }
+    params = geometry.to_parameters()
+    return [ParameterSpec(f"geometry.{f}", params[f"geometry.{f}"], doc[f] + ", drives 1..4")
+            for f in GEOMETRY_FIELDS]
+
+
+def parameter_specs(geometry: Geometry) -> list[ParameterSpec]:
+    """All parameters of the controller node."""
+    return _base_specs() + gain_specs() + geometry_specs(geometry)
+
+
+def settings_from_values(values: Mapping[str, Any]) -> ControllerSettings:
+    """ControllerSettings from a complete set of parameter values (not validated yet)."""
+    gains: dict[str, dict[str, Any]] = {}
+    for key, value in values.items():
+        if key.startswith("gains."):
+            _, strategy, gain = key.split(".", 2)
+            gains.setdefault(strategy, {})[gain] = list(value) if isinstance(value, (list, tuple)) else value
+    limit = float(values["torque_limit"])
+    return ControllerSettings(
+        strategy=str(values["strategy"]), redundancy=str(values["redundancy"]), period=float(values["period"]),
+        torque_limit=None if limit == 0.0 else limit,
+        antibacklash_sign=tuple(float(v) for v in values["antibacklash_sign"]),
+        antibacklash_min=float(values["antibacklash_min"]), preload=float(values["preload"]),
+        bumpless_time=float(values["bumpless_time"]), velocity_source=str(values["velocity_source"]),
+        velocity_filter_time=float(values["velocity_filter_time"]),
+        workspace_lower=tuple(float(v) for v in values["workspace_lower"]),
+        workspace_upper=tuple(float(v) for v in values["workspace_upper"]),
+        gains=gains,
+    )
+
+
+def geometry_from_values(model: RobotModel, values: Mapping[str, Any]) -> Geometry:
+    """The geometry the ``geometry.*`` values describe (validated: GeometryError names the field)."""
+    return model.geometry.with_parameters({k: list(v) for k, v in values.items() if k.startswith("geometry.")})
