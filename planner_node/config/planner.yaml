@@ -1,0 +1,21 @@
+# Parameters of planner_node (ros2 run crosshead_planner planner_node --ros-args --params-file ...).
+# 0 for a limit, laps, torque_fraction or knot_period means "the scenario's value" (or Ts).
+planner_node:
+  ros__parameters:
+    scenario: stadium
+    path_file: ""
+    start_time: 0.5
+    period: 0.002
+    knot_period: 0.0
+    laps: 0
+    torque_fraction: 0.0
+    v_max: 0.0
+    a_max: 0.0
+    j_max: 0.0
+    omega_max: 0.0
+    alpha_max: 0.0
+    blend_radius: 0.02
+    leg_margin: 0.2
+    platform_margin: 0.15
+    inverse_condition: 0.15
+    robot_file: ""
