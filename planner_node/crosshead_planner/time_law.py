@@ -258,9 +258,13 @@ def _grid(path: Path, s_start: float, s_end: float, spacing: float, max_cells: i
         pts = np.concatenate([local[:-1], 0.5 * (local[:-1] + local[1:]), local[1:]])
         k = np.abs(seg.curvature(pts)).reshape(3, n).max(axis=0)
         _, d1, d2 = seg.psi.evaluate(pts)
+        d1, d2 = np.abs(d1).reshape(3, n), np.abs(d2).reshape(3, n)
+        # samples are at most a quarter cell from any point of the cell: bound the
+        # values between them by the slope (psi'' for psi', sample differences for psi'')
+        quarter = 0.25 * seg.length / n
         kappa.append(k)
-        dpsi.append(np.abs(d1).reshape(3, n).max(axis=0))
-        ddpsi.append(np.abs(d2).reshape(3, n).max(axis=0))
+        dpsi.append(d1.max(axis=0) + 1.5 * quarter * d2.max(axis=0))
+        ddpsi.append(d2.max(axis=0) + np.abs(np.diff(d2, axis=0)).max(axis=0))
     return (np.concatenate(edges), np.concatenate(kappa), np.concatenate(dpsi), np.concatenate(ddpsi))
 
 
