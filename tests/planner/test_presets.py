@@ -118,20 +118,21 @@ def test_knots_consistent_by_finite_differences(name, model):
     h = traj.knot_period
     lim = sc.limits.scaled(res.time_scale)
     q, v, a = traj.positions, traj.velocities, traj.accelerations
-    # central differences of positions against velocities; an acceleration step (curvature
-    # step) inside the stencil costs at most a_max h, smooth jerk j h^2
+    scale = max(lim.a_max, lim.alpha_max)
+    # central differences of positions against velocities: smooth jerk costs j h^2 / 6, an
+    # acceleration step (curvature step) inside the stencil at most a fraction of a_max h
     fd_v = (q[2:] - q[:-2]) / (2 * h)
-    jerk_all = 10 * lim.j_max + lim.a_max * lim.v_max * 400.0   # generous bound on |q'''| incl. normal jerk
-    assert np.abs(fd_v - v[1:-1]).max() <= max(lim.a_max, lim.alpha_max) * h + jerk_all * h * h
-    # velocities are the integral of the accelerations (trapezoid, cumulative): a sign or
-    # chain-rule error would accumulate to the order of v_max
-    drift = v - v[0] - np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * h * (a[1:] + a[:-1]), axis=0)])
-    steps = sum(1 for j in res.path.joins if abs(j.curvature_step) > 0 and not j.corner)
-    bound = (steps + 2) * max(lim.a_max, lim.alpha_max) * h + traj.duration * jerk_all * h * h
-    assert np.abs(drift).max() <= bound
+    assert np.abs(fd_v - v[1:-1]).max() <= 0.15 * scale * h
+    # second differences against accelerations: tiny almost everywhere; only the few knots
+    # next to a curvature or psi'' step (or a jerk step) see more
+    fd_a = (q[2:] - 2 * q[1:-1] + q[:-2]) / h ** 2
+    err = np.abs(fd_a - a[1:-1]).max(axis=1) / scale
+    assert np.percentile(err, 90) <= 1e-3
+    assert np.mean(err > 1e-3) <= 0.06
+    assert err.max() <= 0.25
     # positions are the integral of the velocities (Hermite-consistent quadrature)
     dq = q[1:] - q[:-1] - 0.5 * h * (v[1:] + v[:-1]) - h * h / 12.0 * (a[:-1] - a[1:])
-    assert np.abs(dq).max() <= max(lim.a_max, lim.alpha_max) * h * h
+    assert np.abs(dq).max() <= scale * h * h
 
 
 @pytest.mark.parametrize("name", scenario_names())
