@@ -1,0 +1,197 @@
+"""Least-squares and QP solvers of the GPC criterion.
+
+The criterion (paper 000 eq. 5, paper 001 eq. 15, with optional terms) is a linear
+least-squares problem in the stacked torques u (4N,):
+
+    |S u - b|^2,   S = [W G; sqrt(lambda) I; sqrt(rho) D],   b = [W (w - f); sqrt(lambda) u_ff; sqrt(rho) e]
+
+with W the output weights, D the block difference operator (u_0 - u_prev, u_1 - u_0, ...)
+and e = (u_prev, 0, ...). It is never solved through the normal equations G^T G + lambda I
+(whose condition number is the square of S's):
+
+* ``solve_qr``: Householder QR of the augmented [S | b] (one LAPACK dgeqrf) gives R (4N, 4N)
+  and c = Q^T b, then R u = c. Backward stable for any lambda > 0.
+* ``solve_min_norm``: lambda (numerically) zero: G has rank 3N of 4N columns, the problem has
+  a null space of dimension N, and the answer is the minimum-norm least-squares solution from
+  the complete orthogonal decomposition (LAPACK gelsy: QR with column pivoting, rank cut-off,
+  then RZ), finite and smooth however small the penalty.
+* ``TriangularQP``: the constrained problem. With z = R u the criterion becomes
+  |z - c|^2, so OSQP gets the identity Hessian (never G^T G) and the constraints
+  l <= R^-1 z <= u_max (torque box, anti-backlash signs) and l <= D R^-1 z <= u (increment
+  limits). R^-1 is upper triangular and D R^-1 has lower bandwidth 4 whatever the numbers,
+  so the sparsity pattern is fixed: OSQP is set up once and afterwards only Ax, q, l, u
+  are updated, warm-started from the previous solution shifted by one step.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from scipy.linalg import lapack
+
+
+def solve_qr(stacked: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """QR of the augmented least-squares matrix [S | b] (m, n + 1), Fortran order, overwritten.
+
+    Returns:
+        u (n,): the least-squares solution; the factorised array (its upper triangle holds
+        R and c = (Q^T b)[:n], see ``triangular_factor``); the LAPACK info (0 = success,
+        > 0: R has a zero on its diagonal).
+    """
+    qr, _tau, _work, info = lapack.dgeqrf(stacked, overwrite_a=1)
+    if info != 0:
+        return np.full(n, np.nan), qr, int(info)
+    u, info = lapack.dtrtrs(qr[:n, :n], qr[:n, n], lower=0)   # reads the upper triangle only
+    return u, qr, int(info)
+
+
+def triangular_factor(qr: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """R (n, n) and c (n,) from ``solve_qr``'s factorised array (below the diagonal dgeqrf
+    leaves its Householder vectors, so R is cut out with triu)."""
+    return np.triu(qr[:n, :n]), qr[:n, n].copy()
+
+
+def solve_min_norm(matrix: np.ndarray, rhs: np.ndarray, rank_tolerance: float) -> tuple[np.ndarray, int]:
+    """Minimum-norm least-squares solution by complete orthogonal decomposition (gelsy).
+
+    Args:
+        matrix: (m, n), copied. rhs: (m,).
+        rank_tolerance: singular-value cut-off relative to the largest (LAPACK rcond).
+
+    Returns:
+        u (n,) and the numerical rank found.
+    """
+    m, n = matrix.shape
+    a = np.array(matrix, order="F", copy=True)
+    b = np.zeros(max(m, n))
+    b[:m] = rhs
+    jpvt = np.zeros(n, dtype=np.int32)
+    lwork = max(3 * n + 1, 2 * min(m, n) + max(m, n)) * 4
+    _v, x, _j, rank, info = lapack.dgelsy(a, b, jpvt, rank_tolerance, lwork=lwork)
+    if info != 0:
+        return np.full(n, np.nan), 0
+    return x[:n].copy(), int(rank)
+
+
+def increment_pattern(n: int) -> np.ndarray:
+    """Structural pattern (n, n) bool of D R^-1 for upper triangular R (rows i cover cols >= i - 4)."""
+    i, j = np.indices((n, n))
+    return j >= i - 4
+
+
+@dataclass
+class QPResult:
+    """Outcome of one constrained solve.
+
+    Attributes:
+        u: torques (n,) (NaN-free only when ``ok``).
+        ok: OSQP reported ``solved``.
+        status: OSQP status text.
+        iterations: ADMM iterations.
+        primal_residual, dual_residual: OSQP's final residuals (scaled back).
+    """
+
+    u: np.ndarray
+    ok: bool
+    status: str
+    iterations: int
+    primal_residual: float
+    dual_residual: float
+
+
+class TriangularQP:
+    """min |z - c|^2 s.t. lo <= R^-1 z <= hi (and dlo <= D R^-1 z <= dhi), OSQP set up once.
+
+    Args:
+        n: number of torques (4N).
+        increments: include the increment rows.
+        eps_abs, eps_rel: OSQP tolerances (see docs/gpc.md for the values and why).
+        max_iter: OSQP iteration cap; hitting it counts as a failure.
+        polish: OSQP solution polishing (an active-set refinement; makes the answer exact to
+            rounding when the active set is found).
+    """
+
+    def __init__(self, n: int, *, increments: bool, eps_abs: float, eps_rel: float,
+                 max_iter: int, polish: bool = True):
+        self.n = n
+        self.increments = increments
+        self.settings = dict(eps_abs=eps_abs, eps_rel=eps_rel, max_iter=max_iter, polish=polish,
+                             verbose=False, warm_starting=True, check_termination=5,
+                             polish_refine_iter=3)
+        rows = 2 * n if increments else n
+        pattern = np.zeros((rows, n), dtype=bool)
+        pattern[:n] = np.triu(np.ones((n, n), dtype=bool))
+        if increments:
+            pattern[n:] = increment_pattern(n)
+        # CSC order: column by column, rows ascending within a column
+        cols, rws = np.nonzero(pattern.T)
+        self._rows = rws
+        self._cols = cols
+        self._indptr = np.concatenate([[0], np.cumsum(pattern.sum(axis=0))]).astype(np.int64)
+        # flat index into the C-ordered transpose (n, rows) of the dense constraint matrix
+        self._take = (cols * rows + rws).astype(np.intp)
+        self._dense_t = np.zeros((n, rows))
+        self._solver: osqp.OSQP | None = None
+        self._rows_total = rows
+        self._y = np.zeros(rows)
+        self.setups = 0
+
+    def _constraint_values(self, r_inv: np.ndarray) -> np.ndarray:
+        n = self.n
+        dt = self._dense_t
+        dt[:, :n] = r_inv.T
+        if self.increments:
+            dt[:, n:n + 4] = r_inv[0:4].T
+            dt[:, n + 4:] = (r_inv[4:] - r_inv[:-4]).T
+        return np.take(dt, self._take)
+
+    def solve(self, r: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+              u_guess: np.ndarray | None) -> QPResult:
+        """One constrained solve.
+
+        Args:
+            r: R (n, n) upper triangular, nonsingular. c: (n,).
+            lo, hi: bounds of the constraint rows (n or 2n,): torques, then increments.
+            u_guess: warm start in torque space (n,) (e.g. the previous solution shifted),
+                or None.
+        """
+        n = self.n
+        r_inv, info = lapack.dtrtri(r, lower=0)
+        if info != 0 or not np.all(np.isfinite(r_inv)):
+            return QPResult(np.full(n, np.nan), False, "singular R", 0, np.nan, np.nan)
+        ax = self._constraint_values(r_inv)
+        q = -c
+        if self._solver is None:
+            a_mat = sp.csc_matrix((ax, self._rows, self._indptr), shape=(self._rows_total, n))
+            p_mat = sp.identity(n, format="csc")
+            self._solver = osqp.OSQP()
+            self._solver.setup(p_mat, q, a_mat, lo, hi, **self.settings)
+            self.setups += 1
+        else:
+            self._solver.update(q=q, l=lo, u=hi, Ax=ax)
+        if u_guess is not None:
+            self._solver.warm_start(x=r @ u_guess, y=self._y)
+        res = self._solver.solve(raise_error=False)
+        status = str(res.info.status)
+        ok = res.info.status_val == 1   # OSQP_SOLVED
+        if ok:
+            self._y = np.array(res.y)
+            u = r_inv @ np.asarray(res.x)
+        else:
+            self._y = np.zeros(self._rows_total)
+            u = np.full(n, np.nan)
+        return QPResult(u, ok, status, int(res.info.iter), float(res.info.prim_res), float(res.info.dual_res))
+
+    def clear_dual(self) -> None:
+        """Forget the stored dual (the next warm start uses y = 0)."""
+        self._y[:] = 0.0
+
+    def shift_dual(self) -> None:
+        """Shift the stored dual by one step (4 entries per block), as the primal is shifted."""
+        n = self.n
+        y = self._y
+        for start in range(0, self._rows_total, n):
+            block = y[start:start + n]
+            block[:-4] = block[4:].copy()
