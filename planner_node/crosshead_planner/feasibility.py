@@ -100,17 +100,10 @@ def check_reachable(path: Path, geometry: Geometry, margins: MarginSettings) -> 
     else:
         poses = path.start.reshape(1, 3)
     _, ok = drive_angles_batch(geometry, poses)
-    if not np.all(ok):
-        n = int(np.argmin(ok))
-        try:
-            inverse_kinematics(geometry, poses[n])
-            why = "it is unreachable"
-        except UnreachablePoseError as exc:
-            why = exc.reason
-        raise PlanningError(f"{_describe(path, int(seg_idx[n]), float(local[n]), poses[n])}: {why}",
-                            segment=int(seg_idx[n]), s=float(local[n]), point=poses[n].copy())
+    # the first bad sample in path order wins, whether unreachable or inside a margin
+    first_unreachable = int(np.argmin(ok)) if not np.all(ok) else poses.shape[0]
     worst = [1.0, 1.0, 1.0]
-    for n, pose in enumerate(poses):
+    for n, pose in enumerate(poses[:first_unreachable]):
         c = pose_conditioning(geometry, pose)
         leg = int(np.argmin(c.leg_margin))
         problems = []
@@ -129,6 +122,15 @@ def check_reachable(path: Path, geometry: Geometry, margins: MarginSettings) -> 
                                 segment=int(seg_idx[n]), s=float(local[n]), point=pose.copy())
         worst = [min(worst[0], float(c.leg_margin[leg])), min(worst[1], c.platform_margin),
                  min(worst[2], c.inverse_condition)]
+    if first_unreachable < poses.shape[0]:
+        n = first_unreachable
+        try:
+            inverse_kinematics(geometry, poses[n])
+            why = "it is unreachable"
+        except UnreachablePoseError as exc:
+            why = exc.reason
+        raise PlanningError(f"{_describe(path, int(seg_idx[n]), float(local[n]), poses[n])}: {why}",
+                            segment=int(seg_idx[n]), s=float(local[n]), point=poses[n].copy())
     return MarginReport(worst[0], worst[1], worst[2], int(poses.shape[0]))
 
 

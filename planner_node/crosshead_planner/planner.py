@@ -346,13 +346,15 @@ def plan_continuation(previous: PlanResult | None, now: float, make_path: Callab
                       hold: float = 0.0, default_pose=None) -> PlanResult:
     """Plan a new path from the reference state of a running plan at time ``now``.
 
-    The new trajectory starts at the first knot of the running one at or after ``now``,
-    so positions, velocities and accelerations are continuous:
-    - If the reference is at rest there (before the start, at a stop, after the end), the
-      new path starts at that pose.
-    - If it is moving, the running trajectory's knots are kept until its next rest point
-      (a stop or its end) and the new path starts there: the platform finishes the
-      current section, then follows the new path.
+    The new trajectory starts at the last knot of the running one at or before ``now``, so
+    that from ``now`` on (and whenever the message reaches the controller) its reference is
+    the running one's until the switch, with positions, velocities and accelerations
+    continuous:
+    - If the reference rests over that knot interval (before the start, during a stop's
+      dwell, after the end), the new path starts at that pose.
+    - Otherwise the running trajectory's knots are kept until its next rest knot (a stop
+      or its end) and the new path starts there: the platform finishes the current
+      section, then follows the new path.
 
     Args:
         previous: the running plan, or None (then the new path starts at ``default_pose``
@@ -370,16 +372,18 @@ def plan_continuation(previous: PlanResult | None, now: float, make_path: Callab
         return plan_path(make_path(pose), limits, model, settings=settings, start_time=now, hold=hold)
     old = previous.trajectory
     h = old.knot_period
-    k0 = int(math.ceil((now - old.start_time) / h - 1e-9))
     last = old.num_knots - 1
+    k0 = int(math.floor((now - old.start_time) / h + 1e-9))
     t0 = old.start_time + k0 * h
-    idx = min(max(k0, 0), last)
-    at_rest = (np.max(np.abs(old.velocities[idx])) <= REST_TOLERANCE
-               and np.max(np.abs(old.accelerations[idx])) <= REST_TOLERANCE)
-    if at_rest or k0 >= last or k0 <= 0:
-        if abs(settings.knot_period - h) > 1e-12 and not at_rest:
-            raise PlanningError("the knot period changed while the reference moves")
-        return plan_path(make_path(old.positions[idx].copy()), limits, model, settings=settings,
+    a, b = min(max(k0, 0), last), min(max(k0 + 1, 0), last)
+
+    def rests(k: int) -> bool:
+        return (np.max(np.abs(old.velocities[k])) <= REST_TOLERANCE
+                and np.max(np.abs(old.accelerations[k])) <= REST_TOLERANCE)
+
+    at_rest = rests(a) and rests(b) and np.array_equal(old.positions[a], old.positions[b])
+    if at_rest:
+        return plan_path(make_path(old.positions[a].copy()), limits, model, settings=settings,
                          start_time=t0, hold=hold)
     if abs(settings.knot_period - h) > 1e-12:
         raise PlanningError(f"knot_period {settings.knot_period} s differs from the running trajectory's "
