@@ -31,7 +31,7 @@ from .errors import SettingsError
 from .estimator import VELOCITY_SOURCES, Estimate, StateEstimator
 from .reference import DEFAULT_LOWER, DEFAULT_UPPER, Reference, ReferenceFollower
 from .strategies import DEFAULT_SIGN
-from .strategy import ControlInput, Strategy, make_strategy, strategy_gains, strategy_names
+from .strategy import ControlInput, Strategy, make_strategy, strategy_class, strategy_gains, strategy_names
 
 #: Step statuses.
 OK, REPEATED, ESTOP, INVALID, STALE, FK_FAILED = "ok", "repeated", "estop", "invalid", "stale", "fk_failed"
@@ -85,11 +85,17 @@ class ControllerSettings:
         """The settings mapping handed to a strategy: common settings plus its gains."""
         name = self.strategy if name is None else name
         limit = model.drives.torque_limit if self.torque_limit is None else np.full(4, float(self.torque_limit))
-        out: dict[str, Any] = {
+        common: dict[str, Any] = {
             "period": self.period, "torque_limit": limit, "redundancy": self.redundancy,
             "antibacklash_sign": tuple(self.antibacklash_sign), "antibacklash_min": self.antibacklash_min,
             "preload": self.preload, "bumpless_time": self.bumpless_time,
         }
+        # a strategy receives the common settings it declares (COMMON_SETTINGS), then its gains
+        try:
+            accepted = tuple(getattr(strategy_class(name), "COMMON_SETTINGS", ()))
+        except (ImportError, AttributeError, ValueError):
+            accepted = ()
+        out = {k: v for k, v in common.items() if k in accepted}
         out.update(dict(self.gains.get(name, {})))
         return out
 

@@ -89,6 +89,7 @@ class StrategyBase:
 
     name = ""
     GAINS: dict[str, GainSpec] = {}
+    COMMON_SETTINGS = COMMON_SETTINGS
     #: centralized laws distribute a platform force; decentralized ones work per drive.
     centralized = True
 

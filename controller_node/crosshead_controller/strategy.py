@@ -83,8 +83,9 @@ class Strategy(Protocol):
     """A control law. Constructed as ``cls(model, settings)`` with a validated settings mapping.
 
     A strategy class may declare ``GAINS: dict[str, GainSpec]``; the controller node then
-    declares ``gains.<name>.<gain>`` parameters for it and passes their values in
-    ``settings`` beside the ``COMMON_SETTINGS``.
+    declares ``gains.<name>.<gain>`` parameters for it. The settings mapping holds the
+    strategy's gains (``ControllerSettings.gains[name]``) plus those of ``COMMON_SETTINGS``
+    that the class lists in its own ``COMMON_SETTINGS`` attribute (none when absent).
     """
 
     name: str

@@ -13,7 +13,7 @@ null-space coordinate t, solved exactly and cheaply for the control loop:
 - ``antibacklash``: every torque keeps a sign, S_i u_i >= m (paper 001 eqs. 8-10), as close
   to min_norm as allowed; infeasible when the admissible interval of t is empty.
 - ``min_peak``: minimise max |u_i|.
-- ``preload``: t = preload along n oriented by a sign pattern (a constant antagonistic torque).
+- ``preload``: n . u = preload, n oriented by a sign pattern (a constant antagonistic torque).
 
 Each resolution can also keep |u_i| <= limit when the null space allows it. The general LP
 formulations (any number of drives, for region maps and other geometries) are kept beside
@@ -178,7 +178,7 @@ def resolve(jac, force, *, method: str = "min_norm", offset=None, limit=None, si
             keep every |u_i| below it, the nearest such t to the criterion's choice is used.
         sign: sign pattern (4,) for antibacklash (required) and the orientation of preload.
         min_magnitude: m >= 0 for antibacklash [N m].
-        preload: amount along the oriented null direction for ``preload`` [N m].
+        preload: null-space content n . u of the result for ``preload`` [N m].
 
     Returns:
         A :class:`Resolution`.
@@ -204,7 +204,8 @@ def resolve(jac, force, *, method: str = "min_norm", offset=None, limit=None, si
         # offset's null part leaves the smallest total
         t = 0.0 if offset is None else -float(n @ offset)
     elif method == "preload":
-        t = float(preload)
+        # the total's null-space content is the preload (the offset's own part removed)
+        t = float(preload) - (0.0 if offset is None else float(n @ offset))
     elif method == "min_peak":
         t = min_peak_coordinate(base, n)
     else:

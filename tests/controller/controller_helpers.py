@@ -49,3 +49,18 @@ def circle_trajectory(*, radius=0.05, rate=6.0, psi_amplitude=0.3, ramp=0.3, cru
     acc = np.column_stack([-r * c * w * w - r * s * wd, -r * s * w * w + r * c * wd,
                            -psi_amplitude * s * w * w + psi_amplitude * c * wd])
     return Trajectory(start_time, knot_period, pos, vel, acc)
+
+
+def planned_scenario(name, *, period=0.002, model=None):
+    """The planner's trajectory for a DESIGN §9 scenario (crosshead_planner), or None when the
+    planner package does not provide scenarios."""
+    try:
+        from crosshead_planner.planner import PlannerSettings, plan_path
+        from crosshead_planner.scenarios import get_scenario
+    except ImportError:
+        return None
+    from crosshead_model.geometry import load_robot
+    model = load_robot() if model is None else model
+    sc = get_scenario(name)
+    settings = PlannerSettings(period=period, knot_period=period, torque_fraction=sc.torque_fraction)
+    return plan_path(sc.path(), sc.limits, model, settings=settings, hold=sc.hold).trajectory
