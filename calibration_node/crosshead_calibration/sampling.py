@@ -48,3 +48,30 @@ def encoder_samples(plant, poses: np.ndarray, rng: np.random.Generator | None = 
     truth = plant.model.geometry
     return np.array([plant.encoder_readings(inverse_kinematics(truth, q).arm_angles, rng)
                      for q in np.asarray(poses, dtype=float)])
+
+
+class DistinctSampleFilter:
+    """Skips near-duplicate samples: keeps a reading only when some drive moved at least
+    ``min_step`` [rad] since the last kept one.
+
+    Readings at rest (holds, stops, slow corners) repeat the same quantization error, so
+    counting them as independent would make the covariance overconfident; this keeps the
+    information and drops the repetition.
+    """
+
+    def __init__(self, min_step: float) -> None:
+        if not (np.isfinite(min_step) and min_step >= 0.0):
+            raise ValueError(f"min_step must be >= 0 [rad], got {min_step!r}")
+        self.min_step = float(min_step)
+        self._last: np.ndarray | None = None
+
+    def accept(self, angles: np.ndarray) -> bool:
+        """True (and remembered) when ``angles`` (4,) is far enough from the last kept one."""
+        if self._last is not None and np.max(np.abs(angles - self._last)) < self.min_step:
+            return False
+        self._last = np.array(angles, dtype=float)
+        return True
+
+    def select(self, angles: np.ndarray) -> np.ndarray:
+        """Indices of the kept rows of (N, 4) readings, in order."""
+        return np.array([k for k, a in enumerate(np.asarray(angles, dtype=float)) if self.accept(a)], dtype=int)

@@ -1,0 +1,197 @@
+"""calibration_node in-process: collects joint_states, publishes estimates, applies atomically.
+
+A fake controller and planner expose the geometry.* parameters and record every set call;
+the samples are the default plant's quantized encoder readings along the planner's
+`calibration` scenario.
+"""
+
+import os
+
+import numpy as np
+import pytest
+import yaml
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.parameter import Parameter  # noqa: E402
+from rcl_interfaces.msg import SetParametersResult  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import Float64MultiArray  # noqa: E402
+
+from crosshead_model.geometry import GEOMETRY_FIELDS, load_robot  # noqa: E402
+from crosshead_model.plant import load_plant  # noqa: E402
+from crosshead_calibration.calibration_node import CalibrationNode  # noqa: E402
+from crosshead_calibration.sampling import encoder_samples, excitation_poses  # noqa: E402
+from crosshead_calibration.scoring import parameter_report  # noqa: E402
+
+import ros_helpers  # noqa: E402
+
+DOMAINS = iter(range(40, 50))
+
+
+@pytest.fixture
+def context():
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    with ros_helpers.ros_context(next(DOMAINS)) as ctx:
+        yield ctx
+
+
+def scenario_poses(count):
+    try:
+        from crosshead_planner.planner import plan_path
+        from crosshead_planner.scenarios import get_scenario
+        from crosshead_calibration.sampling import poses_from_trajectory
+    except ImportError:
+        return excitation_poses(count)
+    sc = get_scenario("calibration")
+    plan = plan_path(sc.path(), sc.limits, load_robot(), hold=sc.hold)
+    return poses_from_trajectory(plan.trajectory, count)
+
+
+class FakeTarget:
+    """A node declaring the geometry.* parameters; records each set call's parameter names."""
+
+    def __init__(self, name, context):
+        self.node = rclpy.create_node(name, context=context)
+        for key, value in load_robot().geometry.to_parameters().items():
+            self.node.declare_parameter(key, value)
+        self.calls = []
+        self.node.add_on_set_parameters_callback(self._on_set)
+
+    def _on_set(self, params):
+        self.calls.append(sorted(p.name for p in params))
+        return SetParametersResult(successful=True)
+
+    def geometry_vector(self):
+        return np.concatenate([self.node.get_parameter(f"geometry.{f}").value for f in GEOMETRY_FIELDS])
+
+
+def joint_state(angles, names=("drive_1", "drive_2", "drive_3", "drive_4"), stamp_ns=0):
+    msg = JointState()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    msg.name = list(names)
+    msg.position = [float(a) for a in angles]
+    return msg
+
+
+def feed(executor, node, publisher, readings, *, burst=100):
+    """Publish readings in bursts, spinning until the node has taken each burst (or 2 s)."""
+    base = node.counters["joint_states"]
+    for start in range(0, len(readings), burst):
+        chunk = readings[start:start + burst]
+        for k, angles in enumerate(chunk):
+            publisher.publish(joint_state(angles, stamp_ns=2_000_000 * (start + k)))
+        target = base + start + len(chunk)
+        ros_helpers.spin_until(executor, lambda: node.counters["joint_states"] >= target, timeout_sec=2.0,
+                               step_sec=0.001)
+
+
+def make_probe(context):
+    probe = rclpy.create_node("probe", context=context)
+    estimates, diagnostics = [], []
+    probe.create_subscription(Float64MultiArray, "calibration/estimate", estimates.append, 10)
+    probe.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    pub = probe.create_publisher(JointState, "joint_states", QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
+    return probe, pub, estimates, diagnostics
+
+
+def status_values(diagnostics):
+    status = diagnostics[-1].status[0]
+    return status, {kv.key: kv.value for kv in status.values}
+
+
+@pytest.mark.timeout(180)
+def test_node_calibrates_applies_atomically_and_writes_a_loadable_yaml(context, tmp_path):
+    plant = load_plant()
+    readings = encoder_samples(plant, scenario_poses(5515))
+    output = tmp_path / "calibrated.yaml"
+    node = CalibrationNode(context=context, parameter_overrides=[
+        Parameter("estimate_period", value=0.3), Parameter("min_samples", value=1500),
+        Parameter("output_file", value=str(output)), Parameter("diagnostics_period", value=0.2)])
+    controller, planner = FakeTarget("controller_node", context), FakeTarget("planner_node", context)
+    probe, pub, estimates, diagnostics = make_probe(context)
+    with ros_helpers.executor_for(context, node, controller.node, planner.node, probe) as executor:
+        assert ros_helpers.spin_until(executor, lambda: pub.get_subscription_count() > 0, 10.0)
+        # malformed input is dropped and counted, never fatal
+        pub.publish(joint_state([0.0, 0.1, 0.2]))
+        pub.publish(joint_state([0.0, 0.1, np.nan, 0.3]))
+        pub.publish(joint_state([0.0, 0.1, 0.2, 0.3], names=("a", "b", "c", "d")))
+        assert ros_helpers.spin_until(executor, lambda: node.counters["joint_states"] == 3, 5.0)
+        feed(executor, node, pub, readings)
+        done = ros_helpers.spin_until(executor, lambda: controller.calls and planner.calls and output.exists(),
+                                      timeout_sec=30.0)
+        ros_helpers.spin_until(executor, lambda: False, timeout_sec=0.5)
+        status, values = status_values(diagnostics)
+        assert done, f"not applied: {status.message}; {values}"
+    print(f"\nnode status: {status.message}; {values}")
+    assert int(values["malformed_joint_states"]) == 3
+    assert int(values["samples_fit"]) > 1500
+    assert values["rank"] == "21/21"
+    assert float(values["condition_number"]) > 1.0 and float(values["observability_O1"]) > 0.0
+    assert "converged" in status.message
+    # estimates: 28 values then 28 std
+    assert estimates and all(len(m.data) == 56 for m in estimates)
+    final = np.array(estimates[-1].data)
+    assert np.all(final[28:] >= 0.0)
+    # one atomic call per target carrying all seven geometry parameters
+    expected = sorted(f"geometry.{f}" for f in GEOMETRY_FIELDS)
+    assert controller.calls == [expected] and planner.calls == [expected]
+    applied = controller.geometry_vector()
+    np.testing.assert_allclose(planner.geometry_vector(), applied)
+    report = parameter_report(applied, plant.model.geometry.to_vector(), plant.nominal.geometry,
+                              plant.model.encoder_resolution)
+    print(f"applied estimate: {report}")
+    assert report["accuracy_ratio"] <= 10.0
+    # the YAML is the next run's model, with datum and covariance
+    robot = load_robot(output)
+    np.testing.assert_allclose(robot.geometry.to_vector(), applied)
+    section = yaml.safe_load(output.read_text())["calibration"]
+    assert np.array(section["covariance"]).shape == (28, 28)
+    assert set(section["datum"]) == {"base_x[1]", "base_y[1]", "base_x[2]", "base_y[2]", "platform_x[1]",
+                                     "platform_y[1]", "platform_y[3]"}
+    assert section["samples"]["fit"] > 1500
+
+
+@pytest.mark.timeout(120)
+def test_low_excitation_is_reported_and_never_applied(context, tmp_path):
+    plant = load_plant()
+    rng = np.random.default_rng(3)
+    poses = np.array([0.03, -0.02, 0.1]) + rng.uniform(-1.0, 1.0, (1500, 3)) * [1e-3, 1e-3, 1e-2]
+    readings = encoder_samples(plant, poses)
+    output = tmp_path / "calibrated.yaml"
+    node = CalibrationNode(context=context, parameter_overrides=[
+        Parameter("estimate_period", value=0.2), Parameter("min_samples", value=200),
+        Parameter("sample.min_step", value=0.0), Parameter("output_file", value=str(output)),
+        Parameter("diagnostics_period", value=0.2)])
+    controller = FakeTarget("controller_node", context)
+    probe, pub, estimates, diagnostics = make_probe(context)
+    with ros_helpers.executor_for(context, node, controller.node, probe) as executor:
+        assert ros_helpers.spin_until(executor, lambda: pub.get_subscription_count() > 0, 10.0)
+        feed(executor, node, pub, readings)
+        assert ros_helpers.spin_until(
+            executor, lambda: len(estimates) >= 4 and diagnostics
+            and "insufficient excitation" in diagnostics[-1].status[0].message, timeout_sec=60.0)
+        status, values = status_values(diagnostics)
+    print(f"\nlow excitation status: {status.message}")
+    assert status.level == status.WARN
+    assert values["converged"] == "False"
+    assert controller.calls == [] and not output.exists()
+    # the published std stays at the manufacturing tolerance for what the data cannot see
+    std = np.array(estimates[-1].data[28:52])
+    assert np.max(std) >= 1.5e-4
+
+
+def test_invalid_parameter_changes_are_refused_with_a_reason(context, tmp_path):
+    node = CalibrationNode(context=context)
+    try:
+        result = node.set_parameters([Parameter("output_file", value=str(tmp_path / "missing" / "x.yaml"))])
+        assert not result[0].successful and "output_file" in result[0].reason
+        result = node.set_parameters([Parameter("apply.target_nodes", value=["controller_node", ""])])
+        assert not result[0].successful and "apply.target_nodes" in result[0].reason
+        result = node.set_parameters([Parameter("sample.min_step", value=-1.0)])
+        assert not result[0].successful
+        assert node.set_parameters([Parameter("min_samples", value=700)])[0].successful
+        assert node.monitor.min_samples == 700
+    finally:
+        node.destroy_node()
