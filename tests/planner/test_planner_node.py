@@ -1,0 +1,186 @@
+"""Planner node in-process: latched trajectory, path requests, parameters, diagnostics."""
+import itertools
+import math
+import re
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import PoseStamped  # noqa: E402
+from nav_msgs.msg import Path as PathMsg  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory  # noqa: E402
+
+from ros_helpers import executor_for, ros_context, spin_until  # noqa: E402
+
+from crosshead_planner.planner_node import PlannerNode  # noqa: E402
+
+# this module's domain ids (the planner's share of the suite's range)
+_DOMAINS = itertools.cycle(range(20, 30))
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+@pytest.fixture
+def context():
+    with ros_context(next(_DOMAINS)) as ctx:
+        yield ctx
+
+
+def _planner(context, **params):
+    overrides = [Parameter(k, value=v) for k, v in {"scenario": "square", **params}.items()]
+    return PlannerNode(context=context, parameter_overrides=overrides)
+
+
+class Probe:
+    """A node that listens like a late controller and sends path requests."""
+
+    def __init__(self, context):
+        self.node = rclpy.create_node("probe", context=context)
+        self.trajectories, self.paths, self.diagnostics = [], [], []
+        self.node.create_subscription(JointTrajectory, "trajectory", self.trajectories.append, LATCHED)
+        self.node.create_subscription(PathMsg, "planned_path", self.paths.append, LATCHED)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 10)
+        self.requests = self.node.create_publisher(PathMsg, "path_request", 10)
+
+    def request(self, waypoints):
+        msg = PathMsg()
+        for x, y, psi in waypoints:
+            p = PoseStamped()
+            p.pose.position.x, p.pose.position.y = float(x), float(y)
+            p.pose.orientation.z, p.pose.orientation.w = math.sin(psi / 2), math.cos(psi / 2)
+            msg.poses.append(p)
+        self.requests.publish(msg)
+        return msg
+
+    def last_status(self):
+        status = [s for d in self.diagnostics for s in d.status if "planner" in s.name]
+        return status[-1], {kv.key: kv.value for kv in status[-1].values}
+
+
+def _knots(msg):
+    return np.array([p.positions for p in msg.points]), np.array([p.velocities for p in msg.points]), \
+        np.array([p.accelerations for p in msg.points])
+
+
+def test_late_subscriber_gets_the_trajectory(context):
+    planner = _planner(context, start_time=1.25)
+    with executor_for(context, planner) as executor:
+        executor.spin_once(timeout_sec=0.1)
+        probe = Probe(context)              # joins after the trajectory was published
+        executor.add_node(probe.node)
+        assert spin_until(executor, lambda: probe.trajectories and probe.paths, timeout_sec=10.0)
+        msg = probe.trajectories[0]
+        assert list(msg.joint_names) == ["x", "y", "psi"]
+        assert msg.header.stamp.sec == 1 and msg.header.stamp.nanosec == 250_000_000
+        result = planner.result
+        assert len(msg.points) == result.trajectory.num_knots
+        q, v, a = _knots(msg)
+        np.testing.assert_array_equal(q, result.trajectory.positions)
+        np.testing.assert_array_equal(v, result.trajectory.velocities)
+        np.testing.assert_array_equal(a, result.trajectory.accelerations)
+        t = [p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec for p in msg.points]
+        np.testing.assert_allclose(np.diff(t), 0.002, atol=1e-9)
+        # the planned path is the square
+        xy = np.array([[p.pose.position.x, p.pose.position.y] for p in probe.paths[0].poses])
+        assert np.abs(xy).max() == pytest.approx(0.05, abs=1e-9)
+
+
+@pytest.mark.parametrize("waypoints, words", [
+    ([], "no poses"),
+    ([(0.01, float("nan"), 0.0)], "not finite"),
+    ([(0.4, 0.0, 0.0)], "stretched|unreachable"),
+    ([(0.0, 0.0, 1.5)], "singularity|ill-conditioned"),
+    ([(-0.05, -0.05, 0.3)], "pure rotations"),      # the square ends at (-0.05, -0.05)
+])
+def test_bad_path_request_is_refused_and_the_trajectory_stays(context, waypoints, words):
+    planner = _planner(context)
+    with executor_for(context, planner) as executor:
+        probe = Probe(context)
+        executor.add_node(probe.node)
+        assert spin_until(executor, lambda: probe.trajectories, timeout_sec=10.0)
+        before = planner.result
+        probe.request(waypoints)
+        assert spin_until(executor, lambda: planner.counters["requests_refused"] == 1, timeout_sec=10.0)
+        assert planner.result is before
+        assert spin_until(executor, lambda: probe.diagnostics and "refused" in probe.last_status()[0].message,
+                          timeout_sec=5.0)
+        status, values = probe.last_status()
+        assert status.level == status.WARN
+        assert values["requests_refused"] == "1"
+        assert re.search(words, values["last_refusal"]), values["last_refusal"]
+        # nothing new on the trajectory topic
+        executor.spin_once(timeout_sec=0.2)
+        assert len(probe.trajectories) == 1
+
+
+def test_good_path_request_starts_from_the_reference(context):
+    planner = _planner(context)
+    with executor_for(context, planner) as executor:
+        probe = Probe(context)
+        executor.add_node(probe.node)
+        assert spin_until(executor, lambda: probe.trajectories, timeout_sec=10.0)
+        old = planner.result.trajectory
+        probe.request([(0.03, 0.0, 0.1), (0.03, 0.03, 0.0)])
+        assert spin_until(executor, lambda: len(probe.trajectories) == 2, timeout_sec=10.0)
+        msg = probe.trajectories[1]
+        q, v, _ = _knots(msg)
+        # the wall clock is far past the square's end: the new path starts where it rests
+        np.testing.assert_allclose(q[0], old.positions[-1], atol=1e-15)
+        assert np.all(v[0] == 0.0)
+        np.testing.assert_allclose(q[-1], (0.03, 0.03, 0.0), atol=1e-12)
+        start = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        now = planner.get_clock().now().nanoseconds * 1e-9
+        assert 0.0 <= now - start < 5.0
+        assert planner.counters["requests_accepted"] == 1
+
+
+def test_geometry_update_accepted_and_refused(context):
+    planner = _planner(context)
+    try:
+        before = planner.model
+        refused = planner.set_parameters([Parameter("geometry.outer_length", value=[0.3, 0.3, 0.3])])[0]
+        assert not refused.successful and "4 entries" in refused.reason
+        assert planner.model is before
+        far = planner.set_parameters([Parameter("geometry.base_x", value=[-2.0, 0.35, 0.35, -0.35])])[0]
+        assert not far.successful and "home pose is unreachable" in far.reason
+        new = [0.3001, 0.2999, 0.3, 0.3]
+        ok = planner.set_parameters_atomically([
+            Parameter("geometry.outer_length", value=new),
+            Parameter("geometry.encoder_offset", value=[1e-3, 0.0, 0.0, 0.0])])
+        assert ok.successful
+        np.testing.assert_array_equal(planner.model.geometry.outer_length, new)
+        assert planner.model.geometry.encoder_offset[0] == 1e-3
+        # other parameters: ranges and cross-field rules
+        bad_knot = planner.set_parameters([Parameter("knot_period", value=0.003)])[0]
+        assert not bad_knot.successful and "multiple of period" in bad_knot.reason
+        negative = planner.set_parameters([Parameter("v_max", value=-1.0)])[0]
+        assert not negative.successful
+        assert planner.set_parameters([Parameter("v_max", value=0.1)])[0].successful
+        assert planner.counters["parameter_updates_refused"] >= 3
+    finally:
+        planner.destroy_node()
+
+
+def test_invalid_scenario_does_not_kill_the_node(context):
+    planner = _planner(context, scenario="nope")
+    try:
+        assert planner.result is None
+        assert "unknown scenario 'nope'" in planner.status_message
+    finally:
+        planner.destroy_node()
+
+
+def test_path_file_parameter(context, tmp_path):
+    f = tmp_path / "line.yaml"
+    f.write_text("segments:\n  - line: {to: [0.04, 0.0], psi: 0.1}\nhold: 0.2\n")
+    planner = _planner(context, path_file=str(f), torque_fraction=0.5, knot_period=0.004)
+    try:
+        r = planner.result
+        assert r is not None and r.trajectory.knot_period == 0.004 and r.torque_fraction == 0.5
+        np.testing.assert_allclose(r.trajectory.positions[-1], (0.04, 0.0, 0.1), atol=1e-12)
+    finally:
+        planner.destroy_node()
