@@ -16,10 +16,10 @@ Each step:
    Hessian). On solver failure the saturated unconstrained solution is used and counted.
 4. Apply u_0 (receding horizon).
 
-Penalty units. ``penalty_units = "paper"``: lambda is taken as is, in the paper's units
+Penalty units. ``paper_units``: lambda is taken as is, in the paper's units
 (criterion in m^2 and rad^2, torques in N m; the paper's setting is 1e-10 at Ts = 10 ms,
-N = 10). Its useful size scales with the fourth power of h, because G does. ``"relative"``:
-lambda = penalty * sigma_max(W G)^2, with sigma_max estimated each step by a warm-started
+N = 10). Its useful size scales with the fourth power of h, because G does. Otherwise
+(the default) lambda = penalty * sigma_max(W G)^2, with sigma_max estimated each step by a warm-started
 power iteration, so one number carries across Ts, N and output weights. The increment
 weight rho follows the same units.
 
@@ -39,9 +39,8 @@ from crosshead_model.geometry import RobotModel
 from .errors import SettingsError
 from .gpc_model import FRICTION_MODES, PredictionModel, assemble, fill_stacked
 from .gpc_qp import TriangularQP, solve_min_norm, solve_qr, triangular_factor
-from .strategy import ControlInput
+from .strategy import ControlInput, GainSpec
 
-PENALTY_UNITS = ("relative", "paper")
 
 
 @dataclass(frozen=True)
@@ -51,42 +50,44 @@ class GpcSettings:
     Attributes:
         horizon: prediction horizon N (1..60) [steps].
         prediction_multiple: prediction step h as a multiple of the control period (1..20).
-        penalty: input penalty lambda (>= 0) in ``penalty_units``.
-        penalty_units: "relative" (times sigma_max(W G)^2) or "paper" (absolute, m^2/(N m)^2).
+        penalty: input penalty lambda (>= 0), relative to sigma_max(W G)^2 unless
+            ``paper_units``.
+        paper_units: take ``penalty`` and ``increment_penalty`` in the paper's absolute units
+            (criterion in m^2 and rad^2 against (N m)^2).
         increment_penalty: weight rho (>= 0) of the torque increments, same units.
-        output_weights: W (3,) on the errors of x, y, psi (> 0) [1/m, 1/m, 1/rad relative].
+        output_weights: W (3,) on the errors of x, y, psi (> 0).
         constrained: enforce the limits by QP (else the unconstrained optimum is clipped).
-        torque_limit: |u| bound [N m], scalar or (4,), None = the model's drive limit (may
-            only tighten it).
-        increment_limit: |u_k - u_(k-1)| bound per prediction step [N m] (None or 0: off).
-        anti_backlash_signs: (4,) of +1/-1: each drive's torque keeps this sign (paper 001
-            eqs. 8-10); None or []: off.
-        anti_backlash_min: smallest |u_i| in the sign's direction [N m] (>= 0).
         feedforward: penalise u - u_ff (nominal inverse dynamics along the preview) instead
             of u, so the penalty no longer fights the torque the motion needs.
+        increment_limit: |u_k - u_(k-1)| bound per prediction step [N m] (None or 0: off).
         friction: how friction enters the prediction: "frozen", "linearised" or "none".
         rank_tolerance: relative singular-value cut-off of the minimum-norm solve; a penalty
             with sqrt(lambda) below it times sigma_max counts as zero.
         qp_penalty_floor: relative lambda used in the QP when the penalty is below it (the
             QP needs R nonsingular; the Tikhonov solution tends to the minimum-norm one).
-        qp_eps_abs, qp_eps_rel: OSQP tolerances. qp_max_iter: OSQP iteration cap.
+        qp_eps_abs, qp_eps_rel: OSQP tolerances (in the normalised z of ``gpc_qp``).
+        qp_max_iter: OSQP iteration cap (reaching it is a failure: fallback, counted).
         qp_polish: OSQP polishing.
         always_solve_qp: run OSQP even when the unconstrained optimum is feasible (for tests
-            and benchmarks; the answer is the same).
+            and benchmarks; the answer agrees within the stated tolerance).
+        period: the controller's Ts [s] (informational; the step uses ``ControlInput.period``).
+        torque_limit: |u| bound [N m], scalar or (4,); None = the model's drive limit.
+        redundancy: the controller's redundancy resolution; "antibacklash" turns on the sign
+            constraints below, every other value leaves the GPC's own (minimum-norm) choice.
+        antibacklash_sign: (4,) of +1/-1: the sign each drive's torque keeps (paper 001
+            eqs. 8-10) when ``redundancy`` is "antibacklash".
+        antibacklash_min: smallest |u_i| in the sign's direction [N m] (>= 0).
     """
 
     horizon: int = 10
     prediction_multiple: int = 1
-    penalty: float = 1e-7
-    penalty_units: str = "relative"
+    penalty: float = 1e-5
+    paper_units: bool = False
     increment_penalty: float = 0.0
     output_weights: tuple = (1.0, 1.0, 1.0)
     constrained: bool = True
-    torque_limit: Any = None
-    increment_limit: Any = None
-    anti_backlash_signs: Any = None
-    anti_backlash_min: float = 0.0
     feedforward: bool = False
+    increment_limit: Any = None
     friction: str = "frozen"
     rank_tolerance: float = 1e-10
     qp_penalty_floor: float = 1e-12
@@ -95,15 +96,37 @@ class GpcSettings:
     qp_max_iter: int = 4000
     qp_polish: bool = True
     always_solve_qp: bool = False
+    period: float = 0.002
+    torque_limit: Any = None
+    redundancy: str = "min_norm"
+    antibacklash_sign: Any = (1.0, -1.0, 1.0, -1.0)
+    antibacklash_min: float = 0.0
+
+    _INTS = ("horizon", "prediction_multiple", "qp_max_iter")
+    _BOOLS = ("paper_units", "constrained", "feedforward", "qp_polish", "always_solve_qp")
 
     @classmethod
     def from_mapping(cls, settings: Mapping[str, Any] | None) -> "GpcSettings":
-        """Validated settings from a mapping; unknown keys and bad values raise SettingsError."""
+        """Validated settings from a mapping; unknown keys and bad values raise SettingsError.
+
+        ROS parameters are doubles: integral floats are accepted for the integer fields and
+        0/1 for the flags.
+        """
         data = dict(settings or {})
         names = [f.name for f in fields(cls)]
         unknown = sorted(set(data) - set(names))
         if unknown:
             raise SettingsError(f"unknown gpc setting(s) {unknown}; valid: {', '.join(names)}")
+        for key in cls._INTS:
+            v = data.get(key)
+            if isinstance(v, (float, np.floating)) and np.isfinite(v) and float(v).is_integer():
+                data[key] = int(v)
+        for key in cls._BOOLS:
+            v = data.get(key)
+            if not isinstance(v, (bool, np.bool_)) and isinstance(v, (int, float, np.number)) and v in (0, 1):
+                data[key] = bool(v)
+        if isinstance(data.get("output_weights"), list):
+            data["output_weights"] = tuple(data["output_weights"])
         obj = cls(**data)
         obj.validate()
         return obj
@@ -122,16 +145,16 @@ class GpcSettings:
         integer("horizon", 1, 60)
         integer("prediction_multiple", 1, 20)
         integer("qp_max_iter", 10, 100000)
-        for name in ("penalty", "increment_penalty", "anti_backlash_min", "rank_tolerance",
-                     "qp_penalty_floor", "qp_eps_abs", "qp_eps_rel"):
+        for name in ("penalty", "increment_penalty", "antibacklash_min", "rank_tolerance",
+                     "qp_penalty_floor", "qp_eps_abs", "qp_eps_rel", "period"):
             nonneg(name)
-        if self.penalty_units not in PENALTY_UNITS:
-            raise SettingsError(f"penalty_units must be one of {PENALTY_UNITS}, got {self.penalty_units!r}")
         if self.friction not in FRICTION_MODES:
             raise SettingsError(f"friction must be one of {FRICTION_MODES}, got {self.friction!r}")
-        for name in ("constrained", "feedforward", "qp_polish", "always_solve_qp"):
+        for name in self._BOOLS:
             if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise SettingsError(f"{name} must be true or false, got {getattr(self, name)!r}")
+                raise SettingsError(f"{name} must be true or false (or 0/1), got {getattr(self, name)!r}")
+        if not isinstance(self.redundancy, str):
+            raise SettingsError(f"redundancy must be a name, got {self.redundancy!r}")
         w = np.asarray(self.output_weights, dtype=float) if _is_numeric(self.output_weights) else None
         if w is None or w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w <= 0):
             raise SettingsError(f"output_weights must be 3 positive numbers, got {self.output_weights!r}")
@@ -145,11 +168,25 @@ class GpcSettings:
             if d is None or d.shape not in ((), (4,)) or not np.all(np.isfinite(d)) or np.any(d < 0):
                 raise SettingsError(f"increment_limit must be a number >= 0 or 4 of them [N m per step], "
                                     f"got {self.increment_limit!r}")
-        if _has_signs(self.anti_backlash_signs):
-            s = np.asarray(self.anti_backlash_signs, dtype=float) if _is_numeric(self.anti_backlash_signs) else None
-            if s is None or s.shape != (4,) or not np.all(np.isin(s, (-1.0, 1.0))):
-                raise SettingsError(f"anti_backlash_signs must be 4 entries of +1 or -1 (or empty), "
-                                    f"got {self.anti_backlash_signs!r}")
+        s = np.asarray(self.antibacklash_sign, dtype=float) if _is_numeric(self.antibacklash_sign) else None
+        if s is None or s.shape != (4,) or not np.all(np.isin(s, (-1.0, 1.0))):
+            raise SettingsError(f"antibacklash_sign must be 4 entries of +1 or -1, got {self.antibacklash_sign!r}")
+
+
+#: The ``gains.gpc.*`` parameters the controller node declares (numbers only; the flags are
+#: 0/1). The remaining settings keep their defaults unless a settings mapping sets them.
+GAINS = {
+    "horizon": GainSpec(10.0, "prediction horizon N [steps]", 1.0, 60.0),
+    "prediction_multiple": GainSpec(1.0, "prediction step as a multiple of Ts", 1.0, 20.0),
+    "penalty": GainSpec(1e-5, "input penalty lambda, relative to sigma_max(G)^2 (or paper units)", 0.0),
+    "paper_units": GainSpec(0.0, "1: penalties in the paper's absolute units (m^2 per (N m)^2)", 0.0, 1.0),
+    "increment_penalty": GainSpec(0.0, "weight of torque increments, same units as penalty", 0.0),
+    "output_weights": GainSpec((1.0, 1.0, 1.0), "weights of the x, y, psi errors", 1e-9),
+    "constrained": GainSpec(1.0, "1: torque limits by QP (OSQP); 0: clip the optimum", 0.0, 1.0),
+    "feedforward": GainSpec(0.0, "1: penalise the deviation from nominal inverse dynamics", 0.0, 1.0),
+    "increment_limit": GainSpec(0.0, "torque increment limit per prediction step [N m] (0: off)", 0.0),
+    "qp_max_iter": GainSpec(4000.0, "OSQP iteration cap", 10.0, 100000.0),
+}
 
 
 def _is_numeric(value) -> bool:
@@ -158,10 +195,6 @@ def _is_numeric(value) -> bool:
     except (TypeError, ValueError):
         return False
     return True
-
-
-def _has_signs(value) -> bool:
-    return value is not None and np.size(value) > 0
 
 
 class _Workspace:
@@ -199,30 +232,26 @@ class GpcStrategy:
         settings: mapping of ``GpcSettings`` fields.
 
     Raises:
-        SettingsError: a setting is invalid, or the torque limit exceeds the drive limit.
+        SettingsError: a setting is invalid.
     """
 
     name = "gpc"
+    GAINS = GAINS
+    COMMON_SETTINGS = ("period", "torque_limit", "redundancy", "antibacklash_sign", "antibacklash_min")
 
     def __init__(self, model: RobotModel, settings: Mapping[str, Any] | None = None):
         self.settings = GpcSettings.from_mapping(settings)
         self.model = model
         self._packed = model.packed
         s = self.settings
-        drive_limit = np.asarray(model.drives.torque_limit, dtype=float)
-        if s.torque_limit is None:
-            self.torque_limit = drive_limit.copy()
-        else:
-            lim = np.broadcast_to(np.asarray(s.torque_limit, dtype=float), (4,)).copy()
-            if np.any(lim > drive_limit + 1e-12):
-                raise SettingsError(f"torque_limit {lim.tolist()} exceeds the drive limit {drive_limit.tolist()} [N m]")
-            self.torque_limit = lim
+        limit = model.drives.torque_limit if s.torque_limit is None else s.torque_limit
+        self.torque_limit = np.broadcast_to(np.asarray(limit, dtype=float), (4,)).copy()
         self.increment_limit = None
         if s.increment_limit is not None and np.any(np.asarray(s.increment_limit, dtype=float) > 0):
             self.increment_limit = np.broadcast_to(np.asarray(s.increment_limit, dtype=float), (4,)).copy()
-        self.signs = np.asarray(s.anti_backlash_signs, dtype=float) if _has_signs(s.anti_backlash_signs) else None
-        if self.signs is not None and np.any(s.anti_backlash_min >= self.torque_limit):
-            raise SettingsError(f"anti_backlash_min {s.anti_backlash_min} must be below the torque limit "
+        self.signs = np.asarray(s.antibacklash_sign, dtype=float) if s.redundancy == "antibacklash" else None
+        if self.signs is not None and np.any(s.antibacklash_min >= self.torque_limit):
+            raise SettingsError(f"antibacklash_min {s.antibacklash_min} must be below the torque limit "
                                 f"{self.torque_limit.tolist()} [N m]")
         self.weights = np.asarray(s.output_weights, dtype=float)
         self._ws: _Workspace | None = None
@@ -275,7 +304,7 @@ class GpcStrategy:
         bad, sigma, lam, rho = assemble(
             self._packed, pose, vel, self._last_command, m.mode_code, h, m.dest, m.src, self.weights,
             np.ascontiguousarray(w, dtype=float), u_ff, s.feedforward, self._last_command,
-            s.penalty, s.increment_penalty, s.penalty_units == "relative", ws.power_vec, ws.power_iters,
+            s.penalty, s.increment_penalty, not s.paper_units, ws.power_vec, ws.power_iters,
             m.a_c, m.b_c, m.drift, m.phi, m.b_d, m.d_d, m.markov, m.free, m.G, ws.wg, ws.target, ws.stacked)
         ws.power_iters = 3
         if bad != 0:
@@ -338,7 +367,7 @@ class GpcStrategy:
             lo = np.tile(-self.torque_limit, n_steps)
             hi = np.tile(self.torque_limit, n_steps)
             if self.signs is not None:
-                m = self.settings.anti_backlash_min
+                m = self.settings.antibacklash_min
                 pos = np.tile(self.signs > 0, n_steps)
                 lo = np.where(pos, m, lo)
                 hi = np.where(pos, hi, -m)

@@ -117,7 +117,7 @@ class TriangularQP:
                  max_iter: int, polish: bool = True):
         self.n = n
         self.increments = increments
-        self.settings = dict(eps_abs=eps_abs, eps_rel=eps_rel, max_iter=max_iter, polish=polish,
+        self.settings = dict(eps_abs=eps_abs, eps_rel=eps_rel, max_iter=max_iter, polishing=polish,
                              verbose=False, warm_starting=True, check_termination=5,
                              polish_refine_iter=3)
         rows = 2 * n if increments else n
@@ -158,6 +158,13 @@ class TriangularQP:
                 or None.
         """
         n = self.n
+        # z = (R / s) u with s = max |R_ii|: the same minimiser, and z, the residuals and the
+        # tolerances in torque-like units whatever the size of G (Ts, N, weights)
+        scale = float(np.max(np.abs(np.diag(r))))
+        if not np.isfinite(scale) or scale <= 0:
+            return QPResult(np.full(n, np.nan), False, "singular R", 0, np.nan, np.nan)
+        r = r / scale
+        c = c / scale
         r_inv, info = lapack.dtrtri(r, lower=0)
         if info != 0 or not np.all(np.isfinite(r_inv)):
             return QPResult(np.full(n, np.nan), False, "singular R", 0, np.nan, np.nan)
