@@ -30,7 +30,7 @@ from crosshead_model.trajectory import Trajectory
 from .errors import SettingsError
 from .estimator import VELOCITY_SOURCES, Estimate, StateEstimator
 from .reference import DEFAULT_LOWER, DEFAULT_UPPER, Reference, ReferenceFollower
-from .strategies import DEFAULT_SIGN
+from .strategies import DEFAULT_SIGN, parse_gain
 from .strategy import ControlInput, Strategy, make_strategy, strategy_class, strategy_gains, strategy_names
 
 #: Step statuses.
@@ -139,6 +139,8 @@ class ControllerSettings:
                 bad = sorted(set(values) - set(specs))
                 if bad:
                     raise SettingsError(f"unknown gain gains.{name}.{bad[0]}; valid: {', '.join(specs)}")
+                for gain, value in values.items():
+                    parse_gain(specs[gain], value, f"gains.{name}.{gain}")
         try:
             return make_strategy(self.strategy, model, self.strategy_settings(model))
         except ImportError as exc:

@@ -139,7 +139,7 @@ class StateEstimator:
             vel = np.zeros(3) if cold else self._velocity
         else:
             dt = time - self._time
-            raw = (fk.pose - self._pose) / dt
+            raw = (pose - self._pose) / dt
             alpha = dt / (dt + self.filter_time_constant)
             vel = self._velocity + alpha * (raw - self._velocity)
         self._pose = pose
