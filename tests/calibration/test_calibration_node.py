@@ -21,7 +21,7 @@ from std_msgs.msg import Float64MultiArray  # noqa: E402
 from crosshead_model.geometry import GEOMETRY_FIELDS, load_robot  # noqa: E402
 from crosshead_model.plant import load_plant  # noqa: E402
 from crosshead_calibration.calibration_node import CalibrationNode  # noqa: E402
-from crosshead_calibration.sampling import encoder_samples, excitation_poses  # noqa: E402
+from crosshead_calibration.sampling import encoder_samples  # noqa: E402
 from crosshead_calibration.scoring import parameter_report  # noqa: E402
 
 import ros_helpers  # noqa: E402
@@ -34,18 +34,6 @@ def context():
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     with ros_helpers.ros_context(next(DOMAINS)) as ctx:
         yield ctx
-
-
-def scenario_poses(count):
-    try:
-        from crosshead_planner.planner import plan_path
-        from crosshead_planner.scenarios import get_scenario
-        from crosshead_calibration.sampling import poses_from_trajectory
-    except ImportError:
-        return excitation_poses(count)
-    sc = get_scenario("calibration")
-    plan = plan_path(sc.path(), sc.limits, load_robot(), hold=sc.hold)
-    return poses_from_trajectory(plan.trajectory, count)
 
 
 class FakeTarget:
@@ -102,9 +90,9 @@ def status_values(diagnostics):
 
 
 @pytest.mark.timeout(180)
-def test_node_calibrates_applies_atomically_and_writes_a_loadable_yaml(context, tmp_path):
+def test_node_calibrates_applies_atomically_and_writes_a_loadable_yaml(context, tmp_path, scenario_poses):
     plant = load_plant()
-    readings = encoder_samples(plant, scenario_poses(5515))
+    readings = encoder_samples(plant, scenario_poses)
     output = tmp_path / "calibrated.yaml"
     node = CalibrationNode(context=context, parameter_overrides=[
         Parameter("estimate_period", value=0.3), Parameter("min_samples", value=1500),
