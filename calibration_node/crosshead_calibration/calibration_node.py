@@ -41,7 +41,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from crosshead_model.errors import GeometryError
-from crosshead_model.geometry import DATUM, DRIVE_NAMES, GEOMETRY_FIELDS, Geometry, load_robot, save_robot
+from crosshead_model.geometry import DATUM, DRIVE_NAMES, Geometry, load_robot, save_robot
 
 from .estimator import CalibrationError, CalibrationEstimator, CalibrationResult, ConvergenceMonitor, EstimatorSettings
 from .identification import parameter_names
@@ -519,4 +519,4 @@ if __name__ == "__main__":
     main()
 
 
-__all__ = ["CalibrationNode", "main", "parse_joint_state", "parse_pose", "GEOMETRY_FIELDS"]
+__all__ = ["CalibrationNode", "main", "parse_joint_state", "parse_pose"]

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from crosshead_model.geometry import Geometry, NUM_DRIVES
+from crosshead_model.geometry import Geometry
 from crosshead_model.kinematics import forward_kinematics, inverse_kinematics
 
 from .identification import NUM_PARAMETERS, OFFSET_INDICES
@@ -154,4 +154,4 @@ def parameter_report(estimate: np.ndarray, truth: np.ndarray, nominal: Geometry,
 
 
 __all__ = ["GAUGE_FREEDOMS", "Alignment", "PoseErrors", "accuracy_ratio", "align", "fk_pose_errors",
-           "gauge_transform", "parameter_report", "NUM_DRIVES"]
+           "gauge_transform", "parameter_report"]

@@ -1,0 +1,30 @@
+# Parameters of calibration_node (crosshead_calibration). Every key is declared by the node
+# with a description and range (`ros2 param describe /crosshead/calibration_node <name>`).
+calibration_node:
+  ros__parameters:
+    robot_file: ""               # robot YAML the suite runs with ('' = default robot)
+    mode: self                   # self: encoders only; external: plus ground_truth/pose
+    external:
+      position_sigma: 1.0e-5     # std of the external position measurement [m]
+      angle_sigma: 1.0e-4        # std of the external angle measurement [rad]
+      add_noise: false           # add that noise to ground_truth/pose (simulated tracker)
+    sample:
+      min_step: 5.0e-4           # least drive motion between kept samples [rad]
+    estimate_period: 2.0         # re-estimation period [s]
+    min_samples: 1000            # fit samples before convergence can be declared
+    max_samples: 20000           # raw samples kept; older ones are folded into the information
+    holdout_every: 5             # every 5th kept sample is held out
+    prior_sigma: 3.0e-4          # manufacturing tolerance [m] (offsets as arc lengths)
+    truncation_ratio: 1.0        # identified when std < ratio x prior_sigma
+    huber_threshold: 2.5         # [robust scales]
+    reject_threshold: 8.0        # outliers beyond [robust scales]
+    convergence:
+      change_threshold: 0.5      # RMS change between solves [std]
+      holdout_tolerance: 0.05    # relative change of the held-out error
+      required: 2                # consecutive stable solves
+    apply:
+      enabled: true
+      target_nodes: [controller_node, planner_node]
+      min_improvement: 0.05      # held-out error at least 5 % below the current model's
+    output_file: ""              # calibrated robot YAML ('' = none)
+    diagnostics_period: 1.0      # [s]
