@@ -26,8 +26,8 @@ def model():
 
 # -- segments -----------------------------------------------------------------------------------
 def test_arc_length_parameterisation_and_derivatives():
-    path = PathBuilder((0.0, 0.0, 0.0)).line_to(0.05, 0.0, 0.1).arc((0.05, 0.03), math.pi / 2, Sine(0.2, 0.1, mean=0.1)) \
-        .build()
+    path = PathBuilder((0.0, 0.0, 0.0)).line_to(0.05, 0.0, 0.1) \
+        .arc((0.05, 0.03), math.pi / 2, Sine(0.2, 0.1, mean=0.1)).build()
     s = np.linspace(0.0, path.length, 4001)
     q, dq, ddq = path.evaluate(s)
     # unit speed in the plane: s is arc length

@@ -184,3 +184,37 @@ def test_path_file_parameter(context, tmp_path):
         np.testing.assert_allclose(r.trajectory.positions[-1], (0.04, 0.0, 0.1), atol=1e-12)
     finally:
         planner.destroy_node()
+
+
+def test_request_while_moving_on_sim_time_continues_the_reference(context):
+    from rosgraph_msgs.msg import Clock
+
+    planner = _planner(context, use_sim_time=True)
+    with executor_for(context, planner) as executor:
+        probe = Probe(context)
+        executor.add_node(probe.node)
+        clock = probe.node.create_publisher(Clock, "/clock", 10)
+        assert spin_until(executor, lambda: probe.trajectories, timeout_sec=10.0)
+        old = planner.result
+        now = 0.5 * (old.rest_times[1] + old.rest_times[2]) + 0.0007    # on the square's first side
+        ns = int(round(now * 1e9))
+        stamp = Clock()
+        stamp.clock.sec, stamp.clock.nanosec = ns // 10**9, ns % 10**9
+
+        def clock_is_set():
+            clock.publish(stamp)
+            return planner.get_clock().now().nanoseconds == ns
+        assert spin_until(executor, clock_is_set, timeout_sec=10.0)
+        probe.request([(0.0, 0.0, 0.0)])
+        assert spin_until(executor, lambda: len(probe.trajectories) == 2, timeout_sec=10.0)
+        msg = probe.trajectories[1]
+        start = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        h = old.trajectory.knot_period
+        assert start <= now < start + h
+        q, v, a = _knots(msg)
+        k0 = int(round((start - old.trajectory.start_time) / h))
+        assert np.abs(v[0]).max() > 0.01       # it was moving, and the new plan moves on
+        np.testing.assert_array_equal(q[:10], old.trajectory.positions[k0:k0 + 10])
+        np.testing.assert_array_equal(v[:10], old.trajectory.velocities[k0:k0 + 10])
+        np.testing.assert_array_equal(a[:10], old.trajectory.accelerations[k0:k0 + 10])
+        np.testing.assert_allclose(q[-1], (0.0, 0.0, 0.0), atol=1e-12)
