@@ -6,7 +6,10 @@ import sys
 from pathlib import Path
 
 _ROOT = Path(__file__).resolve().parents[2]
-for _package, _folder in (("crosshead_model", "crosshead_model"), ("crosshead_calibration", "calibration_node")):
+for _package, _folder in (("crosshead_model", "crosshead_model"), ("crosshead_calibration", "calibration_node"),
+                          ("crosshead_planner", "planner_node"), ("crosshead_sim", "sim_node"),
+                          ("crosshead_controller", "controller_node"),
+                          ("crosshead_bringup", "ros_ws/src/crosshead_bringup")):
     if importlib.util.find_spec(_package) is None:
         sys.path.insert(0, str(_ROOT / _folder))
 
@@ -24,9 +27,6 @@ def calibration_scenario_poses() -> np.ndarray:
     planner is not importable."""
     from crosshead_calibration.sampling import excitation_poses, poses_from_trajectory
     try:
-        _root = Path(__file__).resolve().parents[2] / "planner_node"
-        if importlib.util.find_spec("crosshead_planner") is None:
-            sys.path.insert(0, str(_root))
         from crosshead_model.geometry import load_robot
         from crosshead_planner.planner import plan_path
         from crosshead_planner.scenarios import get_scenario
