@@ -218,3 +218,31 @@ def test_request_while_moving_on_sim_time_continues_the_reference(context):
         np.testing.assert_array_equal(v[:10], old.trajectory.velocities[k0:k0 + 10])
         np.testing.assert_array_equal(a[:10], old.trajectory.accelerations[k0:k0 + 10])
         np.testing.assert_allclose(q[-1], (0.0, 0.0, 0.0), atol=1e-12)
+
+
+def test_plans_after_a_geometry_update_use_it(context):
+    from crosshead_planner.feasibility import MarginSettings, check_reachable
+
+    planner = _planner(context)
+    with executor_for(context, planner) as executor:
+        probe = Probe(context)
+        executor.add_node(probe.node)
+        assert spin_until(executor, lambda: probe.trajectories, timeout_sec=10.0)
+        old_geometry = planner.model.geometry
+        assert planner.set_parameters([Parameter("geometry.outer_length", value=[0.28, 0.3, 0.3, 0.3])])[0].successful
+        probe.request([(0.06, -0.05, 0.0)])
+        assert spin_until(executor, lambda: len(probe.trajectories) == 2, timeout_sec=10.0), planner.last_refusal
+        result = planner.result
+        margins = MarginSettings()
+        assert result.margins == check_reachable(result.path, planner.model.geometry, margins)
+        assert result.margins != check_reachable(result.path, old_geometry, margins)
+        # a shorter first arm cannot reach as far: a request the old geometry allowed is refused
+        assert check_reachable(_line_path(result.path.end, (0.15, 0.15)), old_geometry, margins)
+        probe.request([(0.15, 0.15, 0.0)])
+        assert spin_until(executor, lambda: planner.counters["requests_refused"] == 1, timeout_sec=10.0)
+        assert "leg 1" in planner.last_refusal
+
+
+def _line_path(start, point):
+    from crosshead_planner.planner import waypoint_path
+    return waypoint_path(start, np.array([[point[0], point[1], 0.0]]), 0.0)
