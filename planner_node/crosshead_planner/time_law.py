@@ -39,6 +39,7 @@ import math
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
+from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 from .errors import LimitsError
 from .segments import Path
@@ -269,15 +270,12 @@ def _grid(path: Path, s_start: float, s_end: float, spacing: float, max_cells: i
 
 
 def _sliding(values: np.ndarray, half: int, op) -> np.ndarray:
-    """op (np.minimum or np.maximum) over a window of +-half cells (edges replicated)."""
+    """np.minimum or np.maximum over a window of +-half cells (edges replicated), O(n)."""
     if half <= 0:
         return values.copy()
-    out = values.copy()
-    padded = np.concatenate([np.full(half, values[0]), values, np.full(half, values[-1])])
-    n = values.size
-    for shift in range(2 * half + 1):
-        out = op(out, padded[shift:shift + n])
-    return out
+    size = 2 * min(half, values.size) + 1
+    filt = minimum_filter1d if op is np.minimum else maximum_filter1d
+    return filt(values, size=size, mode="nearest")
 
 
 def _section(path: Path, s_start: float, s_end: float, limits: Limits,
