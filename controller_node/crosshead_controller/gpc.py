@@ -80,13 +80,13 @@ class GpcSettings:
     """
 
     horizon: int = 10
-    prediction_multiple: int = 1
+    prediction_multiple: int = 5
     penalty: float = 1e-5
     paper_units: bool = False
     increment_penalty: float = 0.0
     output_weights: tuple = (1.0, 1.0, 1.0)
     constrained: bool = True
-    feedforward: bool = False
+    feedforward: bool = True
     increment_limit: Any = None
     friction: str = "frozen"
     rank_tolerance: float = 1e-10
@@ -177,13 +177,13 @@ class GpcSettings:
 #: 0/1). The remaining settings keep their defaults unless a settings mapping sets them.
 GAINS = {
     "horizon": GainSpec(10.0, "prediction horizon N [steps]", 1.0, 60.0),
-    "prediction_multiple": GainSpec(1.0, "prediction step as a multiple of Ts", 1.0, 20.0),
+    "prediction_multiple": GainSpec(5.0, "prediction step as a multiple of Ts", 1.0, 20.0),
     "penalty": GainSpec(1e-5, "input penalty lambda, relative to sigma_max(G)^2 (or paper units)", 0.0),
     "paper_units": GainSpec(0.0, "1: penalties in the paper's absolute units (m^2 per (N m)^2)", 0.0, 1.0),
     "increment_penalty": GainSpec(0.0, "weight of torque increments, same units as penalty", 0.0),
     "output_weights": GainSpec((1.0, 1.0, 1.0), "weights of the x, y, psi errors", 1e-9),
     "constrained": GainSpec(1.0, "1: torque limits by QP (OSQP); 0: clip the optimum", 0.0, 1.0),
-    "feedforward": GainSpec(0.0, "1: penalise the deviation from nominal inverse dynamics", 0.0, 1.0),
+    "feedforward": GainSpec(1.0, "1: penalise the deviation from nominal inverse dynamics", 0.0, 1.0),
     "increment_limit": GainSpec(0.0, "torque increment limit per prediction step [N m] (0: off)", 0.0),
     "qp_max_iter": GainSpec(4000.0, "OSQP iteration cap", 10.0, 100000.0),
 }
