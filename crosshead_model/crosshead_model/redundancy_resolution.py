@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
+
 #: Names accepted for the ``redundancy`` setting.
 RESOLUTION_METHODS = ("min_norm", "antibacklash", "min_peak", "preload")
 
@@ -112,14 +114,23 @@ def oriented_null_direction(jac, sign=None) -> np.ndarray:
 def min_norm_base(jac, force, offset=None) -> np.ndarray:
     """u_base = offset + J (J^T J)^-1 F, (drives,) [N m]."""
     j = _check_jacobian(jac)
-    u = j @ np.linalg.solve(j.T @ j, np.asarray(force, dtype=float))
+    f = np.asarray(force, dtype=float)
+    if j.shape == (4, 3):
+        # compiled 3x3 Cholesky: J^T J is SPD wherever J has full rank
+        w = np.empty(3)
+        kernels.solve3_spd(j.T @ j, f, w)
+    else:
+        w = np.linalg.solve(j.T @ j, f)
+    u = j @ w
     return u if offset is None else u + np.asarray(offset, dtype=float)
 
 
 def _interval(base: np.ndarray, n: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[float, float]:
     """The t interval with lower <= base + t n <= upper (entries may be +-inf)."""
     lo, hi = -np.inf, np.inf
-    for b, d, lw, up in zip(base, n, lower, upper):
+    # plain floats: four scalar constraints, where numpy's per-element overhead would dominate
+    for b, d, lw, up in zip(base.tolist(), n.tolist(), np.asarray(lower, dtype=float).tolist(),
+                            np.asarray(upper, dtype=float).tolist()):
         if abs(d) < 1e-15:
             if b < lw - 1e-12 or b > up + 1e-12:
                 return np.inf, -np.inf
@@ -194,7 +205,12 @@ def resolve(jac, force, *, method: str = "min_norm", offset=None, limit=None, si
     u0 = min_norm_base(jac, force)
     base = u0 if offset is None else u0 + offset
     drives = base.size
-    lim = None if limit is None else np.broadcast_to(np.asarray(limit, dtype=float), (drives,))
+    if limit is None:
+        lim = None
+    else:
+        lim = np.asarray(limit, dtype=float)
+        if lim.shape != (drives,):
+            lim = np.full(drives, float(lim))
     message = ""
     feasible = True
     margin = np.nan
@@ -217,7 +233,7 @@ def resolve(jac, force, *, method: str = "min_norm", offset=None, limit=None, si
             lower, upper = np.maximum(lower, -lim), np.minimum(upper, lim)
         lo, hi = _interval(base, n, lower, upper)
         if lo <= hi:
-            t = float(np.clip(0.0, lo, hi))
+            t = min(max(0.0, lo), hi)
         else:
             feasible = False
             t = _best_sign_margin(base, n, s)
@@ -230,7 +246,7 @@ def resolve(jac, force, *, method: str = "min_norm", offset=None, limit=None, si
     if lim is not None:
         lo, hi = _interval(base, n, -lim, lim)
         if lo <= hi:
-            t = float(np.clip(t, lo, hi))
+            t = min(max(t, lo), hi)
         else:
             feasible = False
             message = "the platform force needs more than the drive limit on some drive"
