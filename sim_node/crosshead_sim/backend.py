@@ -1,0 +1,311 @@
+"""Drive backends: what the sim node drives (DESIGN §6).
+
+The sim node is a drive node with a backend. The interface mirrors the ros2_control
+``hardware_interface::SystemInterface`` life cycle and loop:
+
+=====================  ======================================================================
+ros2_control           here
+=====================  ======================================================================
+``on_init``/``on_configure``  ``configure(settings)``: read and check settings, open devices
+``on_activate``        ``activate()``: start delivering torque (the drives are enabled)
+``read(time, period)`` ``read(t, dt) -> (positions, velocities, efforts)``, each (4,)
+``write(time, period)`` ``write(t, dt, torques) -> saturated mask``: torques (4,) act over
+                       [t, t + dt)
+``on_deactivate``      ``deactivate()``: stop delivering torque
+=====================  ======================================================================
+
+Per control period the node calls ``write(t_k, Ts, u_k)`` then ``read(t_k + Ts, Ts)`` and
+publishes the reading stamped t_{k+1}. Times are sim times [s] chosen by the node (its own
+step counter), never the wall clock.
+
+The ``simulated`` backend (default) wraps :class:`~crosshead_sim.plant_simulator.PlantSimulator`:
+``write`` integrates the plant over one period with the torques held (zero-order hold),
+``read`` returns the encoders, rates and applied torques of the current state.
+
+Plugging in a real drive bridge
+-------------------------------
+1. Subclass :class:`DriveBackend` in any importable module, e.g. ``my_drives/ethercat.py``::
+
+       class EtherCatBackend(DriveBackend):
+           OPTIONS = {"interface": ("eth0", "network interface of the EtherCAT master")}
+
+           def configure(self, settings):
+               self._master = open_master(settings.options["interface"])
+           def activate(self):
+               self._master.enable_drives()
+           def read(self, t, dt):
+               return self._master.encoders(), self._master.rates(), self._master.torques()
+           def write(self, t, dt, torques):
+               self._master.set_torques(torques)
+               return np.abs(torques) > self.torque_limit
+           def deactivate(self):
+               self._master.disable_drives()
+
+   ``read`` of a real backend blocks until the sample of time ``t`` is there (or returns
+   the latest one); ``write`` returns after handing the torques over.
+2. Register it: ``register_backend("ethercat", "my_drives.ethercat:EtherCatBackend")``
+   (for example from a small wrapper of ``crosshead_sim.sim_node.main``), and start the node
+   with ``-p backend:=ethercat``. Each entry of ``OPTIONS`` becomes a node parameter
+   ``backend_options.<name>`` (string) whose value arrives in ``settings.options``.
+3. Nothing else changes: topics, lockstep and free-run, watchdog and diagnostics are the
+   node's. A robot already running ros2_control (joint_state_broadcaster plus an effort
+   forward command controller) needs no backend at all: remap ``joint_states`` and
+   ``effort_controller/commands`` to its topics.
+
+Optional capabilities (a real backend may leave the defaults): ``ground_truth`` (the true
+pose, only a simulation knows it; ``None`` otherwise), ``leg_points`` (for markers),
+``reset`` (put the robot back at a pose), ``check_pose`` (is a pose admissible).
+"""
+from __future__ import annotations
+
+import abc
+import importlib
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from crosshead_model.errors import CrossheadError, GeometryError, UnreachablePoseError
+from crosshead_model.geometry import DRIVE_NAMES
+from crosshead_model.kinematics import inverse_kinematics
+from crosshead_model.plant import load_plant
+
+from .plant_simulator import PlantError, PlantSimulator
+
+
+class BackendError(CrossheadError, RuntimeError):
+    """A backend cannot be made, configured or driven; the message says which setting or why.
+
+    Attributes:
+        field: the setting (node parameter) at fault, or None.
+    """
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.field = field
+
+
+@dataclass(frozen=True)
+class BackendSettings:
+    """What the node hands a backend in ``configure``.
+
+    Attributes:
+        period: control period Ts [s].
+        substeps: integrator substeps per period, None for automatic (simulation only).
+        plant_file: plant YAML path, "" for the default plant (simulation only).
+        seed: overrides the plant file's seed when >= 0 (simulation only).
+        initial_pose: (3,) [m, m, rad] where the robot starts (simulation only).
+        options: backend-specific settings by name (see ``DriveBackend.OPTIONS``).
+    """
+
+    period: float = 0.002
+    substeps: int | None = None
+    plant_file: str = ""
+    seed: int = -1
+    initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    options: Mapping[str, str] = field(default_factory=dict)
+
+
+class DriveBackend(abc.ABC):
+    """The four drives as the node sees them (see the module docstring for the life cycle).
+
+    Class attributes:
+        OPTIONS: backend-specific settings, name -> (default string, description); the node
+            declares each as the parameter ``backend_options.<name>``.
+    """
+
+    OPTIONS: Mapping[str, tuple[str, str]] = {}
+    joint_names: tuple[str, ...] = DRIVE_NAMES
+
+    @abc.abstractmethod
+    def configure(self, settings: BackendSettings) -> None:
+        """Read and check settings; raise BackendError naming the bad setting."""
+
+    @abc.abstractmethod
+    def activate(self) -> None:
+        """Start delivering torque."""
+
+    @abc.abstractmethod
+    def read(self, t: float, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The sample at time t [s]: encoder positions [rad], velocities [rad/s], efforts [N m], (4,) each."""
+
+    @abc.abstractmethod
+    def write(self, t: float, dt: float, torques: np.ndarray) -> np.ndarray:
+        """Apply torques (4,) [N m] over [t, t + dt); return the (4,) bool mask of drives saturated.
+
+        Raises:
+            BackendError: the drives cannot follow (a simulated plant left its workspace, a
+                real drive faulted); the node stops driving and reports it.
+        """
+
+    @abc.abstractmethod
+    def deactivate(self) -> None:
+        """Stop delivering torque."""
+
+    @property
+    @abc.abstractmethod
+    def torque_limit(self) -> np.ndarray:
+        """Per-drive torque limit (4,) [N m]."""
+
+    # -- optional capabilities -------------------------------------------------------------
+    def ground_truth(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """True platform pose and velocity (3,) each, if the backend knows them (simulation)."""
+        return None
+
+    def leg_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Drive pivots, elbows and platform points, (4, 2) each [m], for markers; None if unknown."""
+        return None
+
+    def check_pose(self, pose) -> str | None:
+        """Why a pose cannot be an initial pose (None: it can)."""
+        return None
+
+    def reset(self, pose, t: float) -> None:
+        """Put the robot at rest at pose (3,) with sim time t [s]."""
+        raise BackendError(f"backend {type(self).__name__} cannot reset the robot")
+
+
+class SimulatedBackend(DriveBackend):
+    """The default backend: the simulated plant (``PlantSimulator``) of a plant file."""
+
+    def __init__(self) -> None:
+        self.simulator: PlantSimulator | None = None
+        self._active = False
+        self._positions = np.zeros(4)
+        self._velocities = np.zeros(4)
+        self._efforts = np.zeros(4)
+
+    def configure(self, settings: BackendSettings) -> None:
+        overrides = {"seed": int(settings.seed)} if settings.seed >= 0 else {}
+        try:
+            plant = load_plant(settings.plant_file or None, **overrides)
+        except GeometryError as exc:
+            raise BackendError(f"plant_file {settings.plant_file or '(default plant)'}: {exc}",
+                               "plant_file") from None
+        pose = np.asarray(settings.initial_pose, dtype=float)
+        reason = self._pose_problem(plant, pose)
+        if reason:
+            raise BackendError(f"initial_pose {pose.tolist()}: {reason}", "initial_pose")
+        try:
+            self.simulator = PlantSimulator(plant, period=settings.period, substeps=settings.substeps,
+                                            initial_pose=pose)
+        except ValueError as exc:
+            raise BackendError(str(exc), "substeps" if "substeps" in str(exc) else "period") from None
+        self._refresh()
+
+    @staticmethod
+    def _pose_problem(plant, pose: np.ndarray) -> str | None:
+        if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+            return f"must be 3 finite numbers [x m, y m, psi rad], got {pose.tolist()}"
+        try:
+            inverse_kinematics(plant.model.geometry, pose)
+        except UnreachablePoseError as exc:
+            return f"unreachable: {exc.reason}"
+        return None
+
+    def _sim(self) -> PlantSimulator:
+        if self.simulator is None:
+            raise BackendError("the simulated backend is not configured")
+        return self.simulator
+
+    def activate(self) -> None:
+        self._sim()
+        self._active = True
+
+    def deactivate(self) -> None:
+        self._active = False
+
+    @property
+    def torque_limit(self) -> np.ndarray:
+        return self._sim().torque_limit
+
+    @property
+    def plant(self):
+        """The simulated plant (PlantSpec)."""
+        return self._sim().plant
+
+    def _refresh(self) -> None:
+        self.simulator.read_into(self._positions, self._velocities, self._efforts)
+
+    def read(self, t: float, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The current state of the plant (t is the node's time of it; the plant keeps its own)."""
+        return self._positions.copy(), self._velocities.copy(), self._efforts.copy()
+
+    def write(self, t: float, dt: float, torques: np.ndarray) -> np.ndarray:
+        sim = self._sim()
+        if not self._active:
+            torques = np.zeros(4)     # a disabled drive delivers nothing
+        if abs(dt - sim.period) > 1e-12:
+            raise BackendError(f"the simulated plant steps by its period {sim.period} s, asked for {dt} s")
+        try:
+            clipped = sim.step(torques)
+        except PlantError as exc:
+            raise BackendError(str(exc)) from None
+        self._refresh()
+        return clipped
+
+    def ground_truth(self) -> tuple[np.ndarray, np.ndarray]:
+        sim = self._sim()
+        return sim.pose, sim.velocity
+
+    def leg_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._sim().leg_points()
+
+    def check_pose(self, pose) -> str | None:
+        return self._pose_problem(self._sim().plant, np.asarray(pose, dtype=float))
+
+    def reset(self, pose, t: float) -> None:
+        reason = self.check_pose(pose)
+        if reason:
+            raise BackendError(f"reset pose {list(pose)}: {reason}", "initial_pose")
+        self._sim().reset(pose, (0.0, 0.0, 0.0), time=t)
+        self._refresh()
+
+
+#: Backends by name: a class or "module:Class" (imported when chosen).
+BACKENDS: dict[str, type[DriveBackend] | str] = {"simulated": SimulatedBackend}
+
+
+def register_backend(name: str, target: type[DriveBackend] | str) -> None:
+    """Make a backend choosable by the node parameter ``backend``.
+
+    Args:
+        name: the parameter value that selects it.
+        target: a DriveBackend subclass or "package.module:ClassName".
+    """
+    if not name or not isinstance(name, str):
+        raise ValueError(f"backend name must be a non-empty string, got {name!r}")
+    BACKENDS[name] = target
+
+
+def backend_names() -> list[str]:
+    """The registered backend names, sorted."""
+    return sorted(BACKENDS)
+
+
+def backend_class(name: str) -> type[DriveBackend]:
+    """The backend class registered as ``name``.
+
+    Raises:
+        BackendError: unknown name (the message lists the valid ones) or the class cannot
+            be imported.
+    """
+    try:
+        target = BACKENDS[name]
+    except KeyError:
+        raise BackendError(f"unknown backend {name!r}; valid backends: {', '.join(backend_names())}",
+                           "backend") from None
+    if isinstance(target, str):
+        module_name, _, attr = target.partition(":")
+        try:
+            target = getattr(importlib.import_module(module_name), attr)
+        except (ImportError, AttributeError) as exc:
+            raise BackendError(f"backend {name!r} ({BACKENDS[name]}) cannot be loaded: {exc}", "backend") from None
+    if not (isinstance(target, type) and issubclass(target, DriveBackend)):
+        raise BackendError(f"backend {name!r} is not a DriveBackend subclass", "backend")
+    return target
+
+
+def make_backend(name: str) -> DriveBackend:
+    """A new, unconfigured backend by registry name (see :func:`backend_class`)."""
+    return backend_class(name)()

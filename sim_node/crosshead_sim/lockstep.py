@@ -1,0 +1,267 @@
+"""The sim node's loop logic without ROS: command checks, the lockstep gate, the watchdog.
+
+Lockstep protocol (DESIGN §3): the sim publishes state k stamped t_k and waits for the
+``drive_commands`` message stamped t_k. Commands with another stamp are counted and dropped.
+Without an answer for ``command_timeout`` (wall time) it re-publishes state k; after
+``stop_timeout`` since state k was first published it gives up with an error naming the
+stamp. Before the first command ever accepted, it only gives up when ``start_timeout`` > 0
+(a controller may take a while to start).
+
+Free-run (DESIGN §5): the last valid command is held; one older than ``watchdog_timeout``
+(sim time since it arrived) gives zero torque, as a drive's watchdog does.
+
+Everything here takes times as arguments (wall time from ``time.monotonic``, sim time in
+integer nanoseconds), so it is deterministic and testable without a clock.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from crosshead_model.geometry import DRIVE_NAMES
+
+#: Reasons a command is dropped; each has its counter in diagnostics.
+DROP_REASONS = ("wrong_length", "wrong_names", "not_finite", "wrong_stamp", "not_running")
+
+
+class CommandError(ValueError):
+    """A command is malformed; ``reason`` is one of DROP_REASONS."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+class CommandParser:
+    """Turns command messages into torques (4,) in drive order, or a CommandError.
+
+    A stamped command (JointState) names its joints; any order is accepted, but the names
+    must be exactly drive_1..drive_4 once each (missing, unknown or duplicate names are
+    refused). The common case (names in drive order) is checked with one comparison.
+    """
+
+    def __init__(self, names: Sequence[str] = DRIVE_NAMES):
+        self.names = tuple(names)
+        self._index = {name: i for i, name in enumerate(self.names)}
+        self._last_order: tuple[str, ...] | None = None
+        self._last_perm: np.ndarray | None = None
+
+    def _check_values(self, values: np.ndarray, what: str) -> np.ndarray:
+        n = len(self.names)
+        if values.shape != (n,):
+            raise CommandError("wrong_length", f"{what} must have {n} entries, got {values.size}")
+        # math.isfinite on 4 floats is cheaper than np.isfinite(...).all() on a tiny array
+        for v in values:
+            if not math.isfinite(v):
+                raise CommandError("not_finite", f"{what} must be finite, got {values.tolist()}")
+        return values
+
+    def joint_state(self, names: Sequence[str], efforts) -> np.ndarray:
+        """Torques from a JointState's name and effort fields.
+
+        Raises:
+            CommandError: wrong_length, wrong_names or not_finite.
+        """
+        values = np.array(efforts, dtype=float)
+        order = tuple(names)
+        if order == self.names:
+            return self._check_values(values, "effort")
+        if order != self._last_order:
+            perm = self._permutation(order)
+            self._last_order, self._last_perm = order, perm
+        if values.shape != (len(self.names),):
+            raise CommandError("wrong_length", f"effort must have {len(self.names)} entries, got {values.size}")
+        out = np.empty(len(self.names))
+        out[self._last_perm] = values
+        return self._check_values(out, "effort")
+
+    def _permutation(self, order: tuple[str, ...]) -> np.ndarray:
+        expected = ", ".join(self.names)
+        if len(order) != len(self.names):
+            raise CommandError("wrong_names", f"name must list {expected} once each, got {list(order)}")
+        unknown = [n for n in order if n not in self._index]
+        if unknown or len(set(order)) != len(order):
+            raise CommandError("wrong_names", f"name must list {expected} once each, got {list(order)}")
+        return np.array([self._index[n] for n in order])
+
+    def array(self, data) -> np.ndarray:
+        """Torques from a Float64MultiArray's data (drive order).
+
+        Raises:
+            CommandError: wrong_length or not_finite.
+        """
+        return self._check_values(np.array(data, dtype=float), "data")
+
+
+def stamp_to_ns(sec: int, nanosec: int) -> int:
+    """A builtin_interfaces/Time as integer nanoseconds."""
+    return sec * 1_000_000_000 + nanosec
+
+
+def ns_to_stamp(t_ns: int) -> tuple[int, int]:
+    """Integer nanoseconds as (sec, nanosec)."""
+    return divmod(t_ns, 1_000_000_000)
+
+
+def format_stamp(t_ns: int) -> str:
+    """A stamp as "12.346000000 s (sec 12, nanosec 346000000)" for messages."""
+    sec, nsec = ns_to_stamp(t_ns)
+    return f"{sec}.{nsec:09d} s (sec {sec}, nanosec {nsec})"
+
+
+class GateAction:
+    """What the gate tells the node to do after a timeout check."""
+
+    NONE = "none"
+    REPUBLISH = "republish"
+    GIVE_UP = "give_up"
+
+
+@dataclass
+class LockstepGate:
+    """Which stamp the sim waits for, and when to re-publish or give up.
+
+    Attributes:
+        command_timeout: re-publish after this wall time without the command [s].
+        stop_timeout: give up after this wall time since the state was first published [s].
+        start_timeout: before any command was accepted, give up after this wall time [s]
+            (0: never).
+    """
+
+    command_timeout: float
+    stop_timeout: float
+    start_timeout: float = 0.0
+    expected_ns: int | None = None
+    answered_once: bool = False
+    republishes: int = 0
+    _first_publish: float = 0.0
+    _last_publish: float = 0.0
+    _started: float | None = None
+
+    def published(self, stamp_ns: int, now: float) -> None:
+        """State stamped stamp_ns was published (for the first time) at wall time now."""
+        self.expected_ns = stamp_ns
+        self._first_publish = self._last_publish = now
+        if self._started is None:
+            self._started = now
+
+    def accepts(self, stamp_ns: int) -> bool:
+        """Is a command with this stamp the awaited one?"""
+        return stamp_ns == self.expected_ns
+
+    def answered(self) -> None:
+        """The awaited command came (the node steps and publishes the next state)."""
+        self.answered_once = True
+        self.expected_ns = None
+
+    def poll(self, now: float) -> str:
+        """Check the timeouts at wall time now; a GateAction. REPUBLISH restarts the short timer."""
+        if self.expected_ns is None:
+            return GateAction.NONE
+        if self.answered_once:
+            if now - self._first_publish >= self.stop_timeout:
+                return GateAction.GIVE_UP
+        elif self.start_timeout > 0.0 and now - self._started >= self.start_timeout:
+            return GateAction.GIVE_UP
+        if now - self._last_publish >= self.command_timeout:
+            self._last_publish = now
+            self.republishes += 1
+            return GateAction.REPUBLISH
+        return GateAction.NONE
+
+    def give_up_message(self, now: float) -> str:
+        """The error for GIVE_UP: which command was awaited and for how long."""
+        waited = now - (self._first_publish if self.answered_once else self._started)
+        which = "stop_timeout" if self.answered_once else "start_timeout"
+        return (f"lockstep: no drive_commands stamped {format_stamp(self.expected_ns)} came within "
+                f"{which} = {self.stop_timeout if self.answered_once else self.start_timeout} s "
+                f"(waited {waited:.2f} s, {self.republishes} re-publishes in total); stopping")
+
+
+@dataclass
+class Watchdog:
+    """Free-run command hold with a timeout in sim time.
+
+    Attributes:
+        timeout_ns: a command older than this (sim time since it arrived) is not applied.
+    """
+
+    timeout_ns: int
+    trips: int = 0
+    _torques: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    _received_ns: int | None = None
+    _tripped: bool = False
+
+    def hold(self, torques: np.ndarray, now_ns: int) -> None:
+        """A valid command arrived at sim time now_ns."""
+        self._torques = np.asarray(torques, dtype=float).copy()
+        self._received_ns = now_ns
+        self._tripped = False
+
+    def clear(self) -> None:
+        """Forget the held command (after a reset)."""
+        self._received_ns = None
+        self._tripped = False
+
+    @property
+    def tripped(self) -> bool:
+        """True while the held command is too old (zero torque applied)."""
+        return self._tripped
+
+    @property
+    def has_command(self) -> bool:
+        return self._received_ns is not None
+
+    def torques(self, now_ns: int) -> np.ndarray:
+        """The torques to apply over the period starting at sim time now_ns."""
+        if self._received_ns is None:
+            return np.zeros_like(self._torques)
+        if now_ns - self._received_ns > self.timeout_ns:
+            if not self._tripped:
+                self._tripped = True
+                self.trips += 1
+            return np.zeros_like(self._torques)
+        return self._torques
+
+
+class Throttle:
+    """At most one message per key per ``period`` seconds; counts what it suppressed."""
+
+    def __init__(self, period: float = 1.0):
+        self.period = period
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def ready(self, key: str, now: float) -> tuple[bool, int]:
+        """(may log now, how many were suppressed since the last logged one)."""
+        last = self._last.get(key)
+        if last is not None and now - last < self.period:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return False, 0
+        self._last[key] = now
+        return True, self._suppressed.pop(key, 0)
+
+
+class RingStats:
+    """The last N samples of a quantity (e.g. a round trip in seconds), for p50/p99."""
+
+    def __init__(self, size: int = 2000):
+        self._data = np.zeros(size)
+        self._n = 0
+
+    def add(self, value: float) -> None:
+        self._data[self._n % self._data.size] = value
+        self._n += 1
+
+    def __len__(self) -> int:
+        return min(self._n, self._data.size)
+
+    def percentiles(self, *qs: float) -> list[float]:
+        """The requested percentiles of the samples kept (NaN when empty)."""
+        n = len(self)
+        if n == 0:
+            return [math.nan for _ in qs]
+        return [float(v) for v in np.percentile(self._data[:n], qs)]

@@ -1,0 +1,128 @@
+"""Message conversion for the sim node: preallocated messages refilled every step.
+
+Only message packages are imported here (no rclpy node machinery). Each builder owns one
+message object and overwrites its fields, which rclpy serialises at ``publish``, so the hot
+path allocates no new message per step.
+"""
+from __future__ import annotations
+
+import array
+import math
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, PoseStamped
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import ColorRGBA
+from visualization_msgs.msg import Marker, MarkerArray
+
+from .lockstep import ns_to_stamp
+
+WORLD_FRAME = "world"
+
+
+def set_stamp(stamp: Time, t_ns: int) -> None:
+    """Write integer nanoseconds into a builtin_interfaces/Time."""
+    stamp.sec, stamp.nanosec = ns_to_stamp(t_ns)
+
+
+def _doubles(values: np.ndarray) -> array.array:
+    # array.array('d') is what the generated setters store; building it from bytes skips
+    # their per-element type checks
+    out = array.array("d")
+    out.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
+    return out
+
+
+class StateMessages:
+    """joint_states, /clock and ground_truth/pose of one sample."""
+
+    def __init__(self, joint_names):
+        self.joint_state = JointState()
+        self.joint_state.name = list(joint_names)
+        self.clock = Clock()
+        self.pose = PoseStamped()
+        self.pose.header.frame_id = WORLD_FRAME
+
+    def fill(self, t_ns: int, positions, velocities, efforts, pose) -> None:
+        """Fill all three for the sample at sim time t_ns; pose (3,) or None (no ground truth)."""
+        js = self.joint_state
+        set_stamp(js.header.stamp, t_ns)
+        js.position = _doubles(positions)
+        js.velocity = _doubles(velocities)
+        js.effort = _doubles(efforts)
+        set_stamp(self.clock.clock, t_ns)
+        if pose is not None:
+            msg = self.pose
+            set_stamp(msg.header.stamp, t_ns)
+            msg.pose.position.x = float(pose[0])
+            msg.pose.position.y = float(pose[1])
+            half = 0.5 * float(pose[2])
+            msg.pose.orientation.z = math.sin(half)
+            msg.pose.orientation.w = math.cos(half)
+
+
+def _color(r, g, b, a=1.0) -> ColorRGBA:
+    return ColorRGBA(r=float(r), g=float(g), b=float(b), a=float(a))
+
+
+def _point(xy) -> Point:
+    return Point(x=float(xy[0]), y=float(xy[1]), z=0.0)
+
+
+class RobotMarkers:
+    """robot_markers: frame square, outer arms, inner arms, joints and the platform cross.
+
+    Markers (namespace ``crosshead``, frame ``world``): 0 frame (LINE_STRIP through the drive
+    pivots), 1 outer arms and 2 inner arms (LINE_LIST), 3 joints (SPHERE_LIST: pivots,
+    elbows, platform points), 4 platform (LINE_LIST B1-B3, B2-B4).
+    """
+
+    def __init__(self):
+        self.array = MarkerArray()
+        specs = [(Marker.LINE_STRIP, 0.006, _color(0.5, 0.5, 0.5)),
+                 (Marker.LINE_LIST, 0.012, _color(0.1, 0.4, 0.9)),
+                 (Marker.LINE_LIST, 0.008, _color(0.9, 0.6, 0.1)),
+                 (Marker.SPHERE_LIST, 0.02, _color(0.2, 0.2, 0.2)),
+                 (Marker.LINE_LIST, 0.02, _color(0.8, 0.1, 0.1))]
+        for marker_id, (kind, width, color) in enumerate(specs):
+            m = Marker()
+            m.header.frame_id = WORLD_FRAME
+            m.ns = "crosshead"
+            m.id = marker_id
+            m.type = kind
+            m.action = Marker.ADD
+            m.pose.orientation.w = 1.0
+            m.scale.x = width
+            if kind == Marker.SPHERE_LIST:
+                m.scale.y = m.scale.z = width
+            m.color = color
+            self.array.markers.append(m)
+
+    def fill(self, t_ns: int, pivots: np.ndarray, elbows: np.ndarray, platform: np.ndarray) -> None:
+        """Points from the leg geometry, each (4, 2) [m]."""
+        frame, outer, inner, joints, cross = self.array.markers
+        for m in self.array.markers:
+            set_stamp(m.header.stamp, t_ns)
+        frame.points = [_point(p) for p in (*pivots, pivots[0])]
+        outer.points = [_point(p) for i in range(4) for p in (pivots[i], elbows[i])]
+        inner.points = [_point(p) for i in range(4) for p in (elbows[i], platform[i])]
+        joints.points = [_point(p) for p in (*pivots, *elbows, *platform)]
+        cross.points = [_point(platform[0]), _point(platform[2]), _point(platform[1]), _point(platform[3])]
+
+
+LEVELS = {"ok": DiagnosticStatus.OK, "warn": DiagnosticStatus.WARN, "error": DiagnosticStatus.ERROR}
+
+
+def diagnostics(t_ns: int, name: str, hardware_id: str, level: str, message: str,
+                values: dict) -> DiagnosticArray:
+    """One DiagnosticArray with one status; values are turned into strings."""
+    msg = DiagnosticArray()
+    set_stamp(msg.header.stamp, t_ns)
+    status = DiagnosticStatus(level=LEVELS[level], name=name, message=message, hardware_id=hardware_id)
+    status.values = [KeyValue(key=str(k), value=(f"{v:.6g}" if isinstance(v, float) else str(v)))
+                     for k, v in values.items()]
+    msg.status = [status]
+    return msg

@@ -1,0 +1,537 @@
+"""The sim node: a drive node whose default backend is the simulated plant (DESIGN §3, §5, §6).
+
+Publishes (relative names; the bringup runs the node in namespace /crosshead):
+``joint_states`` (sensor_msgs/JointState, drive_1..drive_4, stamped with the sim time of the
+sample), ``/clock`` (best effort, as ROS' clock subscribers expect), ``ground_truth/pose``,
+``robot_markers`` (about ``marker_rate`` Hz of sim time) and ``/diagnostics`` (every
+``diagnostics_period`` s of wall time).
+
+Subscribes ``drive_commands`` (sensor_msgs/JointState, effort = torques, stamped with the
+state it answers) and, in free_run only, ``effort_controller/commands``
+(std_msgs/Float64MultiArray, the ros2_control forward command convention).
+
+Service ``reset`` (std_srvs/Trigger): the robot goes back to ``initial_pose`` at rest. Sim
+time does not go back (ROS nodes with use_sim_time dislike a clock jumping backwards): the
+reset state is published as the next step, stamped t_{k+1}, and in lockstep the sim then
+waits for that stamp, so a late answer to the old state is dropped as a wrong stamp.
+
+Lockstep: the command callback itself steps the plant and publishes the next state, so the
+loop runs as fast as the messages go round; a steady-clock timer only checks the timeouts.
+Free-run: a steady-clock timer steps the plant to follow the wall clock times
+``real_time_factor`` (catching up at most a few steps per tick), holding the last command;
+the watchdog zeroes torques for a command older than ``watchdog_timeout`` of sim time.
+
+Time: stamps and /clock are k * Ts from the node's own step counter; the node never stamps
+with the wall clock. All timers run on the steady clock, so the node works whatever its
+use_sim_time says (it forces use_sim_time off: it is the source of /clock).
+
+Faults (the plant left its workspace, lockstep gave up, a backend error): logged once as an
+error, reported in /diagnostics (level ERROR) and publishing of states stops; the node stays
+up so that the fault can be seen and ``reset`` can recover. With ``duration`` > 0 (a batch
+run) the node instead exits with code 1.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
+
+from . import settings as cfg
+from .backend import BackendError, BackendSettings, backend_class
+from .lockstep import (DROP_REASONS, CommandError, CommandParser, GateAction, LockstepGate, RingStats,
+                       Throttle, Watchdog, format_stamp, stamp_to_ns)
+from .messages import RobotMarkers, StateMessages, diagnostics
+
+#: Free-run: most steps taken in one timer tick to catch up with the wall clock; a longer
+#: lag is dropped (counted as overrun steps) rather than replayed as a burst.
+MAX_CATCHUP = 5
+
+RUNNING, FAULTED, FINISHED = "running", "faulted", "finished"
+
+
+class StartupError(RuntimeError):
+    """The node cannot start; ``field`` names the parameter at fault."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"parameter '{field}': {message}")
+        self.field = field
+
+
+def _descriptor(spec: cfg.ParameterSpec) -> ParameterDescriptor:
+    desc = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+    if spec.low is not None:
+        if isinstance(spec.default, int) and not isinstance(spec.default, bool):
+            desc.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
+        else:
+            desc.floating_point_range = [FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high),
+                                                            step=0.0)]
+    return desc
+
+
+def _expected(spec: cfg.ParameterSpec) -> str:
+    kind = {bool: "a bool", int: "an integer", float: "a double", str: "a string",
+            list: "a double array"}[type(spec.default)]
+    return kind if spec.low is None else f"{kind} in {spec.low} .. {spec.high}"
+
+
+class SimNode(Node):
+    """The sim node (see the module docstring). Raises StartupError on invalid settings."""
+
+    def __init__(self, **node_kwargs: Any):
+        super().__init__("sim_node", **node_kwargs)
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        if self.get_parameter("use_sim_time").value:
+            self.get_logger().info("use_sim_time ignored: sim_node is the source of /clock")
+            self.set_parameters([Parameter("use_sim_time", Parameter.Type.BOOL, False)])
+        self.values = self._declare_parameters()
+        self.done = Future()
+        self.period_ns = cfg.period_ns(self.values)
+        self.period = self.period_ns * 1e-9
+        self.mode = self.values["mode"]
+        self.step = 0
+        self.state = RUNNING
+        self.fault_message = ""
+        self.backend = self._make_backend()
+
+        self.parser = CommandParser(self.backend.joint_names)
+        self.dropped = {reason: 0 for reason in DROP_REASONS}
+        self.saturated_steps = 0
+        self.saturated_samples = 0
+        self.overrun_steps = 0
+        self.throttle = Throttle(1.0)
+        self.round_trip = RingStats()
+        self.tick_interval = RingStats()
+        self.gate = LockstepGate(self.values["command_timeout"], self.values["stop_timeout"],
+                                 self.values["start_timeout"])
+        self.watchdog = Watchdog(int(round(self.values["watchdog_timeout"] * 1e9)))
+        self._messages = StateMessages(self.backend.joint_names)
+        self._markers = RobotMarkers()
+        self._next_marker_ns = 0
+        self._publish_time = 0.0
+        self._diag_wall = time.monotonic()
+        self._diag_step = 0
+
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_joint_states = self.create_publisher(JointState, "joint_states", reliable)
+        self.pub_clock = self.create_publisher(
+            ClockMsg, "/clock", QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+        self.pub_pose = self.create_publisher(PoseStamped, "ground_truth/pose", reliable)
+        self.pub_markers = self.create_publisher(MarkerArray, "robot_markers", reliable)
+        self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", reliable)
+        self.create_subscription(JointState, "drive_commands", self._on_drive_command, reliable)
+        if self.mode == "free_run":
+            self.create_subscription(Float64MultiArray, "effort_controller/commands",
+                                     self._on_forward_command, reliable)
+        self.create_service(Trigger, "reset", self._on_reset)
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self._diag_timer = self.create_timer(self.values["diagnostics_period"], self.publish_diagnostics,
+                                             clock=self._steady)
+        self._tick_timer = None
+        self._gate_timer = None
+        self._publish_current()
+        if self.mode == "lockstep":
+            self.gate.published(self._stamp(), time.monotonic())
+            self._gate_timer = self.create_timer(self._gate_check_period(), self._on_gate_timer,
+                                                 clock=self._steady)
+        else:
+            self._start_free_run()
+        self.get_logger().info(
+            f"{self.mode}, Ts = {self.period} s, backend {self.values['backend']}"
+            + (f", {self.backend.simulator.substeps} substeps" if hasattr(self.backend, "simulator") else ""))
+
+    # -- set-up ------------------------------------------------------------------------------
+    def _declare_parameters(self) -> dict[str, Any]:
+        for spec in cfg.PARAMETERS:
+            try:
+                self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+            except ParameterException as exc:
+                override = getattr(self, "_parameter_overrides", {}).get(spec.name)
+                got = repr(override.value) if override is not None else str(exc)
+                raise StartupError(spec.name, f"expected {_expected(spec)}, got {got}") from None
+        values = {spec.name: self.get_parameter(spec.name).value for spec in cfg.PARAMETERS}
+        values["initial_pose"] = [float(v) for v in values["initial_pose"]]
+        try:
+            cfg.validate(values)
+        except cfg.SettingsError as exc:
+            raise StartupError(exc.field, exc.message) from None
+        return values
+
+    def _make_backend(self):
+        try:
+            cls = backend_class(self.values["backend"])
+        except BackendError as exc:
+            raise StartupError("backend", str(exc)) from None
+        options = {}
+        for name, (default, description) in cls.OPTIONS.items():
+            full = f"backend_options.{name}"
+            self.declare_parameter(full, str(default), ParameterDescriptor(description=description, read_only=True))
+            options[name] = self.get_parameter(full).value
+        substeps = self.values["substeps"] or None
+        backend = cls()
+        try:
+            backend.configure(BackendSettings(period=self.period, substeps=substeps,
+                                              plant_file=self.values["plant_file"], seed=self.values["seed"],
+                                              initial_pose=tuple(self.values["initial_pose"]), options=options))
+            backend.activate()
+        except BackendError as exc:
+            raise StartupError(exc.field or "backend", str(exc)) from None
+        return backend
+
+    def _gate_check_period(self) -> float:
+        return max(1e-3, min(0.05, self.values["command_timeout"] / 4.0))
+
+    # -- parameters at run time -----------------------------------------------------------------
+    def _check_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        candidate = dict(self.values)
+        for p in params:
+            if p.name in cfg.SPECS:
+                candidate[p.name] = p.value
+        try:
+            candidate["initial_pose"] = [float(v) for v in candidate["initial_pose"]]
+            cfg.validate(candidate)
+        except (cfg.SettingsError, TypeError, ValueError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        if candidate["initial_pose"] != self.values["initial_pose"]:
+            reason = self.backend.check_pose(candidate["initial_pose"])
+            if reason:
+                return SetParametersResult(successful=False,
+                                           reason=f"initial_pose {candidate['initial_pose']}: {reason}")
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params: list[Parameter]) -> None:
+        changed = set()
+        for p in params:
+            if p.name in cfg.SPECS:
+                value = [float(v) for v in p.value] if p.name == "initial_pose" else p.value
+                if value != self.values[p.name]:
+                    changed.add(p.name)
+                self.values[p.name] = value
+        self.gate.command_timeout = self.values["command_timeout"]
+        self.gate.stop_timeout = self.values["stop_timeout"]
+        self.gate.start_timeout = self.values["start_timeout"]
+        self.watchdog.timeout_ns = int(round(self.values["watchdog_timeout"] * 1e9))
+        if "command_timeout" in changed and self._gate_timer is not None:
+            self.destroy_timer(self._gate_timer)
+            self._gate_timer = self.create_timer(self._gate_check_period(), self._on_gate_timer, clock=self._steady)
+        if "diagnostics_period" in changed:
+            self.destroy_timer(self._diag_timer)
+            self._diag_timer = self.create_timer(self.values["diagnostics_period"], self.publish_diagnostics,
+                                                 clock=self._steady)
+        if "real_time_factor" in changed and self.mode == "free_run" and self.state == RUNNING:
+            self._start_free_run()
+        if "duration" in changed:
+            self._check_duration()
+
+    # -- the loop ----------------------------------------------------------------------------------
+    def _stamp(self) -> int:
+        return self.step * self.period_ns
+
+    def _publish_current(self) -> None:
+        """Publish the current sample (joint_states, /clock, ground truth, markers when due)."""
+        t_ns = self._stamp()
+        positions, velocities, efforts = self.backend.read(t_ns * 1e-9, self.period)
+        truth = self.backend.ground_truth()
+        msgs = self._messages
+        msgs.fill(t_ns, positions, velocities, efforts, None if truth is None else truth[0])
+        self.pub_clock.publish(msgs.clock)
+        if truth is not None:
+            self.pub_pose.publish(msgs.pose)
+        if self.values["publish_markers"] and t_ns >= self._next_marker_ns:
+            self._publish_markers(t_ns)
+        self._publish_time = time.perf_counter()
+        self.pub_joint_states.publish(msgs.joint_state)   # last: the controller answers at once
+
+    def _publish_markers(self, t_ns: int) -> None:
+        points = self.backend.leg_points()
+        step_ns = int(round(1e9 / self.values["marker_rate"]))
+        self._next_marker_ns = max(self._next_marker_ns + step_ns, t_ns + 1)
+        if points is not None:
+            self._markers.fill(t_ns, *points)
+            self.pub_markers.publish(self._markers.array)
+
+    def _advance(self, torques: np.ndarray) -> bool:
+        """Apply torques over one period, publish the new state; False when the loop stopped."""
+        try:
+            clipped = self.backend.write(self._stamp() * 1e-9, self.period, torques)
+        except BackendError as exc:
+            self._fault(f"backend {self.values['backend']}: {exc}")
+            return False
+        if clipped.any():
+            self.saturated_steps += 1
+            self.saturated_samples += int(clipped.sum())
+        self.step += 1
+        self._publish_current()
+        return not self._check_duration()
+
+    def _check_duration(self) -> bool:
+        duration = self.values["duration"]
+        if duration > 0.0 and self.state == RUNNING and self._stamp() >= round(duration * 1e9):
+            self.state = FINISHED
+            self.get_logger().info(f"duration {duration} s reached at step {self.step}; stopping")
+            self._stop_timers()
+            self.publish_diagnostics()
+            if not self.done.done():
+                self.done.set_result(0)
+            return True
+        return False
+
+    def _fault(self, message: str) -> None:
+        self.state = FAULTED
+        self.fault_message = message
+        self.get_logger().error(message)
+        self._stop_timers()
+        self.publish_diagnostics()
+        if self.values["duration"] > 0.0 and not self.done.done():
+            self.done.set_result(1)
+
+    def _stop_timers(self) -> None:
+        for name in ("_tick_timer", "_gate_timer"):
+            timer = getattr(self, name)
+            if timer is not None:
+                self.destroy_timer(timer)
+                setattr(self, name, None)
+
+    def _drop(self, reason: str, message: str) -> None:
+        self.dropped[reason] += 1
+        ok, suppressed = self.throttle.ready(reason, time.monotonic())
+        if ok:
+            more = f" ({suppressed} more since the last warning)" if suppressed else ""
+            self.get_logger().warning(f"dropped command ({reason}): {message}{more}")
+
+    def _on_drive_command(self, msg: JointState) -> None:
+        if self.state != RUNNING:
+            self._drop("not_running", f"the sim is {self.state}")
+            return
+        stamp = msg.header.stamp
+        if self.mode == "lockstep":
+            stamp_ns = stamp_to_ns(stamp.sec, stamp.nanosec)
+            if stamp_ns != self.gate.expected_ns:
+                self._drop("wrong_stamp", f"stamped {format_stamp(stamp_ns)}, waiting for "
+                           f"{format_stamp(self._stamp())}")
+                return
+        try:
+            torques = self.parser.joint_state(msg.name, msg.effort)
+        except CommandError as exc:
+            self._drop(exc.reason, str(exc))
+            return
+        if self.mode == "lockstep":
+            self.round_trip.add(time.perf_counter() - self._publish_time)
+            self.gate.answered()
+            if self._advance(torques):
+                self.gate.published(self._stamp(), time.monotonic())
+        else:
+            self.watchdog.hold(torques, self._stamp())
+
+    def _on_forward_command(self, msg: Float64MultiArray) -> None:
+        if self.state != RUNNING:
+            self._drop("not_running", f"the sim is {self.state}")
+            return
+        try:
+            torques = self.parser.array(msg.data)
+        except CommandError as exc:
+            self._drop(exc.reason, str(exc))
+            return
+        self.watchdog.hold(torques, self._stamp())
+
+    def _on_gate_timer(self) -> None:
+        if self.state != RUNNING:
+            return
+        now = time.monotonic()
+        action = self.gate.poll(now)
+        if action == GateAction.REPUBLISH:
+            ok, _ = self.throttle.ready("republish", now)
+            if ok and self.gate.answered_once:
+                self.get_logger().warning(f"no drive_commands for {format_stamp(self._stamp())} after "
+                                          f"{self.values['command_timeout']} s; re-publishing the state")
+            self._publish_current()
+        elif action == GateAction.GIVE_UP:
+            self._fault(self.gate.give_up_message(now))
+
+    # -- free run -----------------------------------------------------------------------------------
+    def _start_free_run(self) -> None:
+        if self._tick_timer is not None:
+            self.destroy_timer(self._tick_timer)
+        self._wall0 = time.monotonic()
+        self._step0 = self.step
+        self._last_tick = None
+        self._tick_timer = self.create_timer(self.period / self.values["real_time_factor"], self._on_tick,
+                                             clock=self._steady)
+
+    def _on_tick(self) -> None:
+        if self.state != RUNNING:
+            return
+        now = time.monotonic()
+        if self._last_tick is not None:
+            self.tick_interval.add(now - self._last_tick)
+        self._last_tick = now
+        owed = int((now - self._wall0) * self.values["real_time_factor"] / self.period) - (self.step - self._step0)
+        if owed > MAX_CATCHUP:
+            self.overrun_steps += owed - MAX_CATCHUP
+            self._step0 += owed - MAX_CATCHUP      # forget the lag instead of bursting
+            owed = MAX_CATCHUP
+        for _ in range(owed):
+            if not self._advance(self.watchdog.torques(self._stamp())):
+                return
+
+    # -- reset ----------------------------------------------------------------------------------------
+    def _on_reset(self, request, response):
+        if self.state == FINISHED:
+            response.success = False
+            response.message = "the run is finished (duration reached); nothing to reset"
+            return response
+        pose = list(self.values["initial_pose"])
+        next_ns = (self.step + 1) * self.period_ns
+        try:
+            self.backend.reset(pose, next_ns * 1e-9)
+        except BackendError as exc:
+            response.success = False
+            response.message = str(exc)
+            return response
+        self.step += 1
+        was = self.state
+        self.state = RUNNING
+        self.fault_message = ""
+        self.watchdog.clear()
+        self._publish_current()
+        if self.mode == "lockstep":
+            self.gate.expected_ns = None
+            self.gate.published(self._stamp(), time.monotonic())
+            if self._gate_timer is None:
+                self._gate_timer = self.create_timer(self._gate_check_period(), self._on_gate_timer,
+                                                     clock=self._steady)
+        elif was != RUNNING or self._tick_timer is None:
+            self._start_free_run()
+        else:
+            self._step0 += 1      # the reset took one step's worth of sim time
+        response.success = True
+        response.message = (f"reset to pose {pose} at rest; sim time continues at {format_stamp(self._stamp())}"
+                            + (f" (cleared fault: {was})" if was == FAULTED else ""))
+        self.get_logger().info(response.message)
+        return response
+
+    # -- diagnostics ------------------------------------------------------------------------------------
+    def diagnostic_values(self) -> dict[str, Any]:
+        """The figures /diagnostics reports, by key."""
+        now = time.monotonic()
+        wall = now - self._diag_wall
+        rtf = (self.step - self._diag_step) * self.period / wall if wall > 0 else 0.0
+        self._diag_wall, self._diag_step = now, self.step
+        values = {"mode": self.mode, "state": self.state, "backend": self.values["backend"], "step": self.step,
+                  "sim_time": self._stamp() * 1e-9, "rtf": rtf,
+                  "saturated_steps": self.saturated_steps, "saturated_samples": self.saturated_samples}
+        for reason, count in self.dropped.items():
+            values[f"dropped.{reason}"] = count
+        values["dropped_total"] = sum(self.dropped.values())
+        if self.mode == "lockstep":
+            p50, p99 = self.round_trip.percentiles(50, 99)
+            values.update({"republishes": self.gate.republishes, "waiting_for": format_stamp(self._stamp()),
+                           "round_trip_us_p50": p50 * 1e6, "round_trip_us_p99": p99 * 1e6})
+        else:
+            p50, p99 = self.tick_interval.percentiles(50, 99)
+            values.update({"watchdog_trips": self.watchdog.trips, "watchdog_active": self.watchdog.tripped,
+                           "overrun_steps": self.overrun_steps, "tick_interval_us_p50": p50 * 1e6,
+                           "tick_interval_us_p99": p99 * 1e6})
+        if self.fault_message:
+            values["fault"] = self.fault_message
+        return values
+
+    def publish_diagnostics(self) -> None:
+        values = self.diagnostic_values()
+        if self.state == FAULTED:
+            level, message = "error", self.fault_message
+        elif self.mode == "free_run" and self.watchdog.tripped:
+            level, message = "warn", "watchdog: command too old, zero torque"
+        elif self.state == FINISHED:
+            level, message = "ok", "finished"
+        else:
+            level, message = "ok", "running"
+        hardware = f"crosshead_sim/{self.values['backend']}"
+        self.pub_diagnostics.publish(diagnostics(self._stamp(), f"{self.get_name()}: drives", hardware,
+                                                 level, message, values))
+
+    def close(self) -> None:
+        """Deactivate the backend (drives stop delivering torque)."""
+        try:
+            self.backend.deactivate()
+        except BackendError as exc:
+            self.get_logger().error(f"deactivating the backend: {exc}")
+
+
+def make_executor(context=None):
+    """The executor the node spins in: rclpy's EventsExecutor where available, else SingleThreaded.
+
+    The events executor (rclpy.experimental, C++) dispatches a callback in a few
+    microseconds, where the Python SingleThreadedExecutor rebuilds its wait set on every
+    spin (about 100 us); in lockstep that is a large share of a step. CROSSHEAD_EXECUTOR=single
+    forces the classic executor.
+    """
+    import os
+    if os.environ.get("CROSSHEAD_EXECUTOR", "events") != "single":
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor(context=context)
+        except ImportError:
+            pass
+    return SingleThreadedExecutor(context=context)
+
+
+def main(args=None) -> int:
+    """Console script ``sim_node``: run the node until stopped, ``duration`` or a fault.
+
+    Returns:
+        0 after SIGINT/SIGTERM or ``duration``; 1 after a fault in a run with ``duration``;
+        2 when start-up fails (the message names the parameter).
+    """
+    rclpy.init(args=args)
+    node = executor = None
+    code = 0
+    try:
+        node = SimNode()
+        executor = make_executor()
+        executor.add_node(node)
+        # spin_once in a loop rather than spin_until_future_complete: with the events
+        # executor of rclpy 7.1 the latter stopped dispatching after the first callback
+        while not node.done.done():
+            executor.spin_once(timeout_sec=0.1)
+        code = node.done.result()
+    except StartupError as exc:
+        print(f"sim_node: cannot start: {exc}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 0
+    except Exception:
+        if rclpy.ok():
+            raise
+        code = 0        # SIGINT/SIGTERM during start-up invalidated the context: a normal stop
+    finally:
+        if node is not None:
+            node.close()
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
