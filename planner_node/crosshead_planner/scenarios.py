@@ -173,3 +173,32 @@ def lap_closes(scenario: Scenario) -> bool:
     p = Path(scenario.start, scenario.approach + scenario.segments)
     first = Path(scenario.start, scenario.approach).end
     return bool(np.allclose(p.end, first, atol=1e-6))
+
+
+def plan_scenario(scenario: str | Scenario = DEFAULT_SCENARIO, *, model=None, period: float = 0.002,
+                  knot_period: float | None = None, start_time: float = 0.5, laps: int | None = None,
+                  torque_fraction: float | None = None, limits: Limits | None = None):
+    """Plan a preset (or a Scenario) as the planner node does with the same parameters.
+
+    Args:
+        scenario: a preset name or a :class:`Scenario`.
+        model: the nominal robot (default: the default robot of DESIGN §4).
+        period: control period Ts [s]. knot_period: knot spacing [s] (default Ts).
+        start_time: absolute sim time of the first knot [s].
+        laps, torque_fraction, limits: overrides (None: the scenario's).
+
+    Returns:
+        planner.PlanResult.
+
+    Raises:
+        KeyError: unknown preset name. PlanningError, LimitsError: as planner.plan_path.
+    """
+    from crosshead_model.geometry import load_robot
+
+    from .planner import PlannerSettings, plan_path
+
+    sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
+    settings = PlannerSettings(period=period, knot_period=knot_period or period,
+                               torque_fraction=torque_fraction or sc.torque_fraction)
+    return plan_path(sc.path(laps), limits or sc.limits, model or load_robot(), settings=settings,
+                     start_time=start_time, hold=sc.hold)

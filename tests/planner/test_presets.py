@@ -275,3 +275,15 @@ def test_fixed_duration_refused_when_the_torques_do_not_fit(model):
     res = plan_path(sc.path(), sc.limits, model, settings=PlannerSettings(period=PERIOD), hold=0.5, duration=4.0)
     assert res.duration == pytest.approx(4.0, abs=PERIOD)
     assert res.time_scaled and res.peak_torque_fraction <= 0.8
+
+
+def test_plan_scenario_is_what_the_node_plans(model):
+    from crosshead_planner.scenarios import plan_scenario
+
+    res = plan_scenario("stadium", period=0.01, start_time=0.2)
+    assert res.trajectory.knot_period == 0.01 and res.trajectory.start_time == 0.2
+    sc = get_scenario("stadium")
+    again = plan_path(sc.path(), sc.limits, model, settings=PlannerSettings(period=0.01, knot_period=0.01),
+                      start_time=0.2, hold=sc.hold)
+    np.testing.assert_array_equal(res.trajectory.positions, again.trajectory.positions)
+    assert plan_scenario("circle", laps=1).duration < plan_scenario("circle").duration
