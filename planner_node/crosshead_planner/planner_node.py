@@ -328,6 +328,10 @@ class PlannerNode(Node):
         except ValueError as exc:
             self._refuse(str(exc), malformed=True)
             return
+        if self.result is None:
+            # without a running plan the reference state (where the controller holds) is unknown
+            self._refuse("no trajectory has been planned yet, so the current reference state is unknown")
+            return
         now = self.get_clock().now().nanoseconds * 1e-9
         values = self.values
         t0 = time.perf_counter()

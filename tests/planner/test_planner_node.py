@@ -167,11 +167,15 @@ def test_geometry_update_accepted_and_refused(context):
 
 def test_invalid_scenario_does_not_kill_the_node(context):
     planner = _planner(context, scenario="nope")
-    try:
+    with executor_for(context, planner) as executor:
         assert planner.result is None
         assert "unknown scenario 'nope'" in planner.status_message
-    finally:
-        planner.destroy_node()
+        probe = Probe(context)
+        executor.add_node(probe.node)
+        probe.request([(0.01, 0.0, 0.0)])
+        assert spin_until(executor, lambda: planner.counters["requests_refused"] == 1, timeout_sec=10.0)
+        assert "reference state is unknown" in planner.last_refusal
+        assert planner.result is None and not probe.trajectories
 
 
 def test_path_file_parameter(context, tmp_path):
