@@ -4,7 +4,6 @@ counted, parameters validated, estop and reset, trajectory following through mes
 Every test has its own rclpy Context on a domain id of this suite's range (30-39).
 """
 import math
-import time
 
 import numpy as np
 import pytest

@@ -1,7 +1,6 @@
 """End to end through the ROS nodes in separate processes: sim_node and controller_node in
 lockstep (DESIGN §3), a trajectory from this test, ground truth checked against it by stamp.
 """
-import os
 import signal
 import subprocess
 import sys
