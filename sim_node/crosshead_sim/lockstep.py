@@ -129,11 +129,14 @@ class LockstepGate:
         stop_timeout: give up after this wall time since the state was first published [s].
         start_timeout: before any command was accepted, give up after this wall time [s]
             (0: never).
+        start_republish: before any command was accepted, re-publish at least this often [s]
+            (a controller that subscribed late gets the first state without a long wait).
     """
 
     command_timeout: float
     stop_timeout: float
     start_timeout: float = 0.0
+    start_republish: float = 0.1
     expected_ns: int | None = None
     answered_once: bool = False
     republishes: int = 0
@@ -166,7 +169,8 @@ class LockstepGate:
                 return GateAction.GIVE_UP
         elif self.start_timeout > 0.0 and now - self._started >= self.start_timeout:
             return GateAction.GIVE_UP
-        if now - self._last_publish >= self.command_timeout:
+        interval = self.command_timeout if self.answered_once else min(self.command_timeout, self.start_republish)
+        if now - self._last_publish >= interval:
             self._last_publish = now
             self.republishes += 1
             return GateAction.REPUBLISH

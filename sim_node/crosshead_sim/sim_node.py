@@ -197,7 +197,7 @@ class SimNode(Node):
         return backend
 
     def _gate_check_period(self) -> float:
-        return max(1e-3, min(0.05, self.values["command_timeout"] / 4.0))
+        return max(1e-3, min(0.025, self.values["command_timeout"] / 4.0))
 
     # -- parameters at run time -----------------------------------------------------------------
     def _check_parameters(self, params: list[Parameter]) -> SetParametersResult:
