@@ -175,7 +175,7 @@ class CalibrationNode(Node):
             "held-out error must be this fraction below the current model's to apply", _DOUBLE,
             float_range=(0.0, 1.0)))
         self.declare_parameter("output_file", "", _descriptor(
-            "calibrated robot YAML written when an estimate is applied ('' = none)", _STRING))
+            "calibrated robot YAML written when a converged, better estimate is adopted ('' = none)", _STRING))
         self.declare_parameter("diagnostics_period", 1.0, _descriptor(
             "period of the /diagnostics status [s]", _DOUBLE, read_only=True, float_range=(0.05, 60.0)))
 
@@ -209,12 +209,13 @@ class CalibrationNode(Node):
         self._pending_poses: list[np.ndarray] = []
         self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibration")
         self._job: concurrent.futures.Future | None = None
+        self._idle_solves = 0
         self._rng = np.random.default_rng()
         self._unmatched_states: dict[int, np.ndarray] = {}
         self._unmatched_poses: dict[int, np.ndarray] = {}
         self.counters = {"joint_states": 0, "malformed_joint_states": 0, "malformed_poses": 0,
                          "duplicates_skipped": 0, "kept": 0, "unmatched_dropped": 0, "solve_errors": 0,
-                         "applied": 0, "apply_refused": 0}
+                         "adopted": 0, "applied": 0, "apply_refused": 0}
         self.current_parameters = self.model.geometry.to_vector()   # the model the targets run
         self.result: CalibrationResult | None = None
         self.holdout = (float("nan"), float("nan"))                  # (estimate, current model)
@@ -341,10 +342,15 @@ class CalibrationNode(Node):
             angles = np.array(self._pending_angles).reshape(-1, 4)
             poses = np.array(self._pending_poses).reshape(-1, 3) if self.mode == "external" else None
             self._pending_angles, self._pending_poses = [], []
-        if len(angles) == 0 and self.result is not None and self.converged:
-            return                       # nothing new to learn from
-        if len(angles) == 0 and self.estimator.fit_count == 0:
-            return
+        if len(angles) == 0:
+            # Nothing new: re-solving the same samples only helps the convergence check
+            # settle (a few times at most), then the worker rests until data comes.
+            if (self.estimator.fit_count == 0 or self.converged
+                    or self._idle_solves > self.monitor.required):
+                return
+            self._idle_solves += 1
+        else:
+            self._idle_solves = 0
         self._job = self._worker.submit(self._solve, angles, poses)
 
     def _accept_result(self, result: CalibrationResult, holdout: tuple[float, float], elapsed: float) -> None:
@@ -369,7 +375,7 @@ class CalibrationNode(Node):
     # -- applying ------------------------------------------------------------------------------------
     def _apply(self, result: CalibrationResult, holdout: tuple[float, float]) -> None:
         self.current_parameters = result.parameters.copy()
-        self.counters["applied"] += 1
+        self.counters["adopted"] += 1
         self.get_logger().info(
             f"applying calibrated geometry: held-out error {holdout[0] * 1e6:.2f} urad vs "
             f"{holdout[1] * 1e6:.2f} urad, rank {result.rank}/{result.free_count}, {result.fit_samples} samples")
@@ -380,6 +386,7 @@ class CalibrationNode(Node):
             except OSError as exc:
                 self.get_logger().error(f"cannot write output_file {path}: {exc}")
         if self.get_parameter("apply.enabled").value:
+            self.counters["applied"] += 1
             for name in self.get_parameter("apply.target_nodes").value:
                 self._pending_apply[name] = result.parameters.copy()
                 self._apply_status[name] = "pending"
@@ -455,8 +462,10 @@ class CalibrationNode(Node):
             message = r.message
         elif self.state == "converged":
             message = f"converged ({r.rank}/{r.free_count} identified, {fit} samples)"
-            if self.counters["applied"]:
-                message += "; applied: " + ", ".join(f"{k} {v}" for k, v in self._apply_status.items())
+            if self._apply_status:
+                message += "; " + ", ".join(f"{k} {v}" for k, v in self._apply_status.items())
+            elif self.counters["adopted"]:
+                message += "; adopted (apply.enabled is false)"
         else:
             message = f"estimating: {r.rank}/{r.free_count} identified, {fit} samples, not yet stable"
         if self.counters["apply_refused"]:
@@ -479,7 +488,8 @@ class CalibrationNode(Node):
             "held_out_error_urad": f"{self.holdout[0] * 1e6:.3f}",
             "held_out_error_current_model_urad": f"{self.holdout[1] * 1e6:.3f}",
             "last_change_std": f"{self.monitor.last_change:.3f}",
-            "converged": self.converged, "applied": self.counters["applied"],
+            "converged": self.converged, "adopted": self.counters["adopted"],
+            "applied": self.counters["applied"], "apply_refused": self.counters["apply_refused"],
             "solve_s": f"{self.last_solve_s:.3f}", "solve_errors": self.counters["solve_errors"],
         }
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: calibration", message=message,

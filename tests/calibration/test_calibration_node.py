@@ -39,7 +39,8 @@ def context():
 class FakeTarget:
     """A node declaring the geometry.* parameters; records each set call's parameter names."""
 
-    def __init__(self, name, context):
+    def __init__(self, name, context, *, refuse=None):
+        self.refuse = refuse
         self.node = rclpy.create_node(name, context=context)
         for key, value in load_robot().geometry.to_parameters().items():
             self.node.declare_parameter(key, value)
@@ -48,6 +49,8 @@ class FakeTarget:
 
     def _on_set(self, params):
         self.calls.append(sorted(p.name for p in params))
+        if self.refuse:
+            return SetParametersResult(successful=False, reason=self.refuse)
         return SetParametersResult(successful=True)
 
     def geometry_vector(self):
@@ -97,7 +100,8 @@ def test_node_calibrates_applies_atomically_and_writes_a_loadable_yaml(context, 
     node = CalibrationNode(context=context, parameter_overrides=[
         Parameter("estimate_period", value=0.3), Parameter("min_samples", value=1500),
         Parameter("output_file", value=str(output)), Parameter("diagnostics_period", value=0.2)])
-    controller, planner = FakeTarget("controller_node", context), FakeTarget("planner_node", context)
+    controller = FakeTarget("controller_node", context)
+    planner = FakeTarget("planner_node", context, refuse="geometry.inner_length: leg 2 unreachable at home")
     probe, pub, estimates, diagnostics = make_probe(context)
     with ros_helpers.executor_for(context, node, controller.node, planner.node, probe) as executor:
         assert ros_helpers.spin_until(executor, lambda: pub.get_subscription_count() > 0, 10.0)
@@ -126,7 +130,12 @@ def test_node_calibrates_applies_atomically_and_writes_a_loadable_yaml(context, 
     expected = sorted(f"geometry.{f}" for f in GEOMETRY_FIELDS)
     assert controller.calls == [expected] and planner.calls == [expected]
     applied = controller.geometry_vector()
-    np.testing.assert_allclose(planner.geometry_vector(), applied)
+    assert np.max(np.abs(applied - load_robot().geometry.to_vector())) > 1e-4
+    # a refusal is reported with its reason and leaves that node's model untouched (atomic)
+    np.testing.assert_array_equal(planner.geometry_vector(), load_robot().geometry.to_vector())
+    assert "planner_node refused: geometry.inner_length: leg 2 unreachable" in status.message
+    assert "controller_node applied" in status.message
+    assert status.level == status.WARN and values["apply_refused"] == "1"
     report = parameter_report(applied, plant.model.geometry.to_vector(), plant.nominal.geometry,
                               plant.model.encoder_resolution)
     print(f"applied estimate: {report}")
@@ -183,3 +192,53 @@ def test_invalid_parameter_changes_are_refused_with_a_reason(context, tmp_path):
         assert node.monitor.min_samples == 700
     finally:
         node.destroy_node()
+
+
+@pytest.mark.timeout(180)
+def test_external_mode_matches_poses_by_stamp_and_counts_glitches(context, scenario_poses):
+    from geometry_msgs.msg import PoseStamped
+    plant = load_plant()
+    poses = scenario_poses[::2]
+    readings = encoder_samples(plant, poses)
+    rng = np.random.default_rng(5)
+    glitched = rng.choice(len(readings), 40, replace=False)
+    readings[glitched, rng.integers(0, 4, 40)] += 500 * plant.model.encoder_resolution
+    node = CalibrationNode(context=context, parameter_overrides=[
+        Parameter("mode", value="external"), Parameter("external.add_noise", value=True),
+        Parameter("estimate_period", value=0.3), Parameter("min_samples", value=1000),
+        Parameter("apply.enabled", value=False), Parameter("diagnostics_period", value=0.2)])
+    probe, pub, estimates, diagnostics = make_probe(context)
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    pose_pub = probe.create_publisher(PoseStamped, "ground_truth/pose",
+                                      QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE))
+    with ros_helpers.executor_for(context, node, probe) as executor:
+        assert ros_helpers.spin_until(executor, lambda: pose_pub.get_subscription_count() > 0, 10.0)
+        bad = PoseStamped()
+        bad.pose.position.x = float("nan")
+        pose_pub.publish(bad)
+        for start in range(0, len(readings), 100):
+            for k in range(start, min(start + 100, len(readings))):
+                stamp = 2_000_000 * k
+                msg = PoseStamped()
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+                msg.pose.position.x, msg.pose.position.y = float(poses[k, 0]), float(poses[k, 1])
+                msg.pose.orientation.z, msg.pose.orientation.w = np.sin(poses[k, 2] / 2), np.cos(poses[k, 2] / 2)
+                if k % 2:                     # either may come first
+                    pose_pub.publish(msg)
+                    pub.publish(joint_state(readings[k], stamp_ns=stamp))
+                else:
+                    pub.publish(joint_state(readings[k], stamp_ns=stamp))
+                    pose_pub.publish(msg)
+            target = min(start + 100, len(readings))
+            ros_helpers.spin_until(executor, lambda: node.counters["joint_states"] >= target, 2.0, step_sec=0.001)
+        assert ros_helpers.spin_until(executor, lambda: node.converged, timeout_sec=60.0)
+        ros_helpers.spin_until(executor, lambda: False, timeout_sec=0.5)
+        status, values = status_values(diagnostics)
+    print(f"\nexternal mode: {status.message}; outliers {values['outliers']}")
+    assert int(values["malformed_poses"]) == 1
+    assert node.counters["kept"] > 1500
+    assert 20 <= int(values["outliers"]) <= 40          # the fit share of the 40 glitches
+    report = parameter_report(np.array(estimates[-1].data[:28]), plant.model.geometry.to_vector(),
+                              plant.nominal.geometry, plant.model.encoder_resolution)
+    print(f"external estimate: {report}")
+    assert report["param_abs_rms_um_after"] < 30.0
