@@ -83,7 +83,10 @@ def test_sim_and_controller_nodes_track_a_trajectory_in_lockstep():
     steps = int(round(duration / 0.002))
     stamps = np.array([c.header.stamp.sec + c.header.stamp.nanosec * 1e-9 for c in commands])
     assert len(commands) > 0.9 * steps, logs
-    assert np.all(np.diff(stamps) > 0)                       # one answer per state, in order
+    # one answer per state, in order; a state the sim re-published (its command was lost while
+    # discovery was still matching the topics) is answered again with the same stamp
+    assert np.all(np.diff(stamps) >= 0)
+    assert np.unique(stamps).size > 0.9 * steps and stamps.size - np.unique(stamps).size < 20
     t = np.array([p.header.stamp.sec + p.header.stamp.nanosec * 1e-9 for p in poses])
     xy = np.array([[p.pose.position.x, p.pose.position.y] for p in poses])
     assert len(poses) > 0.9 * steps
