@@ -80,9 +80,14 @@ def stadium() -> Scenario:
 
 
 def stadium_fast() -> Scenario:
+    """DESIGN §9 asks v_max 1.2 m/s, a_max 25 m/s^2, jerk 2000 m/s^3 and says the nominal torques
+    then exceed the drive limit. With the default robot they peak at 75 % of it, so the limit
+    would never bind; the acceleration and jerk limits are doubled and more (50 m/s^2,
+    5000 m/s^3) so that the torque check does slow the law until the nominal torques touch the
+    drive limit, which is what the scenario is for."""
     approach, lap = _stadium_path(PathBuilder(HOME))
-    return Scenario("stadium_fast", "the stadium at 1.2 m/s, 25 m/s^2: the torque check slows it to the drive limit",
-                    HOME, approach, lap, Limits(1.2, 25.0, 2000.0, 10.0, 200.0),
+    return Scenario("stadium_fast", "the stadium at 1.2 m/s, 50 m/s^2: the torque check slows it to the drive limit",
+                    HOME, approach, lap, Limits(1.2, 50.0, 5000.0, 10.0, 200.0),
                     torque_fraction=1.0, laps=2, hold=0.5)
 
 

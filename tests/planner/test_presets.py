@@ -3,6 +3,8 @@
 The checks use the knots the controller receives, the quintic Hermite reference it
 interpolates from them, and the exact time law; limits get a small relative tolerance.
 """
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -234,13 +236,14 @@ def _independent_peak(model, traj):
     return float((np.abs(u) / model.drives.torque_limit).max())
 
 
-def test_stadium_fast_preset_torques_fit_its_fraction(model):
+def test_stadium_fast_preset_is_slowed_to_the_drive_limit(model):
     sc, res = planned("stadium_fast", model)
     assert sc.torque_fraction == 1.0
-    assert sc.limits.as_dict() == dict(v_max=1.2, a_max=25.0, j_max=2000.0, omega_max=10.0, alpha_max=200.0)
+    assert sc.limits.as_dict() == dict(v_max=1.2, a_max=50.0, j_max=5000.0, omega_max=10.0, alpha_max=200.0)
     peak = _independent_peak(model, res.trajectory)
     assert peak == pytest.approx(res.peak_torque_fraction, rel=1e-9)
-    assert peak <= 1.0
+    assert res.time_scaled and res.time_scale < 1.0 and "time-scaled" in res.summary()
+    assert 0.97 <= peak <= 1.0                      # the scaled law touches the drive limit
     # the fast stadium asks much more than the stadium
     assert peak > 4 * planned("stadium", model)[1].peak_torque_fraction
 
@@ -267,7 +270,10 @@ def test_stadium_fast_is_slowed_until_the_torques_fit(fraction, model):
 def test_fixed_duration_refused_when_the_torques_do_not_fit(model):
     sc = get_scenario("stadium_fast")
     settings = PlannerSettings(period=PERIOD, torque_fraction=0.5)
-    fastest = planned("stadium_fast", model)[1]
+    # the fastest the limits allow: plan with drives that have torque to spare
+    strong = dataclasses.replace(model, drives=dataclasses.replace(model.drives, torque_limit=np.full(4, 1e6)))
+    fastest = plan_path(sc.path(), sc.limits, strong, settings=PlannerSettings(period=PERIOD), hold=0.5)
+    assert not fastest.time_scaled
     with pytest.raises(PlanningError, match="the limits need at least"):
         plan_path(sc.path(), sc.limits, model, settings=settings, hold=0.5, duration=fastest.duration - 0.2)
     with pytest.raises(PlanningError, match="nominal torques reach .* more than the allowed 50%"):
