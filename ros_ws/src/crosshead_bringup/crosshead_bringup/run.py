@@ -35,7 +35,7 @@ def write_params_file(path: Path, params: dict[str, dict]) -> None:
 
 
 def _check_strategy(strategy: str) -> None:
-    from crosshead_controller.strategies import strategy_names
+    from crosshead_controller.strategy import strategy_names
     names = strategy_names()
     if strategy not in names:
         raise RunError(f"unknown strategy {strategy!r}; valid: {', '.join(names)}")
