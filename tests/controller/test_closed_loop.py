@@ -139,7 +139,7 @@ def fast_runs(plant, stadium_fast, fast_limit):
 def test_stadium_fast_saturates_without_windup_or_instability(fast_runs, fast_limit, name):
     result = fast_runs[name]
     assert result.error is None
-    assert result.saturated.any(axis=1).mean() > 0.005
+    assert result.saturated.any(axis=1).sum() >= 3           # the limit did bind
     assert np.max(np.abs(result.torques)) <= fast_limit + 1e-9
     e_xy, _ = tracking_errors(result)
     floor = metrics(result)["tracking"]["kinematic_floor_mm"] * 1e-3
