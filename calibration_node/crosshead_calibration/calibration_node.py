@@ -34,6 +34,7 @@ from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, Parameter as ParameterMsg, ParameterDescriptor,
                                 ParameterType, ParameterValue, SetParametersResult)
 from rcl_interfaces.srv import SetParametersAtomically
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -120,7 +121,7 @@ class CalibrationNode(Node):
         apply.enabled (bool), apply.target_nodes (string[]), apply.min_improvement
             (double): where and when to apply a converged estimate.
         output_file (string): calibrated robot YAML to write ('' = none).
-        diagnostics_period (double, read-only) [s].
+        diagnostics_period (double, read-only) [s] (wall clock, like estimate_period).
     """
 
     def __init__(self, **kwargs) -> None:
@@ -233,8 +234,11 @@ class CalibrationNode(Node):
             self.create_subscription(PoseStamped, "ground_truth/pose", self._on_pose, qos)
         self.estimate_pub = self.create_publisher(Float64MultiArray, "calibration/estimate", 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_timer(gp("estimate_period").value, self._on_estimate_timer)
-        self.create_timer(gp("diagnostics_period").value, self._publish_diagnostics)
+        # Wall-clock timers: estimation paces the CPU, not the simulation, and must go on
+        # (and report) even when /clock stops.
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(gp("estimate_period").value, self._on_estimate_timer, clock=steady)
+        self.create_timer(gp("diagnostics_period").value, self._publish_diagnostics, clock=steady)
         self.get_logger().info(f"calibrating in {self.mode} mode from {robot_file or 'the default robot'}; "
                                f"datum {', '.join(f'{f}[{i + 1}]' for f, i in DATUM)} held as measured")
 

@@ -373,6 +373,11 @@ class CalibrationEstimator:
         sv, vec = spectrum
         noise_level = max(noise_level, sigma_hat)
         keep = noise_level / np.maximum(sv, 1e-300) < s.truncation_ratio * s.prior_sigma
+        # A direction the final noise level no longer identifies goes back to nominal too,
+        # so the estimate and its covariance agree on what was fitted.
+        dev = (p[free] - nominal[free]) * scale
+        dev -= vec[:, ~keep] @ (vec[:, ~keep].T @ dev)
+        p[free] = nominal[free] + dev / scale
         rank = int(np.count_nonzero(keep))
         lam = sv ** 2
         cov_s = np.zeros((len(free), len(free)))

@@ -242,3 +242,51 @@ def test_external_mode_matches_poses_by_stamp_and_counts_glitches(context, scena
                               plant.nominal.geometry, plant.model.encoder_resolution)
     print(f"external estimate: {report}")
     assert report["param_abs_rms_um_after"] < 30.0
+
+
+def test_diagnostics_keep_coming_on_sim_time_without_a_clock(context):
+    node = CalibrationNode(context=context, parameter_overrides=[
+        Parameter("use_sim_time", value=True), Parameter("diagnostics_period", value=0.1)])
+    probe, _, _, diagnostics = make_probe(context)
+    with ros_helpers.executor_for(context, node, probe) as executor:
+        assert ros_helpers.spin_until(executor, lambda: len(diagnostics) >= 2, timeout_sec=10.0)
+    status, values = status_values(diagnostics)
+    assert status.name == "calibration_node: calibration" and "collecting" in status.message
+
+
+@pytest.mark.timeout(120)
+def test_main_runs_as_a_process_and_stops_cleanly_on_sigint(context):
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+    domain = context.get_domain_id()
+    env = ros_helpers.ros_env(domain)
+    root = Path(__file__).resolve().parents[2]
+    env["PYTHONPATH"] = os.pathsep.join([str(root / "crosshead_model"), str(root / "calibration_node"),
+                                         env.get("PYTHONPATH", "")])
+    proc = subprocess.Popen([sys.executable, "-c", "from crosshead_calibration.calibration_node import main; main()",
+                             "--ros-args", "-p", "diagnostics_period:=0.2"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        probe, _, _, diagnostics = make_probe(context)
+        with ros_helpers.executor_for(context, probe) as executor:
+            assert ros_helpers.spin_until(executor, lambda: any(
+                s.name == "calibration_node: calibration" for m in diagnostics for s in m.status), timeout_sec=60.0)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+        assert proc.returncode == 0, out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.mark.parametrize("name, value, match", [
+    ("mode", "laser", "mode must be one of self, external"),
+    ("robot_file", "/nonexistent/robot.yaml", "robot_file"),
+])
+def test_bad_start_configuration_is_refused_with_the_parameter_named(context, name, value, match):
+    from crosshead_calibration.estimator import CalibrationError
+    with pytest.raises(CalibrationError, match=match):
+        CalibrationNode(context=context, parameter_overrides=[Parameter(name, value=value)])
