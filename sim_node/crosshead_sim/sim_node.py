@@ -386,7 +386,7 @@ class SimNode(Node):
         owed = int((now - self._wall0) * self.values["real_time_factor"] / self.period) - (self.step - self._step0)
         if owed > MAX_CATCHUP:
             self.overrun_steps += owed - MAX_CATCHUP
-            self._step0 += owed - MAX_CATCHUP      # forget the lag instead of bursting
+            self._step0 -= owed - MAX_CATCHUP      # forget the lag instead of bursting
             owed = MAX_CATCHUP
         for _ in range(owed):
             if not self._advance(self.watchdog.torques(self._stamp())):
