@@ -30,7 +30,7 @@ from crosshead_sim.torque_driver import TorqueDriver
 
 TS_NS = 2_000_000
 NAMES = ["drive_1", "drive_2", "drive_3", "drive_4"]
-_DOMAINS = itertools.cycle(range(10, 20))
+_DOMAINS = itertools.cycle(range(10, 18))     # 18 and 19: test_sim_two_process.py
 
 
 @pytest.fixture
