@@ -290,3 +290,35 @@ def test_bad_start_configuration_is_refused_with_the_parameter_named(context, na
     from crosshead_calibration.estimator import CalibrationError
     with pytest.raises(CalibrationError, match=match):
         CalibrationNode(context=context, parameter_overrides=[Parameter(name, value=value)])
+
+
+@pytest.mark.timeout(180)
+def test_the_real_controller_and_planner_nodes_take_the_calibrated_geometry(context, scenario_poses):
+    """Interface check against the suite's own nodes: they accept the one atomic call."""
+    controller_node = pytest.importorskip("crosshead_controller.controller_node")
+    planner_node = pytest.importorskip("crosshead_planner.planner_node")
+    plant = load_plant()
+    readings = encoder_samples(plant, scenario_poses)
+    node = CalibrationNode(context=context, parameter_overrides=[
+        Parameter("estimate_period", value=0.3), Parameter("min_samples", value=1500)])
+    controller = controller_node.ControllerNode(context=context)
+    planner = planner_node.PlannerNode(context=context)
+    probe, pub, estimates, diagnostics = make_probe(context)
+    nominal = load_robot().geometry.to_vector()
+
+    def geometry_of(target):
+        return np.concatenate([target.get_parameter(f"geometry.{f}").value for f in GEOMETRY_FIELDS])
+
+    with ros_helpers.executor_for(context, node, controller, planner, probe) as executor:
+        assert ros_helpers.spin_until(executor, lambda: pub.get_subscription_count() > 0, 10.0)
+        feed(executor, node, pub, readings)
+        done = ros_helpers.spin_until(
+            executor, lambda: node._apply_status and all(v == "applied" for v in node._apply_status.values()),
+            timeout_sec=60.0)
+        status = node.status()
+        assert done, status.message
+        ros_helpers.spin_until(executor, lambda: False, timeout_sec=0.3)
+    applied = node.current_parameters
+    assert np.max(np.abs(applied - nominal)) > 1e-4
+    np.testing.assert_allclose(geometry_of(controller), applied)
+    np.testing.assert_allclose(geometry_of(planner), applied)
