@@ -28,9 +28,9 @@ from crosshead_model.plant import generate_plant, load_plant  # noqa: E402
 from crosshead_calibration.estimator import CalibrationEstimator, EstimatorSettings  # noqa: E402
 from crosshead_calibration.sampling import (DistinctSampleFilter, encoder_samples, excitation_poses,  # noqa: E402
                                             poses_from_trajectory)
-from crosshead_calibration.scoring import align, fk_pose_errors, parameter_report  # noqa: E402
+from crosshead_calibration.scoring import align, fk_pose_errors, held_out_poses, parameter_report  # noqa: E402
 
-HELD_OUT = np.random.default_rng(99).uniform(-1.0, 1.0, (150, 3)) * [0.1, 0.1, 0.5]
+HELD_OUT = held_out_poses()
 MIN_STEP = 5e-4
 
 

@@ -153,5 +153,37 @@ def parameter_report(estimate: np.ndarray, truth: np.ndarray, nominal: Geometry,
     }
 
 
+def held_out_poses(count: int = 150, *, seed: int = 99) -> np.ndarray:
+    """Random poses (count, 3) in the calibration box (|x|, |y| <= 0.1 m, |psi| <= 0.5 rad),
+    reproducible by seed: the FK test set of the DESIGN §7 figures."""
+    return np.random.default_rng(seed).uniform(-1.0, 1.0, (int(count), 3)) * np.array([0.1, 0.1, 0.5])
+
+
+def report_section(estimate: np.ndarray, plant, *, converged: bool, poses: np.ndarray | None = None) -> dict:
+    """The ``calibration`` section of report.json (DESIGN §7) for an estimate on a plant.
+
+    Args:
+        estimate: the 28-vector.
+        plant: the PlantSpec the samples came from (truth and sensor).
+        converged: what the estimator decided.
+        poses: FK test poses (N, 3); default ``held_out_poses()``.
+
+    Returns:
+        dict with converged, param_rms_um_before/after (aligned), fk_err_um_before/after
+        (RMS FK position error on the test poses), accuracy_ratio, and the absolute RMS
+        param_abs_rms_um_before/after.
+    """
+    nominal = plant.nominal.geometry
+    rep = parameter_report(estimate, plant.model.geometry.to_vector(), nominal, plant.model.encoder_resolution)
+    test = held_out_poses() if poses is None else np.asarray(poses, dtype=float)
+    before = fk_pose_errors(nominal, plant, test)
+    after = fk_pose_errors(Geometry.from_vector(estimate, elbow=nominal.elbow), plant, test)
+    return {"converged": bool(converged), "param_rms_um_before": rep["param_rms_um_before"],
+            "param_rms_um_after": rep["param_rms_um_after"], "fk_err_um_before": before.position_rms * 1e6,
+            "fk_err_um_after": after.position_rms * 1e6, "accuracy_ratio": rep["accuracy_ratio"],
+            "param_abs_rms_um_before": rep["param_abs_rms_um_before"],
+            "param_abs_rms_um_after": rep["param_abs_rms_um_after"]}
+
+
 __all__ = ["GAUGE_FREEDOMS", "Alignment", "PoseErrors", "accuracy_ratio", "align", "fk_pose_errors",
-           "gauge_transform", "parameter_report"]
+           "gauge_transform", "held_out_poses", "parameter_report", "report_section"]

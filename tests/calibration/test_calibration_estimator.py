@@ -13,10 +13,10 @@ from crosshead_model.plant import generate_plant, load_plant
 from crosshead_calibration.estimator import (CalibrationError, CalibrationEstimator, ConvergenceMonitor,
                                              EstimatorSettings)
 from crosshead_calibration.sampling import DistinctSampleFilter, encoder_samples
-from crosshead_calibration.scoring import fk_pose_errors, parameter_report
+from crosshead_calibration.scoring import fk_pose_errors, held_out_poses, parameter_report
 
 MIN_STEP = 5e-4
-HELD_OUT_POSES = np.random.default_rng(99).uniform(-1.0, 1.0, (150, 3)) * [0.1, 0.1, 0.5]
+HELD_OUT_POSES = held_out_poses()
 
 
 def distinct(plant, poses):

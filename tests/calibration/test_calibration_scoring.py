@@ -54,3 +54,17 @@ def test_fk_pose_errors_vanish_for_the_true_model_and_not_for_nominal():
     poses = excitation_poses(20)
     assert scoring.fk_pose_errors(plant.model.geometry, plant, poses).position_max < 1e-9
     assert scoring.fk_pose_errors(plant.nominal.geometry, plant, poses).position_rms > 5e-5
+
+
+def test_report_section_has_the_design_keys_and_scores_truth_as_perfect():
+    plant = generate_plant(seed=1)
+    keys = {"converged", "param_rms_um_before", "param_rms_um_after", "fk_err_um_before", "fk_err_um_after",
+            "accuracy_ratio"}
+    truth = scoring.report_section(plant.model.geometry.to_vector(), plant, converged=True,
+                                   poses=scoring.held_out_poses(30))
+    assert keys <= set(truth)
+    assert truth["param_rms_um_after"] < 1e-3 and truth["accuracy_ratio"] < 1e-3
+    assert truth["fk_err_um_after"] < 10.0 < truth["fk_err_um_before"]     # quantization only
+    nominal = scoring.report_section(plant.nominal.geometry.to_vector(), plant, converged=False,
+                                     poses=scoring.held_out_poses(30))
+    assert nominal["param_rms_um_after"] == pytest.approx(nominal["param_rms_um_before"])
