@@ -68,10 +68,6 @@ def _color(r, g, b, a=1.0) -> ColorRGBA:
     return ColorRGBA(r=float(r), g=float(g), b=float(b), a=float(a))
 
 
-def _point(xy) -> Point:
-    return Point(x=float(xy[0]), y=float(xy[1]), z=0.0)
-
-
 class RobotMarkers:
     """robot_markers: frame square, outer arms, inner arms, joints and the platform cross.
 
@@ -106,11 +102,24 @@ class RobotMarkers:
         frame, outer, inner, joints, cross = self.array.markers
         for m in self.array.markers:
             set_stamp(m.header.stamp, t_ns)
-        frame.points = [_point(p) for p in (*pivots, pivots[0])]
-        outer.points = [_point(p) for i in range(4) for p in (pivots[i], elbows[i])]
-        inner.points = [_point(p) for i in range(4) for p in (elbows[i], platform[i])]
-        joints.points = [_point(p) for p in (*pivots, *elbows, *platform)]
-        cross.points = [_point(platform[0]), _point(platform[2]), _point(platform[1]), _point(platform[3])]
+        if not frame.points:
+            # the point objects are made once and moved afterwards: fewer allocations per update
+            frame.points = [Point() for _ in range(5)]
+            outer.points = [Point() for _ in range(8)]
+            inner.points = [Point() for _ in range(8)]
+            joints.points = [Point() for _ in range(12)]
+            cross.points = [Point() for _ in range(4)]
+        pairs = [(frame.points[i], pivots[i % 4]) for i in range(5)]
+        for i in range(4):
+            pairs += [(outer.points[2 * i], pivots[i]), (outer.points[2 * i + 1], elbows[i]),
+                      (inner.points[2 * i], elbows[i]), (inner.points[2 * i + 1], platform[i]),
+                      (joints.points[i], pivots[i]), (joints.points[4 + i], elbows[i]),
+                      (joints.points[8 + i], platform[i])]
+        pairs += [(cross.points[0], platform[0]), (cross.points[1], platform[2]),
+                  (cross.points[2], platform[1]), (cross.points[3], platform[3])]
+        for point, xy in pairs:
+            point.x = float(xy[0])
+            point.y = float(xy[1])
 
 
 LEVELS = {"ok": DiagnosticStatus.OK, "warn": DiagnosticStatus.WARN, "error": DiagnosticStatus.ERROR}
