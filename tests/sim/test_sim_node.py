@@ -1,6 +1,7 @@
 """The sim node in-process: topics on sim time, the lockstep protocol, bad input, free-run watchdog,
 parameters, reset and faults. Each test has its own rclpy Context on a domain in 10..19."""
 import itertools
+from pathlib import Path
 import math
 import time
 
@@ -20,6 +21,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
+import crosshead_sim
 import ros_helpers
 from ros_helpers import executor_for, spin_until
 from crosshead_model.plant import load_plant
@@ -371,3 +373,22 @@ def test_invalid_start_up_parameters_name_the_field(ctx, params, field, text):
     with pytest.raises(StartupError, match=text) as info:
         make_sim(ctx, **params)
     assert info.value.field == field and f"'{field}'" in str(info.value)
+
+
+def test_the_default_parameters_file_matches_the_declared_defaults(ctx, tmp_path):
+    import yaml
+    from crosshead_sim import settings as cfg
+    path = Path(crosshead_sim.__file__).parent / "config" / "sim_node.yaml"
+    values = yaml.safe_load(path.read_text())["/**/sim_node"]["ros__parameters"]
+    assert values == cfg.defaults()
+    # the node reads a file of this form in a namespace, as the bringup runs it
+    changed = tmp_path / "sim_node.yaml"
+    changed.write_text(path.read_text().replace("period: 0.002 ", "period: 0.004 "))
+    sim = SimNode(context=ctx, namespace="/crosshead",
+                  cli_args=["--ros-args", "--params-file", str(changed), "-p", "marker_rate:=10.0"])
+    try:
+        assert sim.values == {**cfg.defaults(), "period": 0.004, "marker_rate": 10.0}
+        assert sim.pub_joint_states.topic_name == "/crosshead/joint_states"
+        assert sim.pub_clock.topic_name == "/clock" and sim.pub_diagnostics.topic_name == "/diagnostics"
+    finally:
+        sim.destroy_node()

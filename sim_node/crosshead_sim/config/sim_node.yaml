@@ -1,0 +1,21 @@
+# Default parameters of sim_node (crosshead_sim), the same values the node declares.
+#   sim_node --ros-args --params-file <this file>
+# Ranges and meanings: docs/sim_node.md, or `ros2 param describe /crosshead/sim_node <name>`.
+/**/sim_node:
+  ros__parameters:
+    period: 0.002              # control period Ts [s]; states are stamped k * Ts
+    substeps: 0                # RK4 substeps per period; 0 = automatic
+    mode: lockstep             # lockstep | free_run
+    real_time_factor: 1.0      # free_run: sim seconds per wall second
+    command_timeout: 0.5       # lockstep: re-publish the state after this wall time [s]
+    stop_timeout: 10.0         # lockstep: give up after this wall time on one state [s]
+    start_timeout: 0.0         # lockstep: give up when no controller answered at all [s]; 0 = never
+    watchdog_timeout: 0.05     # free_run: a command older than this sim time -> zero torque [s]
+    plant_file: ""             # plant YAML; "" = the default plant of crosshead_model
+    seed: -1                   # >= 0 overrides the plant file's seed
+    initial_pose: [0.0, 0.0, 0.0]   # [x m, y m, psi rad]; also where reset returns to
+    backend: simulated         # drive backend (crosshead_sim.backend.BACKENDS)
+    duration: 0.0              # stop after this sim time and exit 0 [s]; 0 = run until stopped
+    publish_markers: true      # robot_markers for Foxglove / RViz
+    marker_rate: 30.0          # robot_markers rate in sim time [Hz]
+    diagnostics_period: 1.0    # /diagnostics period in wall time [s]
