@@ -93,7 +93,9 @@ def main() -> None:
     print(f"| param RMS, absolute [um] | {rep['param_abs_rms_um_before']:.1f} | {rep['param_abs_rms_um_after']:.1f} |")
     print(f"| FK held-out position RMS [um] | {before.position_rms * 1e6:.1f} | {after.position_rms * 1e6:.1f} |")
     print(f"| FK held-out position max [um] | {before.position_max * 1e6:.1f} | {after.position_max * 1e6:.1f} |")
-    print(f"| accuracy ratio N (1:N) | {parameter_report(plant.nominal.geometry.to_vector(), plant.model.geometry.to_vector(), plant.nominal.geometry, plant.model.encoder_resolution)['accuracy_ratio']:.1f} | {rep['accuracy_ratio']:.2f} |")  # noqa: E501
+    n_before = parameter_report(plant.nominal.geometry.to_vector(), plant.model.geometry.to_vector(),
+                                plant.nominal.geometry, plant.model.encoder_resolution)["accuracy_ratio"]
+    print(f"| accuracy ratio N (1:N) | {n_before:.1f} | {rep['accuracy_ratio']:.2f} |")
 
     print("\n## N against the number of samples (spread over the motion), seeds "
           f"{seeds[0]}..{seeds[-1]}\n")
@@ -160,8 +162,9 @@ def main() -> None:
         est.solve()
         times.append(time.perf_counter() - t0)
     p50, p99 = np.percentile(times, [50, 99])
-    print(f"add_samples: {add * 1e6:.0f} us per sample (FK under the current estimate, warm-started from the previous sample); warm-started solve over "
-          f"{est.fit_count} samples: p50 {p50 * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms")
+    print(f"add_samples: {add * 1e6:.0f} us per sample (one FK, warm-started from the previous sample)")
+    print(f"solve over {est.fit_count} samples, warm-started (10 runs, the first from nominal): "
+          f"p50 {p50 * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms")
 
     try:
         from crosshead_bringup.harness import run
