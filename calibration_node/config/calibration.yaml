@@ -22,9 +22,8 @@ calibration_node:
       change_threshold: 0.5      # RMS change between solves [std]
       holdout_tolerance: 0.05    # relative change of the held-out error
       required: 2                # consecutive stable solves
-    apply:
-      enabled: true
-      target_nodes: [controller_node, planner_node]
-      min_improvement: 0.05      # held-out error at least 5 % below the current model's
+    apply: true                  # set a converged, better estimate on the target nodes
+    target_nodes: [controller_node, planner_node]
+    apply_min_improvement: 0.05  # held-out error at least 5 % below the current model's
     output_file: ""              # calibrated robot YAML ('' = none)
     diagnostics_period: 1.0      # [s]

@@ -13,8 +13,8 @@ A thin shell around :mod:`crosshead_calibration.estimator`:
   DESIGN §3, then their 28 standard deviations) and a readable status on /diagnostics
   (samples, rank, condition number, observability, outliers, "insufficient excitation");
 - when the estimate has converged (``ConvergenceMonitor``) and its held-out error is lower
-  than the current model's by ``apply.min_improvement``, sets the 7 ``geometry.*``
-  parameters of every node in ``apply.target_nodes`` with one
+  than the current model's by ``apply_min_improvement``, sets the 7 ``geometry.*``
+  parameters of every node in ``target_nodes`` with one
   ``set_parameters_atomically`` call each and writes ``output_file`` (a robot YAML with a
   ``calibration`` section: datum, covariance, samples), which ``load_robot`` reads back.
 """
@@ -118,7 +118,7 @@ class CalibrationNode(Node):
             read-only): estimator settings (EstimatorSettings).
         convergence.change_threshold (double) [std], convergence.holdout_tolerance
             (double) [relative], convergence.required (int): ConvergenceMonitor.
-        apply.enabled (bool), apply.target_nodes (string[]), apply.min_improvement
+        apply (bool), target_nodes (string[]), apply_min_improvement
             (double): where and when to apply a converged estimate.
         output_file (string): calibrated robot YAML to write ('' = none).
         diagnostics_period (double, read-only) [s] (wall clock, like estimate_period).
@@ -167,12 +167,12 @@ class CalibrationNode(Node):
             "relative change of the held-out error below which it is stable", _DOUBLE, float_range=(1e-6, 10.0)))
         self.declare_parameter("convergence.required", 2, _descriptor(
             "consecutive stable solves needed", _INT, integer_range=(1, 1000)))
-        self.declare_parameter("apply.enabled", True, _descriptor(
+        self.declare_parameter("apply", True, _descriptor(
             "apply a converged, better estimate to the target nodes", _BOOL))
-        self.declare_parameter("apply.target_nodes", ["controller_node", "planner_node"], _descriptor(
+        self.declare_parameter("target_nodes", ["controller_node", "planner_node"], _descriptor(
             "nodes whose geometry.* parameters are set (one atomic call each; names relative to this "
             "node's namespace)", _STRING_ARRAY))
-        self.declare_parameter("apply.min_improvement", 0.05, _descriptor(
+        self.declare_parameter("apply_min_improvement", 0.05, _descriptor(
             "held-out error must be this fraction below the current model's to apply", _DOUBLE,
             float_range=(0.0, 1.0)))
         self.declare_parameter("output_file", "", _descriptor(
@@ -245,11 +245,11 @@ class CalibrationNode(Node):
     # -- parameters ------------------------------------------------------------------------------
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         for p in params:
-            if p.name == "apply.target_nodes":
+            if p.name == "target_nodes":
                 bad = [n for n in p.value if not n or "//" in n or n.endswith("/")]
                 if bad:
                     return SetParametersResult(successful=False,
-                                               reason=f"apply.target_nodes: invalid node name {bad[0]!r}")
+                                               reason=f"target_nodes: invalid node name {bad[0]!r}")
             if p.name == "output_file" and p.value:
                 parent = Path(p.value).expanduser().parent
                 if not parent.is_dir():
@@ -372,7 +372,7 @@ class CalibrationNode(Node):
         else:
             self.state = "converged"
             better = (np.isfinite(holdout[0]) and np.isfinite(holdout[1])
-                      and holdout[0] < (1.0 - self.get_parameter("apply.min_improvement").value) * holdout[1])
+                      and holdout[0] < (1.0 - self.get_parameter("apply_min_improvement").value) * holdout[1])
             if better:
                 self._apply(result, holdout)
 
@@ -389,9 +389,9 @@ class CalibrationNode(Node):
                 self.write_calibration(Path(path).expanduser(), result, holdout)
             except OSError as exc:
                 self.get_logger().error(f"cannot write output_file {path}: {exc}")
-        if self.get_parameter("apply.enabled").value:
+        if self.get_parameter("apply").value:
             self.counters["applied"] += 1
-            for name in self.get_parameter("apply.target_nodes").value:
+            for name in self.get_parameter("target_nodes").value:
                 self._pending_apply[name] = result.parameters.copy()
                 self._apply_status[name] = "pending"
             self._retry_apply()
@@ -469,13 +469,13 @@ class CalibrationNode(Node):
             if self._apply_status:
                 message += "; " + ", ".join(f"{k} {v}" for k, v in self._apply_status.items())
             elif self.counters["adopted"]:
-                message += "; adopted (apply.enabled is false)"
+                message += "; adopted (apply is false)"
         else:
             message = f"estimating: {r.rank}/{r.free_count} identified, {fit} samples, not yet stable"
         if self.counters["apply_refused"]:
             level = DiagnosticStatus.WARN
         values = {
-            "state": self.state, "samples_fit": fit,
+            "state": self.state, "status": message, "samples_fit": fit,
             "samples_held_out": self.estimator.holdout_count if r is None else r.holdout_samples,
             "samples_kept": self.counters["kept"], "duplicates_skipped": self.counters["duplicates_skipped"],
             "joint_states_received": self.counters["joint_states"],

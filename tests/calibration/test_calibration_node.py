@@ -184,8 +184,8 @@ def test_invalid_parameter_changes_are_refused_with_a_reason(context, tmp_path):
     try:
         result = node.set_parameters([Parameter("output_file", value=str(tmp_path / "missing" / "x.yaml"))])
         assert not result[0].successful and "output_file" in result[0].reason
-        result = node.set_parameters([Parameter("apply.target_nodes", value=["controller_node", ""])])
-        assert not result[0].successful and "apply.target_nodes" in result[0].reason
+        result = node.set_parameters([Parameter("target_nodes", value=["controller_node", ""])])
+        assert not result[0].successful and "target_nodes" in result[0].reason
         result = node.set_parameters([Parameter("sample.min_step", value=-1.0)])
         assert not result[0].successful
         assert node.set_parameters([Parameter("min_samples", value=700)])[0].successful
@@ -206,7 +206,7 @@ def test_external_mode_matches_poses_by_stamp_and_counts_glitches(context, scena
     node = CalibrationNode(context=context, parameter_overrides=[
         Parameter("mode", value="external"), Parameter("external.add_noise", value=True),
         Parameter("estimate_period", value=0.3), Parameter("min_samples", value=1000),
-        Parameter("apply.enabled", value=False), Parameter("diagnostics_period", value=0.2)])
+        Parameter("apply", value=False), Parameter("diagnostics_period", value=0.2)])
     probe, pub, estimates, diagnostics = make_probe(context)
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     pose_pub = probe.create_publisher(PoseStamped, "ground_truth/pose",
