@@ -12,6 +12,9 @@
 3. The lockstep loop through ROS between two processes: sim_node (its console script) and
    a scripted torque driver in this process; steps per second and the driver's round trip
    (command sent -> next state received) p50/p99, for the sim node's executors.
+4. Free-run at real-time factor 1 with the driver answering: the wall-clock timer's tick
+   interval p50/p99 (soft real-time jitter) and the achieved real-time factor, as the sim
+   node reports them in /diagnostics.
 
 Set OPENBLAS_NUM_THREADS=1 (DESIGN §3). Figures depend on the machine and its load.
 """
@@ -171,6 +174,55 @@ def bench_lockstep(steps: int, sim_executor: str, driver_executor: str, domain: 
           f"   ({len(node.answered)} answers)")
 
 
+def bench_free_run(seconds: float, domain: int) -> None:
+    """Free-run at real-time factor 1 with the torque driver answering: tick jitter from /diagnostics."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    from crosshead_sim.torque_driver import TorqueDriver
+
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "crosshead_model"), str(ROOT / "sim_node"),
+                                         env.get("PYTHONPATH", "")])
+    proc = subprocess.Popen([*_sim_command(), "--ros-args", "-p", "mode:=free_run", "-p", f"duration:={seconds}",
+                             "-p", "diagnostics_period:=0.5"],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = TorqueDriver(context=ctx)
+    diags = []
+    node.create_subscription(DiagnosticArray, "/diagnostics", diags.append, 10)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    deadline = time.monotonic() + seconds + 60.0
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.05)
+        for _ in range(10):
+            ex.spin_once(timeout_sec=0.05)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+    running = [{kv.key: kv.value for kv in d.status[0].values} for d in diags]
+    running = [v for v in running if v.get("state") == "running"]
+    if not running:
+        print("  free-run: no diagnostics received")
+        return
+    last = running[-1]
+    rtfs = [float(v["rtf"]) for v in running[1:]] or [float(last["rtf"])]
+    print(f"free-run at real-time factor 1, {seconds} s, controller answering every state:")
+    print(f"  timer tick interval p50 {float(last['tick_interval_us_p50']):6.0f} us  "
+          f"p99 {float(last['tick_interval_us_p99']):6.0f} us (nominal 2000 us)   achieved rtf "
+          f"{min(rtfs):.3f} .. {max(rtfs):.3f}   overrun steps {last['overrun_steps']}   "
+          f"watchdog trips {last['watchdog_trips']}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=5000, help="plant steps to time")
@@ -185,6 +237,7 @@ def main() -> None:
         print(f"lockstep through ROS, two processes, {args.lockstep_steps} steps at Ts = 2 ms:")
         for sim_executor, driver_executor in (("events", "single"), ("single", "single"), ("events", "events")):
             bench_lockstep(args.lockstep_steps, sim_executor, driver_executor, args.domain)
+        bench_free_run(4.0, args.domain)
 
 
 if __name__ == "__main__":

@@ -388,9 +388,16 @@ class SimNode(Node):
             self.overrun_steps += owed - MAX_CATCHUP
             self._step0 -= owed - MAX_CATCHUP      # forget the lag instead of bursting
             owed = MAX_CATCHUP
+        trips = self.watchdog.trips
         for _ in range(owed):
             if not self._advance(self.watchdog.torques(self._stamp())):
                 return
+        if self.watchdog.trips != trips:
+            ok, suppressed = self.throttle.ready("watchdog", now)
+            if ok:
+                self.get_logger().warning(
+                    f"watchdog: no command for more than {self.values['watchdog_timeout']} s of sim time; "
+                    f"zero torque (trip {self.watchdog.trips})")
 
     # -- reset ----------------------------------------------------------------------------------------
     def _on_reset(self, request, response):
