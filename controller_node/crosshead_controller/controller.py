@@ -286,7 +286,7 @@ class Controller:
         """IK set-point, its rates and accelerations, and J at the reference; None if unreachable."""
         p = packed_geometry(self.model.geometry)
         bad = kernels.leg_table(p, ref.pose, self._table)
-        if bad or np.any(np.abs(self._table[:, kernels.L_COSG]) >= SINGULAR_COS):
+        if bad or (np.abs(self._table[:, kernels.L_COSG]) >= SINGULAR_COS).any():
             return None
         kernels.jacobian_from_table(self._table, self._jac_ref)
         kernels.jacobian_dot_from_table(p, self._table, self._jac_ref, ref.velocity, self._jdot_ref)
@@ -311,7 +311,7 @@ class Controller:
             phi = np.asarray(positions, dtype=float).reshape(-1)
         except (TypeError, ValueError):
             return self._refuse(INVALID, f"positions must be 4 numbers, got {positions!r}", start)
-        if phi.shape != (4,) or not np.all(np.isfinite(phi)):
+        if phi.shape != (4,) or not np.isfinite(phi).all():
             return self._refuse(INVALID, f"positions must be 4 finite numbers, got {phi.tolist()}", start)
         rates = None
         if velocities is not None:
@@ -363,7 +363,7 @@ class Controller:
         else:
             self._last_ref_drive = (ref, drive_ref)
         ref_angles, ref_rates, ref_accel, _ = drive_ref
-        meas_rates = rates if rates is not None and np.all(np.isfinite(rates)) else est.jacobian @ est.velocity
+        meas_rates = rates if rates is not None and np.isfinite(rates).all() else est.jacobian @ est.velocity
         follower, t_now = self.follower, stamp
         inp = ControlInput(
             time=stamp, period=self.settings.period, pose=est.pose, velocity=est.velocity,
@@ -387,8 +387,9 @@ class Controller:
             self._needs_reset = False
         u = np.asarray(self.strategy.step(inp), dtype=float).reshape(4)
         limit = inp.torque_limit
-        sat = np.asarray(getattr(self.strategy, "saturated", np.abs(u) >= limit * (1 - 1e-9)), dtype=bool)
-        u = np.clip(u, -limit, limit)
+        sat = getattr(self.strategy, "saturated", None)
+        sat = np.abs(u) >= limit * (1 - 1e-9) if sat is None else np.asarray(sat, dtype=bool)
+        u = np.minimum(np.maximum(u, -limit), limit)
         res = getattr(self.strategy, "resolution", None)
         if res is not None and not res.feasible and res.message:
             self.counters["resolution_infeasible"] += 1
@@ -404,5 +405,11 @@ class Controller:
         return out
 
     def strategy_limit(self) -> np.ndarray:
+        """The drive limit in force (4,) [N m]: the settings' or the robot file's."""
         s = self.settings
-        return self.model.drives.torque_limit if s.torque_limit is None else np.full(4, float(s.torque_limit))
+        key = (s.torque_limit, id(self.model))
+        if getattr(self, "_limit_key", None) != key:
+            self._limit_key = key
+            self._limit = (self.model.drives.torque_limit if s.torque_limit is None
+                           else np.full(4, float(s.torque_limit)))
+        return self._limit

@@ -52,7 +52,8 @@ class Estimate:
 
     @property
     def residual_norm(self) -> float:
-        return float(np.linalg.norm(self.residual))
+        r = self.residual
+        return float(np.sqrt(r @ r))
 
 
 class StateEstimator:
@@ -114,7 +115,7 @@ class StateEstimator:
         if not cold:
             it = kernels.forward_kinematics_lm(packed, np.asarray(positions, dtype=float), self._pose,
                                                _FK_ITERATIONS, _FK_TOLERANCE, self._fk_pose, self._fk_resid)
-            if it > 0 and np.all(np.abs(self._fk_pose - self._pose) < _SMALL_STEP):
+            if it > 0 and (np.abs(self._fk_pose - self._pose) < _SMALL_STEP).all():
                 pose, resid = self._fk_pose.copy(), self._fk_resid.copy()
         if pose is None:
             fk = forward_kinematics(geometry, positions, guess=self._pose)
@@ -126,15 +127,16 @@ class StateEstimator:
         if cold:
             self.cold_starts += 1
         bad = kernels.leg_table(packed, pose, self._table)
-        if bad or np.any(np.abs(self._table[:, kernels.L_COSG]) >= SINGULAR_COS):
+        if bad or (np.abs(self._table[:, kernels.L_COSG]) >= SINGULAR_COS).any():
             raise ForwardKinematicsError(f"forward kinematics gave an unreachable pose {pose.tolist()}")
         jac = np.empty((4, 3))
         kernels.jacobian_from_table(self._table, jac)
         use_rates = (self.velocity_source == "rates" and velocities is not None
-                     and np.all(np.isfinite(velocities)))
+                     and np.isfinite(velocities).all())
         if use_rates:
             rates = np.asarray(velocities, dtype=float)
-            vel = np.linalg.solve(jac.T @ jac, jac.T @ rates)
+            vel = np.empty(3)
+            kernels.solve3_spd(jac.T @ jac, jac.T @ rates, vel)
         elif self._pose is None or self._time is None or time <= self._time:
             vel = np.zeros(3) if cold else self._velocity
         else:

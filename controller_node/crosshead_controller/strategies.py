@@ -28,8 +28,9 @@ import numpy as np
 
 from crosshead_model.dynamics import dynamics_terms, friction
 from crosshead_model.geometry import RobotModel
-from crosshead_model.redundancy_resolution import (RESOLUTION_METHODS, Resolution, check_sign_pattern,
-                                                   min_peak_coordinate, oriented_null_direction, resolve)
+from crosshead_model.redundancy_resolution import (RESOLUTION_METHODS, Resolution, Resolver,
+                                                   check_sign_pattern, min_peak_coordinate,
+                                                   oriented_null_direction)
 
 from .errors import SettingsError
 from .strategy import COMMON_SETTINGS, ControlInput, GainSpec
@@ -119,6 +120,8 @@ class StrategyBase:
         self.bumpless_time = _scalar(s.get("bumpless_time", 0.05), "bumpless_time", high=10.0)
         self.gains = {k: parse_gain(spec, s.get(k, spec.default), f"gains.{self.name}.{k}")
                       for k, spec in self.GAINS.items()}
+        self._resolver = Resolver(self.redundancy, limit=self.limit, sign=self.sign,
+                                  min_magnitude=self.min_magnitude, preload=self.preload)
         self._decay = float(np.exp(-self.period / self.bumpless_time)) if self.bumpless_time > 0 else 0.0
         self._offset = np.zeros(4)
         self.saturated = np.zeros(4, dtype=bool)
@@ -163,12 +166,13 @@ class StrategyBase:
         self.saturated = over
         if not over.any():
             return desired
+        # only on saturation: the rest of this method may allocate
         if self.centralized:
             # first use the redundancy: the same platform force with a smaller peak
             n = oriented_null_direction(inp.jacobian, self.sign)
             t = min_peak_coordinate(desired / self.limit, n / self.limit)
             shifted = desired + t * n
-            if np.all(np.abs(shifted) <= self.limit):
+            if (np.abs(shifted) <= self.limit).all():
                 self.saturated = np.zeros(4, dtype=bool)
                 return shifted
             desired = shifted
@@ -178,8 +182,7 @@ class StrategyBase:
         return np.clip(desired, -self.limit, self.limit)
 
     def _distribute(self, inp: ControlInput, force: np.ndarray, offset: np.ndarray | None) -> np.ndarray:
-        res = resolve(inp.jacobian, force, method=self.redundancy, offset=offset, limit=self.limit,
-                      sign=self.sign, min_magnitude=self.min_magnitude, preload=self.preload)
+        res = self._resolver(inp.jacobian, force, offset)
         self.resolution = res
         return res.torques
 
@@ -363,6 +366,7 @@ class IdcStrategy(_AccelerationLaw):
 
     def _init_states(self) -> None:
         self._z = np.zeros(3)
+        self._integrating = bool((self.gains["ki"] > 0).any())
 
     def _acceleration(self, inp, terms) -> np.ndarray:
         e, ed = inp.pose - inp.ref_pose, inp.velocity - inp.ref_velocity
@@ -370,7 +374,7 @@ class IdcStrategy(_AccelerationLaw):
 
     def _update(self, inp, desired, applied) -> None:
         ki = self.gains["ki"]
-        if not np.any(ki > 0):
+        if not self._integrating:
             return
         dq = np.linalg.solve(self._last_terms.mass, inp.jacobian.T @ (applied - desired))
         e = inp.pose - inp.ref_pose

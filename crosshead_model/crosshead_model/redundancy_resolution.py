@@ -23,9 +23,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
+from numba import njit
 
 from . import kernels
+from .kernels import solve3_spd
+
+#: Route the 4x3 case through the compiled kernel (tests switch it off to check both paths).
+_compiled = True
 
 #: Names accepted for the ``redundancy`` setting.
 RESOLUTION_METHODS = ("min_norm", "antibacklash", "min_peak", "preload")
@@ -39,7 +46,8 @@ class Resolution:
         torques: (4,) [N m], J^T (torques - offset) = F up to round-off.
         feasible: the criterion's constraints hold (antibacklash sign and magnitude, and the
             torque limit when one was given). When False the torques are the best effort:
-            for antibacklash the t that maximises the worst sign margin.
+            for antibacklash the t that maximises the worst constraint margin (sign margins
+            and, when limited, the distance to the limit); otherwise the criterion's t.
         null_coordinate: t, the amount along ``direction`` [N m].
         direction: the unit null-space vector n (4,) used.
         margin: for antibacklash min_i (S_i u_i) - m [N m] (>= 0 when feasible); for the
@@ -71,7 +79,7 @@ def check_sign_pattern(sign, drives: int = 4) -> np.ndarray:
     s = np.asarray(sign, dtype=float).reshape(-1)
     if s.shape != (drives,):
         raise ValueError(f"sign pattern must have {drives} entries, got {s.size}")
-    if not np.all(np.abs(s) == 1.0):
+    if not (np.abs(s) == 1.0).all():
         raise ValueError(f"sign pattern entries must be +1 or -1, got {s.tolist()}")
     return s
 
@@ -160,19 +168,23 @@ def min_peak_coordinate(base, n) -> float:
     return float(t[np.argmin(peaks)])
 
 
-def _best_sign_margin(base: np.ndarray, n: np.ndarray, sign: np.ndarray) -> float:
-    """t maximising min_i S_i (base_i + t n_i) (concave piecewise linear in t)."""
-    a, b = sign * base, sign * n
-    if np.all(b > 0) or np.all(b < 0):
-        # unbounded: any large |t| works; take the t that just reaches the slowest line
-        return 0.0
+def _best_effort(base: np.ndarray, n: np.ndarray, sign: np.ndarray, min_magnitude: float,
+                 limit: np.ndarray | None) -> float:
+    """t maximising the worst constraint margin: min over S_i u_i - m and, with a limit,
+    lim_i - |u_i| (concave piecewise linear in t; the optimum is at a crossing of two lines)."""
+    c = [sign * base - min_magnitude]
+    d = [sign * n]
+    if limit is not None:
+        c += [limit - base, limit + base]
+        d += [-n, n]
+    c, d = np.concatenate(c), np.concatenate(d)
     cands = [0.0]
-    for i in range(a.size):
-        for k in range(i + 1, a.size):
-            if abs(b[i] - b[k]) > 1e-15:
-                cands.append((a[k] - a[i]) / (b[i] - b[k]))
+    for i in range(c.size):
+        for k in range(i + 1, c.size):
+            if abs(d[i] - d[k]) > 1e-15:
+                cands.append((c[k] - c[i]) / (d[i] - d[k]))
     t = np.asarray(cands)
-    worst = np.min(a[None, :] + t[:, None] * b[None, :], axis=1)
+    worst = np.min(c[None, :] + t[:, None] * d[None, :], axis=1)
     return float(t[np.argmax(worst)])
 
 
@@ -200,6 +212,10 @@ def resolve(jac, force, *, method: str = "min_norm", offset=None, limit=None, si
     if method not in RESOLUTION_METHODS:
         raise ValueError(f"unknown redundancy method {method!r}; valid: {', '.join(RESOLUTION_METHODS)}")
     s = None if sign is None else check_sign_pattern(sign, np.shape(jac)[0])
+    if method == "antibacklash" and s is None:
+        raise ValueError("antibacklash needs a sign pattern (4 entries of +1/-1)")
+    if np.shape(jac) == (4, 3) and _compiled:
+        return _resolve_compiled(jac, force, method, offset, limit, s, min_magnitude, preload)
     n = oriented_null_direction(jac, s)
     offset = None if offset is None else np.asarray(offset, dtype=float)
     u0 = min_norm_base(jac, force)
@@ -236,7 +252,7 @@ def resolve(jac, force, *, method: str = "min_norm", offset=None, limit=None, si
             t = min(max(0.0, lo), hi)
         else:
             feasible = False
-            t = _best_sign_margin(base, n, s)
+            t = _best_effort(base, n, s, min_magnitude, lim)
             message = (f"no torques with sign pattern {s.astype(int).tolist()} and |u_i| >= {min_magnitude:g} N m"
                        + (" within the drive limit" if lim is not None else "") + " make this platform force")
         u = base + t * n
@@ -256,6 +272,232 @@ def resolve(jac, force, *, method: str = "min_norm", offset=None, limit=None, si
         u = base + t * n
     return Resolution(u, feasible, t, n, margin, message)
 
+
+# -- compiled fast path for the Crosshead's 4x3 case ---------------------------------------------
+_METHOD_CODES = {name: k for k, name in enumerate(RESOLUTION_METHODS)}
+
+
+@njit(cache=True, error_model="numpy")
+def _resolve_4x3(jac, force, offset, limit, sign, method, orient_by_sign, min_mag, preload, use_limit,
+                 u_out, n_out):  # pragma: no cover - compiled
+    """The 1-D resolution of ``resolve`` for J (4, 3) in one compiled call.
+
+    Writes the torques to u_out and the oriented null direction to n_out; returns
+    (t, feasible, margin, status) with status 0 ok, 1 J rank deficient.
+    """
+    a = jac
+    m12 = a[1, 0] * (a[2, 1] * a[3, 2] - a[2, 2] * a[3, 1]) - a[1, 1] * (a[2, 0] * a[3, 2] - a[2, 2] * a[3, 0]) \
+        + a[1, 2] * (a[2, 0] * a[3, 1] - a[2, 1] * a[3, 0])
+    m02 = a[0, 0] * (a[2, 1] * a[3, 2] - a[2, 2] * a[3, 1]) - a[0, 1] * (a[2, 0] * a[3, 2] - a[2, 2] * a[3, 0]) \
+        + a[0, 2] * (a[2, 0] * a[3, 1] - a[2, 1] * a[3, 0])
+    m01 = a[0, 0] * (a[1, 1] * a[3, 2] - a[1, 2] * a[3, 1]) - a[0, 1] * (a[1, 0] * a[3, 2] - a[1, 2] * a[3, 0]) \
+        + a[0, 2] * (a[1, 0] * a[3, 1] - a[1, 1] * a[3, 0])
+    m00 = a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]) - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0]) \
+        + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0])
+    n_out[0], n_out[1], n_out[2], n_out[3] = m12, -m02, m01, -m00
+    norm = math.sqrt(m12 * m12 + m02 * m02 + m01 * m01 + m00 * m00)
+    if norm == 0.0:
+        return 0.0, False, math.nan, 1
+    flip = False
+    if orient_by_sign:
+        flip = (n_out[0] * sign[0] + n_out[1] * sign[1] + n_out[2] * sign[2] + n_out[3] * sign[3]) < 0.0
+    else:
+        big = 0
+        for i in range(1, 4):
+            if abs(n_out[i]) > abs(n_out[big]):
+                big = i
+        flip = n_out[big] < 0.0
+    scale = -1.0 / norm if flip else 1.0 / norm
+    for i in range(4):
+        n_out[i] *= scale
+    # u0 = J (J^T J)^-1 F by Cholesky of the 3x3 normal matrix
+    g = np.empty((3, 3))
+    for r in range(3):
+        for c in range(3):
+            acc = 0.0
+            for i in range(4):
+                acc += a[i, r] * a[i, c]
+            g[r, c] = acc
+    w = np.empty(3)
+    solve3_spd(g, force, w)
+    base = np.empty(4)
+    noff = 0.0
+    for i in range(4):
+        base[i] = a[i, 0] * w[0] + a[i, 1] * w[1] + a[i, 2] * w[2] + offset[i]
+        noff += n_out[i] * offset[i]
+    inf = math.inf
+    feasible = True
+    lower = np.empty(4)
+    upper = np.empty(4)
+    if method == 1:   # antibacklash
+        for i in range(4):
+            if sign[i] > 0:
+                lower[i], upper[i] = min_mag, inf
+            else:
+                lower[i], upper[i] = -inf, -min_mag
+    else:
+        for i in range(4):
+            lower[i], upper[i] = -inf, inf
+    if use_limit:
+        for i in range(4):
+            lower[i] = max(lower[i], -limit[i])
+            upper[i] = min(upper[i], limit[i])
+    lo, hi = -inf, inf
+    for i in range(4):
+        d = n_out[i]
+        if abs(d) < 1e-15:
+            if base[i] < lower[i] - 1e-12 or base[i] > upper[i] + 1e-12:
+                lo, hi = inf, -inf
+            continue
+        t1, t2 = (lower[i] - base[i]) / d, (upper[i] - base[i]) / d
+        if t1 > t2:
+            t1, t2 = t2, t1
+        lo, hi = max(lo, t1), min(hi, t2)
+    if method == 0:
+        t = -noff
+    elif method == 3:
+        t = preload - noff
+    elif method == 2:
+        t = 0.0
+        best = inf
+        for k in range(-1, 4):
+            for j in range(k + 1, 4):
+                for sgn in (-1.0, 1.0):
+                    if k < 0:
+                        den = n_out[j]
+                        cand = -base[j] / den if abs(den) > 1e-15 else 0.0
+                    else:
+                        den = n_out[k] - sgn * n_out[j]
+                        if abs(den) <= 1e-15:
+                            continue
+                        cand = (sgn * base[j] - base[k]) / den
+                    peak = 0.0
+                    for i in range(4):
+                        peak = max(peak, abs(base[i] + cand * n_out[i]))
+                    if peak < best:
+                        best, t = peak, cand
+    else:
+        t = 0.0
+    if lo <= hi:
+        t = min(max(t, lo), hi)
+    elif method == 1 or use_limit:
+        feasible = False
+        if method == 1:
+            # best effort: the t maximising the worst constraint margin (sign margins
+            # S_i u_i - m, and lim_i -+ u_i when limited); concave piecewise linear in t
+            nl = 12 if use_limit else 4
+            c = np.empty(12)
+            dd = np.empty(12)
+            for i in range(4):
+                c[i], dd[i] = sign[i] * base[i] - min_mag, sign[i] * n_out[i]
+                c[4 + i], dd[4 + i] = limit[i] - base[i], -n_out[i]
+                c[8 + i], dd[8 + i] = limit[i] + base[i], n_out[i]
+            best = -inf
+            t = 0.0
+            for k in range(nl):
+                for j in range(k, nl):
+                    if j == k:
+                        cand = 0.0
+                    else:
+                        den = dd[k] - dd[j]
+                        if abs(den) <= 1e-15:
+                            continue
+                        cand = (c[j] - c[k]) / den
+                    worst = inf
+                    for i in range(nl):
+                        worst = min(worst, c[i] + cand * dd[i])
+                    if worst > best:
+                        best, t = worst, cand
+    margin = math.nan
+    for i in range(4):
+        u_out[i] = base[i] + t * n_out[i]
+    if method == 1:
+        margin = inf
+        for i in range(4):
+            margin = min(margin, sign[i] * u_out[i] - min_mag)
+    elif use_limit:
+        margin = inf
+        for i in range(4):
+            margin = min(margin, limit[i] - abs(u_out[i]))
+    return t, feasible, margin, 0
+
+
+_ZEROS4 = np.zeros(4)
+_ONES4 = np.ones(4)
+
+
+def _resolve_compiled(jac, force, method, offset, limit, sign, min_magnitude, preload) -> Resolution:
+    j = np.ascontiguousarray(jac, dtype=float)
+    f = np.ascontiguousarray(force, dtype=float).reshape(3)
+    off = _ZEROS4 if offset is None else np.ascontiguousarray(offset, dtype=float).reshape(4)
+    lim = _ONES4 if limit is None else np.ascontiguousarray(np.broadcast_to(np.asarray(limit, dtype=float), (4,)))
+    sg = _ONES4 if sign is None else sign
+    u, n = np.empty(4), np.empty(4)
+    t, feasible, margin, status = _resolve_4x3(j, f, off, lim, sg, _METHOD_CODES[method], sign is not None,
+                                               float(min_magnitude), float(preload), limit is not None, u, n)
+    if status:
+        raise ValueError("J has rank below its column count: no unique null direction")
+    message = "" if feasible else _infeasible_message(method, sign, min_magnitude, limit is not None)
+    return Resolution(u, bool(feasible), float(t), n, float(margin), message)
+
+
+
+class Resolver:
+    """A redundancy resolution with its settings checked once, for the control loop.
+
+    ``Resolver(method, limit=..., sign=..., min_magnitude=..., preload=...)(jac, force,
+    offset)`` equals ``resolve(jac, force, method=..., offset=offset, ...)`` for the 4x3 case
+    (any other shape goes through ``resolve``), without re-validating per call.
+
+    Raises:
+        ValueError: unknown method, bad sign pattern or limit, antibacklash without a pattern.
+    """
+
+    def __init__(self, method: str = "min_norm", *, limit=None, sign=None, min_magnitude: float = 0.0,
+                 preload: float = 0.0):
+        if method not in RESOLUTION_METHODS:
+            raise ValueError(f"unknown redundancy method {method!r}; valid: {', '.join(RESOLUTION_METHODS)}")
+        self.method = method
+        self.sign = None if sign is None else check_sign_pattern(sign)
+        if method == "antibacklash" and self.sign is None:
+            raise ValueError("antibacklash needs a sign pattern (4 entries of +1/-1)")
+        if limit is None:
+            self.limit = None
+        else:
+            lim = np.ascontiguousarray(np.broadcast_to(np.asarray(limit, dtype=float), (4,)))
+            if not (np.isfinite(lim).all() and (lim > 0).all()):
+                raise ValueError(f"limit must be positive, got {lim.tolist()}")
+            self.limit = lim
+        if not (np.isfinite(min_magnitude) and min_magnitude >= 0):
+            raise ValueError(f"min_magnitude must be >= 0, got {min_magnitude}")
+        self.min_magnitude = float(min_magnitude)
+        self.preload = float(preload)
+        self._code = _METHOD_CODES[method]
+        self._sign = _ONES4 if self.sign is None else self.sign
+        self._limit = _ONES4 if self.limit is None else self.limit
+
+    def __call__(self, jac: np.ndarray, force: np.ndarray, offset: np.ndarray | None = None) -> Resolution:
+        if jac.shape != (4, 3) or not _compiled:
+            return resolve(jac, force, method=self.method, offset=offset, limit=self.limit, sign=self.sign,
+                           min_magnitude=self.min_magnitude, preload=self.preload)
+        u, n = np.empty(4), np.empty(4)
+        t, feasible, margin, status = _resolve_4x3(
+            jac, force, _ZEROS4 if offset is None else offset, self._limit, self._sign, self._code,
+            self.sign is not None, self.min_magnitude, self.preload, self.limit is not None, u, n)
+        if status:
+            raise ValueError("J has rank below its column count: no unique null direction")
+        message = ""
+        if not feasible:
+            message = _infeasible_message(self.method, self.sign, self.min_magnitude, self.limit is not None)
+        return Resolution(u, bool(feasible), float(t), n, float(margin), message)
+
+
+def _infeasible_message(method: str, sign, min_magnitude: float, limited: bool) -> str:
+    if method == "antibacklash":
+        return (f"no torques with sign pattern {np.asarray(sign).astype(int).tolist()} and |u_i| >= "
+                f"{min_magnitude:g} N m" + (" within the drive limit" if limited else "")
+                + " make this platform force")
+    return "the platform force needs more than the drive limit on some drive"
 
 # -- general LP formulations -----------------------------------------------------------------
 @dataclass(frozen=True)

@@ -1,6 +1,7 @@
 """End to end through the ROS nodes in separate processes: sim_node and controller_node in
 lockstep (DESIGN §3), a trajectory from this test, ground truth checked against it by stamp.
 """
+import os
 import signal
 import subprocess
 import sys
@@ -25,11 +26,15 @@ DOMAIN = 38
 BIN = Path(sys.executable).parent
 
 
+# a namespace of this test alone: other runs on the same domain cannot cross-talk
+NAMESPACE = f"/e2e_{os.getpid()}"
+
+
 def _start(executable, params, env):
     exe = BIN / executable
     if not exe.exists():
         pytest.skip(f"{exe} is not installed")
-    args = [str(exe), "--ros-args", "--log-level", "warn"]
+    args = [str(exe), "--ros-args", "--log-level", "warn", "-r", f"__ns:={NAMESPACE}"]
     for k, v in params.items():
         args += ["-p", f"{k}:={v}"]
     return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -53,7 +58,7 @@ def test_sim_and_controller_nodes_track_a_trajectory_in_lockstep():
     duration = traj.end_time + 0.1
     procs = []
     with ros_context(DOMAIN) as ctx:
-        probe = rclpy.create_node("e2e_probe", context=ctx)
+        probe = rclpy.create_node("e2e_probe", namespace=NAMESPACE, context=ctx)
         poses, commands = [], []
         probe.create_subscription(PoseStamped, "ground_truth/pose", poses.append,
                                   QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE))

@@ -140,3 +140,21 @@ def test_unknown_method_lists_the_valid_ones():
 def test_antibacklash_needs_a_pattern():
     with pytest.raises(ValueError, match="sign pattern"):
         resolve(jacobian(GEOMETRY, (0.0, 0.0, 0.0)), np.zeros(3), method="antibacklash")
+
+
+@pytest.mark.parametrize("method", ["min_norm", "antibacklash", "min_peak", "preload"])
+def test_compiled_path_equals_the_numpy_path(jac, method, monkeypatch):
+    import crosshead_model.redundancy_resolution as rr
+    cases = [(RNG.normal(size=3) * np.array([20.0, 20.0, 1.0]), RNG.normal(size=4) * 0.2) for _ in range(6)]
+    cases.append((np.array([400.0, 0.0, 0.0]), np.zeros(4)))        # beyond the limit
+    kwargs = dict(method=method, limit=15.0, sign=SIGN, min_magnitude=0.4, preload=1.2)
+    fast = [rr.resolve(jac, f, offset=o, **kwargs) for f, o in cases]
+    resolver = rr.Resolver(method, limit=15.0, sign=SIGN, min_magnitude=0.4, preload=1.2)
+    held = [resolver(jac, f, o) for f, o in cases]
+    monkeypatch.setattr(rr, "_compiled", False)
+    slow = [rr.resolve(jac, f, offset=o, **kwargs) for f, o in cases]
+    for a, b, c in zip(fast, slow, held):
+        np.testing.assert_allclose(a.torques, b.torques, atol=1e-9)
+        np.testing.assert_allclose(c.torques, b.torques, atol=1e-9)
+        assert a.feasible == b.feasible == c.feasible and a.message == b.message
+        np.testing.assert_allclose(a.direction, b.direction, atol=1e-12)
