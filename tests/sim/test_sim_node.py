@@ -7,7 +7,6 @@ import time
 
 import numpy as np
 import pytest
-import rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -300,7 +299,8 @@ def test_markers_at_30_hz_of_sim_time(ctx):
 
 # -- free run ------------------------------------------------------------------------------------
 def test_free_run_holds_the_command_and_the_watchdog_zeroes_it(ctx):
-    sim = make_sim(ctx, mode="free_run", watchdog_timeout=0.02)
+    # half real time: the probe in the same executor keeps up even on a loaded machine
+    sim = make_sim(ctx, mode="free_run", watchdog_timeout=0.02, real_time_factor=0.5)
     probe = Probe(ctx)
     with executor_for(ctx, sim, probe) as ex:
         connected(ex, probe, probe.forward)

@@ -9,9 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import rclpy
 from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.srv import SetParameters
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_srvs.srv import Trigger
 
 import ros_helpers
 from ros_helpers import executor_for, spin_until
@@ -131,6 +133,19 @@ def test_sim_process_stops_cleanly_on_a_signal(tmp_path, sig):
             driver = TorqueDriver(context=ctx)
             with executor_for(ctx, driver) as ex:
                 assert spin_until(ex, lambda: len(driver.answered) >= 50, 60.0), sim.log
+                # the services answer from the node's own executor
+                params = driver.create_client(SetParameters, "/sim_node/set_parameters")
+                reset = driver.create_client(Trigger, "/reset")
+                assert spin_until(ex, lambda: params.service_is_ready() and reset.service_is_ready(), 10.0)
+                future = params.call_async(SetParameters.Request(
+                    parameters=[Parameter("stop_timeout", value=0.01).to_parameter_msg()]))
+                assert spin_until(ex, future.done, 10.0)
+                result = future.result().results[0]
+                assert not result.successful and "command_timeout" in result.reason
+                answered = len(driver.answered)
+                future = reset.call_async(Trigger.Request())
+                assert spin_until(ex, future.done, 10.0) and future.result().success
+                assert spin_until(ex, lambda: len(driver.answered) >= answered + 20, 10.0)
                 sim.proc.send_signal(sig)
                 assert spin_until(ex, lambda: sim.proc.poll() is not None, 20.0), sim.log
         assert sim.wait(10) == 0, sim.log
