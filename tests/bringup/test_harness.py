@@ -109,3 +109,12 @@ def test_a_run_that_leaves_the_workspace_stops_with_the_reason():
     res = run(load_plant(), None, settings, duration=1.0, initial_velocity=(3.0, 0.0, 0.0))
     assert res.error is not None and "workspace" in res.error
     assert res.steps < 500 and res.pose.shape == (res.steps, 3)
+
+
+def test_a_scenario_name_is_planned_at_the_control_period():
+    pytest.importorskip("crosshead_planner.scenarios")
+    res = run(load_plant(), "stadium", ControllerSettings(strategy="idc"), duration=0.6)
+    assert res.error is None and res.steps == 300
+    assert np.ptp(res.reference[:, 0]) > 0.01          # the approach to (-0.05, -0.05) has begun
+    with pytest.raises(TypeError, match="reference must be"):
+        run(load_plant(), 42, ControllerSettings(), duration=0.01)

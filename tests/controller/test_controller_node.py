@@ -3,6 +3,7 @@ counted, parameters validated, estop and reset, trajectory following through mes
 
 Every test has its own rclpy Context on a domain id of this suite's range (30-39).
 """
+import itertools
 import math
 
 import numpy as np
@@ -25,7 +26,7 @@ from crosshead_model.trajectory import Trajectory
 from crosshead_sim.plant_simulator import PlantSimulator
 from ros_helpers import executor_for, ros_context, spin_until
 
-DOMAINS = iter(range(30, 36))
+DOMAINS = itertools.cycle(range(30, 37))
 
 
 @pytest.fixture
@@ -175,3 +176,28 @@ def test_follows_a_trajectory_through_messages(graph):
         sim.step(np.asarray(commands[k].effort))
     assert np.linalg.norm(sim.pose[:2] - goal[:2]) < 1e-3
     assert abs(sim.pose[2] - goal[2]) < 5e-3
+
+
+def test_missing_joint_states_give_zero_effort_and_are_said(ctx):
+    """Free-run with ros2_control: the forward command goes to zero when states stop."""
+    from std_msgs.msg import Float64MultiArray
+    node = ControllerNode(context=ctx, parameter_overrides=[
+        Parameter("publish_effort_commands", value=True), Parameter("state_timeout", value=0.1)])
+    probe = rclpy.create_node("probe", context=ctx)
+    efforts = []
+    probe.create_subscription(Float64MultiArray, "effort_controller/commands", efforts.append, 50)
+    states = probe.create_publisher(JointState, "joint_states", 50)
+    g = load_robot().geometry
+    with executor_for(ctx, node, probe) as executor:
+        assert spin_until(executor, lambda: states.get_subscription_count() > 0
+                          and probe.count_publishers("effort_controller/commands") > 0, timeout_sec=10.0)
+        states.publish(_state(2_000_000, drive_angles(g, (0.0, 0.0, 0.0))))
+        states.publish(_state(4_000_000, drive_angles(g, (0.002, 0.0, 0.0))))
+        assert spin_until(executor, lambda: len(efforts) >= 2, timeout_sec=5.0)
+        assert np.max(np.abs(efforts[1].data)) > 0.1
+        assert spin_until(executor, lambda: node.watchdog_events == 1 and len(efforts) >= 4, timeout_sec=5.0)
+        assert np.all(np.asarray(efforts[-1].data) == 0.0)
+        status = node.diagnostics_status()
+        assert status.level == DiagnosticStatus.WARN and "no joint_states" in status.message
+        states.publish(_state(6_000_000, drive_angles(g, (0.002, 0.0, 0.0))))
+        assert spin_until(executor, lambda: node.last_status == "ok", timeout_sec=5.0)

@@ -90,23 +90,36 @@ class RunResult:
         return mask
 
 
-def _trajectories(reference) -> list[Trajectory]:
-    """Accept a Trajectory, something with a ``trajectory`` attribute (a planned scenario),
-    a sequence of those, or None (hold the start pose)."""
+def plan_scenario(scenario, model: RobotModel, *, period: float = 0.002) -> Trajectory:
+    """The planner's trajectory for a scenario (a DESIGN §9 name or a crosshead_planner
+    Scenario), with knots every control period and the scenario's torque allowance and hold."""
+    from crosshead_planner.planner import PlannerSettings, plan_path
+    from crosshead_planner.scenarios import get_scenario
+    sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
+    settings = PlannerSettings(period=period, knot_period=period, torque_fraction=sc.torque_fraction)
+    return plan_path(sc.path(), sc.limits, model, settings=settings, hold=sc.hold).trajectory
+
+
+def _trajectories(reference, model: RobotModel | None = None, period: float = 0.002) -> list[Trajectory]:
+    """Accept a Trajectory, a scenario name or planner Scenario (planned with ``model``),
+    something with a ``trajectory`` attribute (a plan result), a sequence of those, or None
+    (hold the start pose)."""
     if reference is None:
         return []
     if isinstance(reference, Trajectory):
         return [reference]
+    if isinstance(reference, str) or (hasattr(reference, "limits") and hasattr(reference, "path")):
+        return [plan_scenario(reference, model, period=period)]
     traj = getattr(reference, "trajectory", None)
     if isinstance(traj, Trajectory):
         return [traj]
     if isinstance(reference, (list, tuple)):
         out: list[Trajectory] = []
         for item in reference:
-            out.extend(_trajectories(item))
+            out.extend(_trajectories(item, model, period))
         return out
-    raise TypeError(f"reference must be a Trajectory, an object with .trajectory or a list of them, "
-                    f"got {type(reference).__name__}")
+    raise TypeError(f"reference must be a Trajectory, a scenario, an object with .trajectory or a list of "
+                    f"them, got {type(reference).__name__}")
 
 
 def run(plant: PlantSpec, reference=None, settings: ControllerSettings | None = None, *,
@@ -118,8 +131,9 @@ def run(plant: PlantSpec, reference=None, settings: ControllerSettings | None = 
 
     Args:
         plant: the true robot (e.g. ``crosshead_model.plant.load_plant()``).
-        reference: Trajectory, planned scenario (an object with ``.trajectory``), list of
-            them, or None.
+        reference: Trajectory; scenario name (e.g. "stadium") or crosshead_planner Scenario,
+            planned here with the nominal model at the control period; a plan result (an
+            object with ``.trajectory``); a list of those; or None (hold).
         settings: controller settings; ``settings.period`` is overridden by ``period`` when
             given.
         duration: sim time to run [s]; default: until the last trajectory's end + 0.2 s
@@ -142,7 +156,7 @@ def run(plant: PlantSpec, reference=None, settings: ControllerSettings | None = 
         settings = settings.replace(period=float(period))
     period = settings.period
     nominal = plant.nominal if nominal is None else nominal
-    trajs = _trajectories(reference)
+    trajs = _trajectories(reference, nominal, period)
     if initial_pose is None:
         initial_pose = trajs[0].positions[0] if trajs else np.zeros(3)
     if duration is None:
