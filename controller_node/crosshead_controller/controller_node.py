@@ -29,6 +29,7 @@ from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -53,6 +54,14 @@ def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
     elif spec.low is not None and isinstance(spec.default, int) and not isinstance(spec.default, bool):
         d.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
     return d
+
+
+def _expected(spec: ParameterSpec) -> str:
+    kind = {bool: "a bool", int: "an integer", float: "a double", str: "a string"}.get(type(spec.default))
+    if isinstance(spec.default, list):
+        kind = f"a list of {len(spec.default)} doubles (write 1.0, not 1)"
+    rng = f" in [{spec.low:g}, {spec.high:g}]" if spec.low is not None else ""
+    return f"{kind}{rng}"
 
 
 class Throttle:
@@ -86,7 +95,12 @@ class ControllerNode(Node):
         self.specs = {s.name: s for s in parameter_specs(self.model.geometry)}
         for spec in self.specs.values():
             if spec.name != "robot_file":
-                self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+                try:
+                    self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+                except ParameterException as exc:
+                    override = getattr(self, "_parameter_overrides", {}).get(spec.name)
+                    got = repr(override.value) if override is not None else str(exc)
+                    raise ValueError(f"parameter {spec.name}: expected {_expected(spec)}, got {got}") from None
         self.values = {name: self.get_parameter(name).value for name in self.specs}
         settings = settings_from_values(self.values)
         self.model = self.model.with_geometry(geometry_from_values(self.model, self.values))
@@ -102,7 +116,8 @@ class ControllerNode(Node):
         self._pending: tuple[dict[str, Any], Any, Any] | None = None
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+        # depth 5: replans published in quick succession are all seen (the latest start wins)
+        latched = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.pub_command = self.create_publisher(JointState, "drive_commands", reliable)
         self.pub_effort = (self.create_publisher(Float64MultiArray, "effort_controller/commands", reliable)

@@ -110,7 +110,7 @@ def test_centralized_strategies_make_no_internal_torque(stadium_runs):
     assert metrics(stadium_runs["pid_joint"])["torque"]["internal_rms_Nm"] > 0.5
 
 
-@pytest.mark.parametrize("name", ["pid_joint_projected", "idc", "smc"])
+@pytest.mark.parametrize("name", STRATEGIES)
 def test_strategies_work_at_the_papers_10_ms(plant, name):
     traj = circle_trajectory(cruise=0.8, knot_period=0.01)
     result = run(plant, traj, ControllerSettings(strategy=name), period=0.01)
