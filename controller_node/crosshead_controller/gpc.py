@@ -91,8 +91,8 @@ class GpcSettings:
     friction: str = "frozen"
     rank_tolerance: float = 1e-10
     qp_penalty_floor: float = 1e-12
-    qp_eps_abs: float = 1e-7
-    qp_eps_rel: float = 1e-7
+    qp_eps_abs: float = 1e-8
+    qp_eps_rel: float = 1e-8
     qp_max_iter: int = 4000
     qp_polish: bool = True
     always_solve_qp: bool = False

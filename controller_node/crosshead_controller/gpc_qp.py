@@ -117,9 +117,13 @@ class TriangularQP:
                  max_iter: int, polish: bool = True):
         self.n = n
         self.increments = increments
+        # scaling = 0: z is already normalised (see ``solve``) and the Hessian is the identity;
+        # OSQP's Ruiz equilibration then only spoils the conditioning (measured: 5-20x more
+        # iterations and failures with it). A fixed adaptive-rho interval keeps the iterates,
+        # and so the closed loop, independent of machine speed (OSQP's default times itself).
         self.settings = dict(eps_abs=eps_abs, eps_rel=eps_rel, max_iter=max_iter, polishing=polish,
                              verbose=False, warm_starting=True, check_termination=5,
-                             polish_refine_iter=3)
+                             polish_refine_iter=3, scaling=0, adaptive_rho_interval=25)
         rows = 2 * n if increments else n
         pattern = np.zeros((rows, n), dtype=bool)
         pattern[:n] = np.triu(np.ones((n, n), dtype=bool))
