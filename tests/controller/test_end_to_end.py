@@ -102,3 +102,15 @@ def test_sim_and_controller_nodes_track_a_trajectory_in_lockstep():
     assert np.max(err) < 1.0e-3, f"max tracking error {np.max(err) * 1e3:.3f} mm"
     print(f"end to end: {steps} steps in {wall:.1f} s wall (rtf {duration / wall:.2f}), "
           f"max error {np.max(err) * 1e3:.3f} mm")
+
+
+@pytest.mark.parametrize("param,expect", [("antibacklash_sign:=[1,-1,1,-1]", "list of 4 doubles"),
+                                          ("strategy:=bogus", "strategy must be one of")])
+def test_controller_node_refuses_bad_startup_parameters_with_a_reason(param, expect):
+    exe = BIN / "controller_node"
+    if not exe.exists():
+        pytest.skip(f"{exe} is not installed")
+    proc = subprocess.run([str(exe), "--ros-args", "-p", param], env=ros_env(DOMAIN), capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2
+    assert expect in proc.stderr
