@@ -220,3 +220,22 @@ def test_strategies_respect_the_drive_limit(name):
     inp = _input((0.03, -0.02, 0.1), (0.0, 0.0, 0.0), velocity=(1.0, -0.5, 2.0))
     u = strategy.step(inp)
     assert np.max(np.abs(u)) <= 2.0 + 1e-12 and strategy.saturated.any()
+
+
+def test_infeasible_antibacklash_and_clamped_references_are_reported():
+    plant = load_plant()
+    settings = ControllerSettings(strategy="idc", redundancy="antibacklash", antibacklash_sign=(1, -1, 1, 1),
+                                  workspace_upper=(0.005, 0.12, 0.6))
+    ctrl = Controller(plant.nominal, settings)
+    ctrl.set_trajectory(Trajectory.hold((0.02, 0.0, 0.0), start_time=0.01))     # beyond x <= 5 mm
+    sim = PlantSimulator(plant)
+    messages = set()
+    for _ in range(100):
+        r = sim.read()
+        out = ctrl.step(sim.time, r.positions, r.velocities)
+        messages.add(out.message)
+        sim.step(out.torques)
+    assert ctrl.counters["resolution_infeasible"] > 0 and ctrl.counters["clamped"] > 0
+    assert any("sign pattern [1, -1, 1, 1]" in m for m in messages)
+    assert any("clamped" in m for m in messages)
+    assert sim.pose[0] < 0.0055          # it went to the clamped reference, not beyond
