@@ -178,7 +178,7 @@ def main() -> None:
 
     def plan(name, model):
         sc = get_scenario(name)
-        return plan_path(sc.path(), sc.limits, model, hold=sc.hold)
+        return plan_path(sc.path(), sc.limits, model, hold=sc.hold).trajectory
 
     print("\n## Closed loop: calibrated from an idc run of `calibration`, then idc on `stadium`\n")
     nominal = plant.nominal

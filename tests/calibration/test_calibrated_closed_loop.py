@@ -22,7 +22,7 @@ from crosshead_calibration.scoring import parameter_report  # noqa: E402
 
 def plan(name, model):
     scenario = get_scenario(name)
-    return plan_path(scenario.path(), scenario.limits, model, hold=scenario.hold)
+    return plan_path(scenario.path(), scenario.limits, model, hold=scenario.hold).trajectory
 
 
 @pytest.mark.timeout(240)
