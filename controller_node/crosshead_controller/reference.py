@@ -175,15 +175,20 @@ class ReferenceFollower:
             self.clamped_count += 1
         return ref
 
+    def sample_many(self, times, *, clamp: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """References at many times (M,) -> three (M, 3) arrays, clamped unless ``clamp`` is
+        False (then exactly what the trajectories and the hold say); counts nothing."""
+        pos, vel, acc = self._raw(np.asarray(times, dtype=float))
+        if clamp:
+            out = (pos < self.lower) | (pos > self.upper)
+            np.clip(pos, self.lower, self.upper, out=pos)
+            vel[out] = 0.0
+            acc[out] = 0.0
+        return pos, vel, acc
+
     def preview(self, time: float, steps: int, step_period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """References at time + k step_period, k = 1..steps: three (steps, 3) arrays, clamped."""
-        times = float(time) + step_period * np.arange(1, int(steps) + 1)
-        pos, vel, acc = self._raw(times)
-        out = (pos < self.lower) | (pos > self.upper)
-        np.clip(pos, self.lower, self.upper, out=pos)
-        vel[out] = 0.0
-        acc[out] = 0.0
-        return pos, vel, acc
+        return self.sample_many(float(time) + step_period * np.arange(1, int(steps) + 1))
 
     def _clamp(self, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray) -> Reference:
         out = (pos < self.lower) | (pos > self.upper)

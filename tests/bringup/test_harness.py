@@ -118,3 +118,14 @@ def test_a_scenario_name_is_planned_at_the_control_period():
     assert np.ptp(res.reference[:, 0]) > 0.01          # the approach to (-0.05, -0.05) has begun
     with pytest.raises(TypeError, match="reference must be"):
         run(load_plant(), 42, ControllerSettings(), duration=0.01)
+
+
+def test_tracking_is_measured_against_the_plan_not_the_clamped_reference():
+    """A plan beyond the soft limit: the controller follows the clamped reference, and the
+    metrics show the distance to the plan."""
+    from crosshead_model.trajectory import Trajectory
+    settings = ControllerSettings(strategy="idc", workspace_upper=(0.005, 0.12, 0.6))
+    res = run(load_plant(), Trajectory.hold((0.02, 0.0, 0.0), start_time=0.0), settings, duration=0.5,
+              initial_pose=(0.0, 0.0, 0.0))
+    assert np.allclose(res.planned[:, 0], 0.02) and np.allclose(res.reference[:, 0], 0.005)
+    assert metrics(res)["tracking"]["e_xy_max_mm"] > 14.0

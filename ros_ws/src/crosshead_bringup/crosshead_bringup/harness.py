@@ -21,6 +21,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from crosshead_controller.controller import Controller, ControllerSettings
+from crosshead_controller.reference import ReferenceFollower
 from crosshead_model.geometry import RobotModel
 from crosshead_model.plant import PlantSpec
 from crosshead_model.trajectory import Trajectory
@@ -37,7 +38,10 @@ class RunResult:
     Attributes:
         t: stamps (N,) [s].
         pose: true platform pose (N, 3) (the sim's ground truth, for evaluation only).
-        reference: reference pose the controller used (N, 3) (NaN where it did not run the law).
+        reference: reference pose the controller used (N, 3) (NaN where it did not run the law;
+            clamped to the soft workspace limits).
+        planned: the planner's reference at each stamp (N, 3): the trajectories (latest start
+            wins) or the start pose before any, unclamped; DESIGN §7 tracking uses this.
         torques: commanded torques (N, 4) [N m] (as the controller sent them, within the limit).
         estimated_pose: the controller's FK estimate (N, 3).
         positions: encoder readings (N, 4) [rad].
@@ -55,6 +59,7 @@ class RunResult:
     t: np.ndarray
     pose: np.ndarray
     reference: np.ndarray
+    planned: np.ndarray
     torques: np.ndarray
     estimated_pose: np.ndarray
     positions: np.ndarray
@@ -213,7 +218,12 @@ def run(plant: PlantSpec, reference=None, settings: ControllerSettings | None = 
         k = steps
     wall = _time.perf_counter() - wall0
     n = k
-    return RunResult(t[:n], pose[:n], ref[:n], torques[:n], est[:n], positions[:n], resid[:n], sat[:n],
+    planner = ReferenceFollower()
+    planner.hold(initial_pose)
+    for tr in trajs:
+        planner.add(tr)
+    planned = planner.sample_many(t[:n], clamp=False)[0]
+    return RunResult(t[:n], pose[:n], ref[:n], planned, torques[:n], est[:n], positions[:n], resid[:n], sat[:n],
                      ctime[:n], status[:n], period, settings.strategy, settings, nominal, plant, wall, error,
                      applied)
 

@@ -60,8 +60,10 @@ def internal_torques(nominal: RobotModel, poses: np.ndarray, torques: np.ndarray
 
 
 def tracking_errors(result) -> tuple[np.ndarray, np.ndarray]:
-    """e_xy [m] and e_psi [rad] per step (N,), NaN where no reference was used."""
-    diff = np.asarray(result.pose) - np.asarray(result.reference)
+    """e_xy [m] and e_psi [rad] per step (N,): ground truth against the planner's reference
+    (``result.planned``; the controller's ``reference`` when a series has no plan)."""
+    planned = getattr(result, "planned", None)
+    diff = np.asarray(result.pose) - np.asarray(result.reference if planned is None else planned)
     return np.hypot(diff[:, 0], diff[:, 1]), np.abs(diff[:, 2])
 
 
