@@ -41,7 +41,8 @@ def test_run_records_every_series_per_step(result):
 def test_metrics_have_the_design_keys_and_sane_values(result):
     m = metrics(result)
     assert set(m) == {"tracking", "torque", "loop"}
-    assert {"e_xy_max_mm", "e_xy_rms_mm", "e_psi_max_mrad", "e_psi_rms_mrad", "kinematic_floor_mm"} <= set(m["tracking"])
+    assert {"e_xy_max_mm", "e_xy_rms_mm", "e_psi_max_mrad", "e_psi_rms_mrad", "kinematic_floor_mm",
+            "kinematic_floor_psi_mrad"} <= set(m["tracking"])
     assert {"peak_Nm", "internal_rms_Nm", "saturated_fraction", "tv_per_s"} <= set(m["torque"])
     assert {"rtf", "controller_step_us_p50", "controller_step_us_p99", "missed_steps"} <= set(m["loop"])
     t = m["tracking"]

@@ -9,7 +9,8 @@ Definitions:
 - tracking error: true pose (ground truth) against the reference, both at the same stamp;
   e_xy in mm, e_psi in mrad; max and RMS.
 - kinematic floor: max over the run of |FK_nominal(encoder readings) - true pose| (position,
-  mm): what even a perfect controller using the same model would make.
+  mm; ``kinematic_floor_psi_mrad`` the same for psi): what even a perfect controller using
+  the same model would make.
 - internal torque: |(I - J J^+) u| with the nominal J at the FK pose [N m].
 - smoothness: total variation of u per second, sum_k sum_i |u_i(k+1) - u_i(k)| / duration.
 - compute time: p50 and p99 of the controller step [us]; rtf = sim time / wall time.
@@ -125,6 +126,7 @@ def metrics(result, nominal: RobotModel | None = None, *, start: float | None = 
             "e_psi_max_mrad": _max(e_psi) * 1e3,
             "e_psi_rms_mrad": _rms(e_psi) * 1e3,
             "kinematic_floor_mm": _max(floor) * 1e3,
+            "kinematic_floor_psi_mrad": _max(np.abs(fk[:, 2] - pose[:, 2])) * 1e3,
         },
         "torque": {
             "peak_Nm": float(np.max(np.abs(u))) if u.size else float("nan"),
