@@ -102,6 +102,7 @@ def test_model_based_strategies_stay_within_0p2_mm_of_the_kinematic_floor(stadiu
     t = metrics(stadium_runs[name])["tracking"]
     assert t["kinematic_floor_mm"] > 0.1                 # the plant's errors do show
     assert t["e_xy_max_mm"] < t["kinematic_floor_mm"] + 0.2
+    assert t["e_psi_max_mrad"] < t["kinematic_floor_psi_mrad"] + 0.5
 
 
 def test_centralized_strategies_make_no_internal_torque(stadium_runs):
