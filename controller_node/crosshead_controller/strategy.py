@@ -32,6 +32,12 @@ class ControlInput:
         ref_drive_angles: IK of ``ref_pose`` with the controller's model (4,) (drive-space
             strategies use it as their set-point).
         ref_drive_rates: J(ref_pose) ref_velocity (4,).
+        ref_drive_accelerations: J(ref_pose) ref_acceleration + J_dot ref_velocity (4,), or
+            None when the caller does not provide it.
+        torque_limit: the drive limit in force (4,) [N m], or None (the model's).
+
+    ``drive_rates`` are the drives' reported rates, or J velocity when the drives report
+    none (absent or NaN).
     """
 
     time: float
