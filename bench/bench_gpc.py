@@ -38,19 +38,20 @@ def main(horizons=(5, 10, 15, 20), period=0.002, duration=None):
     traj = stadium_fast_trajectory(model)
     print(f"GPC step time [us], Ts = {period * 1e3:g} ms, stadium_fast stand-in "
           f"({traj.duration:.2f} s), default plant, penalty 1e-5 relative")
-    print(f"{'N':>3} {'variant':<15} {'p50':>8} {'p99':>8} {'max':>8} {'QP solves':>10} "
-          f"{'QP iter p50':>11} {'fallbacks':>9} {'e_xy max mm':>11}")
+    print("wall = perf_counter around step(); cpu = thread CPU time of the step (excludes preemption)")
+    print(f"{'N':>3} {'variant':<15} {'wall p50':>8} {'wall p99':>8} {'cpu p50':>8} {'cpu p99':>8} "
+          f"{'cpu max':>8} {'QP solves':>10} {'QP iter/solve':>13} {'fallbacks':>9} {'e_xy max mm':>11}")
     for n in horizons:
         for name, extra in VARIANTS.items():
             strat = GpcStrategy(model, {"horizon": n, **extra})
             res = run_closed_loop(strat, traj, period=period, duration=duration)
             d = strat.diagnostics
-            us = res.step_us
+            us, cpu = res.step_us, res.step_cpu_us
             solves = d["qp_solves"]
             it50 = d["qp_iterations"] / solves if solves else 0.0
             print(f"{n:>3} {name:<15} {np.percentile(us, 50):8.0f} {np.percentile(us, 99):8.0f} "
-                  f"{us.max():8.0f} {solves:>10} {it50:>11.0f} {d['fallbacks']:>9} "
-                  f"{res.metrics['e_xy_max_mm']:>11.3f}")
+                  f"{np.percentile(cpu, 50):8.0f} {np.percentile(cpu, 99):8.0f} {cpu.max():8.0f} "
+                  f"{solves:>10} {it50:>13.0f} {d['fallbacks']:>9} {res.metrics['e_xy_max_mm']:>11.3f}")
     parts(model, period)
 
 
@@ -109,16 +110,18 @@ def parts(model, period, n=10, repeat=400):
     def t_step():
         strat.step(inp)
 
-    print(f"\nparts of one step, N = {n} (p50 / p99 [us] over {repeat} calls)")
+    print(f"\nparts of one step, N = {n} over {repeat} calls: wall p50, wall p99, cpu p50, cpu p99 [us]")
     for name, fn in [("linearise+discretise+G,f+stack (compiled)", t_assemble),
                      ("  + QR solve", t_qr), ("min-norm solve (lambda = 0, gelsy)", t_min_norm),
                      ("full step with OSQP (limits binding)", t_step)]:
-        ts = []
+        ts, cs = [], []
         for _ in range(repeat):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             fn()
             ts.append(time.perf_counter() - t0)
-        print(f"  {name:<45} {np.percentile(ts, 50) * 1e6:8.0f} {np.percentile(ts, 99) * 1e6:8.0f}")
+            cs.append(time.thread_time() - c0)
+        print(f"  {name:<45} {np.percentile(ts, 50) * 1e6:8.0f} {np.percentile(ts, 99) * 1e6:8.0f} "
+              f"{np.percentile(cs, 50) * 1e6:8.0f} {np.percentile(cs, 99) * 1e6:8.0f}")
 
 
 if __name__ == "__main__":

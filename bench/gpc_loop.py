@@ -167,7 +167,12 @@ def stadium_fast_trajectory(model: RobotModel | None = None, *, fraction: float 
 # -- the loop ---------------------------------------------------------------------------------
 @dataclass
 class LoopResult:
-    """Arrays (K samples) and the DESIGN §7 metrics of one closed-loop run."""
+    """Arrays (K samples) and the DESIGN §7 metrics of one closed-loop run.
+
+    ``step_us`` is the wall time of each strategy step, ``step_cpu_us`` its thread CPU time
+    (the same without the time the OS gave to other processes: on a shared machine the wall
+    p99 measures the neighbours as much as the code).
+    """
 
     time: np.ndarray
     pose: np.ndarray
@@ -176,6 +181,7 @@ class LoopResult:
     estimate: np.ndarray
     step_us: np.ndarray
     failed: str = ""
+    step_cpu_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
     metrics: dict = field(default_factory=dict)
 
 
@@ -256,6 +262,7 @@ def run_closed_loop(strategy, traj: Trajectory, *, period: float = 0.002, durati
     out_u = np.zeros((steps, 4))
     out_est = np.zeros((steps, 3))
     out_us = np.zeros(steps)
+    out_cpu = np.zeros(steps)
     guess = None
     failed = ""
     first = True
@@ -278,9 +285,10 @@ def run_closed_loop(strategy, traj: Trajectory, *, period: float = 0.002, durati
         if first:
             strategy.reset(inp, np.zeros(4))
             first = False
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         u = strategy.step(inp)
         out_us[k] = (time.perf_counter() - t0) * 1e6
+        out_cpu[k] = (time.thread_time() - c0) * 1e6
         out_t[k], out_pose[k], out_ref[k], out_u[k], out_est[k] = t, sim.pose, rq, u, fk.pose
         if not np.all(np.isfinite(u)):
             failed = f"non-finite torque at t = {t:.3f}"
@@ -294,6 +302,7 @@ def run_closed_loop(strategy, traj: Trajectory, *, period: float = 0.002, durati
             failed = str(exc)
             break
     n = k + 1
-    res = LoopResult(out_t[:n], out_pose[:n], out_ref[:n], out_u[:n], out_est[:n], out_us[:n], failed)
+    res = LoopResult(out_t[:n], out_pose[:n], out_ref[:n], out_u[:n], out_est[:n], out_us[:n], failed,
+                     step_cpu_us=out_cpu[:n])
     res.metrics = _metrics(res, model, model.drives.torque_limit, period)
     return res

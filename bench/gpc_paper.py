@@ -50,8 +50,8 @@ def planned(name, period, torque_fraction=None):
     return plan_path(sc.path(), sc.limits, MODEL, settings=settings, hold=sc.hold).trajectory
 
 
-def closed_loop(plant, traj, strategy, period, gains=None):
-    cs = ControllerSettings(strategy=strategy, period=period)
+def closed_loop(plant, traj, strategy, period, gains=None, torque_limit=None):
+    cs = ControllerSettings(strategy=strategy, period=period, torque_limit=torque_limit)
     if gains:
         cs = cs.with_gains(strategy, **gains)
     plant_spec = PLANTS[plant]()
@@ -70,14 +70,23 @@ def closed_loop(plant, traj, strategy, period, gains=None):
 
 
 def overshoot(res, traj) -> float:
-    """Largest distance of the true position from the final reference point after the
-    reference has stopped (the stop's overshoot and settling) [mm]."""
+    """Largest distance of the true position from where it finally settles, after the
+    reference has stopped (the stop's overshoot and ringing; the constant offset of the
+    kinematic floor is not counted) [mm]."""
     t = np.asarray(res.t)
-    after = t >= traj.end_time - 1e-9
+    motion_end = traj.end_time
+    stop = np.flatnonzero(np.all(np.abs(traj.velocities) < 1e-9, axis=1) & (np.arange(traj.num_knots) > 0))
+    if stop.size:
+        # the first knot of the final rest
+        rest = stop[-1]
+        while rest > 0 and np.all(np.abs(traj.velocities[rest - 1]) < 1e-9):
+            rest -= 1
+        motion_end = traj.start_time + rest * traj.knot_period
+    after = t >= motion_end - 1e-9
     if not np.any(after):
         return float("nan")
-    end = traj.positions[-1, :2]
-    return float(np.max(np.hypot(*(np.asarray(res.pose)[after, :2] - end).T)) * 1e3)
+    pos = np.asarray(res.pose)[after, :2]
+    return float(np.max(np.hypot(*(pos - pos[-1]).T)) * 1e3)
 
 
 def row(label, m, extra=""):
@@ -162,18 +171,21 @@ def table_character():
 
 def table_fast():
     period = 0.002
-    print("\n## 5. stadium_fast: constrained GPC vs IDC with saturation, default plant, Ts 2 ms")
-    for frac in (1.0, 1.5):
-        traj = planned("stadium_fast", period, torque_fraction=frac)
-        print(f"\nplanner torque fraction {frac} ({traj.duration:.2f} s)\n")
-        print(HEADER.format("strategy", " overshoot [mm] | QP solves | fallbacks |"))
+    traj = planned("stadium_fast", period)
+    print(f"\n## 5. stadium_fast ({traj.duration:.2f} s): constrained GPC vs IDC with saturation, "
+          f"default plant, Ts 2 ms")
+    for limit in (None, 10.0):
+        what = "drive limit 15 N m" if limit is None else \
+            f"controller torque limit {limit:g} N m (the plan needs up to 15 N m)"
+        print(f"\n{what}\n")
+        print(HEADER.format("strategy", " overshoot [mm] | QP solves | QP fallbacks |"))
         print("|---|---|---|---|---|---|---|---|---|---|---|")
         for label, strat, gains in [("idc (saturating)", "idc", None),
                                     ("gpc constrained", "gpc", None),
                                     ("gpc clipped", "gpc", {"constrained": 0.0}),
                                     ("gpc constrained, h = Ts", "gpc", {"prediction_multiple": 1.0}),
                                     ("gpc clipped, h = Ts", "gpc", {"prediction_multiple": 1.0, "constrained": 0.0})]:
-            _, m = closed_loop("default", traj, strat, period, gains)
+            _, m = closed_loop("default", traj, strat, period, gains, torque_limit=limit)
             d = m["diag"]
             print(row(label, m, f" {m['extra']['overshoot_mm']:.3f} | {d.get('qp_solves', '-')} | "
                                 f"{d.get('fallbacks', '-')} |"))
