@@ -77,6 +77,8 @@ class GpcSettings:
         antibacklash_sign: (4,) of +1/-1: the sign each drive's torque keeps (paper 001
             eqs. 8-10) when ``redundancy`` is "antibacklash".
         antibacklash_min: smallest |u_i| in the sign's direction [N m] (>= 0).
+        bumpless_time: after ``reset`` the first command equals the last one and the
+            difference to the optimum decays with this time constant [s] (0: none).
     """
 
     horizon: int = 10
@@ -101,6 +103,7 @@ class GpcSettings:
     redundancy: str = "min_norm"
     antibacklash_sign: Any = (1.0, -1.0, 1.0, -1.0)
     antibacklash_min: float = 0.0
+    bumpless_time: float = 0.0
 
     _INTS = ("horizon", "prediction_multiple", "qp_max_iter")
     _BOOLS = ("paper_units", "constrained", "feedforward", "qp_polish", "always_solve_qp")
@@ -146,7 +149,7 @@ class GpcSettings:
         integer("prediction_multiple", 1, 20)
         integer("qp_max_iter", 10, 100000)
         for name in ("penalty", "increment_penalty", "antibacklash_min", "rank_tolerance",
-                     "qp_penalty_floor", "qp_eps_abs", "qp_eps_rel", "period"):
+                     "qp_penalty_floor", "qp_eps_abs", "qp_eps_rel", "period", "bumpless_time"):
             nonneg(name)
         if self.friction not in FRICTION_MODES:
             raise SettingsError(f"friction must be one of {FRICTION_MODES}, got {self.friction!r}")
@@ -237,7 +240,8 @@ class GpcStrategy:
 
     name = "gpc"
     GAINS = GAINS
-    COMMON_SETTINGS = ("period", "torque_limit", "redundancy", "antibacklash_sign", "antibacklash_min")
+    COMMON_SETTINGS = ("period", "torque_limit", "redundancy", "antibacklash_sign", "antibacklash_min",
+                       "bumpless_time")
 
     def __init__(self, model: RobotModel, settings: Mapping[str, Any] | None = None):
         self.settings = GpcSettings.from_mapping(settings)
@@ -257,6 +261,8 @@ class GpcStrategy:
         self._ws: _Workspace | None = None
         self._last_command = np.zeros(4)
         self._plan: np.ndarray | None = None     # last optimal sequence (4N,)
+        self._offset = np.zeros(4)                # bumpless-transfer offset, decaying
+        self._take_offset = False
         self.diagnostics: dict[str, Any] = {}
         self._reset_counters()
 
@@ -266,6 +272,8 @@ class GpcStrategy:
         self._last_command = np.clip(np.asarray(last_command, dtype=float).reshape(4),
                                      -self.torque_limit, self.torque_limit)
         self._plan = None
+        self._offset[:] = 0.0
+        self._take_offset = self.settings.bumpless_time > 0
         if self._ws is not None:
             self._ws.qp_previous_step = False
             if self._ws.qp is not None:
@@ -336,8 +344,15 @@ class GpcStrategy:
             d["qp_skipped"] += 1
             ws.qp_previous_step = False
         self._plan = plan
-        u0 = np.clip(plan[:4], -self.torque_limit, self.torque_limit)
         d["saturated_steps"] += int(np.any(np.abs(plan[:4]) > self.torque_limit + 1e-9))
+        u0 = plan[:4]
+        if self._take_offset:
+            # bumpless transfer: start from the last command, approach the optimum
+            self._offset = u_prev - u0
+            self._take_offset = False
+        elif self._offset.any():
+            self._offset *= np.exp(-inp.period / self.settings.bumpless_time)
+        u0 = np.clip(u0 + self._offset, lo[:4], hi[:4])
         self._last_command = u0
         return u0.copy()
 

@@ -197,3 +197,17 @@ def test_relative_and_paper_units_give_the_same_law():
     np.testing.assert_allclose(u_abs, u_rel, rtol=1e-6, atol=1e-9)
     # sigma_max from the warm-started power iteration is the 2-norm of W G
     assert rel.diagnostics["sigma_max"] == pytest.approx(np.linalg.norm(rel._ws.wg, 2), rel=1e-6)
+
+
+def test_reset_is_bumpless_when_asked():
+    inp = _input([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.003, 0.0, 0.0], ramp=0.1)
+    last = np.array([2.0, -1.0, 0.5, 1.0])
+    free = GpcStrategy(MODEL, {})
+    free.reset(inp, last)
+    u_free = free.step(inp)
+    g = GpcStrategy(MODEL, {"bumpless_time": 0.01})
+    g.reset(inp, last)
+    np.testing.assert_allclose(g.step(inp), last, atol=1e-12)       # continues from the last command
+    u2 = g.step(inp)
+    # the offset decays by exp(-Ts / 10 ms) per step towards the optimum
+    assert np.linalg.norm(u2 - g._plan[:4]) == pytest.approx(np.exp(-0.2) * np.linalg.norm(last - u_free), rel=0.05)
