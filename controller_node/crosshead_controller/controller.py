@@ -363,7 +363,8 @@ class Controller:
         else:
             self._last_ref_drive = (ref, drive_ref)
         ref_angles, ref_rates, ref_accel, _ = drive_ref
-        meas_rates = rates if rates is not None and np.isfinite(rates).all() else est.jacobian @ est.velocity
+        # the drive rates the laws see follow velocity_source too: filtered J v when differenced
+        meas_rates = rates if est.velocity_from_rates else est.jacobian @ est.velocity
         follower, t_now = self.follower, stamp
         inp = ControlInput(
             time=stamp, period=self.settings.period, pose=est.pose, velocity=est.velocity,

@@ -246,3 +246,16 @@ def test_geometry_swap_without_torque_jump(plant, stadium, name):
     rough = run(plant, stadium, ControllerSettings(strategy=name, bumpless_time=0.0), duration=swap + 0.05,
                 events=[(swap, lambda c: c.set_geometry(true_geometry))])
     assert _max_jump(rough, swap) > 2 * _max_jump(result, swap)
+
+
+@pytest.mark.parametrize("name", ["idc", "pid_joint_projected"])
+def test_a_drive_without_tachometer_is_tracked_with_differenced_velocity(name):
+    """The drives difference their quantized readings (noisy rates). Estimating the velocity
+    from filtered FK differences instead keeps the tracking and smooths the torques."""
+    from crosshead_model.plant import generate_plant
+    plant = generate_plant(seed=1, velocity_source="differenced")
+    traj = circle_trajectory(cruise=0.5)
+    raw = metrics(run(plant, traj, ControllerSettings(strategy=name, velocity_source="rates")))
+    filtered = metrics(run(plant, traj, ControllerSettings(strategy=name, velocity_source="differenced")))
+    assert filtered["tracking"]["e_xy_max_mm"] < 1.5
+    assert filtered["torque"]["tv_per_s"] < 0.7 * raw["torque"]["tv_per_s"]
