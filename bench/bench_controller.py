@@ -6,6 +6,9 @@ law, redundancy resolution) is reported, plus the loop's real-time factor. Run w
 OPENBLAS_NUM_THREADS=1 on an otherwise idle machine for comparable figures:
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_controller.py [--period 0.002] [--duration 3]
+
+``--fighting-png PATH`` also draws the standstill fighting of paper 001 Figs. 5 and 8
+(internal torque of pid_joint against pid_joint_projected on the default plant).
 """
 from __future__ import annotations
 
@@ -42,6 +45,7 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=3.0, help="sim time per strategy [s]")
     p.add_argument("--strategies", default=",".join(STRATEGIES))
     p.add_argument("--redundancy", default="min_norm")
+    p.add_argument("--fighting-png", default=None, help="also plot the standstill fighting to this PNG")
     args = p.parse_args(argv)
     plant = load_plant()
     traj = reference(args.period)
@@ -54,7 +58,33 @@ def main(argv=None) -> int:
         ok = result.compute_time[result.status == "ok"] * 1e6
         p50, p99 = np.percentile(ok, [50, 99])
         print(f"{name:22s} {p50:9.1f} {p99:9.1f} {ok.max():9.1f} {result.duration / result.wall_time:9.2f}")
+    if args.fighting_png:
+        plot_fighting(plant, args.fighting_png)
     return 0
+
+
+def plot_fighting(plant, path: str, duration: float = 16.0) -> None:
+    """Internal torque and drive torques at standstill, pid_joint vs pid_joint_projected."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from crosshead_bringup.metrics import fk_poses, internal_torques
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=110, sharey=True)
+    for ax, name in zip(axes, ("pid_joint", "pid_joint_projected")):
+        r = run(plant, None, ControllerSettings(strategy=name), duration=duration)
+        internal = internal_torques(r.nominal, fk_poses(r.nominal, r.positions), r.torques)
+        for i in range(4):
+            ax.plot(r.t, r.torques[:, i], lw=1.0, label=f"u{i + 1}")
+        ax.plot(r.t, internal, "k--", lw=1.2, label="|(I - J J+) u|")
+        ax.set_title(f"{name} at standstill, default plant", fontsize=9)
+        ax.set_xlabel("t [s]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("torque [N m]")
+    axes[1].legend(fontsize=8, loc="center right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
