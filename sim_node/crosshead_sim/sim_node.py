@@ -32,6 +32,7 @@ run) the node instead exits with code 1.
 """
 from __future__ import annotations
 
+import signal
 import sys
 import time
 from typing import Any
@@ -45,6 +46,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
@@ -312,6 +314,8 @@ class SimNode(Node):
 
     def _drop(self, reason: str, message: str) -> None:
         self.dropped[reason] += 1
+        if reason == "not_running" and self.state == FINISHED:
+            return      # the controller's answer to the last state of a finished run: expected
         ok, suppressed = self.throttle.ready(reason, time.monotonic())
         if ok:
             more = f" ({suppressed} more since the last warning)" if suppressed else ""
@@ -504,11 +508,22 @@ def make_executor(context=None):
 def main(args=None) -> int:
     """Console script ``sim_node``: run the node until stopped, ``duration`` or a fault.
 
+    SIGINT and SIGTERM set a flag that the spin loop checks every 0.1 s at most; the node
+    then shuts down in order (backend deactivated, node and context destroyed). rclpy's own
+    signal handlers are not installed: shutting the context down under a spinning events
+    executor raised errors from inside rclpy 7.1.
+
     Returns:
         0 after SIGINT/SIGTERM or ``duration``; 1 after a fault in a run with ``duration``;
         2 when start-up fails (the message names the parameter).
     """
-    rclpy.init(args=args)
+    stop: list[int] = []
+
+    def on_signal(signum, frame):
+        stop.append(signum)
+
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = executor = None
     code = 0
     try:
@@ -517,18 +532,14 @@ def main(args=None) -> int:
         executor.add_node(node)
         # spin_once in a loop rather than spin_until_future_complete: with the events
         # executor of rclpy 7.1 the latter stopped dispatching after the first callback
-        while not node.done.done():
+        while not node.done.done() and not stop:
             executor.spin_once(timeout_sec=0.1)
-        code = node.done.result()
+        code = node.done.result() if node.done.done() else 0
     except StartupError as exc:
         print(f"sim_node: cannot start: {exc}", file=sys.stderr)
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
-    except Exception:
-        if rclpy.ok():
-            raise
-        code = 0        # SIGINT/SIGTERM during start-up invalidated the context: a normal stop
     finally:
         if node is not None:
             node.close()
@@ -537,6 +548,8 @@ def main(args=None) -> int:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return code
 
 
