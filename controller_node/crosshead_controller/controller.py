@@ -212,6 +212,7 @@ class Controller:
                          "saturated_steps": 0, "clamped": 0, "unreachable_reference": 0,
                          "resolution_infeasible": 0, "estop_steps": 0}
         self.last_residual = np.nan
+        self._note = ""
 
     # -- requests (applied between two steps) -------------------------------------------------------
     def configure(self, settings: ControllerSettings) -> None:
@@ -262,14 +263,17 @@ class Controller:
 
     def _apply_pending(self) -> None:
         if self._pending_model is not None:
-            self.model = self._pending_model
-            self._pending_model = None
-            self.estimator.set_model(self.model)
-            settings, _ = self._pending_settings if self._pending_settings else (self.settings, None)
-            self.strategy = settings.validate(self.model)
-            self.settings = settings
-            self._pending_settings = None
-            self._needs_reset = True
+            model, self._pending_model = self._pending_model, None
+            settings = self._pending_settings[0] if self._pending_settings else self.settings
+            try:
+                # the strategy is rebuilt on the new model (and reset below from the last command)
+                self._pending_settings = (settings, settings.validate(model))
+            except SettingsError as exc:
+                self.counters["geometry_refused"] = self.counters.get("geometry_refused", 0) + 1
+                self._note = f"geometry not applied: {exc}"
+            else:
+                self.model = model
+                self.estimator.set_model(model)
         if self._pending_settings is not None:
             settings, strategy = self._pending_settings
             self._pending_settings = None
@@ -332,6 +336,7 @@ class Controller:
             prev = self._last_output
             return dataclasses.replace(prev, status=REPEATED, compute_time=_time.perf_counter() - start)
 
+        self._note = ""
         self._apply_pending()
         try:
             est = self.estimator.update(stamp, phi, rates)
@@ -346,7 +351,7 @@ class Controller:
             self._reset_hold = False
         self.follower.prune(stamp)
         ref = self.follower.sample(stamp)
-        messages = []
+        messages = [self._note] if self._note else []
         if ref.was_clamped:
             self.counters["clamped"] += 1
             messages.append(f"reference clamped to the soft workspace limits on axes "

@@ -239,3 +239,19 @@ def test_infeasible_antibacklash_and_clamped_references_are_reported():
     assert any("sign pattern [1, -1, 1, 1]" in m for m in messages)
     assert any("clamped" in m for m in messages)
     assert sim.pose[0] < 0.0055          # it went to the clamped reference, not beyond
+
+
+def test_settings_and_geometry_requested_together_both_apply_at_the_next_step():
+    plant = load_plant()
+    ctrl = Controller(plant.nominal, ControllerSettings(strategy="idc"))
+    phi = drive_angles(plant.model.geometry, (0.0, 0.0, 0.0))
+    ctrl.step(0.0, phi)
+    ctrl.configure(ControllerSettings(strategy="smc", velocity_source="differenced",
+                                      workspace_upper=(0.1, 0.1, 0.5)))
+    ctrl.set_geometry(plant.model.geometry)
+    assert ctrl.strategy.name == "idc"                  # nothing changes between steps
+    out = ctrl.step(0.002, phi)
+    assert out.status == "ok"
+    assert ctrl.strategy.name == "smc" and ctrl.strategy.model.geometry is plant.model.geometry
+    assert ctrl.estimator.velocity_source == "differenced" and ctrl.follower.upper[0] == 0.1
+    np.testing.assert_allclose(out.estimate.pose, 0.0, atol=2e-5)     # FK with the true geometry
