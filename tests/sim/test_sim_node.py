@@ -268,8 +268,11 @@ def test_reset_returns_to_the_initial_pose_and_time_continues(ctx):
         assert spin_until(ex, lambda: sim.step == 32, 5.0)
 
 
-def test_duration_ends_the_run(ctx):
-    sim = make_sim(ctx, duration=0.02)
+def test_duration_ends_the_run_and_use_sim_time_does_not_stall_the_node(ctx):
+    # use_sim_time as a launch file may set it for every node: the sim is the clock's source
+    # and its timers (here the re-publish of state 0 to the late driver) run on the steady clock
+    sim = make_sim(ctx, duration=0.02, use_sim_time=True)
+    assert sim.get_parameter("use_sim_time").value is False
     driver = TorqueDriver(context=ctx)
     with executor_for(ctx, sim, driver) as ex:
         assert spin_until(ex, sim.done.done, 10.0)
