@@ -466,12 +466,13 @@ class CalibrationNode(Node):
             message = r.message
         elif self.state == "converged":
             message = f"converged ({r.rank}/{r.free_count} identified, {fit} samples)"
-            if self._apply_status:
-                message += "; " + ", ".join(f"{k} {v}" for k, v in self._apply_status.items())
-            elif self.counters["adopted"]:
-                message += "; adopted (apply is false)"
         else:
             message = f"estimating: {r.rank}/{r.free_count} identified, {fit} samples, not yet stable"
+        # What happened to the last adopted estimate stays visible while estimation goes on.
+        if self._apply_status:
+            message += "; last estimate adopted: " + ", ".join(f"{k} {v}" for k, v in self._apply_status.items())
+        elif self.counters["adopted"]:
+            message += "; last estimate adopted (apply is false)"
         if self.counters["apply_refused"]:
             level = DiagnosticStatus.WARN
         values = {
