@@ -10,7 +10,8 @@
    checked Python wrapper, and the cost inside the compiled integrator (RK4 time / number
    of evaluations).
 3. The lockstep loop through ROS between two processes: sim_node (its console script) and
-   a scripted torque driver in this process; steps per second and the driver's round trip
+   a scripted torque driver in this process (also listening to robot_markers, as a viewer
+   or the recorder would); steps per second and the driver's round trip
    (command sent -> next state received) p50/p99, for the sim node's executors.
 4. Free-run at real-time factor 1 with the driver answering: the wall-clock timer's tick
    interval p50/p99 (soft real-time jitter) and the achieved real-time factor, as the sim
@@ -142,6 +143,10 @@ def bench_lockstep(steps: int, sim_executor: str, driver_executor: str, domain: 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain)
     node = TorqueDriver(context=ctx)
+    # a viewer (or the recorder) listening to the markers, so that their cost is included
+    from visualization_msgs.msg import MarkerArray
+    markers = []
+    node.create_subscription(MarkerArray, "robot_markers", markers.append, 10)
     if driver_executor == "events":
         from rclpy.experimental import EventsExecutor
         ex = EventsExecutor(context=ctx)
@@ -171,7 +176,7 @@ def bench_lockstep(steps: int, sim_executor: str, driver_executor: str, domain: 
     p50, p99, _ = _percentiles(rt)
     print(f"  sim {sim_executor:6s} driver {driver_executor:6s}: {rate:7.0f} steps/s "
           f"(real-time factor {rate * PERIOD:4.2f}x)   round trip p50 {p50:6.0f} us   p99 {p99:6.0f} us"
-          f"   ({len(node.answered)} answers)")
+          f"   ({len(node.answered)} answers, {len(markers)} marker arrays)")
 
 
 def bench_free_run(seconds: float, domain: int) -> None:

@@ -263,9 +263,11 @@ class SimNode(Node):
         self.pub_joint_states.publish(msgs.joint_state)   # last: the controller answers at once
 
     def _publish_markers(self, t_ns: int) -> None:
-        points = self.backend.leg_points()
         step_ns = int(round(1e9 / self.values["marker_rate"]))
         self._next_marker_ns = max(self._next_marker_ns + step_ns, t_ns + 1)
+        if self.pub_markers.get_subscription_count() == 0:
+            return      # a MarkerArray costs about 0.5 ms to fill and publish: only for a listener
+        points = self.backend.leg_points()
         if points is not None:
             self._markers.fill(t_ns, *points)
             self.pub_markers.publish(self._markers.array)
