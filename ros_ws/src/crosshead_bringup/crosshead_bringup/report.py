@@ -13,6 +13,7 @@ convergence is reported.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from dataclasses import dataclass, field
@@ -161,23 +162,16 @@ def calibration_section(bag: SuiteBag, run: BagRun, settings: dict[str, Any], no
         out["status"] = diag.get("status", "")
     if not len(bag.calibration) or "seed" not in settings:
         return out
-    from crosshead_model.geometry import Geometry
     from crosshead_model.plant import load_plant
     try:
-        from crosshead_calibration.scoring import fk_pose_errors, parameter_report
+        from crosshead_calibration.scoring import report_section
     except ImportError:
         return out
-    overrides = {"seed": int(settings["seed"])}
-    plant = load_plant(settings.get("plant_file") or None, **overrides)
-    estimate = bag.calibration.values[-1, :28]
-    out.update(parameter_report(estimate, plant.model.geometry.to_vector(), nominal.geometry,
-                                nominal.encoder_resolution))
-    poses = run.pose[:: max(1, run.pose.shape[0] // 200)]
-    rng = np.random.default_rng(0)
-    before = fk_pose_errors(nominal.geometry, plant, poses, rng)
-    after = fk_pose_errors(Geometry.from_vector(estimate, elbow=nominal.geometry.elbow), plant, poses, rng)
-    out["fk_err_um_before"] = before.position_rms * 1e6
-    out["fk_err_um_after"] = after.position_rms * 1e6
+    plant = load_plant(settings.get("plant_file") or None, seed=int(settings["seed"]))
+    if settings.get("robot_file"):
+        plant = dataclasses.replace(plant, nominal=nominal)
+    # held-out poses off the run's path (the calibration package's test set), DESIGN §7 keys
+    out.update(report_section(bag.calibration.values[-1, :28], plant, converged=out["converged"]))
     return out
 
 

@@ -24,7 +24,8 @@ class RunError(RuntimeError):
 def planned_duration(settings: ScenarioSettings) -> float:
     """Sim time a run of the scenario needs: trajectory start, its duration, and a margin."""
     from crosshead_planner.scenarios import plan_scenario
-    plan = plan_scenario(settings.planner_scenario, period=settings.period, start_time=settings.start_time)
+    plan = plan_scenario(settings.planner_scenario, period=settings.period, start_time=settings.start_time,
+                         **settings.planner)
     return round(plan.trajectory.end_time + 0.1, 6)
 
 

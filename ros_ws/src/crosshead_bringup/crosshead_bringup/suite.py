@@ -32,6 +32,7 @@ class ScenarioSettings:
         strategy: default control strategy.
         controller: extra controller parameters.
         calibration_apply: let the calibration node apply its estimate during the run.
+        planner: extra planner parameters (e.g. laps).
         start_time: absolute sim time the trajectory starts at [s].
     """
 
@@ -41,6 +42,7 @@ class ScenarioSettings:
     strategy: str = "idc"
     controller: dict[str, Any] = field(default_factory=dict)
     calibration_apply: bool = False
+    planner: dict[str, Any] = field(default_factory=dict)
     start_time: float = 0.2
     description: str = ""
 
@@ -53,7 +55,8 @@ SCENARIOS: dict[str, ScenarioSettings] = {s.name: s for s in (
                      controller={"gains.gpc.horizon": 10.0, "gains.gpc.prediction_multiple": 1.0,
                                  "gains.gpc.penalty": 1e-10, "gains.gpc.paper_units": 1.0},
                      description="the GPC setting of the source paper: Ts 10 ms, N 10, lambda 1e-10"),
-    ScenarioSettings("calibration", "calibration", calibration_apply=True,
+    # two laps: one solve more than a single lap allows before the estimate converges
+    ScenarioSettings("calibration", "calibration", calibration_apply=True, planner={"laps": 2},
                      description="motion that excites every identifiable parameter; online calibration"),
     ScenarioSettings("circle", "circle"),
     ScenarioSettings("square", "square"),
@@ -75,7 +78,7 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
         "calibration_node": {**common, "apply": settings.calibration_apply,
                              **({"output_file": calibration_output} if calibration_output else {})},
         "planner_node": {**common, **model, "scenario": settings.planner_scenario,
-                         "start_time": settings.start_time, "period": settings.period},
+                         "start_time": settings.start_time, "period": settings.period, **settings.planner},
         "controller_node": controller,
         "sim_node": {**common, "mode": "lockstep", "period": settings.period, "seed": seed,
                      "plant_file": plant_file, "duration": duration, "wait_for_subscribers": 3},
