@@ -5,7 +5,8 @@ plant, the stadium_fast stand-in whose torques reach the drive limit):
 
 * ``unconstrained``: QR solve only, the optimum clipped at the limit;
 * ``constrained``: the production path: QR, then OSQP only when the optimum leaves the box;
-* ``qp_every_step``: OSQP on every step (``always_solve_qp``), the cost of the QP itself.
+* ``qp_every_step``: OSQP on every step (``always_solve_qp``), the cost of the QP itself;
+* ``binding``: h = Ts and a 10 N m torque limit, so that the limits bind often.
 
 The step time is the strategy's ``step`` alone (the loop precomputes the reference so that
 the preview costs a table lookup). A second table times the parts of one step. Prints
@@ -30,6 +31,8 @@ VARIANTS = {
     "unconstrained": {"constrained": False},
     "constrained": {},
     "qp_every_step": {"always_solve_qp": True},
+    # h = Ts and a 10 N m limit: the limits bind on a sizeable share of the steps
+    "binding": {"prediction_multiple": 1, "torque_limit": 10.0},
 }
 
 
