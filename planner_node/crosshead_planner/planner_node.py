@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 import rclpy
+from rclpy.clock import Clock, ClockType
 from builtin_interfaces.msg import Duration as DurationMsg
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -216,7 +217,9 @@ class PlannerNode(Node):
         self.create_subscription(PathMsg, "path_request", self._on_path_request,
                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.create_timer(float(self.values["diagnostics_period"]), self._publish_diagnostics)
+        # steady clock: with use_sim_time the node clock stands still until the first /clock
+        self.create_timer(float(self.values["diagnostics_period"]), self._publish_diagnostics,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._plan_initial()
 
     # -- configuration ---------------------------------------------------------------------

@@ -70,6 +70,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("publish_markers", True, "publish robot_markers (arms, joints, platform)"),
     ParameterSpec("marker_rate", 30.0, "robot_markers rate in sim time [Hz]", 0.1, 1000.0),
     ParameterSpec("diagnostics_period", 1.0, "/diagnostics period in wall time [s]", 0.05, 3600.0),
+    ParameterSpec("wait_for_subscribers", 0, "publish the first state only once joint_states has this many "
+                  "subscribers (controller, calibration, recorder: none of them misses the start)", 0, 1000, True),
+    ParameterSpec("start_delay", 0.5, "with wait_for_subscribers: wall time to wait after they are there, so "
+                  "a recorder's subscriptions to the other topics come up too [s]", 0.0, 600.0, True),
 )
 
 SPECS: dict[str, ParameterSpec] = {spec.name: spec for spec in PARAMETERS}

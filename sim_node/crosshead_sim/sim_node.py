@@ -149,6 +149,20 @@ class SimNode(Node):
                                              clock=self._steady)
         self._tick_timer = None
         self._gate_timer = None
+        self._wait_timer = None
+        self._subscribers_seen_at: float | None = None
+        if self.values["wait_for_subscribers"] > 0:
+            self.get_logger().info(f"waiting for {self.values['wait_for_subscribers']} subscriber(s) of "
+                                   f"joint_states before the first state")
+            self._wait_timer = self.create_timer(0.05, self._on_wait_timer, clock=self._steady)
+        else:
+            self._begin()
+        self.get_logger().info(
+            f"{self.mode}, Ts = {self.period} s, backend {self.values['backend']}"
+            + (f", {self.backend.simulator.substeps} substeps" if hasattr(self.backend, "simulator") else ""))
+
+    def _begin(self) -> None:
+        """Publish the first state and start the loop (lockstep gate or free-run ticks)."""
         self._publish_current()
         if self.mode == "lockstep":
             self.gate.published(self._stamp(), time.monotonic())
@@ -156,9 +170,19 @@ class SimNode(Node):
                                                  clock=self._steady)
         else:
             self._start_free_run()
-        self.get_logger().info(
-            f"{self.mode}, Ts = {self.period} s, backend {self.values['backend']}"
-            + (f", {self.backend.simulator.substeps} substeps" if hasattr(self.backend, "simulator") else ""))
+
+    def _on_wait_timer(self) -> None:
+        """Hold the start until the state's subscribers are there (then start_delay more)."""
+        now = time.monotonic()
+        if self._subscribers_seen_at is None:
+            if self.pub_joint_states.get_subscription_count() < self.values["wait_for_subscribers"]:
+                return
+            self._subscribers_seen_at = now
+        if now - self._subscribers_seen_at < self.values["start_delay"]:
+            return
+        self.destroy_timer(self._wait_timer)
+        self._wait_timer = None
+        self._begin()
 
     # -- set-up ------------------------------------------------------------------------------
     def _declare_parameters(self) -> dict[str, Any]:

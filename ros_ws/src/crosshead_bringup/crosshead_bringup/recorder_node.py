@@ -42,6 +42,7 @@ import rclpy
 import rclpy.exceptions
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -217,12 +218,16 @@ class RecorderNode(Node):
         from diagnostic_msgs.msg import DiagnosticArray
         self._diagnostics_publisher = self.create_publisher(
             DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        # Timers on the steady clock: with use_sim_time the node clock stands still until the
+        # first /clock, and discovery must run before that to catch the run's first messages.
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._discovery_timer = self.create_timer(
-            float(self.get_parameter('discovery_period').value), self.discover)
+            float(self.get_parameter('discovery_period').value), self.discover, clock=steady)
         self._diagnostics_timer = self.create_timer(
-            float(self.get_parameter('diagnostics_period').value), self.publish_diagnostics)
+            float(self.get_parameter('diagnostics_period').value), self.publish_diagnostics,
+            clock=steady)
         flush_period = float(self.get_parameter('flush_period').value)
-        self._flush_timer = (self.create_timer(flush_period, self.writer.flush)
+        self._flush_timer = (self.create_timer(flush_period, self.writer.flush, clock=steady)
                              if flush_period > 0.0 else None)
         self.get_logger().info(
             f'recording to {self.writer.bag_dir} '

@@ -205,12 +205,12 @@ def write_report(bag_dir: str | Path, out_dir: str | Path | None = None, *, scen
     rtf = _float(sim, "rtf", "real_time_factor")
     if rtf is not None:
         m["loop"]["rtf"] = rtf
-    missed = _float(sim, "republished", "republishes", "missed_steps")
+    missed = _float(sim, "republishes")   # states whose command did not come in time
     if missed is not None:
         m["loop"]["missed_steps"] = int(missed)
     ctrl = _latest_diagnostics(bag, "controller")
-    for key, names in (("controller_step_us_p50", ("compute_p50_us", "step_us_p50", "compute_time_p50_us")),
-                       ("controller_step_us_p99", ("compute_p99_us", "step_us_p99", "compute_time_p99_us"))):
+    for key, names in (("controller_step_us_p50", ("compute_us_p50",)),
+                       ("controller_step_us_p99", ("compute_us_p99",))):
         v = _float(ctrl, *names)
         if v is not None:
             m["loop"][key] = v

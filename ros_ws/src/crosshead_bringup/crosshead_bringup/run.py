@@ -125,11 +125,15 @@ def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain:
     progress = _Progress(duration)
     monitor = None
     try:
+        monitor = _ClockMonitor(domain, progress)
         for spec in nodes:
+            if spec.name == "sim_node":
+                # the sim starts the loop: first the controller (and the recorder) must hold
+                # the trajectory, or the controller would join a reference already under way
+                _wait_until_ready(sup, monitor, subscribers=2 if any(n.name == "recorder_node" for n in nodes) else 1)
             argv = find_executable(spec) + ["--ros-args", "-r", f"__ns:={NAMESPACE}", "-r", f"__node:={spec.name}",
                                             "--params-file", str(params_file)]
             sup.start(spec.name, argv)
-        monitor = _ClockMonitor(domain, progress)
         while True:
             monitor.spin(0.1)
             progress.draw()
@@ -147,6 +151,10 @@ def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain:
         print("\ncrosshead run: interrupted; stopping the nodes", file=sys.stderr)
         sup.stop_all()
         return 130
+    except RunError as exc:
+        print(f"crosshead run: {exc}", file=sys.stderr)
+        sup.stop_all()
+        return 1
     finally:
         if monitor is not None:
             monitor.close()
@@ -156,6 +164,23 @@ def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain:
         print(f"crosshead run: {name} exited with code {code} at shutdown (log: {sup.get(name).log_path})",
               file=sys.stderr)
     return 0
+
+
+def _wait_until_ready(sup: Supervisor, monitor: "_ClockMonitor", subscribers: int, timeout: float = 60.0) -> None:
+    """Wait until the planner publishes the trajectory and enough nodes subscribe to it."""
+    topic = f"{NAMESPACE}/trajectory"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        monitor.spin(0.05)
+        for name, code in sup.exited():
+            raise RunError(f"{name} stopped with exit code {code} during start-up; its last output:\n"
+                           f"{sup.tail(name)}\n(full log: {sup.get(name).log_path})")
+        node = monitor.node
+        if node.count_publishers(topic) >= 1 and node.count_subscribers(topic) >= subscribers:
+            monitor.spin(0.3)   # let the latched trajectory arrive
+            return
+    raise RunError(f"the planner's {topic} did not reach {subscribers} subscriber(s) within {timeout:.0f} s; "
+                   f"see the logs in {sup.log_dir}")
 
 
 class _ClockMonitor:
@@ -178,6 +203,10 @@ class _ClockMonitor:
             progress.sim_time = msg.clock.sec + 1e-9 * msg.clock.nanosec
 
         self._node.create_subscription(Clock, "/clock", on_clock, qos_profile_sensor_data)
+
+    @property
+    def node(self):
+        return self._node
 
     def spin(self, seconds: float) -> None:
         end = time.monotonic() + seconds
