@@ -294,17 +294,21 @@ class GpcStrategy:
         n = 4 * n_steps
         h = ws.step
         # reference w at t + h .. t + N h; feedforward torques at the interval midpoints
-        if s.feedforward:
-            poses, vels, accs = inp.preview(2 * n_steps, 0.5 * h)
-            w = poses[1::2]
-            u_ff = inverse_dynamics_batch(self.model, poses[0::2], vels[0::2], accs[0::2],
-                                          packed=self._packed).reshape(-1)
-            if not np.all(np.isfinite(u_ff)):
-                d["feedforward_invalid"] += 1
+        try:
+            if s.feedforward:
+                poses, vels, accs = (np.asarray(a, dtype=float) for a in inp.preview(2 * n_steps, 0.5 * h))
+                w = poses[1::2]
+                u_ff = inverse_dynamics_batch(self.model, poses[0::2], vels[0::2], accs[0::2],
+                                              packed=self._packed).reshape(-1)
+                if u_ff.shape != (n,) or not np.all(np.isfinite(u_ff)):
+                    d["feedforward_invalid"] += 1
+                    u_ff = ws.u_ff
+            else:
+                w = np.asarray(inp.preview(n_steps, h)[0], dtype=float)
                 u_ff = ws.u_ff
-        else:
-            w = inp.preview(n_steps, h)[0]
-            u_ff = ws.u_ff
+        except (ValueError, IndexError, TypeError):
+            d["bad_input"] += 1
+            return self._last_command.copy()
         if w.shape != (n_steps, 3) or not np.all(np.isfinite(w)):
             d["bad_input"] += 1
             return self._last_command.copy()
@@ -431,7 +435,12 @@ class GpcStrategy:
                 ws.qp.shift_dual()
             else:
                 ws.qp.clear_dual()
-        res = ws.qp.solve(r, c, lo, hi, guess)
+        try:
+            res = ws.qp.solve(r, c, lo, hi, guess)
+        except (ValueError, RuntimeError) as exc:   # OSQP refusing the data (e.g. l > u)
+            d["qp_solves"] += 1
+            d["qp_failures"] += 1
+            return self._fallback(plan, lo, hi, f"osqp: {exc}")
         d["qp_solves"] += 1
         d["qp_iterations"] += res.iterations
         d["qp_last_iterations"] = res.iterations

@@ -185,6 +185,18 @@ def test_nan_state_holds_the_last_command():
     assert g.diagnostics["bad_input"] == 1
 
 
+@pytest.mark.parametrize("feedforward", [False, True])
+def test_a_malformed_preview_holds_the_last_command(feedforward):
+    g = GpcStrategy(MODEL, {"feedforward": feedforward})
+    inp = _input([0, 0, 0], [0, 0, 0], [0.001, 0, 0])
+    g.reset(inp, np.array([0.5, 0.1, -0.2, 0.3]))
+    inp.preview = lambda n, h: (np.zeros((n - 1, 3)), np.zeros((n - 1, 3)), np.zeros((n - 1, 3)))
+    np.testing.assert_array_equal(g.step(inp), [0.5, 0.1, -0.2, 0.3])
+    inp.preview = lambda n, h: (np.full((n, 3), np.nan),) * 3
+    np.testing.assert_array_equal(g.step(inp), [0.5, 0.1, -0.2, 0.3])
+    assert g.diagnostics["bad_input"] + g.diagnostics["feedforward_invalid"] >= 2
+
+
 def test_relative_and_paper_units_give_the_same_law():
     inp = _input([0.0, 0.01, 0.0], [0.05, 0.0, 0.1], [0.002, 0.012, 0.02], ramp=0.1)
     rel = GpcStrategy(MODEL, {"penalty": 1e-6})
