@@ -6,7 +6,8 @@ plant, the stadium_fast stand-in whose torques reach the drive limit):
 * ``unconstrained``: QR solve only, the optimum clipped at the limit;
 * ``constrained``: the production path: QR, then OSQP only when the optimum leaves the box;
 * ``qp_every_step``: OSQP on every step (``always_solve_qp``), the cost of the QP itself;
-* ``binding``: h = Ts and a 10 N m torque limit, so that the limits bind often.
+* ``binding``: h = Ts and a 10 N m torque limit, so that the limits bind often;
+* ``binding_active_set``: the same with the exact active-set box solver instead of OSQP.
 
 The step time is the strategy's ``step`` alone (the loop precomputes the reference so that
 the preview costs a table lookup). A second table times the parts of one step. Prints
@@ -33,6 +34,7 @@ VARIANTS = {
     "qp_every_step": {"always_solve_qp": True},
     # h = Ts and a 10 N m limit: the limits bind on a sizeable share of the steps
     "binding": {"prediction_multiple": 1, "torque_limit": 10.0},
+    "binding_active_set": {"prediction_multiple": 1, "torque_limit": 10.0, "qp_solver": "active_set"},
 }
 
 
@@ -42,7 +44,7 @@ def main(horizons=(5, 10, 15, 20), period=0.002, duration=None):
     print(f"GPC step time [us], Ts = {period * 1e3:g} ms, stadium_fast stand-in "
           f"({traj.duration:.2f} s), default plant, penalty 1e-5 relative")
     print("wall = perf_counter around step(); cpu = thread CPU time of the step (excludes preemption)")
-    print(f"{'N':>3} {'variant':<15} {'wall p50':>8} {'wall p99':>8} {'cpu p50':>8} {'cpu p99':>8} "
+    print(f"{'N':>3} {'variant':<18} {'wall p50':>8} {'wall p99':>8} {'cpu p50':>8} {'cpu p99':>8} "
           f"{'cpu max':>8} {'QP solves':>10} {'QP iter/solve':>13} {'fallbacks':>9} {'e_xy max mm':>11}")
     for n in horizons:
         for name, extra in VARIANTS.items():
@@ -52,7 +54,7 @@ def main(horizons=(5, 10, 15, 20), period=0.002, duration=None):
             us, cpu = res.step_us, res.step_cpu_us
             solves = d["qp_solves"]
             it50 = d["qp_iterations"] / solves if solves else 0.0
-            print(f"{n:>3} {name:<15} {np.percentile(us, 50):8.0f} {np.percentile(us, 99):8.0f} "
+            print(f"{n:>3} {name:<18} {np.percentile(us, 50):8.0f} {np.percentile(us, 99):8.0f} "
                   f"{np.percentile(cpu, 50):8.0f} {np.percentile(cpu, 99):8.0f} {cpu.max():8.0f} "
                   f"{solves:>10} {it50:>13.0f} {d['fallbacks']:>9} {res.metrics['e_xy_max_mm']:>11.3f}")
     parts(model, period)

@@ -38,8 +38,10 @@ from crosshead_model.geometry import RobotModel
 
 from .errors import SettingsError
 from .gpc_model import FRICTION_MODES, PredictionModel, assemble, fill_stacked
-from .gpc_qp import TriangularQP, solve_min_norm, solve_qr, triangular_factor
+from .gpc_qp import BoxActiveSet, TriangularQP, solve_min_norm, solve_qr, triangular_factor
 from .strategy import ControlInput, GainSpec
+
+QP_SOLVERS = ("osqp", "active_set")
 
 
 
@@ -68,6 +70,9 @@ class GpcSettings:
         qp_eps_abs, qp_eps_rel: OSQP tolerances (in the normalised z of ``gpc_qp``).
         qp_max_iter: OSQP iteration cap (reaching it is a failure: fallback, counted).
         qp_polish: OSQP polishing.
+        qp_solver: "osqp" (the default) or "active_set": an exact primal active-set solve of
+            the torque box (``gpc_qp.BoxActiveSet``); with increment limits OSQP is used
+            whatever this says.
         always_solve_qp: run OSQP even when the unconstrained optimum is feasible (for tests
             and benchmarks; the answer agrees within the stated tolerance).
         period: the controller's Ts [s] (informational; the step uses ``ControlInput.period``).
@@ -97,6 +102,7 @@ class GpcSettings:
     qp_eps_rel: float = 1e-8
     qp_max_iter: int = 4000
     qp_polish: bool = True
+    qp_solver: str = "osqp"
     always_solve_qp: bool = False
     period: float = 0.002
     torque_limit: Any = None
@@ -151,6 +157,8 @@ class GpcSettings:
         for name in ("penalty", "increment_penalty", "antibacklash_min", "rank_tolerance",
                      "qp_penalty_floor", "qp_eps_abs", "qp_eps_rel", "period", "bumpless_time"):
             nonneg(name)
+        if self.qp_solver not in QP_SOLVERS:
+            raise SettingsError(f"qp_solver must be one of {QP_SOLVERS}, got {self.qp_solver!r}")
         if self.friction not in FRICTION_MODES:
             raise SettingsError(f"friction must be one of {FRICTION_MODES}, got {self.friction!r}")
         for name in self._BOOLS:
@@ -221,7 +229,9 @@ class _Workspace:
         self.hi: np.ndarray | None = None
         self.qp = None
         self.qp_previous_step = False
-        if s.constrained:
+        if s.constrained and s.qp_solver == "active_set" and strategy.increment_limit is None:
+            self.qp = BoxActiveSet(n, max_iter=max(50, min(s.qp_max_iter, 20 * n)))
+        elif s.constrained:
             self.qp = TriangularQP(n, increments=strategy.increment_limit is not None,
                                    eps_abs=s.qp_eps_abs, eps_rel=s.qp_eps_rel,
                                    max_iter=s.qp_max_iter, polish=s.qp_polish)
@@ -277,7 +287,7 @@ class GpcStrategy:
         if self._ws is not None:
             self._ws.qp_previous_step = False
             if self._ws.qp is not None:
-                self._ws.qp.clear_dual()
+                self._ws.qp.clear()
 
     def step(self, inp: ControlInput) -> np.ndarray:
         """Torques (4,) [N m] for this step, within the limits."""
@@ -432,9 +442,13 @@ class GpcStrategy:
             # QP, else zero (an interior optimum has no active constraint)
             guess = np.concatenate([self._plan[4:], self._plan[-4:]])
             if ws.qp_previous_step:
-                ws.qp.shift_dual()
+                ws.qp.shift()
             else:
-                ws.qp.clear_dual()
+                ws.qp.clear()
+        if isinstance(ws.qp, BoxActiveSet) and not ws.qp_previous_step:
+            # a fresh active set: guess the bounds the unconstrained optimum crosses
+            guess = np.clip(plan, lo[:n], hi[:n])
+            ws.qp.state[:] = np.where(plan < lo[:n], -1, np.where(plan > hi[:n], 1, 0))
         try:
             res = ws.qp.solve(r, c, lo, hi, guess)
         except (ValueError, RuntimeError) as exc:   # OSQP refusing the data (e.g. l > u)
@@ -445,7 +459,7 @@ class GpcStrategy:
         d["qp_iterations"] += res.iterations
         d["qp_last_iterations"] = res.iterations
         d["qp_last_status"] = res.status
-        d["qp_setups"] = ws.qp.setups
+        d["qp_setups"] = getattr(ws.qp, "setups", 0)
         if not res.ok or not np.all(np.isfinite(res.u)):
             d["qp_failures"] += 1
             return self._fallback(plan, lo, hi, res.status)

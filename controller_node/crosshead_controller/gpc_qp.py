@@ -195,14 +195,99 @@ class TriangularQP:
             u = np.full(n, np.nan)
         return QPResult(u, ok, status, int(res.info.iter), float(res.info.prim_res), float(res.info.dual_res))
 
-    def clear_dual(self) -> None:
+    def clear(self) -> None:
         """Forget the stored dual (the next warm start uses y = 0)."""
         self._y[:] = 0.0
 
-    def shift_dual(self) -> None:
+    def shift(self) -> None:
         """Shift the stored dual by one step (4 entries per block), as the primal is shifted."""
         n = self.n
         y = self._y
         for start in range(0, self._rows_total, n):
             block = y[start:start + n]
             block[:-4] = block[4:].copy()
+
+
+class BoxActiveSet:
+    """Exact primal active-set solve of min |R u - c|^2 s.t. lo <= u <= hi (box only).
+
+    An alternative to OSQP for the torque box (anti-backlash signs are bounds too; increment
+    limits are not, they need OSQP). From a feasible start (the warm start clipped into the
+    box, with the previous step's active bounds shifted by one step) each iteration solves
+    the least-squares problem in the free torques by QR (LAPACK), steps to the first bound
+    in the way or, at a subproblem optimum, frees the bound with the most negative
+    multiplier g_i = (R^T (R u - c))_i (sign-corrected). Exact to rounding; a few iterations
+    when warm.
+
+    Args:
+        n: number of torques (4N).
+        max_iter: iteration cap (a failure beyond it).
+    """
+
+    def __init__(self, n: int, *, max_iter: int = 200):
+        self.n = n
+        self.max_iter = max_iter
+        self.state = np.zeros(n, dtype=np.int8)     # 0 free, -1 at lo, +1 at hi
+
+    def clear(self) -> None:
+        self.state[:] = 0
+
+    def shift(self) -> None:
+        """Shift the active bounds by one step (4 entries), as the warm start is shifted."""
+        self.state[:-4] = self.state[4:].copy()
+
+    def solve(self, r: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+              u_guess: np.ndarray | None) -> QPResult:
+        n = self.n
+        lo, hi = lo[:n], hi[:n]
+        u = np.zeros(n) if u_guess is None else np.array(u_guess, dtype=float)
+        u = np.clip(u, lo, hi)
+        state = self.state
+        state[(state == -1) & (u > lo)] = 0
+        state[(state == 1) & (u < hi)] = 0
+        u[state == -1] = lo[state == -1]
+        u[state == 1] = hi[state == 1]
+        scale = max(1.0, float(np.max(np.abs(hi))))
+        it = 0
+        for it in range(1, self.max_iter + 1):
+            free = state == 0
+            k = int(free.sum())
+            if k:
+                rhs = c - r[:, ~free] @ u[~free]
+                a = np.empty((n, k + 1), order="F")
+                a[:, :k] = r[:, free]
+                a[:, k] = rhs
+                x, _qr, info = solve_qr(a, k)
+                if info != 0 or not np.all(np.isfinite(x)):
+                    return QPResult(np.full(n, np.nan), False, "active set: singular subproblem", it,
+                                    np.nan, np.nan)
+                p = np.zeros(n)
+                p[free] = x - u[free]
+            else:
+                p = np.zeros(n)
+            if np.max(np.abs(p)) <= 1e-12 * scale:
+                g = r.T @ (r @ u - c)
+                mult = np.where(state == -1, g, np.where(state == 1, -g, np.inf))
+                j = int(np.argmin(mult))
+                gscale = max(1e-300, float(np.max(np.abs(g))) + float(np.max(np.abs(r.T @ c))))
+                if mult[j] >= -1e-12 * gscale:
+                    return QPResult(u, True, "solved", it, 0.0, float(max(0.0, -mult[j])))
+                state[j] = 0
+                continue
+            # step towards the subproblem optimum until the first bound
+            with np.errstate(divide="ignore", invalid="ignore"):
+                to_lo = np.where(p < 0, (lo - u) / p, np.inf)
+                to_hi = np.where(p > 0, (hi - u) / p, np.inf)
+            step = np.minimum(to_lo, to_hi)
+            j = int(np.argmin(step))
+            alpha = float(step[j])
+            if alpha >= 1.0:
+                u = u + p
+            else:
+                u = u + max(alpha, 0.0) * p
+                if to_lo[j] <= to_hi[j]:
+                    state[j], u[j] = -1, lo[j]
+                else:
+                    state[j], u[j] = 1, hi[j]
+            np.clip(u, lo, hi, out=u)
+        return QPResult(np.full(n, np.nan), False, "active set: maximum iterations reached", it, np.nan, np.nan)

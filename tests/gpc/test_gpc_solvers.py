@@ -12,7 +12,7 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from crosshead_controller.gpc_model import PredictionModel, fill_stacked
-from crosshead_controller.gpc_qp import TriangularQP, solve_min_norm, solve_qr, triangular_factor
+from crosshead_controller.gpc_qp import BoxActiveSet, TriangularQP, solve_min_norm, solve_qr, triangular_factor
 from crosshead_model.geometry import load_robot
 
 MODEL = load_robot()
@@ -147,3 +147,35 @@ def test_qp_is_set_up_once_and_tracks_new_numbers():
         assert np.all(np.abs(du) <= inc + 1e-6)
         guess = res.u
     assert qp.setups == 1
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+@pytest.mark.parametrize("lam_rel", [1e-4, 1e-8])
+def test_active_set_matches_the_osqp_solution(seed, lam_rel):
+    u_free, r, c, lo, hi = _bounded_problem(seed, lam_rel=lam_rel)
+    n = r.shape[0]
+    exact = BoxActiveSet(n).solve(r, c, lo, hi, None)
+    assert exact.ok, exact.status
+    qp = TriangularQP(n, increments=False, eps_abs=1e-10, eps_rel=1e-10, max_iter=100000)
+    ref = qp.solve(r, c, lo, hi, None)
+    assert ref.ok, ref.status
+    cost = lambda v: float(np.sum((r @ v - c) ** 2))
+    assert np.all(exact.u >= lo) and np.all(exact.u <= hi)
+    # the exact solve is at least as good as OSQP's, and they are the same point
+    assert cost(exact.u) <= cost(ref.u) * (1 + 1e-9) + 1e-20
+    np.testing.assert_allclose(exact.u, ref.u, atol=1e-5 * hi[0])
+    # KKT: free torques have zero gradient, bound ones push outwards
+    g = r.T @ (r @ exact.u - c)
+    free = (exact.u > lo + 1e-9) & (exact.u < hi - 1e-9)
+    assert np.max(np.abs(g[free])) <= 1e-9 * np.max(np.abs(r.T @ c))
+    assert np.all(g[np.isclose(exact.u, lo)] >= -1e-9 * np.max(np.abs(r.T @ c)))
+    assert np.all(g[np.isclose(exact.u, hi)] <= 1e-9 * np.max(np.abs(r.T @ c)))
+
+
+def test_active_set_warm_start_needs_few_iterations():
+    u_free, r, c, lo, hi = _bounded_problem(5)
+    solver = BoxActiveSet(r.shape[0])
+    cold = solver.solve(r, c, lo, hi, None)
+    warm = solver.solve(r, c * (1 + 1e-3), lo, hi, cold.u)   # nearly the same problem, same active set
+    assert cold.ok and warm.ok
+    assert warm.iterations <= 2 < cold.iterations

@@ -65,6 +65,7 @@ def test_defaults_validate():
     ({"penalty": float("nan")}, "penalty must be a finite number"),
     ({"paper_units": 2}, "paper_units must be true or false"),
     ({"friction": "coulomb"}, "friction must be one of"),
+    ({"qp_solver": "quadprog"}, "qp_solver must be one of"),
     ({"output_weights": [1, 1]}, "output_weights must be 3 positive numbers"),
     ({"torque_limit": -2.0}, "torque_limit must be a positive number"),
     ({"antibacklash_sign": [1, 0, 1, -1]}, "antibacklash_sign must be 4 entries"),
@@ -114,6 +115,15 @@ def test_constrained_plan_respects_the_limits_and_beats_clipping():
     assert g.diagnostics["active_constraints"] > 0
     clipped = np.clip(unconstrained, -LIMIT, LIMIT)
     assert _criterion(g, plan) < _criterion(g, clipped)
+
+
+def test_active_set_option_gives_the_osqp_plan():
+    g_osqp, _, u_osqp = _far_step({"penalty": 1e-5})
+    g_as, _, u_as = _far_step({"penalty": 1e-5, "qp_solver": "active_set"})
+    assert g_as.diagnostics["qp_solves"] == 1 and g_as.diagnostics["fallbacks"] == 0
+    assert np.all(np.abs(g_as._plan) <= LIMIT)
+    assert _criterion(g_as, g_as._plan) <= _criterion(g_osqp, g_osqp._plan) * (1 + 1e-6)
+    np.testing.assert_allclose(u_as, u_osqp, atol=1e-3)
 
 
 def test_tighter_torque_limit_and_anti_backlash_signs_hold_over_the_plan():
