@@ -64,6 +64,10 @@ def _expected(spec: ParameterSpec) -> str:
     return f"{kind}{rng}"
 
 
+#: Writer history of the per-step streams (4 s at 500 Hz).
+STREAM_DEPTH = 2000
+
+
 class Throttle:
     """At most one message per key every ``period`` seconds of wall time."""
 
@@ -116,13 +120,16 @@ class ControllerNode(Node):
         self._pending: tuple[dict[str, Any], Any, Any] | None = None
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        # a deep writer history for the streams a recorder keeps: a reliable reader that lags
+        # (the recorder never holds the loop up) loses nothing until it is this far behind
+        streamed = QoSProfile(depth=STREAM_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
         # depth 5: replans published in quick succession are all seen (the latest start wins)
         latched = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.pub_command = self.create_publisher(JointState, "drive_commands", reliable)
+        self.pub_command = self.create_publisher(JointState, "drive_commands", streamed)
         self.pub_effort = (self.create_publisher(Float64MultiArray, "effort_controller/commands", reliable)
                            if self.values["publish_effort_commands"] else None)
-        self.pub_pose = self.create_publisher(PoseStamped, "estimated_pose", reliable)
+        self.pub_pose = self.create_publisher(PoseStamped, "estimated_pose", streamed)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", reliable)
         self.create_subscription(JointState, "joint_states", self._on_joint_state, reliable)
         self.create_subscription(JointTrajectory, "trajectory", self._on_trajectory, latched)

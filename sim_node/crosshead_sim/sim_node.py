@@ -67,6 +67,8 @@ from .messages import RobotMarkers, StateMessages, diagnostics
 MAX_CATCHUP = 5
 
 RUNNING, FAULTED, FINISHED = "running", "faulted", "finished"
+#: Writer history of the per-step streams (4 s at 500 Hz).
+STREAM_DEPTH = 2000
 
 
 class StartupError(RuntimeError):
@@ -132,10 +134,13 @@ class SimNode(Node):
         self._diag_step = 0
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.pub_joint_states = self.create_publisher(JointState, "joint_states", reliable)
+        # a deep writer history for the per-step streams: a reliable reader that lags (a
+        # recorder, which never holds the loop up) loses nothing until it is this far behind
+        streamed = QoSProfile(depth=STREAM_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_joint_states = self.create_publisher(JointState, "joint_states", streamed)
         self.pub_clock = self.create_publisher(
             ClockMsg, "/clock", QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
-        self.pub_pose = self.create_publisher(PoseStamped, "ground_truth/pose", reliable)
+        self.pub_pose = self.create_publisher(PoseStamped, "ground_truth/pose", streamed)
         self.pub_markers = self.create_publisher(MarkerArray, "robot_markers", reliable)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", reliable)
         self.create_subscription(JointState, "drive_commands", self._on_drive_command, reliable)

@@ -184,7 +184,7 @@ class RecorderNode(Node):
         self.declare_parameter('flush_period', 5.0, _descriptor(
             'close the open chunk at least this often [s]; 0 = only when full',
             kind=ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 3600.0)))
-        self.declare_parameter('queue_depth', 100, _descriptor(
+        self.declare_parameter('queue_depth', 2000, _descriptor(
             'history depth of each subscription', kind=ParameterType.PARAMETER_INTEGER,
             integer_range=(1, 100000)))
         self.declare_parameter('diagnostics_period', 1.0, _descriptor(

@@ -79,7 +79,9 @@ def bag_run(bag: SuiteBag, nominal: RobotModel) -> BagRun:
         raise BagDataError(f"{bag.path}: no drive_commands recorded; was the controller running?")
     if not len(bag.ground_truth):
         raise BagDataError(f"{bag.path}: no ground_truth/pose recorded")
-    t = bag.commands.t
+    # a step is a command the sim applied: the last state of a finished run is answered but
+    # never stepped, so only commands stamped before the last ground truth count
+    t = bag.commands.t[bag.commands.t < bag.ground_truth.t[-1] - 1e-9]
     pose = _at(bag.ground_truth, t)
     keep = np.all(np.isfinite(pose), axis=1)
     t, pose = t[keep], pose[keep]
@@ -131,7 +133,7 @@ class Report:
             f"  loop      rtf {lp['rtf']:.2f}, controller step p50 {lp['controller_step_us_p50']:.0f} us / "
             f"p99 {lp['controller_step_us_p99']:.0f} us, missed steps {lp['missed_steps']}",
         ]
-        if cal.get("converged") is not None:
+        if cal.get("estimates"):
             lines.append(f"  calibration converged {cal['converged']}, parameter rms {cal['param_rms_um_before']:.1f} "
                          f"-> {cal['param_rms_um_after']:.1f} um, FK error {cal['fk_err_um_before']:.1f} -> "
                          f"{cal['fk_err_um_after']:.1f} um, accuracy 1:{cal['accuracy_ratio']:.1f}")

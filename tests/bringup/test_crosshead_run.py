@@ -1,0 +1,128 @@
+"""`crosshead run` end to end: the suite as separate processes in lockstep, recorded, reported;
+and proof that the ROS layer only carries data: the same scenario stepped in-process by the
+harness gives the same platform trajectory to 1e-9 m."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+VENV_BIN = Path(sys.executable).parent
+DURATION = 1.0
+
+
+def _crosshead(*args, timeout=240):
+    exe = VENV_BIN / "crosshead"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "crosshead_bringup.cli"]
+    env = dict(os.environ)
+    env["AMENT_PREFIX_PATH"] = str(Path(sys.prefix))
+    return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=timeout, env=env)
+
+
+@pytest.fixture(scope="module")
+def harness_run():
+    from crosshead_bringup.harness import run
+    from crosshead_controller.controller import ControllerSettings
+    from crosshead_model.plant import load_plant
+    from crosshead_planner.scenarios import plan_scenario
+
+    plan = plan_scenario("stadium", period=0.002, start_time=0.2)
+    return run(load_plant(seed=1), plan.trajectory, ControllerSettings(strategy="idc", period=0.002),
+               duration=DURATION)
+
+
+@pytest.fixture(scope="module")
+def process_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "stadium"
+    proc = _crosshead("run", "--scenario", "stadium", "--duration", str(DURATION), "--seed", "1",
+                      "--out", str(out))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return out, proc
+
+
+def _bag_truth(bag_dir):
+    from crosshead_bringup.bag_data import read_suite_bag
+    return read_suite_bag(bag_dir)
+
+
+def _max_position_gap(bag, harness_run):
+    truth = bag.ground_truth
+    idx = np.searchsorted(truth.t, harness_run.t)
+    idx = np.clip(idx, 0, len(truth) - 1)
+    hit = np.abs(truth.t[idx] - harness_run.t) < 1e-9
+    assert hit.sum() >= harness_run.t.size - 1      # every step is on the bag
+    gap = truth.values[idx[hit], :2] - harness_run.pose[hit, :2]
+    return float(np.max(np.linalg.norm(gap, axis=1))), float(np.max(np.abs(truth.values[idx[hit], 2]
+                                                                            - harness_run.pose[hit, 2])))
+
+
+def test_run_leaves_bag_report_and_figures(process_run):
+    out, proc = process_run
+    assert (out / "bag" / "metadata.yaml").exists() and list((out / "bag").glob("*.mcap"))
+    report = json.loads((out / "report.json").read_text())
+    for section, keys in {"tracking": ["e_xy_max_mm", "e_xy_rms_mm", "e_psi_max_mrad", "e_psi_rms_mrad",
+                                       "kinematic_floor_mm"],
+                          "torque": ["peak_Nm", "internal_rms_Nm", "saturated_fraction", "tv_per_s"],
+                          "loop": ["rtf", "controller_step_us_p50", "controller_step_us_p99", "missed_steps"],
+                          "calibration": ["converged", "param_rms_um_before", "param_rms_um_after",
+                                          "fk_err_um_before", "fk_err_um_after", "accuracy_ratio"]}.items():
+        assert set(keys) <= set(report[section]), section
+    assert report["scenario"] == "stadium" and report["strategy"] == "idc"
+    assert report["duration_s"] == pytest.approx(DURATION, abs=0.01)
+    # the closed loop really tracked: within 0.2 mm of the kinematic floor
+    assert report["tracking"]["e_xy_max_mm"] < report["tracking"]["kinematic_floor_mm"] + 0.2
+    assert (out / "report.png").stat().st_size > 10_000
+    assert "e_xy max" in proc.stdout
+    for name in ("sim_node", "planner_node", "controller_node", "calibration_node", "recorder_node"):
+        assert (out / "logs" / f"{name}.log").exists()
+
+
+def test_ros_run_equals_in_process_harness_to_1e_9_m(process_run, harness_run):
+    out, _ = process_run
+    gap_xy, gap_psi = _max_position_gap(_bag_truth(out / "bag"), harness_run)
+    assert gap_xy < 1e-9 and gap_psi < 1e-9
+
+
+def test_report_of_the_bag_matches_the_harness_metrics(process_run, harness_run, tmp_path):
+    from crosshead_bringup.metrics import metrics
+    out, _ = process_run
+    proc = _crosshead("report", str(out / "bag"), "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    rep = json.loads((tmp_path / "report.json").read_text())
+    ref = metrics(harness_run)
+    for key in ("e_xy_max_mm", "e_xy_rms_mm", "e_psi_max_mrad", "kinematic_floor_mm"):
+        assert rep["tracking"][key] == pytest.approx(ref["tracking"][key], rel=1e-6, abs=1e-9)
+    assert rep["torque"]["peak_Nm"] == pytest.approx(ref["torque"]["peak_Nm"], rel=1e-9)
+
+
+def test_single_process_run_gives_the_same_trajectory(harness_run, tmp_path):
+    out = tmp_path / "single"
+    proc = _crosshead("run", "--scenario", "stadium", "--duration", str(DURATION), "--single-process",
+                      "--no-calibration", "--out", str(out))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    gap_xy, gap_psi = _max_position_gap(_bag_truth(out / "bag"), harness_run)
+    assert gap_xy < 1e-9 and gap_psi < 1e-9
+
+
+def test_bad_arguments_are_refused_with_a_reason(tmp_path):
+    proc = _crosshead("run", "--strategy", "telepathy", "--out", str(tmp_path / "x"))
+    assert proc.returncode == 2 and "unknown strategy 'telepathy'" in proc.stderr and "idc" in proc.stderr
+    proc = _crosshead("report", str(tmp_path / "no_bag"))
+    assert proc.returncode == 1 and "not a bag directory" in proc.stderr
+
+
+def test_compare_writes_table_csv_and_plot(tmp_path):
+    proc = _crosshead("compare", "--scenario", "stadium", "--strategies", "idc", "pid_joint",
+                      "--duration", "0.6", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    table = (tmp_path / "comparison.md").read_text()
+    assert "| idc |" in table and "| pid_joint |" in table
+    rows = (tmp_path / "comparison.csv").read_text().strip().splitlines()
+    assert len(rows) == 3
+    # the naive drive PIDs fight: internal torque far above the centralized law's
+    idc, pid = (dict(zip(rows[0].split(","), r.split(","))) for r in rows[1:])
+    assert float(pid["internal rms [N m]"]) > 100 * float(idc["internal rms [N m]"]) + 1e-3
+    assert (tmp_path / "comparison.png").stat().st_size > 5_000
