@@ -24,11 +24,13 @@ and e = (u_prev, 0, ...). It is never solved through the normal equations G^T G 
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from numba import njit
 from scipy.linalg import lapack
 
 
@@ -208,16 +210,146 @@ class TriangularQP:
             block[:-4] = block[4:].copy()
 
 
+@njit(cache=True)
+def _free_least_squares(r, c, u, state, x, work, d):
+    """Least squares in the free torques with the others fixed: fills x (n,) (free entries).
+
+    R[:, free] is R with columns deleted, an upper staircase; Givens rotations of adjacent
+    rows bring it back to triangular form (no fill outside the staircase), applied to the
+    right-hand side as well, then back substitution. O(n^2 * fixed) instead of a full QR.
+    Returns the number of free torques, or -1 if the triangular factor is singular.
+    """
+    n = r.shape[0]
+    k = 0
+    for j in range(n):
+        if state[j] == 0:
+            for i in range(n):
+                work[i, k] = r[i, j]
+            k += 1
+    for i in range(n):
+        acc = c[i]
+        for j in range(n):
+            if state[j] != 0:
+                acc -= r[i, j] * u[j]
+        d[i] = acc
+    # column m of work has nonzeros in rows 0..last[m]; eliminate below the diagonal
+    row_end = 0
+    m = 0
+    for j in range(n):
+        if state[j] != 0:
+            continue
+        row_end = j           # R is upper triangular: column j has rows 0..j
+        for i in range(row_end, m, -1):
+            a_, b_ = work[i - 1, m], work[i, m]
+            if b_ == 0.0:
+                continue
+            h = math.hypot(a_, b_)
+            cs, sn = a_ / h, b_ / h
+            for q in range(m, k):
+                t1, t2 = work[i - 1, q], work[i, q]
+                work[i - 1, q] = cs * t1 + sn * t2
+                work[i, q] = -sn * t1 + cs * t2
+            t1, t2 = d[i - 1], d[i]
+            d[i - 1] = cs * t1 + sn * t2
+            d[i] = -sn * t1 + cs * t2
+        m += 1
+    for i in range(k - 1, -1, -1):
+        acc = d[i]
+        for q in range(i + 1, k):
+            acc -= work[i, q] * x[q]
+        if work[i, i] == 0.0:
+            return -1
+        x[i] = acc / work[i, i]
+    return k
+
+
+@njit(cache=True)
+def box_active_set(r, c, lo, hi, u, state, max_iter):
+    """Primal active-set iterations for min |R u - c|^2, lo <= u <= hi (see ``BoxActiveSet``).
+
+    u (feasible, consistent with state) and state are updated in place. Returns
+    (iterations, status, dual_infeasibility): status 1 solved, -1 singular, -2 iteration cap.
+    """
+    n = r.shape[0]
+    work = np.empty((n, n))
+    d = np.empty(n)
+    x = np.empty(n)
+    p = np.empty(n)
+    res = np.empty(n)
+    g = np.empty(n)
+    scale = 1.0
+    for i in range(n):
+        scale = max(scale, abs(hi[i]), abs(lo[i]))
+    gscale = 0.0
+    for j in range(n):
+        acc = 0.0
+        for i in range(j + 1):
+            acc += r[i, j] * c[i]
+        gscale = max(gscale, abs(acc))
+    gscale = max(gscale, 1e-300)
+    for it in range(1, max_iter + 1):
+        k = _free_least_squares(r, c, u, state, x, work, d)
+        if k < 0:
+            return it, -1, 0.0
+        m = 0
+        pmax = 0.0
+        for j in range(n):
+            if state[j] == 0:
+                p[j] = x[m] - u[j]
+                m += 1
+                pmax = max(pmax, abs(p[j]))
+            else:
+                p[j] = 0.0
+        if pmax <= 1e-12 * scale:
+            # subproblem optimum: multipliers from the gradient R^T (R u - c)
+            for i in range(n):
+                acc = -c[i]
+                for j in range(i, n):
+                    acc += r[i, j] * u[j]
+                res[i] = acc
+            worst, jw = 0.0, -1
+            for j in range(n):
+                acc = 0.0
+                for i in range(j + 1):
+                    acc += r[i, j] * res[i]
+                g[j] = acc
+                mult = acc if state[j] == -1 else (-acc if state[j] == 1 else 0.0)
+                if mult < worst:
+                    worst, jw = mult, j
+            if jw < 0 or worst >= -1e-12 * gscale:
+                return it, 1, max(0.0, -worst)
+            state[jw] = 0
+            continue
+        alpha, jb, side = 1.0, -1, 0
+        for j in range(n):
+            if p[j] < 0.0:
+                a = (lo[j] - u[j]) / p[j]
+                if a < alpha:
+                    alpha, jb, side = a, j, -1
+            elif p[j] > 0.0:
+                a = (hi[j] - u[j]) / p[j]
+                if a < alpha:
+                    alpha, jb, side = a, j, 1
+        alpha = max(alpha, 0.0)
+        for j in range(n):
+            u[j] = min(hi[j], max(lo[j], u[j] + alpha * p[j]))
+        if jb >= 0:
+            state[jb] = side
+            u[jb] = lo[jb] if side == -1 else hi[jb]
+    return max_iter, -2, 0.0
+
+
 class BoxActiveSet:
     """Exact primal active-set solve of min |R u - c|^2 s.t. lo <= u <= hi (box only).
 
     An alternative to OSQP for the torque box (anti-backlash signs are bounds too; increment
     limits are not, they need OSQP). From a feasible start (the warm start clipped into the
     box, with the previous step's active bounds shifted by one step) each iteration solves
-    the least-squares problem in the free torques by QR (LAPACK), steps to the first bound
-    in the way or, at a subproblem optimum, frees the bound with the most negative
-    multiplier g_i = (R^T (R u - c))_i (sign-corrected). Exact to rounding; a few iterations
-    when warm.
+    the least-squares problem in the free torques (Givens rotations restore the triangular
+    factor with columns deleted: no new factorisation), steps to the first bound in the way
+    or, at a subproblem optimum, frees the bound with the most negative multiplier
+    g_i = (R^T (R u - c))_i (sign-corrected). Exact to rounding; a few iterations when warm.
+    Compiled (numba), so an iteration costs microseconds.
 
     Args:
         n: number of torques (4N).
@@ -227,7 +359,7 @@ class BoxActiveSet:
     def __init__(self, n: int, *, max_iter: int = 200):
         self.n = n
         self.max_iter = max_iter
-        self.state = np.zeros(n, dtype=np.int8)     # 0 free, -1 at lo, +1 at hi
+        self.state = np.zeros(n, dtype=np.int64)     # 0 free, -1 at lo, +1 at hi
 
     def clear(self) -> None:
         self.state[:] = 0
@@ -239,55 +371,20 @@ class BoxActiveSet:
     def solve(self, r: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray,
               u_guess: np.ndarray | None) -> QPResult:
         n = self.n
-        lo, hi = lo[:n], hi[:n]
+        lo = np.ascontiguousarray(lo[:n], dtype=float)
+        hi = np.ascontiguousarray(hi[:n], dtype=float)
         u = np.zeros(n) if u_guess is None else np.array(u_guess, dtype=float)
-        u = np.clip(u, lo, hi)
+        np.clip(u, lo, hi, out=u)
         state = self.state
         state[(state == -1) & (u > lo)] = 0
         state[(state == 1) & (u < hi)] = 0
         u[state == -1] = lo[state == -1]
         u[state == 1] = hi[state == 1]
-        scale = max(1.0, float(np.max(np.abs(hi))))
-        it = 0
-        for it in range(1, self.max_iter + 1):
-            free = state == 0
-            k = int(free.sum())
-            if k:
-                rhs = c - r[:, ~free] @ u[~free]
-                a = np.empty((n, k + 1), order="F")
-                a[:, :k] = r[:, free]
-                a[:, k] = rhs
-                x, _qr, info = solve_qr(a, k)
-                if info != 0 or not np.all(np.isfinite(x)):
-                    return QPResult(np.full(n, np.nan), False, "active set: singular subproblem", it,
-                                    np.nan, np.nan)
-                p = np.zeros(n)
-                p[free] = x - u[free]
-            else:
-                p = np.zeros(n)
-            if np.max(np.abs(p)) <= 1e-12 * scale:
-                g = r.T @ (r @ u - c)
-                mult = np.where(state == -1, g, np.where(state == 1, -g, np.inf))
-                j = int(np.argmin(mult))
-                gscale = max(1e-300, float(np.max(np.abs(g))) + float(np.max(np.abs(r.T @ c))))
-                if mult[j] >= -1e-12 * gscale:
-                    return QPResult(u, True, "solved", it, 0.0, float(max(0.0, -mult[j])))
-                state[j] = 0
-                continue
-            # step towards the subproblem optimum until the first bound
-            with np.errstate(divide="ignore", invalid="ignore"):
-                to_lo = np.where(p < 0, (lo - u) / p, np.inf)
-                to_hi = np.where(p > 0, (hi - u) / p, np.inf)
-            step = np.minimum(to_lo, to_hi)
-            j = int(np.argmin(step))
-            alpha = float(step[j])
-            if alpha >= 1.0:
-                u = u + p
-            else:
-                u = u + max(alpha, 0.0) * p
-                if to_lo[j] <= to_hi[j]:
-                    state[j], u[j] = -1, lo[j]
-                else:
-                    state[j], u[j] = 1, hi[j]
-            np.clip(u, lo, hi, out=u)
-        return QPResult(np.full(n, np.nan), False, "active set: maximum iterations reached", it, np.nan, np.nan)
+        it, status, dual = box_active_set(np.ascontiguousarray(r, dtype=float),
+                                          np.ascontiguousarray(c, dtype=float), lo, hi, u, state,
+                                          self.max_iter)
+        if status != 1:
+            self.state[:] = 0
+            why = "singular subproblem" if status == -1 else "maximum iterations reached"
+            return QPResult(np.full(n, np.nan), False, f"active set: {why}", int(it), np.nan, np.nan)
+        return QPResult(u, True, "solved", int(it), 0.0, float(dual))
