@@ -19,3 +19,7 @@
     publish_markers: true      # robot_markers for Foxglove / RViz
     marker_rate: 30.0          # robot_markers rate in sim time [Hz]
     diagnostics_period: 1.0    # /diagnostics period in wall time [s]
+    # publish the first state only once joint_states has this many subscribers (the suite: 3)
+    wait_for_subscribers: 0
+    # with wait_for_subscribers: wall time to wait after they are there [s]
+    start_delay: 0.5
