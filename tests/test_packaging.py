@@ -302,3 +302,53 @@ def test_venv_imports_the_real_packages_from_the_repository_root():
     files = dict(line.split(' ', 1) for line in result.stdout.splitlines())
     for pkg in PACKAGES:
         assert Path(files[pkg]) == folder(pkg).resolve() / pkg / '__init__.py', files[pkg]
+
+
+def _install_env(install, domain_id):
+    """The environment `source install/setup.bash` gives: each package's site-packages on
+    PYTHONPATH and its prefix on AMENT_PREFIX_PATH (the venv's behind, for the message packages)."""
+    from ros_helpers import ros_env
+    env = ros_env(domain_id)
+    sites = [str(p) for p in sorted(install.glob('*/lib/python3*/site-packages'))]
+    env['PYTHONPATH'] = os.pathsep.join(sites + [env.get('PYTHONPATH', '')]).rstrip(os.pathsep)
+    prefixes = [str(install / pkg) for pkg in PACKAGES] + [sys.prefix]
+    env['AMENT_PREFIX_PATH'] = os.pathsep.join(prefixes)
+    return env
+
+
+@pytest.mark.parametrize('pkg, exe', [(p, e) for p in PACKAGES for e in EXECUTABLES[p] if e != 'crosshead'])
+def test_each_colcon_installed_node_starts_and_stops_cleanly(colcon_install, pkg, exe, tmp_path):
+    """What `ros2 run <pkg> <exe>` starts: the node comes up, logs, and stops on SIGINT."""
+    import signal
+    import time
+
+    from ros_helpers import next_domain_id
+    path = colcon_install / pkg / 'lib' / pkg / exe
+    args = [str(path), '--ros-args', '-r', '__ns:=/packaging']
+    if exe == 'recorder_node':
+        args += ['-p', f'output:={tmp_path / "bag"}']
+    log = tmp_path / 'out.log'
+    with open(log, 'w') as out:
+        proc = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT,
+                                env=_install_env(colcon_install, next_domain_id()))
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and '[INFO]' not in log.read_text():
+                assert proc.poll() is None, f'{exe} exited early:\n{log.read_text()}'
+                time.sleep(0.2)
+            assert '[INFO]' in log.read_text(), f'{exe} did not come up:\n{log.read_text()}'
+            proc.send_signal(signal.SIGINT)
+            assert proc.wait(30) == 0, log.read_text()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+
+
+def test_colcon_installed_cli_answers(colcon_install):
+    from ros_helpers import next_domain_id
+    path = colcon_install / 'crosshead_bringup' / 'lib' / 'crosshead_bringup' / 'crosshead'
+    result = subprocess.run([str(path), '--help'], capture_output=True, text=True, timeout=120,
+                            env=_install_env(colcon_install, next_domain_id()))
+    assert result.returncode == 0, result.stderr
+    for command in ('run', 'report', 'play', 'compare', 'workspace'):
+        assert command in result.stdout
