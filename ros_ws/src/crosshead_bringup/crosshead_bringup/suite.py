@@ -53,7 +53,8 @@ SCENARIOS: dict[str, ScenarioSettings] = {s.name: s for s in (
                      description="the stadium at the drive limit: time scaling, saturation, constraints"),
     ScenarioSettings("paper", "stadium", period=0.01, strategy="gpc",
                      controller={"gains.gpc.horizon": 10.0, "gains.gpc.prediction_multiple": 1.0,
-                                 "gains.gpc.penalty": 1e-10, "gains.gpc.paper_units": 1.0},
+                                 "gains.gpc.penalty": 1e-10, "gains.gpc.paper_units": 1.0,
+                                 "gains.gpc.feedforward": 0.0},
                      description="the GPC setting of the source paper: Ts 10 ms, N 10, lambda 1e-10"),
     # two laps: one solve more than a single lap allows before the estimate converges
     ScenarioSettings("calibration", "calibration", calibration_apply=True, planner={"laps": 2},
