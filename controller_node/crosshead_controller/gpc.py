@@ -122,6 +122,12 @@ class GpcSettings:
         0/1 for the flags.
         """
         data = dict(settings or {})
+        if "qp_active_set" in data:     # the numeric alias of qp_solver (ROS parameters are numbers)
+            flag = data.pop("qp_active_set")
+            if isinstance(flag, (bool, np.bool_, int, float, np.number)) and flag in (0, 1):
+                data.setdefault("qp_solver", "active_set" if flag else "osqp")
+            else:
+                raise SettingsError(f"qp_active_set must be 0 or 1, got {flag!r}")
         names = [f.name for f in fields(cls)]
         unknown = sorted(set(data) - set(names))
         if unknown:
@@ -197,6 +203,8 @@ GAINS = {
     "feedforward": GainSpec(1.0, "1: penalise the deviation from nominal inverse dynamics", 0.0, 1.0),
     "increment_limit": GainSpec(0.0, "torque increment limit per prediction step [N m] (0: off)", 0.0),
     "qp_max_iter": GainSpec(4000.0, "OSQP iteration cap", 10.0, 100000.0),
+    "qp_active_set": GainSpec(0.0, "1: exact active-set solve of the torque box instead of OSQP "
+                                   "(not with increment limits)", 0.0, 1.0),
 }
 
 

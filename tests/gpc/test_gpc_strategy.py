@@ -55,6 +55,8 @@ def test_defaults_validate():
     # ROS parameters are doubles: integral floats and 0/1 flags are accepted
     s = GpcSettings.from_mapping({"horizon": 12.0, "paper_units": 1.0, "output_weights": [1, 2, 3]})
     assert s.horizon == 12 and s.paper_units is True and s.output_weights == (1, 2, 3)
+    assert GpcSettings.from_mapping({"qp_active_set": 1.0}).qp_solver == "active_set"
+    assert GpcSettings.from_mapping({"qp_active_set": 0.0}).qp_solver == "osqp"
 
 
 @pytest.mark.parametrize("settings, match", [
@@ -66,6 +68,7 @@ def test_defaults_validate():
     ({"paper_units": 2}, "paper_units must be true or false"),
     ({"friction": "coulomb"}, "friction must be one of"),
     ({"qp_solver": "quadprog"}, "qp_solver must be one of"),
+    ({"qp_active_set": 0.5}, "qp_active_set must be 0 or 1"),
     ({"output_weights": [1, 1]}, "output_weights must be 3 positive numbers"),
     ({"torque_limit": -2.0}, "torque_limit must be a positive number"),
     ({"antibacklash_sign": [1, 0, 1, -1]}, "antibacklash_sign must be 4 entries"),
