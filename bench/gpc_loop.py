@@ -1,4 +1,8 @@
-"""A minimal closed loop for the GPC's tests and reproduction scripts (no ROS).
+"""A bare closed loop for timing strategies (no ROS, no controller core).
+
+The GPC's tests and ``gpc_paper.py`` use the suite's harness (crosshead_bringup.harness) and
+the planner's scenarios; this loop stays for ``bench_gpc.py``, where only the strategy's own
+step time should be measured (the reference comes from a precomputed table).
 
 PlantSimulator (the true robot) <- strategy torques; the strategy sees only what the
 controller node would: the encoder readings turned into a pose by forward kinematics of the
@@ -6,10 +10,10 @@ controller's model, velocity by least squares from the drive rates, and the refe
 its preview. Metrics follow DESIGN §7 (tracking from the sim's ground truth against the
 reference by stamp; torque total variation per second).
 
-Also a stand-in for the planner's stadium scenario (DESIGN §9): the stadium path with a
-smooth (quintic) speed ramp at both ends and psi = 0.3 sin(2 pi s / L); ``fast=True``
-picks the cruise speed whose nominal torques just reach the drive limit, as the planner's
-time scaling would make them.
+Also a stand-in for the stadium scenario (DESIGN §9), written before the planner landed:
+the stadium path with quintic speed ramps and psi = 0.3 sin(2 pi s / L);
+``stadium_fast_trajectory`` picks the cruise speed whose nominal torques just reach the
+drive limit (not time-scaled on the arcs as the planner's plan is, so it is harsher).
 """
 from __future__ import annotations
 
