@@ -489,6 +489,21 @@ def record(topics: Sequence[str] = (), output='', *, context=None,
             rclpy.try_shutdown(context=context)
 
 
+def drain(executor, node: 'RecorderNode', *, quiet: float = 0.3, limit: float = 30.0) -> None:
+    """Keep writing what is already queued after a stop request.
+
+    A recorder never holds the loop up, so it may lag the run by many messages when the
+    run ends; they sit in the subscriptions' queues and in the writers' reliable histories.
+    Spin until nothing new arrived for ``quiet`` seconds (at most ``limit``).
+    """
+    deadline = time.monotonic() + limit
+    last_count, last_change = node.writer.message_count, time.monotonic()
+    while time.monotonic() < deadline and time.monotonic() - last_change < quiet:
+        executor.spin_once(timeout_sec=0.05)
+        if node.writer.message_count != last_count:
+            last_count, last_change = node.writer.message_count, time.monotonic()
+
+
 def main(args=None) -> int:
     """Run the recorder until SIGINT or SIGTERM, then close the bag; returns the exit code."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
@@ -511,6 +526,7 @@ def main(args=None) -> int:
         try:
             while not stop.is_set() and rclpy.ok():
                 executor.spin_once(timeout_sec=0.1)
+            drain(executor, node)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         node.close()

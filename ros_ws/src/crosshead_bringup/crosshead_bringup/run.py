@@ -158,6 +158,10 @@ def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain:
     finally:
         if monitor is not None:
             monitor.close()
+    # the recorder first, while the others still run: it drains what it has queued (it may
+    # lag the loop) and closes the bag; then the rest
+    if any(c.name == "recorder_node" for c in sup.children):
+        sup.stop("recorder_node", timeout=40.0)
     sup.stop_all()
     bad = [(n, c) for n, c in sup.exited() if c not in (0, -2, 130)]
     for name, code in bad:

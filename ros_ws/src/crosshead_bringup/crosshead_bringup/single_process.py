@@ -53,6 +53,10 @@ def run_single_process(nodes: list[NodeSpec], params: dict[str, dict], duration:
     except KeyboardInterrupt:
         return 130
     finally:
+        from .recorder_node import RecorderNode, drain
+        for node in created:
+            if isinstance(node, RecorderNode):
+                drain(executor, node)
         for node in reversed(created):
             close = getattr(node, "close", None)
             if callable(close):
