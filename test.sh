@@ -15,4 +15,9 @@ export OPENBLAS_NUM_THREADS=1
 # DDS discovery stays on this machine.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 
-exec .venv/bin/python -m pytest tests -q --durations=15 "$@"
+# The whole suite unless a test path is given (./test.sh tests/model -x runs that folder).
+targets=(tests)
+for arg in "$@"; do
+    if [[ "$arg" == tests* ]]; then targets=(); break; fi
+done
+exec .venv/bin/python -m pytest "${targets[@]}" -q --durations=15 "$@"

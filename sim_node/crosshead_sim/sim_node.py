@@ -147,7 +147,8 @@ class SimNode(Node):
         if self.mode == "free_run":
             self.create_subscription(Float64MultiArray, "effort_controller/commands",
                                      self._on_forward_command, reliable)
-        self.create_service(Trigger, "reset", self._on_reset)
+        # node-private: the controller offers its own reset (of an estop) in the namespace
+        self.create_service(Trigger, "~/reset", self._on_reset)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self._diag_timer = self.create_timer(self.values["diagnostics_period"], self.publish_diagnostics,

@@ -62,7 +62,7 @@ class Probe(Node):
         self.create_subscription(DiagnosticArray, "/diagnostics", self.diags.append, qos)
         self.commands = self.create_publisher(JointState, "drive_commands", qos)
         self.forward = self.create_publisher(Float64MultiArray, "effort_controller/commands", qos)
-        self.reset = self.create_client(Trigger, "reset")
+        self.reset = self.create_client(Trigger, "/sim_node/reset")
 
     def stamps(self):
         return [stamp_to_ns(m.header.stamp.sec, m.header.stamp.nanosec) for m in self.states]

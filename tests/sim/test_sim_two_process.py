@@ -135,7 +135,7 @@ def test_sim_process_stops_cleanly_on_a_signal(tmp_path, sig):
                 assert spin_until(ex, lambda: len(driver.answered) >= 50, 60.0), sim.log
                 # the services answer from the node's own executor
                 params = driver.create_client(SetParameters, "/sim_node/set_parameters")
-                reset = driver.create_client(Trigger, "/reset")
+                reset = driver.create_client(Trigger, "/sim_node/reset")
                 assert spin_until(ex, lambda: params.service_is_ready() and reset.service_is_ready(), 10.0)
                 future = params.call_async(SetParameters.Request(
                     parameters=[Parameter("stop_timeout", value=0.01).to_parameter_msg()]))

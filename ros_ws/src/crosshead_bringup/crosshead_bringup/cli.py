@@ -4,7 +4,7 @@
     crosshead report BAG [--out DIR]
     crosshead play BAG [--rate R] [--topics T ...]
     crosshead compare [--scenario NAME] [--strategies A B ...] [--out DIR]
-    crosshead workspace [--pattern S1 S2 S3 S4] [--out DIR]
+    crosshead workspace antibacklash|conditioning [options]   (PNG maps)
 
 Exit codes: 0 success, 1 a run or report failed (the message says why), 2 bad arguments,
 130 interrupted.
