@@ -113,7 +113,6 @@ def test_a_run_that_leaves_the_workspace_stops_with_the_reason():
 
 
 def test_a_scenario_name_is_planned_at_the_control_period():
-    pytest.importorskip("crosshead_planner.scenarios")
     res = run(load_plant(), "stadium", ControllerSettings(strategy="idc"), duration=0.6)
     assert res.error is None and res.steps == 300
     assert np.ptp(res.reference[:, 0]) > 0.01          # the approach to (-0.05, -0.05) has begun

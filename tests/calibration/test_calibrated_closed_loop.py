@@ -8,7 +8,7 @@ without messages); the samples are what the drives reported during that run.
 import numpy as np
 import pytest
 
-harness = pytest.importorskip("crosshead_bringup.harness")
+from crosshead_bringup import harness
 from crosshead_bringup.metrics import metrics  # noqa: E402
 from crosshead_controller.controller import ControllerSettings  # noqa: E402
 from crosshead_model.plant import load_plant  # noqa: E402

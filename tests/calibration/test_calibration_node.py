@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-rclpy = pytest.importorskip("rclpy")
+import rclpy
 from rclpy.parameter import Parameter  # noqa: E402
 from rcl_interfaces.msg import SetParametersResult  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
@@ -300,8 +300,8 @@ def test_bad_start_configuration_is_refused_with_the_parameter_named(context, na
 @pytest.mark.timeout(180)
 def test_the_real_controller_and_planner_nodes_take_the_calibrated_geometry(context, scenario_poses):
     """Interface check against the suite's own nodes: they accept the one atomic call."""
-    controller_node = pytest.importorskip("crosshead_controller.controller_node")
-    planner_node = pytest.importorskip("crosshead_planner.planner_node")
+    from crosshead_controller import controller_node
+    from crosshead_planner import planner_node
     plant = load_plant()
     readings = encoder_samples(plant, scenario_poses)
     node = CalibrationNode(context=context, parameter_overrides=[

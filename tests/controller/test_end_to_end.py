@@ -32,8 +32,7 @@ NAMESPACE = f"/e2e_{os.getpid()}"
 
 def _start(executable, params, env):
     exe = BIN / executable
-    if not exe.exists():
-        pytest.skip(f"{exe} is not installed")
+    assert exe.exists(), f"{exe} is not installed (tools/ensure_venv.sh installs it)"
     args = [str(exe), "--ros-args", "--log-level", "warn", "-r", f"__ns:={NAMESPACE}"]
     for k, v in params.items():
         args += ["-p", f"{k}:={v}"]
@@ -108,8 +107,7 @@ def test_sim_and_controller_nodes_track_a_trajectory_in_lockstep():
                                           ("strategy:=bogus", "strategy must be one of")])
 def test_controller_node_refuses_bad_startup_parameters_with_a_reason(param, expect):
     exe = BIN / "controller_node"
-    if not exe.exists():
-        pytest.skip(f"{exe} is not installed")
+    assert exe.exists(), f"{exe} is not installed (tools/ensure_venv.sh installs it)"
     proc = subprocess.run([str(exe), "--ros-args", "-p", param], env=ros_env(DOMAIN), capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 2
