@@ -23,61 +23,10 @@ DEFAULT_LOWER = np.array([-0.12, -0.12, -0.6])
 DEFAULT_UPPER = np.array([0.12, 0.12, 0.6])
 
 
-def _hermite_weights(s: float, h: float) -> np.ndarray:
-    """Quintic Hermite basis at normalised time s in [0, 1], (3, 6): rows position, velocity,
-    acceleration; columns the knot data (p0, v0 h, a0 h^2, p1, v1 h, a1 h^2)."""
-    s2 = s * s
-    s3 = s2 * s
-    s4 = s3 * s
-    s5 = s4 * s
-    d00 = -30 * s2 + 60 * s3 - 30 * s4
-    e00 = -60 * s + 180 * s2 - 120 * s3
-    return np.array([
-        [1 - 10 * s3 + 15 * s4 - 6 * s5, s - 6 * s3 + 8 * s4 - 3 * s5, 0.5 * s2 - 1.5 * s3 + 1.5 * s4 - 0.5 * s5,
-         10 * s3 - 15 * s4 + 6 * s5, -4 * s3 + 7 * s4 - 3 * s5, 0.5 * s3 - s4 + 0.5 * s5],
-        [d00 / h, (1 - 18 * s2 + 32 * s3 - 15 * s4) / h, (s - 4.5 * s2 + 6 * s3 - 2.5 * s4) / h,
-         -d00 / h, (-12 * s2 + 28 * s3 - 15 * s4) / h, (1.5 * s2 - 4 * s3 + 2.5 * s4) / h],
-        [e00 / (h * h), (-36 * s + 96 * s2 - 60 * s3) / (h * h), (1 - 9 * s + 18 * s2 - 10 * s3) / (h * h),
-         -e00 / (h * h), (-24 * s + 84 * s2 - 60 * s3) / (h * h), (3 * s - 12 * s2 + 10 * s3) / (h * h)],
-    ])
-
-
-_SEGMENT_CACHE: dict[tuple[int, int], np.ndarray] = {}
-
-
-def _segment(trajectory: Trajectory, i: int) -> np.ndarray:
-    """Knot data of segment i as (6, 3): p0, v0 h, a0 h^2, p1, v1 h, a1 h^2 (cached)."""
-    key = (id(trajectory), i)
-    block = _SEGMENT_CACHE.get(key)
-    if block is None:
-        if len(_SEGMENT_CACHE) > 64:
-            _SEGMENT_CACHE.clear()
-        h = trajectory.knot_period
-        block = np.vstack([trajectory.positions[i], trajectory.velocities[i] * h,
-                           trajectory.accelerations[i] * (h * h), trajectory.positions[i + 1],
-                           trajectory.velocities[i + 1] * h, trajectory.accelerations[i + 1] * (h * h)])
-        _SEGMENT_CACHE[key] = block
-    return block
-
-
 def sample_one(trajectory: Trajectory, time: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``trajectory.sample(time)`` for one instant, without the vectorised machinery.
-
-    The same quintic Hermite segment as ``Trajectory.sample_many`` (position, velocity and
-    acceleration matched at both knots), as one (3, 6) x (6, 3) product: the control loop
-    samples one instant per step, where the array version's overhead dominates.
-    """
-    h = trajectory.knot_period
-    rel = (time - trajectory.start_time) / h
-    last = trajectory.num_knots - 1
-    if rel > last + 1e-9 or last == 0:
-        return trajectory.positions[last].copy(), np.zeros(3), np.zeros(3)
-    if rel < -1e-9:
-        return trajectory.positions[0].copy(), np.zeros(3), np.zeros(3)
-    i = min(max(int(rel), 0), last - 1)
-    s = min(max(rel - i, 0.0), 1.0)
-    out = _hermite_weights(s, h) @ _segment(trajectory, i)
-    return out[0], out[1], out[2]
+    """``trajectory.sample(time)``: the reference at one instant (the compiled Hermite of
+    ``crosshead_model.trajectory``, a few microseconds per call)."""
+    return trajectory.sample(time)
 
 
 @dataclass(frozen=True)

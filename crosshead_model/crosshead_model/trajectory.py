@@ -11,7 +11,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
+from numba import njit
 
 from .errors import CrossheadError
 
@@ -73,24 +76,49 @@ class Trajectory:
         return q[0], qd[0], qdd[0]
 
     def sample_many(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Reference at many absolute times (M,) -> three (M, 3) arrays (vectorised)."""
-        t = np.asarray(times, dtype=float)
-        h = self.knot_period
-        rel = (t - self.start_time) / h
-        last = self.num_knots - 1
-        before = rel < -1e-9
-        after = rel > last + 1e-9
-        idx = np.clip(np.floor(rel).astype(int), 0, max(last - 1, 0))
-        s = np.clip(rel - idx, 0.0, 1.0)[:, None]
-        if last == 0:
-            s = np.zeros_like(s)
-        j = np.minimum(idx + 1, last)
-        p0, p1 = self.positions[idx], self.positions[j]
-        v0, v1 = self.velocities[idx] * h, self.velocities[j] * h
-        a0, a1 = self.accelerations[idx] * h * h, self.accelerations[j] * h * h
-        s2, s3 = s * s, s * s * s
-        s4, s5 = s3 * s, s3 * s * s
-        # quintic Hermite basis and its derivatives in the normalised time s
+        """Reference at many absolute times (M,) -> three (M, 3) arrays (compiled loop)."""
+        t = np.ascontiguousarray(times, dtype=float).reshape(-1)
+        pos, vel, acc = np.empty((t.size, 3)), np.empty((t.size, 3)), np.empty((t.size, 3))
+        _hermite(self.positions, self.velocities, self.accelerations, float(self.start_time),
+                 float(self.knot_period), t, pos, vel, acc)
+        return pos, vel, acc
+
+    def preview(self, t: float, steps: int, step_period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """References at t + k step_period for k = 1..steps, three (steps, 3) arrays."""
+        return self.sample_many(t + step_period * np.arange(1, steps + 1))
+
+    @classmethod
+    def hold(cls, pose, start_time: float = 0.0, knot_period: float = 0.01) -> "Trajectory":
+        """A one-knot trajectory that holds a pose."""
+        q = np.asarray(pose, dtype=float).reshape(1, 3)
+        return cls(start_time, knot_period, q, np.zeros((1, 3)), np.zeros((1, 3)))
+
+
+@njit(cache=True, error_model="numpy")
+def _hermite(positions, velocities, accelerations, start, h, times, pos, vel, acc):
+    """Quintic Hermite between knots (position, velocity, acceleration matched at both ends).
+
+    Compiled: the controller samples its reference and preview every step, where numpy's
+    per-call overhead on (M, 3) arrays cost ~0.3 ms. Before the start the first knot is held,
+    after the end the last one, both at rest (1e-9 knot periods of slack at either end).
+    """
+    last = positions.shape[0] - 1
+    for m in range(times.size):
+        rel = (times[m] - start) / h
+        if rel < -1e-9 or rel > last + 1e-9 or last == 0:
+            k = 0 if rel < -1e-9 else last
+            for c in range(3):
+                pos[m, c] = positions[k, c]
+                vel[m, c] = 0.0
+                acc[m, c] = 0.0
+            continue
+        i = min(max(int(math.floor(rel)), 0), last - 1)
+        s = min(max(rel - i, 0.0), 1.0)
+        s2 = s * s
+        s3 = s2 * s
+        s4 = s3 * s
+        s5 = s4 * s
+        # basis (h..), first (d..) and second (e..) derivatives in the normalised time s
         h00 = 1 - 10 * s3 + 15 * s4 - 6 * s5
         h10 = s - 6 * s3 + 8 * s4 - 3 * s5
         h20 = 0.5 * s2 - 1.5 * s3 + 1.5 * s4 - 0.5 * s5
@@ -107,25 +135,10 @@ class Trajectory:
         e20 = 1 - 9 * s + 18 * s2 - 10 * s3
         e11 = -24 * s + 84 * s2 - 60 * s3
         e21 = 3 * s - 12 * s2 + 10 * s3
-        pos = h00 * p0 + h10 * v0 + h20 * a0 + h01 * p1 + h11 * v1 + h21 * a1
-        vel = (d00 * p0 + d10 * v0 + d20 * a0 - d00 * p1 + d11 * v1 + d21 * a1) / h
-        acc = (e00 * p0 + e10 * v0 + e20 * a0 - e00 * p1 + e11 * v1 + e21 * a1) / (h * h)
-        if np.any(before):
-            pos[before] = self.positions[0]
-            vel[before] = 0.0
-            acc[before] = 0.0
-        if np.any(after):
-            pos[after] = self.positions[last]
-            vel[after] = 0.0
-            acc[after] = 0.0
-        return pos, vel, acc
-
-    def preview(self, t: float, steps: int, step_period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """References at t + k step_period for k = 1..steps, three (steps, 3) arrays."""
-        return self.sample_many(t + step_period * np.arange(1, steps + 1))
-
-    @classmethod
-    def hold(cls, pose, start_time: float = 0.0, knot_period: float = 0.01) -> "Trajectory":
-        """A one-knot trajectory that holds a pose."""
-        q = np.asarray(pose, dtype=float).reshape(1, 3)
-        return cls(start_time, knot_period, q, np.zeros((1, 3)), np.zeros((1, 3)))
+        for c in range(3):
+            p0, p1 = positions[i, c], positions[i + 1, c]
+            v0, v1 = velocities[i, c] * h, velocities[i + 1, c] * h
+            a0, a1 = accelerations[i, c] * h * h, accelerations[i + 1, c] * h * h
+            pos[m, c] = h00 * p0 + h10 * v0 + h20 * a0 + h01 * p1 + h11 * v1 + h21 * a1
+            vel[m, c] = (d00 * (p0 - p1) + d10 * v0 + d20 * a0 + d11 * v1 + d21 * a1) / h
+            acc[m, c] = (e00 * (p0 - p1) + e10 * v0 + e20 * a0 + e11 * v1 + e21 * a1) / (h * h)
