@@ -126,3 +126,41 @@ def test_compare_writes_table_csv_and_plot(tmp_path):
     idc, pid = (dict(zip(rows[0].split(","), r.split(","))) for r in rows[1:])
     assert float(pid["internal rms [N m]"]) > 100 * float(idc["internal rms [N m]"]) + 1e-3
     assert (tmp_path / "comparison.png").stat().st_size > 5_000
+
+
+def test_a_child_that_dies_stops_the_run_and_is_named(tmp_path):
+    bad = tmp_path / "plant.yaml"
+    bad.write_text("seed: 1\ncolour: red\n")
+    proc = _crosshead("run", "--duration", "0.5", "--no-calibration", "--plant", str(bad),
+                      "--out", str(tmp_path / "run"))
+    assert proc.returncode == 1
+    assert "sim_node stopped with exit code 2" in proc.stderr
+    assert "unknown key plant.colour" in proc.stderr          # the child's own reason, quoted
+
+
+def test_ctrl_c_stops_every_child(tmp_path):
+    import signal
+    import time
+
+    exe = VENV_BIN / "crosshead"
+    env = dict(os.environ, AMENT_PREFIX_PATH=str(Path(sys.prefix)))
+    out = tmp_path / "run"
+    proc = subprocess.Popen([str(exe), "run", "--duration", "60", "--no-calibration", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        sim_log = out / "logs" / "sim_node.log"
+        while time.monotonic() < deadline and not (sim_log.exists() and "lockstep" in sim_log.read_text()):
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.3)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130 and "interrupted" in err
+    # every child has gone: none of the run's executables still runs with this output folder
+    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    assert str(out / "params.yaml") not in ps
+    assert (out / "bag" / "metadata.yaml").exists()       # the recorder closed its bag
