@@ -48,5 +48,6 @@ COPY docker/entrypoint.sh /entrypoint.sh
 RUN chmod +x /entrypoint.sh
 VOLUME /runs
 ENTRYPOINT ["/entrypoint.sh"]
-# The whole suite on the default scenario, bag and report in /runs.
-CMD ["crosshead", "run", "--out", "/runs/latest"]
+# The whole suite on the default scenario, bag and report in /runs. The CLI sits where
+# `ros2 run` looks (install/crosshead_bringup/lib/crosshead_bringup), not on PATH.
+CMD ["ros2", "run", "crosshead_bringup", "crosshead", "run", "--out", "/runs/latest"]
