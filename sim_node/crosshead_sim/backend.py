@@ -68,7 +68,7 @@ import numpy as np
 from crosshead_model.errors import CrossheadError, GeometryError, UnreachablePoseError
 from crosshead_model.geometry import DRIVE_NAMES
 from crosshead_model.kinematics import inverse_kinematics
-from crosshead_model.plant import load_plant
+from crosshead_model.plant import VELOCITY_SOURCES, load_plant
 
 from .plant_simulator import PlantError, PlantSimulator
 
@@ -168,6 +168,9 @@ class DriveBackend(abc.ABC):
 class SimulatedBackend(DriveBackend):
     """The default backend: the simulated plant (``PlantSimulator``) of a plant file."""
 
+    OPTIONS = {"velocity_source": ("", "drive rates the drives report: 'true', or 'differenced' from "
+                                       "successive encoder readings; '' = the plant file's")}
+
     def __init__(self) -> None:
         self.simulator: PlantSimulator | None = None
         self._active = False
@@ -177,6 +180,13 @@ class SimulatedBackend(DriveBackend):
 
     def configure(self, settings: BackendSettings) -> None:
         overrides = {"seed": int(settings.seed)} if settings.seed >= 0 else {}
+        source = str(settings.options.get("velocity_source", "") or "")
+        if source:
+            if source not in VELOCITY_SOURCES:
+                raise BackendError(f"backend_options.velocity_source must be one of "
+                                   f"{', '.join(VELOCITY_SOURCES)} or empty, got {source!r}",
+                                   "backend_options.velocity_source")
+            overrides["velocity_source"] = source
         try:
             plant = load_plant(settings.plant_file or None, **overrides)
         except GeometryError as exc:

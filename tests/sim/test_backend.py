@@ -252,3 +252,16 @@ def test_leaving_the_workspace_raises_plant_error_with_the_time():
     with pytest.raises(PlantError, match=r"t = \d+\.\d{4} s"):
         for _ in range(2000):
             sim.step([15.0, 15.0, -15.0, 15.0])
+
+
+def test_velocity_source_option_overrides_the_plant_file():
+    b = SimulatedBackend()
+    b.configure(BackendSettings(options={"velocity_source": "differenced"}))
+    assert b.simulator.plant.velocity_source == "differenced"
+    b.activate()
+    before = b.read(0.0, 0.002)[0]
+    b.write(0.0, 0.002, np.array([1.0, -0.5, 0.2, 0.0]))
+    positions, velocities, _ = b.read(0.002, 0.002)
+    np.testing.assert_allclose(velocities, (positions - before) / 0.002, rtol=1e-12)
+    with pytest.raises(BackendError, match="backend_options.velocity_source must be one of"):
+        SimulatedBackend().configure(BackendSettings(options={"velocity_source": "tacho"}))
