@@ -56,14 +56,6 @@ def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
     return d
 
 
-def _expected(spec: ParameterSpec) -> str:
-    kind = {bool: "a bool", int: "an integer", float: "a double", str: "a string"}.get(type(spec.default))
-    if isinstance(spec.default, list):
-        kind = f"a list of {len(spec.default)} doubles (write 1.0, not 1)"
-    rng = f" in [{spec.low:g}, {spec.high:g}]" if spec.low is not None else ""
-    return f"{kind}{rng}"
-
-
 #: Writer history of the per-step streams (4 s at 500 Hz).
 STREAM_DEPTH = 2000
 
@@ -104,7 +96,7 @@ class ControllerNode(Node):
                 except ParameterException as exc:
                     override = getattr(self, "_parameter_overrides", {}).get(spec.name)
                     got = repr(override.value) if override is not None else str(exc)
-                    raise ValueError(f"parameter {spec.name}: expected {_expected(spec)}, got {got}") from None
+                    raise ValueError(f"parameter {spec.name}: expected {spec.expected()}, got {got}") from None
         self.values = {name: self.get_parameter(name).value for name in self.specs}
         settings = settings_from_values(self.values)
         self.model = self.model.with_geometry(geometry_from_values(self.model, self.values))

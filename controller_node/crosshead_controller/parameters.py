@@ -17,36 +17,15 @@ Names:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any, Mapping
 
 from crosshead_model.geometry import GEOMETRY_FIELDS, Geometry, RobotModel
+from crosshead_model.parameter_spec import ParameterSpec
 
 from .controller import ControllerSettings
 from .reference import DEFAULT_LOWER, DEFAULT_UPPER
 from .strategies import DEFAULT_SIGN
 from .strategy import strategy_gains, strategy_names
-
-
-@dataclass(frozen=True)
-class ParameterSpec:
-    """One node parameter.
-
-    Attributes:
-        name: the parameter name.
-        default: its default (the Python type fixes the ROS type: float, int, str, bool,
-            list of float).
-        description: what it is, with its unit.
-        low, high: inclusive range of a scalar number (None: no range).
-        read_only: fixed after start-up.
-    """
-
-    name: str
-    default: Any
-    description: str
-    low: float | None = None
-    high: float | None = None
-    read_only: bool = False
 
 
 def _base_specs() -> list[ParameterSpec]:

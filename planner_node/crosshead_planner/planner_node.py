@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -50,6 +49,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from crosshead_model.errors import GeometryError, UnreachablePoseError
 from crosshead_model.geometry import GEOMETRY_FIELDS, RobotModel, load_robot
 from crosshead_model.kinematics import inverse_kinematics
+from crosshead_model.parameter_spec import ParameterSpec
 
 from .errors import PlannerError
 from .feasibility import MarginSettings
@@ -62,18 +62,6 @@ from .time_law import Limits
 NODE_NAME = "planner_node"
 JOINT_NAMES = ("x", "y", "psi")
 LIMIT_NAMES = ("v_max", "a_max", "j_max", "omega_max", "alpha_max")
-
-
-@dataclass(frozen=True)
-class ParameterSpec:
-    """A parameter: name, default, description, range (None = none), read-only."""
-
-    name: str
-    default: Any
-    description: str
-    low: float | None = None
-    high: float | None = None
-    read_only: bool = False
 
 
 PARAMETERS = (

@@ -7,8 +7,9 @@ start-up and at run time), so the rules live in one place and are testable witho
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, Mapping
+
+from crosshead_model.parameter_spec import ParameterSpec
 
 MODES = ("lockstep", "free_run")
 
@@ -20,27 +21,6 @@ class SettingsError(ValueError):
         super().__init__(f"{field}: {message}")
         self.field = field
         self.message = message
-
-
-@dataclass(frozen=True)
-class ParameterSpec:
-    """One node parameter.
-
-    Attributes:
-        name: parameter name.
-        default: default value (its Python type fixes the ROS type: float, int, str, bool,
-            list of float).
-        description: what it means, with its unit.
-        low, high: inclusive range for numbers (None: no range).
-        read_only: fixed after start-up (structural settings).
-    """
-
-    name: str
-    default: Any
-    description: str
-    low: float | None = None
-    high: float | None = None
-    read_only: bool = False
 
 
 PARAMETERS: tuple[ParameterSpec, ...] = (

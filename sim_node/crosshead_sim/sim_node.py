@@ -90,12 +90,6 @@ def _descriptor(spec: cfg.ParameterSpec) -> ParameterDescriptor:
     return desc
 
 
-def _expected(spec: cfg.ParameterSpec) -> str:
-    kind = {bool: "a bool", int: "an integer", float: "a double", str: "a string",
-            list: "a double array"}[type(spec.default)]
-    return kind if spec.low is None else f"{kind} in {spec.low} .. {spec.high}"
-
-
 class SimNode(Node):
     """The sim node (see the module docstring). Raises StartupError on invalid settings."""
 
@@ -198,7 +192,7 @@ class SimNode(Node):
             except ParameterException as exc:
                 override = getattr(self, "_parameter_overrides", {}).get(spec.name)
                 got = repr(override.value) if override is not None else str(exc)
-                raise StartupError(spec.name, f"expected {_expected(spec)}, got {got}") from None
+                raise StartupError(spec.name, f"expected {spec.expected()}, got {got}") from None
         values = {spec.name: self.get_parameter(spec.name).value for spec in cfg.PARAMETERS}
         values["initial_pose"] = [float(v) for v in values["initial_pose"]]
         try:

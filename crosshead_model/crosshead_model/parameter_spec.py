@@ -1,0 +1,44 @@
+"""A node parameter's description, shared by every node (plain data, no ROS imports).
+
+Each node keeps a table of these and turns them into ROS parameter descriptors; the table is
+the one place that names a parameter, its default (whose Python type fixes the ROS type),
+its meaning with unit, its range and whether it may change after start-up.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One node parameter.
+
+    Attributes:
+        name: parameter name.
+        default: default value; its Python type fixes the ROS type (float, int, str, bool,
+            list of float).
+        description: what it means, with its unit.
+        low, high: inclusive range of a scalar number (None: no range).
+        read_only: fixed after start-up (structural settings).
+    """
+
+    name: str
+    default: Any
+    description: str
+    low: float | None = None
+    high: float | None = None
+    read_only: bool = False
+
+    @property
+    def is_integer(self) -> bool:
+        return isinstance(self.default, int) and not isinstance(self.default, bool)
+
+    def expected(self) -> str:
+        """What a value must be, for error messages: "a double in 0.0001 .. 1.0"."""
+        if isinstance(self.default, list):
+            kind = f"a list of {len(self.default)} doubles (write 1.0, not 1)"
+        else:
+            kind = {bool: "a bool", int: "an integer", float: "a double", str: "a string"}[type(self.default)]
+        rng = f" in {self.low} .. {self.high}" if self.low is not None else ""
+        return f"{kind}{rng}"
