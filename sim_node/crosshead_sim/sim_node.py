@@ -43,6 +43,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.duration import Duration as RclpyDuration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -160,6 +161,12 @@ class SimNode(Node):
         self.get_logger().info(
             f"{self.mode}, Ts = {self.period} s, backend {self.values['backend']}"
             + (f", {self.backend.simulator.substeps} substeps" if hasattr(self.backend, "simulator") else ""))
+
+    def flush_streams(self, timeout: float = 2.0) -> None:
+        """Before exiting: let reliable readers (a recorder) acknowledge the last states,
+        which would otherwise die with this process's writer history."""
+        for pub in (self.pub_joint_states, self.pub_pose):
+            pub.wait_for_all_acked(RclpyDuration(seconds=timeout))
 
     def _begin(self) -> None:
         """Publish the first state and start the loop (lockstep gate or free-run ticks)."""
@@ -561,6 +568,8 @@ def main(args=None) -> int:
         while not node.done.done() and not stop:
             executor.spin_once(timeout_sec=0.1)
         code = node.done.result() if node.done.done() else 0
+        if node.done.done():
+            node.flush_streams()
     except StartupError as exc:
         print(f"sim_node: cannot start: {exc}", file=sys.stderr)
         code = 2

@@ -74,14 +74,18 @@ def _at(series, t: np.ndarray) -> np.ndarray:
     return out
 
 
-def bag_run(bag: SuiteBag, nominal: RobotModel) -> BagRun:
+def bag_run(bag: SuiteBag, nominal: RobotModel, end_time: float | None = None) -> BagRun:
+    """The steps of a recorded run: each command with the state of its stamp.
+
+    Args:
+        end_time: the run's duration when known (run.yaml): the state stamped at the end of a
+            finished run is answered but never stepped, so commands from then on do not count.
+    """
     if not len(bag.commands):
         raise BagDataError(f"{bag.path}: no drive_commands recorded; was the controller running?")
     if not len(bag.ground_truth):
         raise BagDataError(f"{bag.path}: no ground_truth/pose recorded")
-    # a step is a command the sim applied: the last state of a finished run is answered but
-    # never stepped, so only commands stamped before the last ground truth count
-    t = bag.commands.t[bag.commands.t < bag.ground_truth.t[-1] - 1e-9]
+    t = bag.commands.t if end_time is None else bag.commands.t[bag.commands.t < end_time - 1e-9]
     pose = _at(bag.ground_truth, t)
     keep = np.all(np.isfinite(pose), axis=1)
     t, pose = t[keep], pose[keep]
@@ -201,7 +205,8 @@ def write_report(bag_dir: str | Path, out_dir: str | Path | None = None, *, scen
     settings = _run_settings(bag_dir)
     nominal = load_robot(settings.get("robot_file") or None)
     bag = read_suite_bag(bag_dir)
-    run = bag_run(bag, nominal)
+    end = settings.get("duration_s")
+    run = bag_run(bag, nominal, float(end) if end is not None else None)
     m = metrics(run, nominal)
     sim = _latest_diagnostics(bag, "sim")
     rtf = _float(sim, "rtf", "real_time_factor")
