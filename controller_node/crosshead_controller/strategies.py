@@ -28,6 +28,7 @@ import numpy as np
 
 from crosshead_model.dynamics import dynamics_terms, friction
 from crosshead_model.geometry import RobotModel
+from crosshead_model.redundancy import projector
 from crosshead_model.redundancy_resolution import (RESOLUTION_METHODS, Resolution, Resolver,
                                                    check_sign_pattern, min_peak_coordinate,
                                                    oriented_null_direction)
@@ -252,8 +253,7 @@ class PidJointProjectedStrategy(PidJointStrategy):
     scale_on_saturation = True
 
     def _projector(self, inp: ControlInput) -> np.ndarray:
-        j = inp.jacobian
-        return j @ np.linalg.solve(j.T @ j, j.T)
+        return projector(inp.jacobian)
 
     def _command(self, inp: ControlInput) -> np.ndarray:
         return self._projector(inp) @ (self._pd(inp) - self._z)

@@ -44,6 +44,12 @@ def _packed(model: RobotModel, packed: np.ndarray | None) -> np.ndarray:
     return model.packed if packed is None else packed
 
 
+def _raise_unreachable(model: RobotModel, pose) -> None:
+    """Raise UnreachablePoseError with IK's reason (the leg and why)."""
+    inverse_kinematics(model.geometry, pose)
+    raise UnreachablePoseError(f"pose {np.asarray(pose).tolist()} is unreachable")
+
+
 def _state(pose, velocity) -> tuple[np.ndarray, np.ndarray]:
     q = np.asarray(pose, dtype=float).reshape(3)
     qd = np.asarray(velocity, dtype=float).reshape(3)
@@ -63,8 +69,7 @@ def dynamics_terms(model: RobotModel, pose, velocity, *, packed: np.ndarray | No
     mass, bias, gen = np.empty((3, 3)), np.empty(3), np.empty(3)
     bad = k.dynamics_terms(_packed(model, packed), q, qd, table, jac, phid, jdqd, mass, bias, gen)
     if bad:
-        inverse_kinematics(model.geometry, q)  # raises with the reason
-        raise UnreachablePoseError(f"pose {q.tolist()} is unreachable")
+        _raise_unreachable(model, q)
     return DynamicsTerms(mass, bias, gen, jac, phid, jdqd)
 
 
@@ -82,8 +87,7 @@ def forward_dynamics(model: RobotModel, pose, velocity, torques, *,
     u = np.asarray(torques, dtype=float).reshape(4)
     qdd, rates = np.empty(3), np.empty(2)
     if k.forward_dynamics_into(_packed(model, packed), q, qd, u, qdd, rates):
-        inverse_kinematics(model.geometry, q)
-        raise UnreachablePoseError(f"pose {q.tolist()} is unreachable")
+        _raise_unreachable(model, q)
     return qdd
 
 
@@ -97,8 +101,7 @@ def inverse_dynamics(model: RobotModel, pose, velocity, acceleration, *,
     u = inverse_dynamics_batch(model, np.reshape(pose, (1, 3)), np.reshape(velocity, (1, 3)),
                                np.reshape(acceleration, (1, 3)), with_friction=with_friction, packed=packed)
     if not np.all(np.isfinite(u)):
-        inverse_kinematics(model.geometry, pose)
-        raise UnreachablePoseError(f"pose {np.asarray(pose).tolist()} is unreachable")
+        _raise_unreachable(model, pose)
     return u[0]
 
 

@@ -314,6 +314,19 @@ def _default_dict() -> dict[str, Any]:
     return yaml.safe_load(text)
 
 
+def read_yaml_mapping(path: Path, what: str) -> Mapping[str, Any]:
+    """The mapping a YAML file holds, or a GeometryError saying what is wrong with the file."""
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except OSError as exc:
+        raise GeometryError(f"cannot read {what} {path}: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        raise GeometryError(f"{what} {path} is not valid YAML: {exc}") from None
+    if not isinstance(data, Mapping):
+        raise GeometryError(f"{what} {path} must hold a mapping, got {type(data).__name__}")
+    return data
+
+
 def load_robot(path: str | Path | None = None) -> RobotModel:
     """Load a robot YAML file; ``None`` loads the default robot of DESIGN §4.
 
@@ -323,14 +336,7 @@ def load_robot(path: str | Path | None = None) -> RobotModel:
     if path is None:
         return RobotModel.from_dict(_default_dict())
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise GeometryError(f"cannot read robot file {path}: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
-        raise GeometryError(f"robot file {path} is not valid YAML: {exc}") from None
-    if not isinstance(data, Mapping):
-        raise GeometryError(f"robot file {path} must hold a mapping, got {type(data).__name__}")
+    data = read_yaml_mapping(path, "robot file")
     try:
         return RobotModel.from_dict(data)
     except GeometryError as exc:

@@ -87,17 +87,23 @@ def _reachability_reason(geometry: Geometry, q: np.ndarray, table: np.ndarray) -
     return None
 
 
+def _reachable_table(geometry: Geometry, pose) -> tuple[np.ndarray, np.ndarray]:
+    """The checked pose and its leg table; UnreachablePoseError naming the leg otherwise."""
+    q = _pose(pose)
+    table, _ = _table(geometry, q)
+    problem = _reachability_reason(geometry, q, table)
+    if problem is not None:
+        raise UnreachablePoseError(problem[0], leg=problem[1])
+    return q, table
+
+
 def inverse_kinematics(geometry: Geometry, pose) -> IKResult:
     """Closed-form inverse kinematics of every leg in the fixed assembly mode.
 
     Raises:
         UnreachablePoseError: a leg cannot reach (its ``reason`` names the leg and why).
     """
-    q = _pose(pose)
-    table, _ = _table(geometry, q)
-    problem = _reachability_reason(geometry, q, table)
-    if problem is not None:
-        raise UnreachablePoseError(problem[0], leg=problem[1])
+    _, table = _reachable_table(geometry, pose)
     margin = table[:, k.L_DEN] / (geometry.outer_length * geometry.inner_length)
     return IKResult(
         drive_angles=table[:, k.L_DRIVE].copy(),
@@ -135,11 +141,7 @@ def drive_angles_batch(geometry: Geometry, poses) -> tuple[np.ndarray, np.ndarra
 
 def jacobian(geometry: Geometry, pose) -> np.ndarray:
     """J (4, 3) with drive rates phi_dot = J q_dot [rad/s per (m/s, m/s, rad/s)]."""
-    q = _pose(pose)
-    table, _ = _table(geometry, q)
-    problem = _reachability_reason(geometry, q, table)
-    if problem is not None:
-        raise UnreachablePoseError(problem[0], leg=problem[1])
+    _, table = _reachable_table(geometry, pose)
     jac = np.empty((4, 3))
     k.jacobian_from_table(table, jac)
     return jac
@@ -147,12 +149,8 @@ def jacobian(geometry: Geometry, pose) -> np.ndarray:
 
 def jacobian_dot(geometry: Geometry, pose, velocity) -> np.ndarray:
     """dJ/dt (4, 3) at a pose moving with platform velocity (3,)."""
-    q = _pose(pose)
+    _, table = _reachable_table(geometry, pose)
     qd = np.asarray(velocity, dtype=float).reshape(3)
-    table, _ = _table(geometry, q)
-    problem = _reachability_reason(geometry, q, table)
-    if problem is not None:
-        raise UnreachablePoseError(problem[0], leg=problem[1])
     jac = np.empty((4, 3))
     k.jacobian_from_table(table, jac)
     jdot = np.empty((4, 3))

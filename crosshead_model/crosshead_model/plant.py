@@ -20,7 +20,7 @@ import yaml
 
 from .errors import GeometryError
 from .geometry import (GEOMETRY_FIELDS, NUM_DRIVES, Geometry, RobotModel, _check_keys, datum_indices,
-                       load_robot)
+                       load_robot, read_yaml_mapping)
 
 VELOCITY_SOURCES = ("true", "differenced")
 
@@ -189,14 +189,6 @@ def load_plant(path: str | Path | None = None, **overrides: Any) -> PlantSpec:
         data, base = yaml.safe_load(text), None
     else:
         path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text())
-        except OSError as exc:
-            raise GeometryError(f"cannot read plant file {path}: {exc.strerror}") from None
-        except yaml.YAMLError as exc:
-            raise GeometryError(f"plant file {path} is not valid YAML: {exc}") from None
-        base = path.parent
-    if not isinstance(data, Mapping):
-        raise GeometryError(f"plant file {path} must hold a mapping")
+        data, base = read_yaml_mapping(path, "plant file"), path.parent
     data = {**data, **overrides}
     return plant_from_dict(data, base_dir=base)

@@ -24,6 +24,7 @@ import numpy as np
 from crosshead_model.errors import CrossheadError
 from crosshead_model.geometry import RobotModel
 from crosshead_model.kinematics import forward_kinematics, jacobian
+from crosshead_model.redundancy import internal_torque
 
 
 def fk_poses(nominal: RobotModel, positions: np.ndarray) -> np.ndarray:
@@ -55,8 +56,7 @@ def internal_torques(nominal: RobotModel, poses: np.ndarray, torques: np.ndarray
             j = jacobian(nominal.geometry, q)
         except (CrossheadError, ValueError):
             continue
-        proj = u - j @ np.linalg.solve(j.T @ j, j.T @ u)
-        out[k] = float(np.linalg.norm(proj))
+        out[k] = internal_torque(j, u)
     return out
 
 
