@@ -88,7 +88,9 @@ def make_probe(context):
 
 
 def status_values(diagnostics):
-    status = diagnostics[-1].status[0]
+    """The calibration node's latest status (other nodes on the domain publish /diagnostics too)."""
+    mine = [st for msg in diagnostics for st in msg.status if st.name.startswith("calibration_node")]
+    status = mine[-1] if mine else diagnostics[-1].status[0]
     return status, {kv.key: kv.value for kv in status.values}
 
 
