@@ -315,6 +315,11 @@ class BagPlayer:
                 sent_this_pass += 1
             if not loop or sent_this_pass == 0:
                 break
+        # reliable readers acknowledge the last messages before the caller may exit: they would
+        # otherwise die with this process's writer history
+        from rclpy.duration import Duration
+        for publisher in self.publishers.values():
+            publisher.wait_for_all_acked(Duration(seconds=2.0))
         return PlayResult(published=published, passes=passes, stopped=stop_event.is_set(),
                           elapsed_s=time.monotonic() - started)
 
