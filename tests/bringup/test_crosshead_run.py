@@ -134,7 +134,7 @@ def test_a_child_that_dies_stops_the_run_and_is_named(tmp_path):
     proc = _crosshead("run", "--duration", "0.5", "--no-calibration", "--plant", str(bad),
                       "--out", str(tmp_path / "run"))
     assert proc.returncode == 1
-    assert "sim_node stopped with exit code 2" in proc.stderr
+    assert "sim_node stopped (exit code 2)" in proc.stderr
     assert "unknown key plant.colour" in proc.stderr          # the child's own reason, quoted
 
 

@@ -1,14 +1,17 @@
 """Start the suite's nodes as child processes, watch them, and stop them cleanly.
 
 What ``ros2 launch`` does for the suite, for machines without the launch system: every node
-runs in its own process on a private ROS domain with discovery limited to this machine;
-their output goes to one log file each; if a child dies the run stops and says which one
-and why (its exit code and the last lines of its log); stopping sends SIGINT in reverse
-start order (so the recorder, started first, closes the bag last), then SIGTERM and SIGKILL
-to whatever does not stop in time.
+runs in its own process (and process group) on a private ROS domain with discovery limited
+to this machine; their output goes to one log file each; if a child dies the run stops and
+says which one and why (its exit code or the signal that killed it, and the last lines of
+its log). Stopping sends SIGINT to a child's whole process group, then SIGTERM and SIGKILL
+to whatever does not stop in time. On Linux every child also gets SIGTERM from the kernel
+when the supervising process dies, however it dies, so no node outlives its run.
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 import random
 import shutil
@@ -76,12 +79,58 @@ def ros_environment(domain_id: int, base: dict[str, str] | None = None) -> dict[
     return env
 
 
+def describe_exit(code: int | None) -> str:
+    """How a child ended, for a user: "exit code 2" or "killed by signal SIGKILL"."""
+    if code is None:
+        return "still running"
+    if code < 0:
+        try:
+            return f"killed by signal {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
+def _parent_death_signal():
+    """A preexec function that asks the kernel to send SIGTERM to the child when this
+    process dies (Linux prctl PR_SET_PDEATHSIG); None where that is not available.
+
+    libc is loaded here, in the parent, so that the forked child only makes one call.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        prctl = libc.prctl
+    except (OSError, AttributeError):
+        return None
+    pr_set_pdeathsig = 1
+
+    def preexec() -> None:
+        prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+    return preexec
+
+
+_PREEXEC = _parent_death_signal()
+
+
 @dataclass
 class Child:
     name: str
     process: subprocess.Popen
     log_path: Path
     log_file: object = field(repr=False, default=None)
+
+    def signal_group(self, sig: int) -> None:
+        """Send sig to the child's process group (it leads its own); gone is fine."""
+        try:
+            os.killpg(self.process.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    def close_log(self) -> None:
+        if self.log_file is not None and not self.log_file.closed:
+            self.log_file.close()
 
 
 class Supervisor:
@@ -99,15 +148,15 @@ class Supervisor:
         log_file.write("$ " + " ".join(argv) + "\n")
         log_file.flush()
         # own process group: a Ctrl-C in the terminal reaches the CLI only, which then
-        # stops the children in order
+        # stops the children in order; the parent-death signal covers a CLI that is killed
         proc = subprocess.Popen(list(argv), stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                env=self.env, start_new_session=True)
+                                env=self.env, start_new_session=True, preexec_fn=_PREEXEC)
         child = Child(name, proc, log_path, log_file)
         self.children.append(child)
         return child
 
     def exited(self) -> list[tuple[str, int]]:
-        """Children that have exited, with their return codes."""
+        """Children that have exited, with their return codes (negative: killed by that signal)."""
         return [(c.name, c.process.returncode) for c in self.children if c.process.poll() is not None]
 
     def get(self, name: str) -> Child:
@@ -123,26 +172,38 @@ class Supervisor:
             return ""
         return "\n".join(text.strip().splitlines()[-lines:])
 
-    def stop(self, name: str, timeout: float = 10.0) -> int | None:
-        """SIGINT one child, then SIGTERM and SIGKILL if it does not stop in time."""
+    def death_notice(self, name: str) -> str:
+        """Which child stopped, how, and its last output."""
         child = self.get(name)
-        proc = child.process
-        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
-            if proc.poll() is not None:
-                break
-            try:
-                proc.send_signal(sig)
-            except ProcessLookupError:
-                break
-            try:
-                proc.wait(wait)
-            except subprocess.TimeoutExpired:
-                continue
-        if child.log_file is not None and not child.log_file.closed:
-            child.log_file.close()
-        return proc.returncode
+        return (f"{name} stopped ({describe_exit(child.process.returncode)}); its last output:\n"
+                f"{self.tail(name)}\n(full log: {child.log_path})")
+
+    def stop(self, name: str, timeout: float = 10.0) -> int | None:
+        """Stop one child: SIGINT, then SIGTERM and SIGKILL to its process group if it does not
+        stop in time. Returns its exit code."""
+        self._stop([self.get(name)], timeout)
+        return self.get(name).process.returncode
 
     def stop_all(self, timeout: float = 10.0) -> None:
-        """Stop every child, the last started first."""
-        for child in reversed(self.children):
-            self.stop(child.name, timeout)
+        """Stop every child at once (SIGINT to all, then SIGTERM, then SIGKILL to the
+        stragglers); a child already gone has its group cleared too."""
+        self._stop(list(reversed(self.children)), timeout)
+
+    @staticmethod
+    def _stop(children: list[Child], timeout: float) -> None:
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
+            running = [c for c in children if c.process.poll() is None]
+            if not running:
+                break
+            for child in running:
+                child.signal_group(sig)
+            deadline = time.monotonic() + wait
+            for child in running:
+                try:
+                    child.process.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+        for child in children:
+            # whatever the child left in its group (it leads its own) goes with it
+            child.signal_group(signal.SIGKILL)
+            child.close_log()

@@ -7,13 +7,17 @@ before the report is computed from it.
 from __future__ import annotations
 
 import datetime
+import signal
 import sys
 import time
+import traceback
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
 
-from .launcher import Supervisor, find_executable, private_domain_id, ros_environment
+from .launcher import Supervisor, describe_exit, find_executable, private_domain_id, ros_environment
 from .suite import NAMESPACE, NODES, SCENARIOS, ScenarioSettings, node_parameters
 
 
@@ -43,31 +47,118 @@ def _check_strategy(strategy: str) -> None:
 
 
 class _Progress:
-    """A one-line progress bar on sim time, from /clock."""
+    """Progress on sim time, from /clock: a one-line bar in a terminal, otherwise (a log, CI)
+    one line at every tenth of the run."""
 
-    def __init__(self, duration: float, stream=sys.stderr):
+    def __init__(self, duration: float, stream=None):
         self.duration = duration
-        self.stream = stream
+        self.stream = sys.stderr if stream is None else stream
         self.sim_time = 0.0
         self.start_wall = time.monotonic()
         self._last_draw = 0.0
+        self._tenths_shown = 0
+        self._finished = False
+        isatty = getattr(self.stream, "isatty", None)
+        self.terminal = bool(isatty and isatty())
+
+    def _fraction(self) -> float:
+        return min(1.0, self.sim_time / self.duration) if self.duration > 0 else 0.0
+
+    def _rate(self, now: float) -> float:
+        return self.sim_time / max(now - self.start_wall, 1e-9)
 
     def draw(self, force: bool = False) -> None:
         now = time.monotonic()
+        frac = self._fraction()
+        if not self.terminal:
+            tenths = int(frac * 10 + 1e-9)
+            if tenths > self._tenths_shown:
+                self._tenths_shown = tenths
+                self.stream.write(f"{tenths * 10:3d} %  {self.sim_time:6.2f}/{self.duration:.2f} s sim  "
+                                  f"x{self._rate(now):4.1f} real time\n")
+                self.stream.flush()
+            return
         if not force and now - self._last_draw < 0.2:
             return
         self._last_draw = now
-        frac = min(1.0, self.sim_time / self.duration) if self.duration > 0 else 0.0
         width = 30
         bar = "#" * int(frac * width) + "-" * (width - int(frac * width))
-        wall = max(now - self.start_wall, 1e-9)
         self.stream.write(f"\r[{bar}] {self.sim_time:6.2f}/{self.duration:.2f} s sim  "
-                          f"x{self.sim_time / wall:4.1f} real time")
+                          f"x{self._rate(now):4.1f} real time")
         self.stream.flush()
 
     def done(self) -> None:
+        """Close the progress output (once; later calls do nothing)."""
+        if self._finished:
+            return
+        self._finished = True
         self.draw(force=True)
-        self.stream.write("\n")
+        if self.terminal:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+class RunStopped(Exception):
+    """SIGINT or SIGTERM reached the CLI; ``signum`` says which."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class ChildDied(RuntimeError):
+    """A node process stopped before the run's end; ``name`` says which."""
+
+    def __init__(self, name: str, code: int):
+        super().__init__(f"{name} stopped ({describe_exit(code)})")
+        self.name = name
+        self.code = code
+
+
+#: Exit code of the CLI for each way a run can end (README "Exit codes").
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_SIGINT, EXIT_SIGTERM = 0, 1, 2, 130, 143
+
+
+@contextmanager
+def _stop_signals():
+    """SIGINT and SIGTERM raise RunStopped in the main thread while the block runs; inside
+    ``_ignoring_signals`` they are noted and ignored (the clean-up that follows is bounded)."""
+    def on_signal(signum, _frame):
+        raise RunStopped(signum)
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+@contextmanager
+def _ignoring_signals():
+    def on_signal(signum, _frame):
+        print(f"crosshead run: {signal.Signals(signum).name} while stopping the nodes; "
+              "the stop is bounded, please wait", file=sys.stderr)
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+@dataclass
+class RunOutcome:
+    """How the nodes' part of a run ended.
+
+    Attributes:
+        status: the CLI's exit code so far (EXIT_*).
+        reason: why the run did not complete ('' when it did).
+        recorder_failed: the recorder did not close its bag itself (died, or had to be killed).
+    """
+
+    status: int = EXIT_OK
+    reason: str = ""
+    recorder_failed: bool = False
 
 
 def run_suite(args) -> int:
@@ -77,17 +168,17 @@ def run_suite(args) -> int:
         _check_strategy(strategy)
     except RunError as exc:
         print(f"crosshead run: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     duration = args.duration if args.duration is not None else planned_duration(settings)
     if duration <= 0:
         print("crosshead run: --duration must be positive", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = Path(args.out or f"runs/{stamp}-{args.scenario}-{strategy}").resolve()
     bag_dir = out / "bag"
     if bag_dir.exists() and any(bag_dir.iterdir()):
         print(f"crosshead run: {bag_dir} already holds a bag; choose another --out", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     out.mkdir(parents=True, exist_ok=True)
     params = node_parameters(settings, strategy=strategy, seed=args.seed, duration=duration,
                              bag_dir=str(bag_dir), plant_file=args.plant, robot_file=args.robot,
@@ -105,69 +196,138 @@ def run_suite(args) -> int:
     print(f"crosshead run: scenario {args.scenario}, strategy {strategy}, {duration:.2f} s sim, output {out}")
     if args.single_process:
         from .single_process import run_single_process
-        status = run_single_process(nodes, params, duration)
+        outcome = run_single_process(nodes, params, duration)
     else:
         domain = args.domain_id if args.domain_id is not None else private_domain_id()
-        status = _run_processes(nodes, params_file, out, duration, domain)
-    if status != 0:
-        return status
+        outcome = _run_processes(nodes, params_file, out, duration, domain)
     if args.no_report:
-        return 0
+        return outcome.status
+    return _finish_report(bag_dir, out, args.scenario, strategy, outcome)
+
+
+def _finish_report(bag_dir: Path, out: Path, scenario: str, strategy: str, outcome: RunOutcome) -> int:
+    """Write report.json from the bag (recovered first if the recorder did not close it);
+    a run that did not complete gets a report marked partial, if its bag holds anything."""
+    if not (bag_dir / "metadata.yaml").exists() and not list(bag_dir.glob("*.mcap")):
+        return outcome.status
+    if outcome.recorder_failed:
+        from .bag_writer import recover_bag
+        try:
+            kept = recover_bag(bag_dir)
+            print(f"crosshead run: the recorder did not close the bag; recovered {kept} messages "
+                  f"from its complete chunks", file=sys.stderr)
+        except Exception as exc:      # the report below says what it can; the run fails anyway
+            print(f"crosshead run: could not recover the bag {bag_dir}: {exc}", file=sys.stderr)
+            return outcome.status or EXIT_FAILED
     from .report import write_report
-    report = write_report(bag_dir, out, scenario=args.scenario, strategy=strategy)
+    try:
+        if outcome.status == EXIT_OK and not outcome.recorder_failed:
+            report = write_report(bag_dir, out, scenario=scenario, strategy=strategy)
+        else:
+            report = write_report(bag_dir, out, scenario=scenario, strategy=strategy,
+                                  partial_reason=outcome.reason or "the run did not complete")
+    except Exception as exc:          # a report that cannot be made must not hide the run's outcome
+        print(f"crosshead run: no report: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return outcome.status or EXIT_FAILED
     print(report.summary())
-    return 0
+    if outcome.recorder_failed and outcome.status == EXIT_OK:
+        return EXIT_FAILED
+    return outcome.status
 
 
-def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain: int) -> int:
+def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain: int) -> RunOutcome:
+    """Run the nodes as processes until the sim ends the run, a child dies, or the CLI is
+    stopped; every child is stopped on every way out."""
     env = ros_environment(domain)
     sup = Supervisor(out / "logs", env)
     progress = _Progress(duration)
     monitor = None
+    outcome = RunOutcome()
     try:
-        monitor = _ClockMonitor(domain, progress)
-        for spec in nodes:
-            if spec.name == "sim_node":
-                # the sim starts the loop: first the controller (and the recorder) must hold
-                # the trajectory, or the controller would join a reference already under way
-                _wait_until_ready(sup, monitor, subscribers=2 if any(n.name == "recorder_node" for n in nodes) else 1)
-            argv = find_executable(spec) + ["--ros-args", "-r", f"__ns:={NAMESPACE}", "-r", f"__node:={spec.name}",
-                                            "--params-file", str(params_file)]
-            sup.start(spec.name, argv)
-        while True:
-            monitor.spin(0.1)
-            progress.draw()
-            exited = dict(sup.exited())
-            if "sim_node" in exited and exited["sim_node"] == 0:
-                progress.sim_time = max(progress.sim_time, duration)
-                progress.done()
-                break
-            for name, code in exited.items():
-                progress.done()
-                print(f"crosshead run: {name} stopped with exit code {code}; its last output:\n"
-                      f"{sup.tail(name)}\n(full log: {sup.get(name).log_path})", file=sys.stderr)
-                return 1
-    except KeyboardInterrupt:
-        print("\ncrosshead run: interrupted; stopping the nodes", file=sys.stderr)
-        sup.stop_all()
-        return 130
+        with _stop_signals():
+            monitor = _ClockMonitor(domain, progress)
+            for spec in nodes:
+                if spec.name == "sim_node":
+                    # the sim starts the loop: first the controller (and the recorder) must hold
+                    # the trajectory, or the controller would join a reference already under way
+                    _wait_until_ready(sup, monitor,
+                                      subscribers=2 if any(n.name == "recorder_node" for n in nodes) else 1)
+                argv = find_executable(spec) + ["--ros-args", "-r", f"__ns:={NAMESPACE}", "-r",
+                                                f"__node:={spec.name}", "--params-file", str(params_file)]
+                sup.start(spec.name, argv)
+            while True:
+                monitor.spin(0.1)
+                progress.draw()
+                exited = dict(sup.exited())
+                if exited.get("sim_node") == 0:
+                    progress.sim_time = max(progress.sim_time, duration)
+                    progress.done()
+                    break
+                for name, code in exited.items():
+                    raise ChildDied(name, code)
+            if any(spec.name == "calibration_node" for spec in nodes):
+                _wait_for_final_calibration(sup, monitor)
+    except ChildDied as exc:
+        progress.done()
+        print(f"crosshead run: {sup.death_notice(exc.name)}", file=sys.stderr)
+        outcome = RunOutcome(EXIT_FAILED, str(exc), recorder_failed=exc.name == "recorder_node")
+    except RunStopped as exc:
+        progress.done()
+        print(f"\ncrosshead run: {'interrupted' if exc.signum == signal.SIGINT else 'terminated'}; "
+              "stopping the nodes", file=sys.stderr)
+        outcome = RunOutcome(EXIT_SIGINT if exc.signum == signal.SIGINT else EXIT_SIGTERM,
+                             f"stopped by {exc}")
     except RunError as exc:
+        progress.done()
         print(f"crosshead run: {exc}", file=sys.stderr)
-        sup.stop_all()
-        return 1
-    finally:
-        if monitor is not None:
-            monitor.close()
-    # the recorder first, while the others still run: it drains what it has queued (it may
-    # lag the loop) and closes the bag; then the rest
-    if any(c.name == "recorder_node" for c in sup.children):
-        sup.stop("recorder_node", timeout=40.0)
-    sup.stop_all()
-    bad = [(n, c) for n, c in sup.exited() if c not in (0, -2, 130)]
-    for name, code in bad:
-        print(f"crosshead run: {name} exited with code {code} at shutdown (log: {sup.get(name).log_path})",
+        outcome = RunOutcome(EXIT_FAILED, str(exc))
+    except Exception as exc:
+        progress.done()
+        traceback.print_exc()
+        print(f"crosshead run: internal error ({type(exc).__name__}: {exc}); stopping the nodes",
               file=sys.stderr)
-    return 0
+        outcome = RunOutcome(EXIT_FAILED, f"internal error: {type(exc).__name__}: {exc}")
+    finally:
+        with _ignoring_signals():
+            if monitor is not None:
+                monitor.close()
+            recorder_code = _stop_in_order(sup)
+    if recorder_code not in (None, 0):
+        outcome.recorder_failed = True
+        if outcome.status == EXIT_OK:
+            outcome = RunOutcome(EXIT_FAILED, f"recorder_node {describe_exit(recorder_code)} at shutdown",
+                                 recorder_failed=True)
+    if outcome.status == EXIT_OK:
+        for name, code in sup.exited():
+            if code not in (0, -signal.SIGINT, 130):
+                print(f"crosshead run: {name} ended with {describe_exit(code)} at shutdown "
+                      f"(log: {sup.get(name).log_path})", file=sys.stderr)
+    return outcome
+
+
+def _stop_in_order(sup: Supervisor) -> int | None:
+    """The recorder first, while the others still run: it drains what it has queued (it may
+    lag the loop) and closes the bag; then every other child at once. Returns the recorder's
+    exit code (None when it was not started)."""
+    code = None
+    if any(c.name == "recorder_node" for c in sup.children):
+        code = sup.stop("recorder_node", timeout=40.0)
+    sup.stop_all()
+    return code
+
+
+def _wait_for_final_calibration(sup: Supervisor, monitor: "_ClockMonitor", timeout: float = 30.0) -> None:
+    """After the last state: give the calibration node the time to take every sample and
+    publish its final estimate (it says so on /diagnostics) before the recorder closes."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not monitor.calibration_final:
+        monitor.spin(0.05)
+        for name, code in sup.exited():
+            if name == "calibration_node":
+                return      # gone already: nothing more to wait for (its exit is reported later)
+    if not monitor.calibration_final:
+        print(f"crosshead run: the calibration node did not report its final estimate within {timeout:.0f} s",
+              file=sys.stderr)
 
 
 def _wait_until_ready(sup: Supervisor, monitor: "_ClockMonitor", subscribers: int, timeout: float = 60.0) -> None:
@@ -177,8 +337,7 @@ def _wait_until_ready(sup: Supervisor, monitor: "_ClockMonitor", subscribers: in
     while time.monotonic() < deadline:
         monitor.spin(0.05)
         for name, code in sup.exited():
-            raise RunError(f"{name} stopped with exit code {code} during start-up; its last output:\n"
-                           f"{sup.tail(name)}\n(full log: {sup.get(name).log_path})")
+            raise ChildDied(name, code)
         node = monitor.node
         if node.count_publishers(topic) >= 1 and node.count_subscribers(topic) >= subscribers:
             monitor.spin(0.3)   # let the latched trajectory arrive
@@ -187,26 +346,44 @@ def _wait_until_ready(sup: Supervisor, monitor: "_ClockMonitor", subscribers: in
                    f"see the logs in {sup.log_dir}")
 
 
+def is_final_calibration_status(status) -> bool:
+    """True for the calibration node's /diagnostics status after its final solve."""
+    if "calibration" not in status.name:
+        return False
+    values = {kv.key: kv.value for kv in status.values}
+    return values.get("state") == "final"
+
+
 class _ClockMonitor:
-    """Listens to /clock on the run's domain for the progress bar (never holds the loop up)."""
+    """Listens on the run's domain (never holding the loop up): /clock for the progress bar,
+    /diagnostics for the calibration node's final estimate."""
 
     def __init__(self, domain: int, progress: _Progress):
         import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import qos_profile_sensor_data
+        from rclpy.signals import SignalHandlerOptions
         from rosgraph_msgs.msg import Clock
 
         self._context = Context()
-        rclpy.init(context=self._context, domain_id=domain)
+        # the CLI handles SIGINT and SIGTERM itself (stop every child, then exit)
+        rclpy.init(context=self._context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
         self._node = rclpy.create_node("crosshead_run_monitor", context=self._context)
         self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(self._node)
+        self.calibration_final = False
 
         def on_clock(msg):
             progress.sim_time = msg.clock.sec + 1e-9 * msg.clock.nanosec
 
+        def on_diagnostics(msg):
+            if any(is_final_calibration_status(s) for s in msg.status):
+                self.calibration_final = True
+
         self._node.create_subscription(Clock, "/clock", on_clock, qos_profile_sensor_data)
+        self._node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 50)
 
     @property
     def node(self):

@@ -6,10 +6,14 @@ lockstep loop then runs through the executor instead of between processes.
 from __future__ import annotations
 
 import importlib
+import signal
 import sys
 import time
+import traceback
 
 from .launcher import NodeSpec, private_domain_id
+from .run import (EXIT_FAILED, EXIT_SIGINT, EXIT_SIGTERM, RunOutcome, RunStopped, _ignoring_signals, _Progress,
+                  _stop_signals, is_final_calibration_status)
 from .suite import NAMESPACE
 
 _CLASSES = {
@@ -18,50 +22,88 @@ _CLASSES = {
 }
 
 
-def run_single_process(nodes: list[NodeSpec], params: dict[str, dict], duration: float) -> int:
+def run_single_process(nodes: list[NodeSpec], params: dict[str, dict], duration: float,
+                       final_calibration_timeout: float = 30.0) -> RunOutcome:
+    """Run the nodes in one executor until the sim reaches ``duration``; then wait for the
+    calibration's final estimate, drain the recorder and destroy every node.
+
+    Returns:
+        How the run ended; the loop's achieved real-time factor is printed.
+    """
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
 
     context = Context()
-    rclpy.init(context=context, domain_id=private_domain_id())
+    rclpy.init(context=context, domain_id=private_domain_id(), signal_handler_options=SignalHandlerOptions.NO)
     executor = SingleThreadedExecutor(context=context)
     created = []
+    outcome = RunOutcome()
+    progress = _Progress(duration)
+    final_seen = []
     try:
-        for spec in nodes:
-            cls = getattr(importlib.import_module(spec.module), _CLASSES[spec.name])
-            overrides = [Parameter(k, value=v) for k, v in params[spec.name].items()
-                         if not (spec.name == "sim_node" and k == "use_sim_time")]
-            node = cls(context=context, namespace=NAMESPACE, parameter_overrides=overrides)
-            created.append(node)
-            executor.add_node(node)
-            # let discovery settle so the next node finds this one's latched topics
-            end = time.monotonic() + 0.3
-            while time.monotonic() < end:
-                executor.spin_once(timeout_sec=0.05)
-        sim = created[-1]
-        last = -1.0
-        while not sim.done.done():
-            executor.spin_once(timeout_sec=0.1)
-            if sim.step * sim.period - last >= 0.5:
-                last = sim.step * sim.period
-                sys.stderr.write(f"\r{last:6.2f}/{duration:.2f} s sim")
-                sys.stderr.flush()
-        sys.stderr.write("\n")
-        return 0 if sim.state == "finished" else 1
-    except KeyboardInterrupt:
-        return 130
+        with _stop_signals():
+            for spec in nodes:
+                cls = getattr(importlib.import_module(spec.module), _CLASSES[spec.name])
+                overrides = [Parameter(k, value=v) for k, v in params[spec.name].items()
+                             if not (spec.name == "sim_node" and k == "use_sim_time")]
+                node = cls(context=context, namespace=NAMESPACE, parameter_overrides=overrides)
+                created.append(node)
+                executor.add_node(node)
+                # let discovery settle so the next node finds this one's latched topics
+                end = time.monotonic() + 0.3
+                while time.monotonic() < end:
+                    executor.spin_once(timeout_sec=0.05)
+            sim = created[-1]
+            watcher = created[0]
+            watcher.create_subscription(
+                DiagnosticArray, "/diagnostics",
+                lambda msg: final_seen.extend(s for s in msg.status if is_final_calibration_status(s)), 50)
+            loop_start = first_step = None
+            while not sim.done.done():
+                executor.spin_once(timeout_sec=0.1)
+                if loop_start is None and sim.step > 0:
+                    loop_start, first_step = time.monotonic(), sim.step
+                progress.sim_time = sim.step * sim.period
+                progress.draw()
+            loop_wall = time.monotonic() - loop_start if loop_start is not None else 0.0
+            progress.done()
+            if loop_wall > 0:
+                print(f"crosshead run: loop at {(sim.step - first_step) * sim.period / loop_wall:.2f}x real time "
+                      f"({(sim.step - first_step) * sim.period:.2f} s sim in {loop_wall:.2f} s)", file=sys.stderr)
+            if sim.state != "finished":
+                outcome = RunOutcome(EXIT_FAILED, f"sim_node {sim.state}: {sim.fault_message}")
+            # the finished sim publishes nothing more; the calibration's final solve follows
+            executor.remove_node(sim)
+            if any(spec.name == "calibration_node" for spec in nodes):
+                deadline = time.monotonic() + final_calibration_timeout
+                while not final_seen and time.monotonic() < deadline:
+                    executor.spin_once(timeout_sec=0.05)
+    except RunStopped as exc:
+        progress.done()
+        print(f"\ncrosshead run: {'interrupted' if exc.signum == signal.SIGINT else 'terminated'}",
+              file=sys.stderr)
+        outcome = RunOutcome(EXIT_SIGINT if exc.signum == signal.SIGINT else EXIT_SIGTERM, f"stopped by {exc}")
+    except Exception as exc:
+        progress.done()
+        traceback.print_exc()
+        outcome = RunOutcome(EXIT_FAILED, f"internal error: {type(exc).__name__}: {exc}")
     finally:
-        from .recorder_node import RecorderNode, drain
-        for node in created:
-            if isinstance(node, RecorderNode):
-                drain(executor, node)
-        for node in reversed(created):
-            close = getattr(node, "close", None)
-            if callable(close):
-                close()
-            executor.remove_node(node)
-            node.destroy_node()
-        executor.shutdown()
-        context.try_shutdown()
+        with _ignoring_signals():
+            from .recorder_node import RecorderNode, drain
+            for node in created:
+                if isinstance(node, RecorderNode):
+                    drain(executor, node)
+            for node in reversed(created):
+                close = getattr(node, "close", None)
+                if callable(close):
+                    close()
+                if node in executor.get_nodes():
+                    executor.remove_node(node)
+                node.destroy_node()
+            executor.shutdown()
+            context.try_shutdown()
+    return outcome

@@ -76,7 +76,8 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
     controller.update(settings.controller if strategy == settings.strategy else {})
     return {
         "recorder_node": {**common, "output": bag_dir},
-        "calibration_node": {**common, "apply": settings.calibration_apply,
+        # the final solve, with every sample, once the run's last state has been taken
+        "calibration_node": {**common, "apply": settings.calibration_apply, "final_time": duration,
                              **({"output_file": calibration_output} if calibration_output else {})},
         "planner_node": {**common, **model, "scenario": settings.planner_scenario,
                          "start_time": settings.start_time, "period": settings.period, **settings.planner},

@@ -1,0 +1,179 @@
+"""Every way out of `crosshead run` stops every child it started, says which child died and
+why, and exits with the documented code (README "Exit codes"):
+
+- a child that dies during the run (killed by a signal), or fails at start-up (exit code 2):
+  exit 1, the child named with how it ended;
+- the recorder killed during the run: the bag is recovered and a report marked partial is
+  still written, exit 1;
+- SIGINT (Ctrl-C): exit 130; SIGTERM to the CLI: exit 143;
+- the CLI itself killed with SIGKILL: the children get SIGTERM from the kernel and end;
+- an exception inside the CLI: every child is stopped.
+
+After each, no process of that run remains (the command lines of a run's nodes hold the
+path of its params file, which is unique to the run).
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+VENV_BIN = Path(sys.executable).parent
+
+
+def _env():
+    return dict(os.environ, AMENT_PREFIX_PATH=str(Path(sys.prefix)))
+
+
+def _start_run(out: Path, *args: str) -> subprocess.Popen:
+    cmd = [str(VENV_BIN / "crosshead"), "run", "--duration", "6", "--out", str(out), *args]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+
+
+def _run_processes(out: Path) -> list[psutil.Process]:
+    """The node processes of the run in `out` that still run."""
+    marker = str(out / "params.yaml")
+    found = []
+    for proc in psutil.process_iter(["cmdline"]):
+        try:
+            if marker in " ".join(proc.info["cmdline"] or ()) and proc.status() != psutil.STATUS_ZOMBIE:
+                found.append(proc)
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
+            continue
+    return found
+
+
+def _pid_of(out: Path, executable: str, timeout: float = 90.0) -> int:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for proc in _run_processes(out):
+            if any(part.endswith(executable) for part in proc.cmdline()[:2]):
+                return proc.pid
+        time.sleep(0.2)
+    raise AssertionError(f"{executable} of {out} did not start")
+
+
+def _wait_until_looping(out: Path, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    """Until the sim has stepped (the recorder's bag or the sim log show it)."""
+    deadline = time.monotonic() + timeout
+    log = out / "logs" / "controller_node.log"
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        if log.exists() and "trajectory of" in log.read_text() and (out / "logs" / "sim_node.log").exists():
+            time.sleep(1.5)       # a second or so of the loop
+            return
+        time.sleep(0.2)
+    raise AssertionError("the run did not start its loop")
+
+
+def _assert_nothing_left(out: Path, timeout: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout
+    while _run_processes(out) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = [" ".join(p.cmdline())[:120] for p in _run_processes(out)]
+    assert not left, f"processes of the run still running: {left}"
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 120.0) -> tuple[str, str]:
+    try:
+        return proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+@pytest.mark.slow
+def test_a_child_killed_during_the_run_is_named_and_every_other_child_stops(tmp_path):
+    out = tmp_path / "run"
+    proc = _start_run(out, "--no-calibration")
+    try:
+        _wait_until_looping(out, proc)
+        os.kill(_pid_of(out, "planner_node"), signal.SIGKILL)
+    finally:
+        _, err = _finish(proc)
+    assert proc.returncode == 1, err
+    assert "planner_node stopped (killed by signal SIGKILL)" in err
+    _assert_nothing_left(out)
+
+
+@pytest.mark.slow
+def test_sigterm_to_the_cli_stops_every_child_and_exits_143(tmp_path):
+    out = tmp_path / "run"
+    proc = _start_run(out, "--no-calibration")
+    try:
+        _wait_until_looping(out, proc)
+        proc.send_signal(signal.SIGTERM)
+    finally:
+        _, err = _finish(proc)
+    assert proc.returncode == 143, err
+    assert "terminated" in err
+    _assert_nothing_left(out)
+    assert (out / "bag" / "metadata.yaml").exists()           # the recorder closed its bag
+
+
+@pytest.mark.slow
+def test_a_killed_cli_takes_its_children_with_it(tmp_path):
+    out = tmp_path / "run"
+    proc = _start_run(out, "--no-calibration")
+    try:
+        _wait_until_looping(out, proc)
+        assert _run_processes(out)
+        proc.kill()                     # no clean-up of its own: the kernel's parent-death signal
+        proc.communicate()
+        _assert_nothing_left(out, timeout=30.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+@pytest.mark.slow
+def test_a_killed_recorder_gives_a_recovered_bag_and_a_partial_report(tmp_path):
+    out = tmp_path / "run"
+    proc = _start_run(out, "--no-calibration")
+    try:
+        _wait_until_looping(out, proc)
+        time.sleep(1.0)
+        os.kill(_pid_of(out, "recorder_node"), signal.SIGKILL)
+    finally:
+        _, err = _finish(proc)
+    assert proc.returncode == 1, err
+    assert "recorder_node stopped (killed by signal SIGKILL)" in err
+    _assert_nothing_left(out)
+    report = json.loads((out / "report.json").read_text())
+    assert report["partial"] is True and "recorder_node" in report["partial_reason"]
+    assert report["tracking"]["e_xy_max_mm"] is not None
+    from rosbags.rosbag2 import Reader
+    with Reader(out / "bag") as reader:        # the recovered bag opens in a strict reader
+        assert reader.message_count > 100
+
+
+def test_an_exception_inside_the_cli_stops_every_child(tmp_path, monkeypatch, capsys):
+    """In-process: the monitor fails a few spins into the run; the CLI stops every child."""
+    from crosshead_bringup import run as run_module
+    from crosshead_bringup.cli import build_parser
+
+    calls = {"n": 0}
+    real_spin = run_module._ClockMonitor.spin
+
+    def failing_spin(self, seconds):
+        calls["n"] += 1
+        if calls["n"] == 40:            # a few seconds in: nodes started, loop starting
+            raise OSError("monitor failure injected by the test")
+        return real_spin(self, seconds)
+
+    monkeypatch.setattr(run_module._ClockMonitor, "spin", failing_spin)
+    out = tmp_path / "run"
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(Path(sys.prefix)))
+    args = build_parser().parse_args(["run", "--duration", "6", "--no-calibration", "--out", str(out)])
+    status = run_module.run_suite(args)
+    err = capsys.readouterr().err
+    assert status == 1
+    assert "internal error (OSError: monitor failure injected by the test)" in err
+    _assert_nothing_left(out)
