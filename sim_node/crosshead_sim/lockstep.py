@@ -24,7 +24,18 @@ import numpy as np
 from crosshead_model.geometry import DRIVE_NAMES
 
 #: Reasons a command is dropped; each has its counter in diagnostics.
-DROP_REASONS = ("wrong_length", "wrong_names", "not_finite", "wrong_stamp", "not_running")
+DROP_REASONS = ("wrong_length", "wrong_names", "not_finite", "out_of_range", "wrong_stamp", "not_running")
+
+#: Largest torque magnitude a command may carry [N m]. The drives saturate far below it
+#: (15 N m), so a larger value is garbage rather than a demand to saturate.
+MAX_ABS_TORQUE = 1e6
+
+
+def preview(values: Sequence, limit: int = 6) -> str:
+    """At most ``limit`` entries of a sequence for a message, with the total when longer."""
+    items = [repr(v) for v in list(values[:limit])]
+    more = f", ... ({len(values)} in all)" if len(values) > limit else ""
+    return "[" + ", ".join(items) + more + "]"
 
 
 class CommandError(ValueError):
@@ -41,6 +52,8 @@ class CommandParser:
     A stamped command (JointState) names its joints; any order is accepted, but the names
     must be exactly drive_1..drive_4 once each (missing, unknown or duplicate names are
     refused). The common case (names in drive order) is checked with one comparison.
+    Lengths are checked before anything is converted, so a huge message costs no more than
+    a small one; torques must be finite and within +-MAX_ABS_TORQUE.
     """
 
     def __init__(self, names: Sequence[str] = DRIVE_NAMES):
@@ -50,49 +63,54 @@ class CommandParser:
         self._last_perm: np.ndarray | None = None
 
     def _check_values(self, values: np.ndarray, what: str) -> np.ndarray:
-        n = len(self.names)
-        if values.shape != (n,):
-            raise CommandError("wrong_length", f"{what} must have {n} entries, got {values.size}")
         # math.isfinite on 4 floats is cheaper than np.isfinite(...).all() on a tiny array
         for v in values:
             if not math.isfinite(v):
                 raise CommandError("not_finite", f"{what} must be finite, got {values.tolist()}")
+            if abs(v) > MAX_ABS_TORQUE:
+                raise CommandError("out_of_range", f"{what} must be within +-{MAX_ABS_TORQUE:g} N m, "
+                                   f"got {values.tolist()}")
         return values
+
+    def _check_length(self, values, what: str) -> None:
+        if len(values) != len(self.names):
+            raise CommandError("wrong_length", f"{what} must have {len(self.names)} entries, got {len(values)}")
 
     def joint_state(self, names: Sequence[str], efforts) -> np.ndarray:
         """Torques from a JointState's name and effort fields.
 
         Raises:
-            CommandError: wrong_length, wrong_names or not_finite.
+            CommandError: wrong_names, wrong_length, not_finite or out_of_range.
         """
-        values = np.array(efforts, dtype=float)
+        if len(names) != len(self.names):
+            raise CommandError("wrong_names", f"name must list {', '.join(self.names)} once each, "
+                               f"got {preview(names)}")
         order = tuple(names)
         if order == self.names:
-            return self._check_values(values, "effort")
+            self._check_length(efforts, "effort")
+            return self._check_values(np.array(efforts, dtype=float), "effort")
         if order != self._last_order:
             perm = self._permutation(order)
             self._last_order, self._last_perm = order, perm
-        if values.shape != (len(self.names),):
-            raise CommandError("wrong_length", f"effort must have {len(self.names)} entries, got {values.size}")
+        self._check_length(efforts, "effort")
         out = np.empty(len(self.names))
-        out[self._last_perm] = values
+        out[self._last_perm] = np.array(efforts, dtype=float)
         return self._check_values(out, "effort")
 
     def _permutation(self, order: tuple[str, ...]) -> np.ndarray:
-        expected = ", ".join(self.names)
-        if len(order) != len(self.names):
-            raise CommandError("wrong_names", f"name must list {expected} once each, got {list(order)}")
         unknown = [n for n in order if n not in self._index]
         if unknown or len(set(order)) != len(order):
-            raise CommandError("wrong_names", f"name must list {expected} once each, got {list(order)}")
+            raise CommandError("wrong_names", f"name must list {', '.join(self.names)} once each, "
+                               f"got {list(order)}")
         return np.array([self._index[n] for n in order])
 
     def array(self, data) -> np.ndarray:
         """Torques from a Float64MultiArray's data (drive order).
 
         Raises:
-            CommandError: wrong_length or not_finite.
+            CommandError: wrong_length, not_finite or out_of_range.
         """
+        self._check_length(data, "data")
         return self._check_values(np.array(data, dtype=float), "data")
 
 

@@ -29,6 +29,13 @@ Faults (the plant left its workspace, lockstep gave up, a backend error): logged
 error, reported in /diagnostics (level ERROR) and publishing of states stops; the node stays
 up so that the fault can be seen and ``reset`` can recover. With ``duration`` > 0 (a batch
 run) the node instead exits with code 1.
+
+Bad input never stops the loop: a malformed command is dropped and counted by reason
+(``CommandParser``, ``dropped.*`` in /diagnostics) with a throttled warning, an invalid
+parameter (alone or in a batch) is refused with a reason naming it and changes nothing, and
+``reset`` before the first state is refused. Every callback runs behind a last resort
+(``guard.CallbackGuard``): an unexpected exception is logged with its traceback and counted
+(``internal_errors``), and the node keeps running.
 """
 from __future__ import annotations
 
@@ -59,6 +66,7 @@ from visualization_msgs.msg import MarkerArray
 
 from . import settings as cfg
 from .backend import BackendError, BackendSettings, backend_class
+from .guard import CallbackGuard
 from .lockstep import (DROP_REASONS, CommandError, CommandParser, GateAction, LockstepGate, RingStats,
                        Throttle, Watchdog, format_stamp, stamp_to_ns)
 from .messages import RobotMarkers, StateMessages, diagnostics
@@ -80,6 +88,12 @@ class StartupError(RuntimeError):
         self.field = field
 
 
+def _reset_failed(exc: Exception, request, response):
+    response.success = False
+    response.message = f"reset failed: internal error {type(exc).__name__}: {exc}"
+    return response
+
+
 def _descriptor(spec: cfg.ParameterSpec) -> ParameterDescriptor:
     desc = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
     if spec.low is not None:
@@ -96,6 +110,15 @@ class SimNode(Node):
 
     def __init__(self, **node_kwargs: Any):
         super().__init__("sim_node", **node_kwargs)
+        self.guard = CallbackGuard(self.get_logger().error)
+        # every callback behind the last resort; the parameter and service callbacks answer
+        # with a refusal instead of nothing
+        for name in ("_on_drive_command", "_on_forward_command", "_on_gate_timer", "_on_tick", "_on_wait_timer",
+                     "publish_diagnostics", "_apply_parameters"):
+            setattr(self, name, self.guard.wrap(getattr(self, name)))
+        self._check_parameters = self.guard.wrap(self._check_parameters, lambda exc, params: SetParametersResult(
+            successful=False, reason=f"internal error checking the parameters: {type(exc).__name__}: {exc}"))
+        self._on_reset = self.guard.wrap(self._on_reset, _reset_failed)
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         if self.get_parameter("use_sim_time").value:
             self.get_logger().info("use_sim_time ignored: sim_node is the source of /clock")
@@ -216,7 +239,13 @@ class SimNode(Node):
         options = {}
         for name, (default, description) in cls.OPTIONS.items():
             full = f"backend_options.{name}"
-            self.declare_parameter(full, str(default), ParameterDescriptor(description=description, read_only=True))
+            try:
+                self.declare_parameter(full, str(default), ParameterDescriptor(description=description,
+                                                                               read_only=True))
+            except ParameterException as exc:
+                override = getattr(self, "_parameter_overrides", {}).get(full)
+                got = repr(override.value) if override is not None else str(exc)
+                raise StartupError(full, f"expected a string, got {got}") from None
             options[name] = self.get_parameter(full).value
         substeps = self.values["substeps"] or None
         backend = cls()
@@ -233,9 +262,20 @@ class SimNode(Node):
         return max(1e-3, min(0.025, self.values["command_timeout"] / 4.0))
 
     # -- parameters at run time -----------------------------------------------------------------
+    def _apply_descriptor(self, parameter, descriptor=None, check_read_only=True):
+        # rclpy's own refusals (type, range, read-only) do not all name the parameter, which a
+        # batch needs to say which of its entries was refused
+        result = super()._apply_descriptor(parameter, descriptor, check_read_only)
+        if not result.successful and parameter.name not in result.reason:
+            result.reason = f"parameter '{parameter.name}': {result.reason}"
+        return result
+
     def _check_parameters(self, params: list[Parameter]) -> SetParametersResult:
         candidate = dict(self.values)
         for p in params:
+            if p.name == "use_sim_time" and p.value:
+                return SetParametersResult(successful=False, reason="use_sim_time: expected false (sim_node is "
+                                           "the source of /clock and stamps with its own step counter), got true")
             if p.name in cfg.SPECS:
                 candidate[p.name] = p.value
         try:
@@ -372,10 +412,18 @@ class SimNode(Node):
             return
         if self.mode == "lockstep":
             self.round_trip.add(time.perf_counter() - self._publish_time)
+            advanced = self._advance(torques)      # should it raise, the gate still waits for this stamp
             self.gate.answered()
-            if self._advance(torques):
+            if advanced:
                 self.gate.published(self._stamp(), time.monotonic())
         else:
+            # free-run holds a command from its arrival; a stamp after the current state's
+            # (or before 0) answers no state the sim published
+            stamp_ns = stamp_to_ns(stamp.sec, stamp.nanosec)
+            if not 0 <= stamp_ns <= self._stamp():
+                self._drop("wrong_stamp", f"stamped {format_stamp(stamp_ns)}, after the current state "
+                           f"{format_stamp(self._stamp())} or before 0")
+                return
             self.watchdog.hold(torques, self._stamp())
 
     def _on_forward_command(self, msg: Float64MultiArray) -> None:
@@ -442,6 +490,11 @@ class SimNode(Node):
             response.success = False
             response.message = "the run is finished (duration reached); nothing to reset"
             return response
+        if self._wait_timer is not None:
+            response.success = False
+            response.message = (f"the loop has not started yet (waiting for {self.values['wait_for_subscribers']} "
+                                f"subscriber(s) of joint_states); the robot is at its initial pose")
+            return response
         pose = list(self.values["initial_pose"])
         next_ns = (self.step + 1) * self.period_ns
         try:
@@ -494,6 +547,9 @@ class SimNode(Node):
             values.update({"watchdog_trips": self.watchdog.trips, "watchdog_active": self.watchdog.tripped,
                            "overrun_steps": self.overrun_steps, "tick_interval_us_p50": p50 * 1e6,
                            "tick_interval_us_p99": p99 * 1e6})
+        values["internal_errors"] = self.guard.count
+        if self.guard.last:
+            values["last_internal_error"] = self.guard.last
         if self.fault_message:
             values["fault"] = self.fault_message
         return values

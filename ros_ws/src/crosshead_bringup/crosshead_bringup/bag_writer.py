@@ -13,8 +13,9 @@ The bag is the directory rosbag2 (Jazzy) writes: ``<name>/<name>_0.mcap`` and
 - metadata.yaml: rosbag2 metadata version 9 as Jazzy writes it (``offered_qos_profiles`` a
   YAML sequence of maps with string policy names, ``type_description_hash`` per topic,
   ``ros_distro``). A provisional file is written at open and rewritten after every completed
-  chunk, so after a hard kill it describes exactly the messages that are on disk in complete
-  chunks; :func:`recover_bag` then rewrites the MCAP with a summary.
+  chunk, so after a hard kill it describes the messages that are on disk in complete chunks
+  (one chunk fewer when the kill came between a chunk and the rewrite);
+  :func:`crosshead_bringup.bag_recover.recover_bag` then rewrites the MCAP with a summary.
 - Times: log time and publish time are both the receive time in nanoseconds, as rosbag2's
   recorder stores them when the middleware gives no source timestamp.
 """
@@ -221,7 +222,11 @@ class _CountingStream:
         self._file.flush()
 
 
-def _write_text_atomically(path: Path, text: str) -> None:
+def write_text_atomically(path: Path, text: str) -> None:
+    """Write a text file so that it is either the old or the new file, never half of one.
+
+    The text goes to ``<path>.tmp``, is synced to disk and then renamed over ``path``.
+    """
     temporary = path.with_name(path.name + '.tmp')
     with open(temporary, 'w', encoding='utf-8') as handle:
         handle.write(text)
@@ -441,10 +446,7 @@ class BagWriter:
             if self._closed:
                 return
             self._closed = True
-            self._writer.add_metadata('rosbag2', {
-                'serialized_metadata': yaml.safe_dump(
-                    self._metadata(final=True)['rosbag2_bagfile_information'],
-                    sort_keys=False, default_flow_style=False)})
+            self._writer.add_metadata(*rosbag2_metadata_record(self._metadata(final=True)))
             self._writer.finish()
             self._file.flush()
             os.fsync(self._file.fileno())
@@ -509,22 +511,56 @@ class BagWriter:
         starting_time = start if (start is not None and total) else 0
         duration = (end - start) if (start is not None and end is not None and total) else 0
         return build_metadata(
-            topics=list(self._topics.values()), counts=counts, mcap_name=self.mcap_name,
-            starting_time_ns=starting_time, duration_ns=duration, message_count=total)
+            topics=list(self._topics.values()), counts=counts,
+            files=[StorageFileInfo(self.mcap_name, starting_time, duration, total)])
 
     def _write_metadata(self, *, final: bool) -> None:
         text = yaml.safe_dump(self._metadata(final=final), sort_keys=False,
                               default_flow_style=False)
-        _write_text_atomically(self.metadata_path, text)
+        write_text_atomically(self.metadata_path, text)
 
 
-def build_metadata(*, topics: Sequence[TopicRecord], counts: Mapping[str, int], mcap_name: str,
-                   starting_time_ns: int, duration_ns: int, message_count: int) -> dict:
+@dataclasses.dataclass(frozen=True)
+class StorageFileInfo:
+    """One storage file of a bag as metadata.yaml lists it.
+
+    Attributes:
+        path: file name relative to the bag directory, e.g. 'bag_0.mcap'.
+        starting_time_ns: log time of its earliest message [ns]; 0 without messages.
+        duration_ns: latest minus earliest log time [ns]; 0 without messages.
+        message_count: messages in the file.
+    """
+
+    path: str
+    starting_time_ns: int
+    duration_ns: int
+    message_count: int
+
+
+def build_metadata(*, topics: Sequence[TopicRecord], counts: Mapping[str, int],
+                   files: Sequence[StorageFileInfo], custom_data: Mapping[str, str] | None = None,
+                   ros_distro: str = ROS_DISTRO) -> dict:
     """Build rosbag2's metadata.yaml content (version 9, the key order rosbag2 writes).
+
+    The bag's starting time, duration and message count follow from its files: the earliest
+    start of a file with messages, the latest end, the sum of the counts.
+
+    Args:
+        topics: the recorded topics, in the order they are listed.
+        counts: messages per topic name (a topic not in it has 0).
+        files: the storage files, in bag order.
+        custom_data: rosbag2's free-form string map ({} by default).
+        ros_distro: the distribution that recorded the bag.
 
     Returns:
         {'rosbag2_bagfile_information': {...}}
     """
+    with_messages = [item for item in files if item.message_count]
+    if with_messages:
+        start = min(item.starting_time_ns for item in with_messages)
+        end = max(item.starting_time_ns + item.duration_ns for item in with_messages)
+    else:
+        start = end = 0
     topics_with_message_count = [{
         'topic_metadata': {
             'name': topic.name,
@@ -538,22 +574,33 @@ def build_metadata(*, topics: Sequence[TopicRecord], counts: Mapping[str, int], 
     return {'rosbag2_bagfile_information': {
         'version': METADATA_VERSION,
         'storage_identifier': STORAGE_IDENTIFIER,
-        'duration': {'nanoseconds': int(duration_ns)},
-        'starting_time': {'nanoseconds_since_epoch': int(starting_time_ns)},
-        'message_count': int(message_count),
+        'duration': {'nanoseconds': int(end - start)},
+        'starting_time': {'nanoseconds_since_epoch': int(start)},
+        'message_count': int(sum(item.message_count for item in files)),
         'topics_with_message_count': topics_with_message_count,
         'compression_format': '',
         'compression_mode': '',
-        'relative_file_paths': [mcap_name],
+        'relative_file_paths': [item.path for item in files],
         'files': [{
-            'path': mcap_name,
-            'starting_time': {'nanoseconds_since_epoch': int(starting_time_ns)},
-            'duration': {'nanoseconds': int(duration_ns)},
-            'message_count': int(message_count),
-        }],
-        'custom_data': {},
-        'ros_distro': ROS_DISTRO,
+            'path': item.path,
+            'starting_time': {'nanoseconds_since_epoch': int(item.starting_time_ns)},
+            'duration': {'nanoseconds': int(item.duration_ns)},
+            'message_count': int(item.message_count),
+        } for item in files],
+        'custom_data': dict(custom_data or {}),
+        'ros_distro': ros_distro,
     }}
+
+
+def rosbag2_metadata_record(metadata: Mapping) -> tuple[str, dict[str, str]]:
+    """The MCAP metadata record rosbag2 writes at the end of a file: (name, key-value map).
+
+    Args:
+        metadata: the content of metadata.yaml ({'rosbag2_bagfile_information': {...}}).
+    """
+    return 'rosbag2', {'serialized_metadata': yaml.safe_dump(
+        dict(metadata['rosbag2_bagfile_information']), sort_keys=False,
+        default_flow_style=False)}
 
 
 def read_metadata(bag_dir) -> dict:
@@ -568,96 +615,12 @@ def read_metadata(bag_dir) -> dict:
     path = Path(bag_dir) / 'metadata.yaml'
     try:
         content = yaml.safe_load(path.read_text(encoding='utf-8'))
-    except (OSError, yaml.YAMLError) as error:
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as error:
         raise BagWriterError(f'cannot read {path}: {error}') from None
-    if not isinstance(content, dict) or 'rosbag2_bagfile_information' not in content:
-        raise BagWriterError(f'{path} has no rosbag2_bagfile_information')
-    return content['rosbag2_bagfile_information']
-
-
-def iter_complete_records(mcap_path):
-    """Yield the MCAP records of a file up to its first truncated or damaged record.
-
-    A recorder killed hard leaves a file without summary and footer that ends inside a
-    chunk; everything before that chunk is intact and is yielded, chunks expanded.
-
-    Yields:
-        mcap.records objects (Header, Schema, Channel, Message, ...).
-    """
-    from mcap.stream_reader import StreamReader
-
-    with open(mcap_path, 'rb') as handle:
-        reader = StreamReader(handle, skip_magic=False, emit_chunks=False)
-        try:
-            yield from reader.records
-        except Exception:  # noqa: BLE001 - any reader error marks the damaged tail
-            return
-
-
-def recover_bag(bag_dir) -> int:
-    """Make a bag whose recorder was killed complete again (summary, footer, metadata).
-
-    Rewrites ``<name>_0.mcap`` from its complete records and writes metadata.yaml from
-    what was recovered, keeping the schemas, offered QoS and type hashes of the channels.
-    A bag that was closed properly is rewritten to an equivalent file.
-
-    Returns:
-        The number of messages recovered.
-
-    Raises:
-        BagWriterError: the directory holds no metadata.yaml or no MCAP file.
-    """
-    from mcap.records import Channel, Message, Schema
-
-    bag_dir = Path(bag_dir)
-    info = read_metadata(bag_dir)
-    files = info.get('relative_file_paths') or []
-    if not files:
-        raise BagWriterError(f'{bag_dir}/metadata.yaml lists no storage file')
-    source = bag_dir / files[0]
-    if not source.is_file():
-        raise BagWriterError(f'{source} does not exist')
-    # Rebuild in a sibling folder of the same base name, so file names and the embedded
-    # metadata come out right, then move the two files over the damaged ones.
-    staging_root = bag_dir.resolve().parent / f'.{bag_dir.resolve().name}.recovering'
-    staging = staging_root / bag_dir.resolve().name
-    if staging_root.exists():
-        for path in sorted(staging_root.rglob('*'), reverse=True):
-            path.rmdir() if path.is_dir() else path.unlink()
-        staging_root.rmdir()
-    schemas: dict[int, Schema] = {}
-    channel_topics: dict[int, str] = {}
-    recovered = 0
-    writer = BagWriter(staging)
-    try:
-        for record in iter_complete_records(source):
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                schema = schemas.get(record.schema_id)
-                if schema is None:
-                    continue
-                metadata = dict(record.metadata)
-                writer.add_topic(
-                    record.topic, schema.name,
-                    parse_offered_qos_profiles(metadata.get('offered_qos_profiles', '')),
-                    definition=schema.data.decode('utf-8'),
-                    type_hash=metadata.get('topic_type_hash', ''))
-                channel_topics[record.id] = record.topic
-            elif isinstance(record, Message):
-                topic = channel_topics.get(record.channel_id)
-                if topic is not None and writer.write(topic, record.data, record.log_time,
-                                                      record.publish_time):
-                    recovered += 1
-    finally:
-        writer.close()
-    os.replace(writer.mcap_path, bag_dir / writer.mcap_name)
-    if source.resolve() != (bag_dir / writer.mcap_name).resolve():
-        source.unlink()
-    os.replace(writer.metadata_path, bag_dir / 'metadata.yaml')
-    staging.rmdir()
-    staging_root.rmdir()
-    return recovered
+    info = content.get('rosbag2_bagfile_information') if isinstance(content, dict) else None
+    if not isinstance(info, dict):
+        raise BagWriterError(f'{path} has no rosbag2_bagfile_information map')
+    return info
 
 
 def wall_time_ns() -> int:
