@@ -1,436 +1,403 @@
-"""calibration_node: online self-calibration from the redundant encoders (issue 7).
+"""calibration_node: online self-calibration from the redundant encoders, on sim time.
 
-A thin shell around :mod:`crosshead_calibration.estimator`:
+A thin shell around the ROS-free parts of this package:
 
-- subscribes ``joint_states`` (sensor_msgs/JointState, names ``drive_1``..``drive_4``;
-  malformed messages are dropped, counted and warned about, throttled) and, in external
-  mode, ``ground_truth/pose`` (geometry_msgs/PoseStamped, matched to the encoders by stamp);
-- keeps a sample when some drive moved at least ``sample.min_step`` since the last kept one
-  (repeated readings at rest carry no new information);
-- every ``estimate_period`` hands the new samples to a worker thread that adds them and
-  re-estimates warm-started from the last estimate, so no callback ever waits for a solve;
-- publishes ``calibration/estimate`` (std_msgs/Float64MultiArray: the 28 parameters of
-  DESIGN §3, then their 28 standard deviations) and a readable status on /diagnostics
-  (samples, rank, condition number, observability, outliers, "insufficient excitation");
-- when the estimate has converged (``ConvergenceMonitor``) and its held-out error is lower
-  than the current model's by ``apply_min_improvement``, sets the 7 ``geometry.*``
-  parameters of every node in ``target_nodes`` with one
-  ``set_parameters_atomically`` call each and writes ``output_file`` (a robot YAML with a
-  ``calibration`` section: datum, covariance, samples), which ``load_robot`` reads back.
+- subscribes ``joint_states`` (sensor_msgs/JointState, names ``drive_1``..``drive_4``) and,
+  in external mode, ``ground_truth/pose`` (geometry_msgs/PoseStamped, paired with the
+  readings of the same stamp), both reliable with a deep queue so that no sample is lost;
+  ``inputs`` checks every message: a malformed one is dropped, counted and warned about
+  (throttled); a NaN reading means "no reading from that drive" and only skips that sample;
+- ``collector.SampleCollector`` keeps distinct samples and closes a batch every
+  ``estimate_period`` of sim time, counted in the stamps;
+- a worker thread runs ``pipeline.CalibrationPipeline`` on the batches in the order they
+  closed (no callback waits for a solve); the results are handled in that same order, so
+  what is estimated, adopted and applied depends only on the stamped input, never on
+  machine speed;
+- publishes every estimate on ``calibration/estimate`` (std_msgs/Float64MultiArray: the 28
+  parameters of DESIGN §3, then their 28 standard deviations) and a readable status on
+  /diagnostics (samples, rank, condition number, observability, outliers, "insufficient
+  excitation", refused input);
+- an adopted estimate (converged, and its held-out error ``apply_min_improvement`` below the
+  current model's) is written to ``output_file`` and, with ``apply``, set on every node of
+  ``target_nodes`` with one ``set_parameters_atomically`` call each: the 7 ``geometry.*``
+  arrays and ``geometry_apply_time`` = the stamp that closed the batch + ``apply_delay``, the
+  sim time from which the target uses it;
+- the final solve, with every sample, comes at the sample stamped ``final_time`` or later
+  (further input is then ignored), or at shutdown (``close``): its estimate and status are
+  published at once, and the node waits (bounded) until they are acknowledged, so a
+  recorder still running gets them.
+
+Every callback runs behind ``guard.CallbackGuard``: an unexpected exception is logged with
+its traceback and counted (``internal_errors``), and the node keeps its samples and runs on.
 """
 from __future__ import annotations
 
+import collections
 import concurrent.futures
-import threading
-import time
+import signal
+import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 import rclpy
-import rclpy.executors
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, Parameter as ParameterMsg, ParameterDescriptor,
                                 ParameterType, ParameterValue, SetParametersResult)
 from rcl_interfaces.srv import SetParametersAtomically
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from crosshead_model.errors import GeometryError
-from crosshead_model.geometry import DATUM, DRIVE_NAMES, Geometry, load_robot, save_robot
+from crosshead_model.geometry import DATUM, Geometry, load_robot, save_robot
 
+from . import settings as cfg
+from .collector import Batch, SampleCollector
 from .estimator import CalibrationError, CalibrationEstimator, CalibrationResult, ConvergenceMonitor, EstimatorSettings
+from .guard import CallbackGuard
 from .identification import parameter_names
-from .sampling import DistinctSampleFilter
+from .inputs import InputError, parse_joint_state, parse_pose, stamp_ns, tracker_noise
+from .pipeline import CalibrationPipeline, SolveOutcome
 
 NODE_NAME = "calibration_node"
-MODES = ("self", "external")
-_DOUBLE, _INT, _STRING, _BOOL = (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_INTEGER,
-                                 ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_BOOL)
-_STRING_ARRAY = ParameterType.PARAMETER_STRING_ARRAY
+#: Reader history of joint_states and ground_truth/pose: the sim's writer keeps 2000 states.
+STREAM_DEPTH = 2000
+#: Writer history of calibration/estimate (estimates handled in one go stay deliverable).
+ESTIMATE_DEPTH = 100
+#: Longest wait at shutdown for the last estimate and status to be acknowledged [s].
+FLUSH_TIMEOUT = 3.0
+#: How often unreachable targets are retried and finished solves looked for [s wall].
+RETRY_PERIOD = 0.2
 
 
-def _descriptor(description: str, kind: int, *, read_only: bool = False, float_range=None,
-                integer_range=None) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=description, type=kind, read_only=read_only)
-    if float_range is not None:
-        d.floating_point_range = [FloatingPointRange(from_value=float(float_range[0]),
-                                                     to_value=float(float_range[1]), step=0.0)]
-    if integer_range is not None:
-        d.integer_range = [IntegerRange(from_value=int(integer_range[0]), to_value=int(integer_range[1]), step=0)]
-    return d
-
-
-def _stamp_ns(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
-def parse_joint_state(msg: JointState) -> np.ndarray:
-    """The four encoder readings of a JointState in drive order, (4,) [rad].
-
-    Raises:
-        ValueError: names are not drive_1..drive_4 (any order), positions do not match them,
-            or a position is not finite. The message names what was expected and what came.
-    """
-    names = list(msg.name)
-    if sorted(names) != sorted(DRIVE_NAMES) or len(names) != len(DRIVE_NAMES):
-        raise ValueError(f"joint_states names must be {', '.join(DRIVE_NAMES)}, got {names}")
-    if len(msg.position) != len(names):
-        raise ValueError(f"joint_states must have {len(names)} positions, got {len(msg.position)}")
-    pos = np.asarray(msg.position, dtype=float)
-    angles = pos[[names.index(n) for n in DRIVE_NAMES]]
-    if not np.all(np.isfinite(angles)):
-        raise ValueError(f"joint_states positions must be finite, got {angles.tolist()}")
-    return angles
-
-
-def parse_pose(msg: PoseStamped) -> np.ndarray:
-    """Planar pose (x, y, psi) of a PoseStamped (rotation about z), (3,)."""
-    p, o = msg.pose.position, msg.pose.orientation
-    vals = np.array([p.x, p.y, o.z, o.w], dtype=float)
-    if not np.all(np.isfinite(vals)) or (o.z == 0.0 and o.w == 0.0):
-        raise ValueError(f"ground_truth/pose must be finite with a valid orientation, got {vals.tolist()}")
-    return np.array([p.x, p.y, 2.0 * np.arctan2(o.z, o.w)])
+def _descriptor(spec) -> ParameterDescriptor:
+    desc = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+    if spec.low is not None:
+        if spec.is_integer:
+            desc.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
+        else:
+            desc.floating_point_range = [FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high),
+                                                            step=0.0)]
+    return desc
 
 
 class CalibrationNode(Node):
     """The online self-calibration node (see the module docstring).
 
-    Parameters:
-        robot_file (string, read-only): robot YAML of the model the suite runs with ('' =
-            default robot); start point, datum values and prior mean.
-        mode (string, read-only): 'self' (encoders only) or 'external' (with measured poses).
-        external.position_sigma, external.angle_sigma (double) [m], [rad]: std of the
-            external pose measurement.
-        external.add_noise (bool, read-only): add that noise to ground_truth/pose (the
-            simulation's stand-in for a laser tracker).
-        sample.min_step (double) [rad]: least drive motion between kept samples.
-        estimate_period (double, read-only) [s]: re-estimation period (wall clock).
-        min_samples (int): fit samples needed before convergence can be declared.
-        max_samples (int, read-only): raw samples kept; older ones are folded.
-        holdout_every (int, read-only): every n-th kept sample is held out.
-        prior_sigma, truncation_ratio, huber_threshold, reject_threshold (double,
-            read-only): estimator settings (EstimatorSettings).
-        convergence.change_threshold (double) [std], convergence.holdout_tolerance
-            (double) [relative], convergence.required (int): ConvergenceMonitor.
-        apply (bool), target_nodes (string[]), apply_min_improvement
-            (double): where and when to apply a converged estimate.
-        output_file (string): calibrated robot YAML to write ('' = none).
-        diagnostics_period (double, read-only) [s] (wall clock, like estimate_period).
+    Parameters: the table ``settings.PARAMETERS`` (each with its description and range);
+    ``estimate_period``, ``final_time``, ``apply_delay`` and ``max_stamp_jump`` are sim time,
+    counted in the stamps of ``joint_states``.
+
+    Raises:
+        CalibrationError (SettingsError): an invalid start-up parameter, named with what was
+            expected and what came.
     """
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self.declare_parameter("robot_file", "", _descriptor(
-            "robot YAML the suite runs with ('' = default robot): start point and datum", _STRING, read_only=True))
-        self.declare_parameter("mode", "self", _descriptor(
-            "'self': encoders only; 'external': encoders plus measured poses from ground_truth/pose",
-            _STRING, read_only=True))
-        self.declare_parameter("external.position_sigma", 1e-5, _descriptor(
-            "std of the external position measurement [m]", _DOUBLE, read_only=True, float_range=(1e-9, 1e-2)))
-        self.declare_parameter("external.angle_sigma", 1e-4, _descriptor(
-            "std of the external angle measurement [rad]", _DOUBLE, read_only=True, float_range=(1e-9, 1e-1)))
-        self.declare_parameter("external.add_noise", False, _descriptor(
-            "add that noise to ground_truth/pose (simulated tracker)", _BOOL, read_only=True))
-        self.declare_parameter("sample.min_step", 5e-4, _descriptor(
-            "least drive motion between kept samples [rad]; repeated readings carry no information",
-            _DOUBLE, float_range=(0.0, 0.1)))
-        self.declare_parameter("estimate_period", 2.0, _descriptor(
-            "re-estimation period [s] (wall clock)", _DOUBLE, read_only=True, float_range=(0.01, 3600.0)))
-        self.declare_parameter("min_samples", 1000, _descriptor(
-            "fit samples needed before convergence can be declared", _INT, integer_range=(50, 10_000_000)))
-        self.declare_parameter("max_samples", 20000, _descriptor(
-            "raw samples kept for re-linearisation; older ones are folded into accumulated information",
-            _INT, read_only=True, integer_range=(100, 10_000_000)))
-        self.declare_parameter("holdout_every", 5, _descriptor(
-            "every n-th kept sample is held out for validation", _INT, read_only=True, integer_range=(2, 1000)))
-        self.declare_parameter("prior_sigma", 3e-4, _descriptor(
-            "manufacturing tolerance of every parameter [m] (offsets as arc lengths)", _DOUBLE,
-            read_only=True, float_range=(1e-7, 1e-1)))
-        self.declare_parameter("truncation_ratio", 1.0, _descriptor(
-            "a direction is identified when its std is below this times prior_sigma", _DOUBLE,
-            read_only=True, float_range=(1e-3, 1e3)))
-        self.declare_parameter("huber_threshold", 2.5, _descriptor(
-            "Huber corner [robust scales]", _DOUBLE, read_only=True, float_range=(0.5, 100.0)))
-        self.declare_parameter("reject_threshold", 8.0, _descriptor(
-            "samples beyond this many robust scales are outliers [robust scales]", _DOUBLE,
-            read_only=True, float_range=(1.0, 1000.0)))
-        self.declare_parameter("convergence.change_threshold", 0.5, _descriptor(
-            "RMS parameter change between solves below which the estimate is stable [std]", _DOUBLE,
-            float_range=(1e-4, 100.0)))
-        self.declare_parameter("convergence.holdout_tolerance", 0.05, _descriptor(
-            "relative change of the held-out error below which it is stable", _DOUBLE, float_range=(1e-6, 10.0)))
-        self.declare_parameter("convergence.required", 2, _descriptor(
-            "consecutive stable solves needed", _INT, integer_range=(1, 1000)))
-        self.declare_parameter("apply", True, _descriptor(
-            "apply a converged, better estimate to the target nodes", _BOOL))
-        self.declare_parameter("target_nodes", ["controller_node", "planner_node"], _descriptor(
-            "nodes whose geometry.* parameters are set (one atomic call each; names relative to this "
-            "node's namespace)", _STRING_ARRAY))
-        self.declare_parameter("apply_min_improvement", 0.05, _descriptor(
-            "held-out error must be this fraction below the current model's to apply", _DOUBLE,
-            float_range=(0.0, 1.0)))
-        self.declare_parameter("output_file", "", _descriptor(
-            "calibrated robot YAML written when a converged, better estimate is adopted ('' = none)", _STRING))
-        self.declare_parameter("diagnostics_period", 1.0, _descriptor(
-            "period of the /diagnostics status [s]", _DOUBLE, read_only=True, float_range=(0.05, 60.0)))
-
-        gp = self.get_parameter
-        self.mode = gp("mode").value
-        if self.mode not in MODES:
-            raise CalibrationError(f"parameter mode must be one of {', '.join(MODES)}, got {self.mode!r}")
-        robot_file = gp("robot_file").value
+        self.guard = CallbackGuard(self.get_logger().error)
+        self.values = self._declare_parameters()
+        v = self.values
+        self.mode = v["mode"]
         try:
-            self.model = load_robot(robot_file or None)
+            self.model = load_robot(v["robot_file"] or None)
         except GeometryError as exc:
-            raise CalibrationError(f"parameter robot_file: {exc}") from None
-        self.pose_sigma = np.array([gp("external.position_sigma").value] * 2 + [gp("external.angle_sigma").value])
-        self._add_noise = bool(gp("external.add_noise").value)
-        settings = EstimatorSettings(
-            prior_sigma=gp("prior_sigma").value, truncation_ratio=gp("truncation_ratio").value,
-            huber_threshold=gp("huber_threshold").value, reject_threshold=gp("reject_threshold").value,
-            holdout_every=gp("holdout_every").value, max_samples=gp("max_samples").value,
-            pose_sigma=tuple(self.pose_sigma))
+            raise cfg.SettingsError("robot_file", str(exc)) from None
+        self.pose_sigma = np.array([v["external.position_sigma"]] * 2 + [v["external.angle_sigma"]])
+        estimator_settings = EstimatorSettings(
+            prior_sigma=v["prior_sigma"], truncation_ratio=v["truncation_ratio"],
+            huber_threshold=v["huber_threshold"], reject_threshold=v["reject_threshold"],
+            holdout_every=v["holdout_every"], max_samples=v["max_samples"], pose_sigma=tuple(self.pose_sigma))
         self.estimator = CalibrationEstimator(self.model.geometry, encoder_resolution=self.model.encoder_resolution,
-                                              settings=settings, external=self.mode == "external")
+                                              settings=estimator_settings, external=self.mode == "external")
         self.monitor = ConvergenceMonitor(
-            min_samples=gp("min_samples").value, change_threshold=gp("convergence.change_threshold").value,
-            holdout_tolerance=gp("convergence.holdout_tolerance").value, required=gp("convergence.required").value)
-        self._filter = DistinctSampleFilter(gp("sample.min_step").value)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+            min_samples=v["min_samples"], change_threshold=v["convergence.change_threshold"],
+            holdout_tolerance=v["convergence.holdout_tolerance"], required=v["convergence.required"])
+        self.collector = SampleCollector(
+            estimate_period_ns=cfg.seconds_to_ns(v["estimate_period"]), min_step=v["sample.min_step"],
+            external=self.mode == "external", max_stamp_jump_ns=cfg.seconds_to_ns(v["max_stamp_jump"]),
+            final_time_ns=cfg.seconds_to_ns(v["final_time"]))
+        self.pipeline = CalibrationPipeline(self.estimator, self.monitor, self.model.geometry.to_vector(),
+                                            apply_min_improvement=v["apply_min_improvement"])
 
-        # State shared with the worker: only the pending lists (under the lock) cross threads.
-        self._lock = threading.Lock()
-        self._pending_angles: list[np.ndarray] = []
-        self._pending_poses: list[np.ndarray] = []
-        self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibration")
-        self._job: concurrent.futures.Future | None = None
-        self._idle_solves = 0
-        self._rng = np.random.default_rng()
-        self._unmatched_states: dict[int, np.ndarray] = {}
-        self._unmatched_poses: dict[int, np.ndarray] = {}
-        self.counters = {"joint_states": 0, "malformed_joint_states": 0, "malformed_poses": 0,
-                         "duplicates_skipped": 0, "kept": 0, "unmatched_dropped": 0, "solve_errors": 0,
-                         "adopted": 0, "applied": 0, "apply_refused": 0}
+        self._counts = {"joint_states": 0, "poses": 0, "malformed_joint_states": 0, "malformed_poses": 0,
+                        "lost_joint_states": 0, "solves": 0, "solve_errors": 0, "estimates_published": 0,
+                        "adopted": 0, "applied": 0, "apply_refused": 0}
+        self.last_malformed = ""
         self.current_parameters = self.model.geometry.to_vector()   # the model the targets run
         self.result: CalibrationResult | None = None
         self.holdout = (float("nan"), float("nan"))                  # (estimate, current model)
         self.converged = False
         self.state = "collecting"
         self.last_solve_s = float("nan")
+        self.final_done = False
+        self.final_time_s = float("nan")          # stamp of the sample that closed the final batch
+
+        # Solves run in this one worker, in submission order; results are taken from the
+        # front of the queue only, so they are handled in that order too.
+        self._worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibration")
+        self._jobs: collections.deque[tuple[Batch, concurrent.futures.Future]] = collections.deque()
+        self._results_ready = self.create_guard_condition(self.guard.wrap(self._handle_results))
+
+        # Per target, every adopted estimate is sent, one call at a time and in order, so the
+        # targets see the same sequence however late they come up; clients are made at start
+        # so that they are discovered before the first estimate is adopted.
+        self._apply_queue: dict[str, collections.deque[tuple[np.ndarray, float]]] = {}  # (parameters, apply time)
         self._apply_calls: dict[str, rclpy.task.Future] = {}
         self._apply_status: dict[str, str] = {}
         self._target_clients: dict[str, rclpy.client.Client] = {}
-        self._pending_apply: dict[str, np.ndarray] = {}
+        self._update_targets()
 
-        qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.BEST_EFFORT)
-        self.create_subscription(JointState, "joint_states", self._on_joint_state, qos)
+        self.add_on_set_parameters_callback(self.guard.wrap(self._on_set_parameters, lambda exc, params: (
+            SetParametersResult(successful=False, reason=f"internal error checking the parameters: "
+                                f"{type(exc).__name__}: {exc}"))))
+        self.add_post_set_parameters_callback(self.guard.wrap(self._after_set_parameters))
+        stream = QoSProfile(depth=STREAM_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+        self.create_subscription(JointState, "joint_states", self.guard.wrap(self._on_joint_state), stream,
+                                 event_callbacks=SubscriptionEventCallbacks(message_lost=self.guard.wrap(self._on_lost)))
         if self.mode == "external":
-            self.create_subscription(PoseStamped, "ground_truth/pose", self._on_pose, qos)
-        self.estimate_pub = self.create_publisher(Float64MultiArray, "calibration/estimate", 10)
+            self.create_subscription(PoseStamped, "ground_truth/pose", self.guard.wrap(self._on_pose), stream)
+        self.estimate_pub = self.create_publisher(Float64MultiArray, "calibration/estimate", ESTIMATE_DEPTH)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        # Wall-clock timers: estimation paces the CPU, not the simulation, and must go on
-        # (and report) even when /clock stops.
+        # Wall-clock timers for reporting and retries only: they decide nothing about the
+        # estimate, and must go on (and report) even when /clock stops.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(gp("estimate_period").value, self._on_estimate_timer, clock=steady)
-        self.create_timer(gp("diagnostics_period").value, self._publish_diagnostics, clock=steady)
-        self.get_logger().info(f"calibrating in {self.mode} mode from {robot_file or 'the default robot'}; "
-                               f"datum {', '.join(f'{f}[{i + 1}]' for f, i in DATUM)} held as measured")
+        self.create_timer(v["diagnostics_period"], self.guard.wrap(self._publish_diagnostics), clock=steady)
+        self.create_timer(RETRY_PERIOD, self.guard.wrap(self._on_retry_timer), clock=steady)
+        self.get_logger().info(
+            f"calibrating in {self.mode} mode from {v['robot_file'] or 'the default robot'}; solves every "
+            f"{v['estimate_period']} s of sim time"
+            + (f", final solve at {v['final_time']} s" if v["final_time"] > 0 else "")
+            + f"; datum {', '.join(f'{f}[{i + 1}]' for f, i in DATUM)} held as measured")
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Every counter of the node and its collector, by name."""
+        return {**self._counts, **self.collector.counters}
 
     # -- parameters ------------------------------------------------------------------------------
+    def _declare_parameters(self) -> dict:
+        for spec in cfg.PARAMETERS:
+            try:
+                self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+            except ParameterException as exc:
+                override = getattr(self, "_parameter_overrides", {}).get(spec.name)
+                got = repr(override.value) if override is not None else str(exc)
+                raise cfg.SettingsError(spec.name, f"expected {cfg.expected(spec)}, got {got}") from None
+        values = {spec.name: self.get_parameter(spec.name).value for spec in cfg.PARAMETERS}
+        values["target_nodes"] = list(values["target_nodes"])
+        cfg.validate(values)
+        return values
+
+    def _apply_descriptor(self, parameter, descriptor=None, check_read_only=True):
+        # rclpy's own refusals (type, range, read-only) do not all name the parameter, which a
+        # batch needs to say which of its entries was refused
+        result = super()._apply_descriptor(parameter, descriptor, check_read_only)
+        if not result.successful and parameter.name not in result.reason:
+            result.reason = f"parameter '{parameter.name}': {result.reason}"
+        return result
+
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        candidate = dict(self.values)
         for p in params:
-            if p.name == "target_nodes":
-                bad = [n for n in p.value if not n or "//" in n or n.endswith("/")]
-                if bad:
-                    return SetParametersResult(successful=False,
-                                               reason=f"target_nodes: invalid node name {bad[0]!r}")
-            if p.name == "output_file" and p.value:
-                parent = Path(p.value).expanduser().parent
-                if not parent.is_dir():
-                    return SetParametersResult(successful=False,
-                                               reason=f"output_file: folder {parent} does not exist")
-        for p in params:
-            if p.name == "sample.min_step":
-                self._filter.min_step = float(p.value)
-            elif p.name == "min_samples":
-                self.monitor.min_samples = int(p.value)
-            elif p.name == "convergence.change_threshold":
-                self.monitor.change_threshold = float(p.value)
-            elif p.name == "convergence.holdout_tolerance":
-                self.monitor.holdout_tolerance = float(p.value)
-            elif p.name == "convergence.required":
-                self.monitor.required = int(p.value)
+            if p.name in cfg.SPECS:
+                candidate[p.name] = list(p.value) if p.name == "target_nodes" else p.value
+        try:
+            cfg.validate(candidate)
+        except cfg.SettingsError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)
 
+    def _after_set_parameters(self, params: list[Parameter]) -> None:
+        for p in params:
+            if p.name in cfg.SPECS:
+                self.values[p.name] = list(p.value) if p.name == "target_nodes" else p.value
+        v = self.values
+        self.collector.filter.min_step = float(v["sample.min_step"])
+        self.monitor.min_samples = int(v["min_samples"])
+        self.monitor.change_threshold = float(v["convergence.change_threshold"])
+        self.monitor.holdout_tolerance = float(v["convergence.holdout_tolerance"])
+        self.monitor.required = int(v["convergence.required"])
+        self.pipeline.apply_min_improvement = float(v["apply_min_improvement"])
+        self._update_targets()
+
     # -- input -------------------------------------------------------------------------------------
+    def _malformed(self, topic: str, exc: InputError) -> None:
+        self._counts["malformed_poses" if topic == "ground_truth/pose" else "malformed_joint_states"] += 1
+        self.last_malformed = f"{topic} ({exc.reason}): {exc}"
+        self.get_logger().warning(f"dropped {topic}: {exc}", throttle_duration_sec=5.0)
+
     def _on_joint_state(self, msg: JointState) -> None:
-        self.counters["joint_states"] += 1
-        try:
-            angles = parse_joint_state(msg)
-        except ValueError as exc:
-            self.counters["malformed_joint_states"] += 1
-            self.get_logger().warning(f"dropped joint_states: {exc}", throttle_duration_sec=5.0)
+        self._counts["joint_states"] += 1
+        if self.collector.finished:
+            self.collector.counters["ignored_after_final"] += 1
             return
-        if self.mode == "external":
-            key = _stamp_ns(msg.header.stamp)
-            pose = self._unmatched_poses.pop(key, None)
-            if pose is None:
-                self._remember(self._unmatched_states, key, angles)
-                return
-            self._take(angles, pose)
-        else:
-            self._take(angles, None)
+        try:
+            angles = parse_joint_state(msg.name, msg.position, msg.velocity, msg.effort)
+            batch = self.collector.add_state(stamp_ns(msg.header.stamp.sec, msg.header.stamp.nanosec), angles)
+        except InputError as exc:
+            self._malformed("joint_states", exc)
+            return
+        if batch is not None:
+            self._submit(batch)
 
     def _on_pose(self, msg: PoseStamped) -> None:
+        self._counts["poses"] += 1
+        if self.collector.finished:
+            self.collector.counters["ignored_after_final"] += 1
+            return
+        p, o = msg.pose.position, msg.pose.orientation
         try:
-            pose = parse_pose(msg)
-        except ValueError as exc:
-            self.counters["malformed_poses"] += 1
-            self.get_logger().warning(f"dropped ground_truth/pose: {exc}", throttle_duration_sec=5.0)
+            pose = parse_pose((p.x, p.y, p.z), (o.x, o.y, o.z, o.w))
+            t_ns = stamp_ns(msg.header.stamp.sec, msg.header.stamp.nanosec)
+            if self.values["external.add_noise"]:
+                pose = pose + tracker_noise(self.values["external.noise_seed"], t_ns, self.pose_sigma)
+            batch = self.collector.add_pose(t_ns, pose)
+        except InputError as exc:
+            self._malformed("ground_truth/pose", exc)
             return
-        if self._add_noise:
-            pose = pose + self._rng.normal(size=3) * self.pose_sigma
-        key = _stamp_ns(msg.header.stamp)
-        angles = self._unmatched_states.pop(key, None)
-        if angles is None:
-            self._remember(self._unmatched_poses, key, pose)
-            return
-        self._take(angles, pose)
+        if batch is not None:
+            self._submit(batch)
 
-    def _remember(self, table: dict, key: int, value: np.ndarray) -> None:
-        table[key] = value
-        if len(table) > 500:            # the partner never came: forget the oldest
-            del table[min(table)]
-            self.counters["unmatched_dropped"] += 1
+    def _on_lost(self, info) -> None:
+        self._counts["lost_joint_states"] += int(getattr(info, "total_count_change", 1))
 
-    def _take(self, angles: np.ndarray, pose: np.ndarray | None) -> None:
-        if not self._filter.accept(angles):
-            self.counters["duplicates_skipped"] += 1
-            return
-        self.counters["kept"] += 1
-        with self._lock:
-            self._pending_angles.append(angles)
-            if pose is not None:
-                self._pending_poses.append(pose)
+    # -- solves (worker thread) and their results (in submission order) ---------------------------
+    def _submit(self, batch: Batch) -> None:
+        future = self._worker.submit(self.pipeline.process, batch)
+        future.add_done_callback(self._wake)
+        self._jobs.append((batch, future))
+        if batch.final:
+            # the end of the run: wait for every queued solve, then report the final one at once
+            concurrent.futures.wait([f for _, f in self._jobs])
+            self._handle_results()
+            self._publish_diagnostics()
 
-    # -- estimation (worker thread) -------------------------------------------------------------
-    def _solve(self, angles: np.ndarray, poses: np.ndarray | None):
-        start = time.perf_counter()
-        if len(angles):
-            self.estimator.add_samples(angles, poses)
-        result = self.estimator.solve()
-        holdout = tuple(self.estimator.holdout_error(result.parameters, self.current_parameters))
-        return result, holdout, time.perf_counter() - start
+    def _wake(self, _future) -> None:
+        try:
+            self._results_ready.trigger()
+        except Exception:               # the node is being destroyed: nothing left to wake
+            pass
 
-    def _on_estimate_timer(self) -> None:
-        if self._job is not None:
-            if not self._job.done():
-                return                   # still solving: never wait for it here
-            job, self._job = self._job, None
+    def _handle_results(self) -> None:
+        while self._jobs and self._jobs[0][1].done():
+            batch, future = self._jobs.popleft()
             try:
-                result, holdout, elapsed = job.result()
+                outcome = future.result()
             except Exception as exc:     # a solver failure must not take the node down
-                self.counters["solve_errors"] += 1
-                self.get_logger().error(f"estimation failed: {type(exc).__name__}: {exc}",
-                                        throttle_duration_sec=5.0)
-            else:
-                self._accept_result(result, holdout, elapsed)
-        self._retry_apply()
-        with self._lock:
-            angles = np.array(self._pending_angles).reshape(-1, 4)
-            poses = np.array(self._pending_poses).reshape(-1, 3) if self.mode == "external" else None
-            self._pending_angles, self._pending_poses = [], []
-        if len(angles) == 0:
-            # Nothing new: re-solving the same samples only helps the convergence check
-            # settle (a few times at most), then the worker rests until data comes.
-            if (self.estimator.fit_count == 0 or self.converged
-                    or self._idle_solves > self.monitor.required):
-                return
-            self._idle_solves += 1
-        else:
-            self._idle_solves = 0
-        self._job = self._worker.submit(self._solve, angles, poses)
+                self._counts["solve_errors"] += 1
+                self.get_logger().error(f"estimation failed: {type(exc).__name__}: {exc}", throttle_duration_sec=5.0)
+                outcome = None
+            if outcome is not None:
+                self._accept(outcome)
+            if batch.final:
+                self.final_done = True
+                self.final_time_s = batch.close_ns * 1e-9
+                self.get_logger().info(f"final solve at t = {self.final_time_s:.3f} s with "
+                                       f"{self.estimator.fit_count} fit samples: {self.state}")
 
-    def _accept_result(self, result: CalibrationResult, holdout: tuple[float, float], elapsed: float) -> None:
-        self.result, self.holdout, self.last_solve_s = result, holdout, elapsed
-        self.converged = self.monitor.update(result, holdout[0])
+    def _accept(self, outcome: SolveOutcome) -> None:
+        result = outcome.result
+        self.result, self.holdout, self.last_solve_s = result, outcome.holdout, outcome.solve_s
+        self.converged, self.state = outcome.converged, outcome.state
+        self._counts["solves"] += 1
         msg = Float64MultiArray()
         msg.layout.dim = [MultiArrayDimension(label="value_then_std", size=2, stride=56),
                           MultiArrayDimension(label="parameter", size=28, stride=28)]
-        msg.data = [float(v) for v in np.concatenate([result.parameters, result.std])]
+        msg.data = [float(x) for x in np.concatenate([result.parameters, result.std])]
         self.estimate_pub.publish(msg)
-        if not result.sufficient_excitation:
-            self.state = "insufficient excitation"
-        elif not self.converged:
-            self.state = "estimating"
-        else:
-            self.state = "converged"
-            better = (np.isfinite(holdout[0]) and np.isfinite(holdout[1])
-                      and holdout[0] < (1.0 - self.get_parameter("apply_min_improvement").value) * holdout[1])
-            if better:
-                self._apply(result, holdout)
+        self._counts["estimates_published"] += 1
+        if outcome.adopted:
+            self._adopt(outcome)
+
+    def _on_retry_timer(self) -> None:
+        self._handle_results()
+        self._retry_apply()
 
     # -- applying ------------------------------------------------------------------------------------
-    def _apply(self, result: CalibrationResult, holdout: tuple[float, float]) -> None:
+    def _adopt(self, outcome: SolveOutcome) -> None:
+        result, holdout = outcome.result, outcome.holdout
         self.current_parameters = result.parameters.copy()
-        self.counters["adopted"] += 1
+        self._counts["adopted"] += 1
+        # correctly rounded: the nearest double to the sim time in whole nanoseconds
+        apply_time = (outcome.batch.close_ns + cfg.seconds_to_ns(self.values["apply_delay"])) / 1e9
         self.get_logger().info(
-            f"applying calibrated geometry: held-out error {holdout[0] * 1e6:.2f} urad vs "
-            f"{holdout[1] * 1e6:.2f} urad, rank {result.rank}/{result.free_count}, {result.fit_samples} samples")
-        path = self.get_parameter("output_file").value
+            f"adopting calibrated geometry (batch closed at t = {outcome.batch.close_ns * 1e-9:.3f} s, applied from "
+            f"t = {apply_time:.3f} s): held-out error {holdout[0] * 1e6:.2f} urad vs {holdout[1] * 1e6:.2f} urad, "
+            f"rank {result.rank}/{result.free_count}, {result.fit_samples} samples")
+        path = self.values["output_file"]
         if path:
             try:
                 self.write_calibration(Path(path).expanduser(), result, holdout)
             except OSError as exc:
                 self.get_logger().error(f"cannot write output_file {path}: {exc}")
-        if self.get_parameter("apply").value:
-            self.counters["applied"] += 1
-            for name in self.get_parameter("target_nodes").value:
-                self._pending_apply[name] = result.parameters.copy()
+        if self.values["apply"]:
+            self._counts["applied"] += 1
+            for name in self.values["target_nodes"]:
+                self._apply_queue[name].append((result.parameters.copy(), apply_time))
                 self._apply_status[name] = "pending"
             self._retry_apply()
 
+    def _update_targets(self) -> None:
+        """A client and a queue per node of target_nodes; queues of nodes no longer listed go."""
+        names = self.values["target_nodes"]
+        for name in names:
+            if name not in self._target_clients:
+                self._target_clients[name] = self.create_client(SetParametersAtomically,
+                                                                f"{name}/set_parameters_atomically")
+                self._apply_queue[name] = collections.deque()
+        for name in [n for n in self._apply_queue if n not in names]:
+            del self._apply_queue[name]
+            self._apply_status.pop(name, None)
+
     def _retry_apply(self) -> None:
-        for name, params in list(self._pending_apply.items()):
-            if name in self._apply_calls:
+        for name, queue in self._apply_queue.items():
+            if not queue or name in self._apply_calls:
                 continue
-            client = self._target_clients.get(name)
-            if client is None:
-                client = self.create_client(SetParametersAtomically, f"{name}/set_parameters_atomically")
-                self._target_clients[name] = client
-            if not client.service_is_ready():
+            if not self._target_clients[name].service_is_ready():
                 self._apply_status[name] = "waiting for the node"
                 continue
-            request = SetParametersAtomically.Request()
+            params, apply_time = queue[0]
             geometry = Geometry.from_vector(params, elbow=self.model.geometry.elbow)
+            request = SetParametersAtomically.Request()
             request.parameters = [
                 ParameterMsg(name=key, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY,
                                                              double_array_value=value))
                 for key, value in geometry.to_parameters().items()]
-            future = client.call_async(request)
+            request.parameters.append(ParameterMsg(name="geometry_apply_time", value=ParameterValue(
+                type=ParameterType.PARAMETER_DOUBLE, double_value=apply_time)))
+            future = self._target_clients[name].call_async(request)
             self._apply_calls[name] = future
-            future.add_done_callback(lambda f, n=name: self._on_apply_done(n, f))
+            future.add_done_callback(self.guard.wrap(lambda f, n=name: self._on_apply_done(n, f)))
 
     def _on_apply_done(self, name: str, future) -> None:
         self._apply_calls.pop(name, None)
+        queue = self._apply_queue.get(name)
+        if not queue:                   # no longer a target
+            return
         try:
             response = future.result()
-        except Exception as exc:        # the service went away mid-call
+        except Exception as exc:        # the service went away mid-call: sent again later
             self._apply_status[name] = f"call failed: {exc}"
             return
-        self._pending_apply.pop(name, None)
+        _, apply_time = queue.popleft()
         if response.result.successful:
-            self._apply_status[name] = "applied"
+            self._apply_status[name] = f"applied (from t = {apply_time:.3f} s)"
         else:
-            self.counters["apply_refused"] += 1
+            self._counts["apply_refused"] += 1
             self._apply_status[name] = f"refused: {response.result.reason}"
             self.get_logger().warning(f"{name} refused the calibrated geometry: {response.result.reason}")
+        self._retry_apply()             # the next one in order, if any
 
     def write_calibration(self, path: Path, result: CalibrationResult, holdout: tuple[float, float]) -> None:
         """Write the calibrated robot YAML (load_robot reads it; the extra section documents it)."""
@@ -457,10 +424,11 @@ class CalibrationNode(Node):
     def status(self) -> DiagnosticStatus:
         """The readable status (also what /diagnostics carries)."""
         r = self.result
+        counters = self.counters
         fit = self.estimator.fit_count if r is None else r.fit_samples
         level = DiagnosticStatus.OK
         if r is None:
-            message = f"collecting: {self.counters['kept']} samples kept"
+            message = f"collecting: {counters['kept']} samples kept"
         elif not r.sufficient_excitation:
             level = DiagnosticStatus.WARN
             message = r.message
@@ -468,21 +436,29 @@ class CalibrationNode(Node):
             message = f"converged ({r.rank}/{r.free_count} identified, {fit} samples)"
         else:
             message = f"estimating: {r.rank}/{r.free_count} identified, {fit} samples, not yet stable"
+        if self.final_done:
+            message = f"final estimate at t = {self.final_time_s:.3f} s: {message}"
         # What happened to the last adopted estimate stays visible while estimation goes on.
         if self._apply_status:
             message += "; last estimate adopted: " + ", ".join(f"{k} {v}" for k, v in self._apply_status.items())
-        elif self.counters["adopted"]:
+        elif counters["adopted"]:
             message += "; last estimate adopted (apply is false)"
-        if self.counters["apply_refused"]:
+        if counters["apply_refused"] or self.guard.count:
             level = DiagnosticStatus.WARN
+        last = self.collector.last_sample_ns
         values = {
-            "state": self.state, "status": message, "samples_fit": fit,
+            "state": self.state, "status": message, "final": self.final_done,
+            "sim_time": "" if last is None else f"{last * 1e-9:.6f}",
+            "samples_fit": fit,
             "samples_held_out": self.estimator.holdout_count if r is None else r.holdout_samples,
-            "samples_kept": self.counters["kept"], "duplicates_skipped": self.counters["duplicates_skipped"],
-            "joint_states_received": self.counters["joint_states"],
-            "malformed_joint_states": self.counters["malformed_joint_states"],
-            "malformed_poses": self.counters["malformed_poses"],
-            "unmatched_dropped": self.counters["unmatched_dropped"],
+            "samples_kept": counters["kept"], "duplicates_skipped": counters["duplicates_skipped"],
+            "missing_readings": counters["missing_readings"], "repeated_stamps": counters["repeated_stamps"],
+            "joint_states_received": counters["joint_states"],
+            "malformed_joint_states": counters["malformed_joint_states"],
+            "malformed_poses": counters["malformed_poses"], "last_malformed": self.last_malformed,
+            "lost_joint_states": counters["lost_joint_states"],
+            "unmatched_dropped": counters["unmatched_dropped"],
+            "ignored_after_final": counters["ignored_after_final"],
             "rejected_samples": self.estimator.rejected_input,
             "rank": "" if r is None else f"{r.rank}/{r.free_count}",
             "condition_number": "" if r is None else f"{r.condition_number:.4g}",
@@ -493,9 +469,11 @@ class CalibrationNode(Node):
             "held_out_error_urad": f"{self.holdout[0] * 1e6:.3f}",
             "held_out_error_current_model_urad": f"{self.holdout[1] * 1e6:.3f}",
             "last_change_std": f"{self.monitor.last_change:.3f}",
-            "converged": self.converged, "adopted": self.counters["adopted"],
-            "applied": self.counters["applied"], "apply_refused": self.counters["apply_refused"],
-            "solve_s": f"{self.last_solve_s:.3f}", "solve_errors": self.counters["solve_errors"],
+            "converged": self.converged, "solves": counters["solves"], "solves_queued": len(self._jobs),
+            "estimates_published": counters["estimates_published"], "adopted": counters["adopted"],
+            "applied": counters["applied"], "apply_refused": counters["apply_refused"],
+            "solve_s": f"{self.last_solve_s:.3f}", "solve_errors": counters["solve_errors"],
+            "internal_errors": self.guard.count, "last_internal_error": self.guard.last,
         }
         status = DiagnosticStatus(level=level, name=f"{self.get_name()}: calibration", message=message,
                                   hardware_id="crosshead")
@@ -508,30 +486,71 @@ class CalibrationNode(Node):
         msg.status = [self.status()]
         self.diag_pub.publish(msg)
 
+    # -- the end ----------------------------------------------------------------------------------------
+    def close(self, timeout: float = FLUSH_TIMEOUT) -> bool:
+        """At shutdown: the final solve with every sample unless it came already, its estimate and
+        status published, and a wait of at most ``timeout`` s [wall] for their acknowledgment.
+
+        Returns:
+            True when every reliable reader acknowledged them (or there was none).
+        """
+        batch = self.collector.close()
+        if batch is not None:
+            self._submit(batch)
+        else:
+            self._publish_diagnostics()
+        wait = Duration(seconds=max(timeout, 0.0) / 2.0)
+        acked = [pub.wait_for_all_acked(wait) for pub in (self.estimate_pub, self.diag_pub)]
+        return all(acked)
+
     def destroy_node(self) -> None:
         self._worker.shutdown(wait=True, cancel_futures=True)
         super().destroy_node()
 
 
 def main(args=None) -> None:
-    rclpy.init(args=args)
-    node = None
+    """Console script ``calibration_node``: run until SIGINT or SIGTERM, then ``close`` (the final
+    solve if none came yet) and exit 0; exit 2 when a start-up parameter is invalid.
+
+    rclpy's own signal handlers are not installed: they would shut the context down before
+    the final estimate could be published.
+    """
+    stop: list[int] = []
+
+    def on_signal(signum, frame):
+        stop.append(signum)
+
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    node = executor = None
+    code = 0
     try:
         node = CalibrationNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop:
+            executor.spin_once(timeout_sec=0.1)
+        if not node.close():
+            node.get_logger().warning(f"the last estimate was not acknowledged within {FLUSH_TIMEOUT} s")
     except CalibrationError as exc:
-        print(f"calibration_node: {exc}")
-        raise SystemExit(2) from None
+        print(f"calibration_node: cannot start: {exc}", file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
     finally:
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if code:
+        raise SystemExit(code)
 
 
 if __name__ == "__main__":
     main()
 
 
-__all__ = ["CalibrationNode", "main", "parse_joint_state", "parse_pose"]
+__all__ = ["CalibrationNode", "main"]

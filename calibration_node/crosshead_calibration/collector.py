@@ -1,0 +1,201 @@
+"""From checked input messages to solve batches, on sim time (no ROS).
+
+The calibration must not depend on when messages arrive, only on what they carry. So
+everything here is decided by the stamps:
+
+- A *sample* is one stamp's encoder readings (in external mode: the readings and the
+  measured pose of the same stamp, paired whichever comes first). Each input stream comes
+  in stamp order, so samples complete in stamp order; a repeated stamp is a re-publish and
+  is ignored.
+- A sample with a missing reading (NaN) cannot enter the redundant encoder equation: it is
+  counted (``missing_readings``) and skipped, but its stamp still counts as sim time.
+- A sample is kept when some drive moved at least ``min_step`` since the last kept one
+  (``DistinctSampleFilter``).
+- Solves are due every ``estimate_period_ns`` of sim time: the first at the first stamp plus
+  one period, then on that grid. The first sample whose stamp reaches the next due time
+  *closes* a batch: the samples kept since the previous batch, that one included. The
+  closing stamp is what the apply time of the batch's estimate is counted from.
+- With ``final_time_ns`` > 0, the sample whose stamp reaches it closes the final batch, and
+  every later input is ignored (``ignored_after_final``). ``close()`` makes the final batch
+  early (at shutdown).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from crosshead_model.geometry import NUM_DRIVES
+
+from .inputs import StampClock
+from .sampling import DistinctSampleFilter
+
+#: Readings or poses waiting for their partner of the same stamp (external mode), at most.
+MAX_UNMATCHED = 500
+
+COUNTERS = ("samples", "kept", "duplicates_skipped", "missing_readings", "repeated_stamps", "unmatched_dropped",
+            "ignored_after_final")
+
+
+@dataclass(frozen=True)
+class Batch:
+    """The samples one solve adds.
+
+    Attributes:
+        index: 0, 1, ... in order of closing.
+        angles: kept encoder readings (n, 4) [rad], in stamp order.
+        poses: measured poses (n, 3) [m, m, rad] in external mode, else None.
+        stamps: their stamps (n,) [ns].
+        close_ns: stamp of the sample that closed the batch [ns] (of the last sample taken
+            for a batch closed by ``close()``; 0 when there was none).
+        final: the last batch; its solve is the final estimate.
+    """
+
+    index: int
+    angles: np.ndarray
+    poses: np.ndarray | None
+    stamps: np.ndarray
+    close_ns: int
+    final: bool
+
+
+class SampleCollector:
+    """Pairs, filters and batches samples by their stamps (see the module docstring).
+
+    Args:
+        estimate_period_ns: sim time between solves [ns], > 0.
+        min_step: least drive motion between kept samples [rad].
+        external: samples need a measured pose of the same stamp.
+        max_stamp_jump_ns: largest step between successive stamps of one stream [ns].
+        final_time_ns: stamp from which the final batch closes [ns]; 0 = none.
+
+    Attributes:
+        counters: samples (completed, stamped samples), kept, duplicates_skipped,
+            missing_readings, repeated_stamps, unmatched_dropped, ignored_after_final.
+        finished: the final batch was made; further input is ignored.
+    """
+
+    def __init__(self, *, estimate_period_ns: int, min_step: float, external: bool = False,
+                 max_stamp_jump_ns: int = 10_000_000_000, final_time_ns: int = 0):
+        if estimate_period_ns <= 0:
+            raise ValueError(f"estimate_period_ns must be > 0, got {estimate_period_ns}")
+        self.estimate_period_ns = int(estimate_period_ns)
+        self.final_time_ns = int(final_time_ns)
+        self.external = bool(external)
+        self.filter = DistinctSampleFilter(min_step)
+        self.state_clock = StampClock("joint_states", max_stamp_jump_ns)
+        self.pose_clock = StampClock("ground_truth/pose", max_stamp_jump_ns)
+        self.counters = dict.fromkeys(COUNTERS, 0)
+        self.finished = False
+        self.last_sample_ns: int | None = None
+        self._next_due_ns: int | None = None
+        self._batches = 0
+        self._angles: list[np.ndarray] = []
+        self._poses: list[np.ndarray] = []
+        self._stamps: list[int] = []
+        self._unmatched_states: dict[int, np.ndarray] = {}
+        self._unmatched_poses: dict[int, np.ndarray] = {}
+
+    @property
+    def pending(self) -> int:
+        """Samples kept since the last batch."""
+        return len(self._angles)
+
+    def add_state(self, t_ns: int, angles: np.ndarray) -> Batch | None:
+        """Take the readings (4,) [rad] (NaN = missing) stamped t_ns; the batch they close, if any.
+
+        Raises:
+            InputError: bad_stamp (see StampClock); nothing is changed then.
+        """
+        if self.finished:
+            self.counters["ignored_after_final"] += 1
+            return None
+        if self.state_clock.advance(t_ns):
+            self.counters["repeated_stamps"] += 1
+            return None
+        if not self.external:
+            return self._sample(t_ns, angles, None)
+        pose = self._unmatched_poses.pop(t_ns, None)
+        if pose is None:
+            self._remember(self._unmatched_states, t_ns, angles)
+            return None
+        return self._sample(t_ns, angles, pose)
+
+    def add_pose(self, t_ns: int, pose: np.ndarray) -> Batch | None:
+        """External mode: take the measured pose (3,) stamped t_ns; the batch it closes, if any.
+
+        Raises:
+            InputError: bad_stamp (see StampClock); nothing is changed then.
+        """
+        if self.finished:
+            self.counters["ignored_after_final"] += 1
+            return None
+        if self.pose_clock.advance(t_ns):
+            self.counters["repeated_stamps"] += 1
+            return None
+        angles = self._unmatched_states.pop(t_ns, None)
+        if angles is None:
+            self._remember(self._unmatched_poses, t_ns, pose)
+            return None
+        return self._sample(t_ns, angles, pose)
+
+    def close(self) -> Batch | None:
+        """The final batch now, with what is pending (None when the final batch was made already)."""
+        if self.finished:
+            return None
+        return self._close(self.last_sample_ns or 0, final=True)
+
+    # -- internals ---------------------------------------------------------------------------
+    def _remember(self, table: dict[int, np.ndarray], t_ns: int, value: np.ndarray) -> None:
+        table[t_ns] = value
+        if len(table) > MAX_UNMATCHED:          # the partner never came: forget the oldest
+            del table[min(table)]
+            self.counters["unmatched_dropped"] += 1
+
+    def _forget_older(self, t_ns: int) -> None:
+        """Entries older than a completed sample can no longer be paired (streams are ordered)."""
+        for table in (self._unmatched_states, self._unmatched_poses):
+            old = [k for k in table if k < t_ns]
+            for k in old:
+                del table[k]
+            self.counters["unmatched_dropped"] += len(old)
+
+    def _sample(self, t_ns: int, angles: np.ndarray, pose: np.ndarray | None) -> Batch | None:
+        if self.external:
+            self._forget_older(t_ns)
+        self.counters["samples"] += 1
+        self.last_sample_ns = t_ns
+        if np.isnan(angles).any():
+            self.counters["missing_readings"] += 1
+        elif self.filter.accept(angles):
+            self.counters["kept"] += 1
+            self._angles.append(np.asarray(angles, dtype=float))
+            self._stamps.append(t_ns)
+            if pose is not None:
+                self._poses.append(np.asarray(pose, dtype=float))
+        else:
+            self.counters["duplicates_skipped"] += 1
+        if self.final_time_ns > 0 and t_ns >= self.final_time_ns:
+            return self._close(t_ns, final=True)
+        if self._next_due_ns is None:
+            self._next_due_ns = t_ns + self.estimate_period_ns
+            return None
+        if t_ns < self._next_due_ns:
+            return None
+        # the next due time on the grid strictly after this stamp (a gap skips due times)
+        periods = (t_ns - self._next_due_ns) // self.estimate_period_ns + 1
+        self._next_due_ns += periods * self.estimate_period_ns
+        return self._close(t_ns, final=False)
+
+    def _close(self, t_ns: int, *, final: bool) -> Batch:
+        angles = np.array(self._angles, dtype=float).reshape(-1, NUM_DRIVES)
+        poses = np.array(self._poses, dtype=float).reshape(-1, 3) if self.external else None
+        batch = Batch(index=self._batches, angles=angles, poses=poses,
+                      stamps=np.array(self._stamps, dtype=np.int64), close_ns=int(t_ns), final=final)
+        self._batches += 1
+        self._angles, self._poses, self._stamps = [], [], []
+        if final:
+            self.finished = True
+            self._unmatched_states.clear()
+            self._unmatched_poses.clear()
+        return batch

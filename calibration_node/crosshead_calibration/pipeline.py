@@ -1,0 +1,100 @@
+"""From solve batches to estimates and adoption decisions, one batch after the other (no ROS).
+
+``CalibrationPipeline.process`` is everything a solve decides: add the batch's samples,
+re-estimate warm-started from the last estimate, compare estimate and current model on the
+held-out samples, update the convergence monitor and decide whether the estimate is
+adopted (converged, and its held-out error at least ``apply_min_improvement`` below the
+current model's; the adopted estimate becomes the current model of later comparisons). It
+depends only on the batches processed before, in order, so the node may run it in a worker
+thread: the results are the same however long a solve takes.
+
+A batch without new samples is solved only while that can still change the outcome: a
+few times (``monitor.required`` + 1 in a row) to let the convergence check settle, and
+never once converged or before any sample came. The final batch is always solved.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .collector import Batch
+from .estimator import CalibrationEstimator, CalibrationResult, ConvergenceMonitor
+
+INSUFFICIENT, ESTIMATING, CONVERGED = "insufficient excitation", "estimating", "converged"
+
+
+@dataclass(frozen=True)
+class SolveOutcome:
+    """What one solve found and decided.
+
+    Attributes:
+        batch: the batch solved.
+        result: the estimator's result.
+        holdout: held-out RMS error [rad] of (the estimate, the current model before it).
+        converged: the monitor's verdict after this solve.
+        state: INSUFFICIENT, ESTIMATING or CONVERGED.
+        adopted: the estimate became the current model.
+        added: samples of the batch the estimator accepted.
+        solve_s: wall time the solve took [s] (reporting only).
+    """
+
+    batch: Batch
+    result: CalibrationResult
+    holdout: tuple[float, float]
+    converged: bool
+    state: str
+    adopted: bool
+    added: int
+    solve_s: float
+
+
+class CalibrationPipeline:
+    """Sequential solves over batches (see the module docstring).
+
+    Args:
+        estimator: accumulates the samples and solves.
+        monitor: decides convergence.
+        current_parameters: (28,) the model the targets run at the start.
+        apply_min_improvement: relative held-out improvement needed to adopt, in [0, 1).
+
+    Attributes:
+        current_parameters: (28,) the last adopted estimate (or the start model).
+        converged: the monitor's verdict after the last solve.
+    """
+
+    def __init__(self, estimator: CalibrationEstimator, monitor: ConvergenceMonitor, current_parameters,
+                 *, apply_min_improvement: float):
+        self.estimator = estimator
+        self.monitor = monitor
+        self.current_parameters = np.array(current_parameters, dtype=float)
+        self.apply_min_improvement = float(apply_min_improvement)
+        self.converged = False
+        self._idle_solves = 0
+
+    def process(self, batch: Batch) -> SolveOutcome | None:
+        """Solve with the batch added; None when an empty batch is not worth a solve."""
+        if len(batch.angles) == 0 and not batch.final:
+            if self.estimator.fit_count == 0 or self.converged or self._idle_solves > self.monitor.required:
+                return None
+            self._idle_solves += 1
+        else:
+            self._idle_solves = 0
+        start = time.perf_counter()
+        added = self.estimator.add_samples(batch.angles, batch.poses) if len(batch.angles) else 0
+        result = self.estimator.solve()
+        holdout = tuple(self.estimator.holdout_error(result.parameters, self.current_parameters))
+        self.converged = self.monitor.update(result, holdout[0])
+        if not result.sufficient_excitation:
+            state = INSUFFICIENT
+        elif not self.converged:
+            state = ESTIMATING
+        else:
+            state = CONVERGED
+        adopted = (state == CONVERGED and np.isfinite(holdout[0]) and np.isfinite(holdout[1])
+                   and holdout[0] < (1.0 - self.apply_min_improvement) * holdout[1])
+        if adopted:
+            self.current_parameters = result.parameters.copy()
+        return SolveOutcome(batch=batch, result=result, holdout=holdout, converged=self.converged, state=state,
+                            adopted=bool(adopted), added=int(added), solve_s=time.perf_counter() - start)

@@ -1,0 +1,166 @@
+"""Parameters of the calibration node: one table, and the checks across them (no ROS).
+
+The node declares each entry of :data:`PARAMETERS` with its description and range and runs
+:func:`validate` at start-up and on every change, so the rules live here and are testable
+without ROS. Times named "sim time" are counted in the stamps of ``joint_states``, never on
+a clock of the node.
+"""
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+from typing import Any, Mapping
+
+from crosshead_model.parameter_spec import ParameterSpec
+
+from .estimator import CalibrationError
+
+MODES = ("self", "external")
+#: A node name relative to the calibration node's namespace, or absolute: ROS name tokens.
+_NODE_NAME = re.compile(r"/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
+MAX_TARGETS = 100
+
+
+class SettingsError(CalibrationError):
+    """A parameter value is invalid; ``field`` names the parameter."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"parameter '{field}': {message}")
+        self.field = field
+        self.message = message
+
+
+PARAMETERS: tuple[ParameterSpec, ...] = (
+    ParameterSpec("robot_file", "", "robot YAML the suite runs with ('' = default robot): start point and datum",
+                  read_only=True),
+    ParameterSpec("mode", "self", "'self': encoders only; 'external': encoders plus measured poses from "
+                  "ground_truth/pose", read_only=True),
+    ParameterSpec("external.position_sigma", 1e-5, "std of the external position measurement [m]", 1e-9, 1e-2, True),
+    ParameterSpec("external.angle_sigma", 1e-4, "std of the external angle measurement [rad]", 1e-9, 1e-1, True),
+    ParameterSpec("external.add_noise", False, "add that noise to ground_truth/pose (simulated tracker)",
+                  read_only=True),
+    ParameterSpec("external.noise_seed", 0, "seed of that noise; a sample's noise depends on seed and stamp only",
+                  0, 2**31 - 1, True),
+    ParameterSpec("sample.min_step", 5e-4, "least drive motion between kept samples [rad]; repeated readings carry "
+                  "no information", 0.0, 0.1),
+    ParameterSpec("estimate_period", 2.0, "sim time between solves, counted in joint_states stamps [s]",
+                  0.01, 3600.0, True),
+    ParameterSpec("final_time", 0.0, "sim time of the final solve with every sample, after which input is ignored "
+                  "[s]; 0 = none (the final solve then comes at shutdown)", 0.0, 1e7, True),
+    ParameterSpec("apply_delay", 1.0, "an adopted estimate is applied at the stamp that closed its batch plus this "
+                  "sim time (geometry_apply_time of the targets) [s]", 0.0, 3600.0),
+    ParameterSpec("max_stamp_jump", 10.0, "largest step between successive stamps of an input stream; a larger one "
+                  "is refused as malformed [s sim time]", 1e-3, 1e7, True),
+    ParameterSpec("min_samples", 1000, "fit samples needed before convergence can be declared", 50, 10_000_000),
+    ParameterSpec("max_samples", 20000, "raw samples kept for re-linearisation; older ones are folded into "
+                  "accumulated information", 100, 10_000_000, True),
+    ParameterSpec("holdout_every", 5, "every n-th kept sample is held out for validation", 2, 1000, True),
+    ParameterSpec("prior_sigma", 3e-4, "manufacturing tolerance of every parameter [m] (offsets as arc lengths)",
+                  1e-7, 1e-1, True),
+    ParameterSpec("truncation_ratio", 1.0, "a direction is identified when its std is below this times prior_sigma",
+                  1e-3, 1e3, True),
+    ParameterSpec("huber_threshold", 2.5, "Huber corner [robust scales]", 0.5, 100.0, True),
+    ParameterSpec("reject_threshold", 8.0, "samples beyond this many robust scales are outliers [robust scales]; "
+                  "must be above huber_threshold", 1.0, 1000.0, True),
+    ParameterSpec("convergence.change_threshold", 0.5, "RMS parameter change between solves below which the "
+                  "estimate is stable [std]", 1e-4, 100.0),
+    ParameterSpec("convergence.holdout_tolerance", 0.05, "relative change of the held-out error below which it is "
+                  "stable", 1e-6, 10.0),
+    ParameterSpec("convergence.required", 2, "consecutive stable solves needed", 1, 1000),
+    ParameterSpec("apply", True, "apply a converged, better estimate to the target nodes"),
+    ParameterSpec("target_nodes", ["controller_node", "planner_node"], "nodes whose geometry.* parameters are set "
+                  "(one atomic call each; names relative to this node's namespace)"),
+    ParameterSpec("apply_min_improvement", 0.05, "held-out error must be this fraction below the current model's "
+                  "to apply", 0.0, 1.0),
+    ParameterSpec("output_file", "", "calibrated robot YAML written when a converged, better estimate is adopted "
+                  "('' = none)"),
+    ParameterSpec("diagnostics_period", 1.0, "period of the /diagnostics status [s wall]", 0.05, 60.0, True),
+)
+
+SPECS: dict[str, ParameterSpec] = {spec.name: spec for spec in PARAMETERS}
+
+
+def defaults() -> dict[str, Any]:
+    """Parameter name -> default value (lists copied)."""
+    return {s.name: (list(s.default) if isinstance(s.default, list) else s.default) for s in PARAMETERS}
+
+
+def expected(spec: ParameterSpec) -> str:
+    """What a value must be, for messages: "a double in 0.01 .. 3600.0"."""
+    if isinstance(spec.default, list):
+        return "a list of strings"
+    return spec.expected()
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_target_nodes(names: Any) -> str | None:
+    """Why ``names`` cannot be the target_nodes (None: it can)."""
+    if not isinstance(names, (list, tuple)) or not all(isinstance(n, str) for n in names):
+        return f"expected a list of node names, got {names!r}"
+    if len(names) > MAX_TARGETS:
+        return f"expected at most {MAX_TARGETS} node names, got {len(names)}"
+    for name in names:
+        if len(name) > 255 or not _NODE_NAME.fullmatch(name):
+            return f"expected node names of letters, digits and '_' (optionally with a namespace), got {name[:80]!r}"
+    if len(set(names)) != len(names):
+        return f"expected each node once, got {list(names)}"
+    return None
+
+
+def check_output_file(path: Any) -> str | None:
+    """Why ``path`` cannot be the output_file (None: it can; '' = none)."""
+    if not isinstance(path, str):
+        return f"expected a file path, got {path!r}"
+    if not path:
+        return None
+    if "\0" in path or len(path) > 4096:
+        return f"expected a file path, got {path[:80]!r}"
+    target = Path(path).expanduser()
+    if target.is_dir():
+        return f"expected a file, got the folder {target}"
+    if not target.parent.is_dir():
+        return f"expected a file in an existing folder, folder {target.parent} does not exist"
+    return None
+
+
+def validate(values: Mapping[str, Any]) -> None:
+    """Check a complete set of parameter values.
+
+    Types and ranges are checked here too (not only by the ROS descriptors), so that
+    plain-Python users get the same rules.
+
+    Raises:
+        SettingsError: the first invalid value, naming the parameter, what was expected and
+            what came.
+    """
+    for spec in PARAMETERS:
+        if spec.name not in values:
+            raise SettingsError(spec.name, "missing")
+        value = values[spec.name]
+        if spec.low is not None:
+            if not _is_number(value) or (spec.is_integer and not isinstance(value, int)):
+                raise SettingsError(spec.name, f"expected {expected(spec)}, got {value!r}")
+            if not spec.low <= value <= spec.high:
+                raise SettingsError(spec.name, f"expected {expected(spec)}, got {value!r}")
+        elif isinstance(spec.default, bool) and not isinstance(value, bool):
+            raise SettingsError(spec.name, f"expected a bool, got {value!r}")
+        elif isinstance(spec.default, str) and not isinstance(value, str):
+            raise SettingsError(spec.name, f"expected a string, got {value!r}")
+    if values["mode"] not in MODES:
+        raise SettingsError("mode", f"expected one of {', '.join(MODES)}, got {values['mode']!r}")
+    if values["reject_threshold"] <= values["huber_threshold"]:
+        raise SettingsError("reject_threshold", f"expected more than huber_threshold ({values['huber_threshold']}), "
+                            f"got {values['reject_threshold']}")
+    for name, check in (("target_nodes", check_target_nodes), ("output_file", check_output_file)):
+        reason = check(values[name])
+        if reason:
+            raise SettingsError(name, reason)
+
+
+def seconds_to_ns(seconds: float) -> int:
+    """Sim time [s] as integer nanoseconds (the unit of stamps)."""
+    return int(round(seconds * 1e9))
