@@ -6,6 +6,7 @@ its meaning with unit, its range and whether it may change after start-up.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,3 +43,31 @@ class ParameterSpec:
             kind = {bool: "a bool", int: "an integer", float: "a double", str: "a string"}[type(self.default)]
         rng = f" in {self.low} .. {self.high}" if self.low is not None else ""
         return f"{kind}{rng}"
+
+    def check(self, value: Any) -> str | None:
+        """Why ``value`` cannot be this parameter's value, or None when it can.
+
+        The ROS type is the default's (an int is no double, a bool no int), numbers are
+        finite, a scalar lies in ``low .. high`` (a list's entries too, when the spec has a
+        range) and a list has the default's length. Cross-field rules are the node's.
+        """
+        d = self.default
+        if isinstance(d, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(d, (int, float)):
+            kind = int if isinstance(d, int) else float
+            ok = (isinstance(value, kind) and not isinstance(value, bool) and math.isfinite(value)
+                  and self._in_range(value))
+        elif isinstance(d, str):
+            ok = isinstance(value, str)
+        else:
+            ok = (not isinstance(value, (str, bytes)) and hasattr(value, "__len__") and len(value) == len(d)
+                  and all(isinstance(v, float) and math.isfinite(v) and self._in_range(v) for v in value))
+        if ok:
+            return None
+        got = list(value) if hasattr(value, "__len__") and not isinstance(value, (str, bytes)) else value
+        text = repr(got)
+        return f"parameter '{self.name}': expected {self.expected()}, got {text[:120]}{'...' if len(text) > 120 else ''}"
+
+    def _in_range(self, value: float) -> bool:
+        return (self.low is None or value >= self.low) and (self.high is None or value <= self.high)
