@@ -1,5 +1,6 @@
 # Parameters of calibration_node (crosshead_calibration). Every key is declared by the node
 # with a description and range (`ros2 param describe /crosshead/calibration_node <name>`).
+# "sim time" is counted in the stamps of joint_states, never on a clock of the node.
 calibration_node:
   ros__parameters:
     robot_file: ""               # robot YAML the suite runs with ('' = default robot)
@@ -8,9 +9,13 @@ calibration_node:
       position_sigma: 1.0e-5     # std of the external position measurement [m]
       angle_sigma: 1.0e-4        # std of the external angle measurement [rad]
       add_noise: false           # add that noise to ground_truth/pose (simulated tracker)
+      noise_seed: 0              # seed of that noise (a sample's noise depends on seed and stamp only)
     sample:
       min_step: 5.0e-4           # least drive motion between kept samples [rad]
-    estimate_period: 2.0         # re-estimation period [s]
+    estimate_period: 2.0         # sim time between solves [s]
+    final_time: 0.0              # sim time of the final solve with every sample [s]; 0 = at shutdown
+    apply_delay: 1.0             # an adopted estimate applies from its batch's closing stamp + this [s sim time]
+    max_stamp_jump: 10.0         # larger steps between successive stamps are refused [s sim time]
     min_samples: 1000            # fit samples before convergence can be declared
     max_samples: 20000           # raw samples kept; older ones are folded into the information
     holdout_every: 5             # every 5th kept sample is held out
@@ -26,4 +31,4 @@ calibration_node:
     target_nodes: [controller_node, planner_node]
     apply_min_improvement: 0.05  # held-out error at least 5 % below the current model's
     output_file: ""              # calibrated robot YAML ('' = none)
-    diagnostics_period: 1.0      # [s]
+    diagnostics_period: 1.0      # [s wall]
