@@ -7,7 +7,13 @@ What is checked against what:
   ``mcap_ros2`` (MCAP alone): every message of every topic must decode to what the
   publishers sent, counts must match, the offered QoS must parse;
 - the recorder as its own process: SIGINT closes the bag cleanly (exit 0); SIGKILL leaves a
-  provisional metadata.yaml and every complete chunk readable.
+  provisional metadata.yaml and every complete chunk readable;
+- its refusals: every parameter with a wrong type or out of range (a reason naming it, and
+  nothing written), a message above max_message_size, a topic whose type is not installed;
+  the diagnostics count them.
+
+Every ROS test draws its domain id from ros_helpers.next_domain_id (the ros_domain_id
+fixture), so no two tests meet on one domain.
 """
 
 import array
@@ -30,15 +36,8 @@ if str(PACKAGE_DIR) not in sys.path:
 
 import ros_helpers  # noqa: E402
 
-from crosshead_bringup import bag_writer, message_definitions  # noqa: E402
-
-# Domain ids 80-89 belong to the recorder and player tests.
-DOMAIN_IN_PROCESS = 80
-DOMAIN_REFUSE = 81
-DOMAIN_SIGINT = 82
-DOMAIN_SIGKILL = 83
-DOMAIN_LATE_PUBLISHER = 84
-DOMAIN_SIGTERM = 89
+from crosshead_bringup import (bag_recover, bag_writer, message_definitions,  # noqa: E402
+                               recorder_settings)
 
 SUITE_TYPES = [
     'sensor_msgs/msg/JointState',
@@ -195,14 +194,20 @@ def absolute(namespace, topic):
     return topic if topic.startswith('/') else f'{namespace}/{topic}'
 
 
-def recorder_counts(diagnostics_messages):
-    """Per-topic counts from the recorder's latest /diagnostics status."""
+def recorder_status(diagnostics_messages):
+    """The key-value map of the recorder's latest /diagnostics status ({} before the first)."""
     for array_msg in reversed(diagnostics_messages):
         for status in array_msg.status:
             if status.name.endswith('recorder_node: bag'):
-                return {kv.key[len('count '):]: int(kv.value)
-                        for kv in status.values if kv.key.startswith('count ')}
+                return {kv.key: kv.value for kv in status.values}
     return {}
+
+
+def recorder_counts(diagnostics_messages):
+    """Per-topic counts from the recorder's latest /diagnostics status."""
+    return {key[len('count '):]: int(value)
+            for key, value in recorder_status(diagnostics_messages).items()
+            if key.startswith('count ')}
 
 
 def read_with_rosbags(bag_dir):
@@ -332,7 +337,7 @@ def test_writer_counts_what_it_cannot_keep(tmp_path):
 
 # ------------------------------------------------------------------ in-process recording
 
-def test_record_every_suite_topic_and_read_it_back(tmp_path):
+def test_record_every_suite_topic_and_read_it_back(tmp_path, ros_domain_id):
     """Record all suite message types in-process and compare every message, two readers."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -344,7 +349,7 @@ def test_record_every_suite_topic_and_read_it_back(tmp_path):
     bag_dir = tmp_path / 'suite_bag'
     count = 15
     suite = make_suite_messages(count)
-    with ros_helpers.ros_context(DOMAIN_IN_PROCESS) as context:
+    with ros_helpers.ros_context(ros_domain_id) as context:
         node = rclpy.create_node('test_publisher', namespace=namespace, context=context)
         diagnostics_seen = []
         node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics_seen.append, 50)
@@ -442,14 +447,14 @@ def test_record_every_suite_topic_and_read_it_back(tmp_path):
     assert start <= js_times[0] and js_times[-1] <= start + info['duration']['nanoseconds']
 
 
-def test_recorder_refuses_an_existing_bag(tmp_path):
+def test_recorder_refuses_an_existing_bag(tmp_path, ros_domain_id):
     from rclpy.parameter import Parameter
 
     from crosshead_bringup.recorder_node import RecorderConfigError, RecorderNode
 
     (tmp_path / 'old').mkdir()
     (tmp_path / 'old' / 'metadata.yaml').write_text('rosbag2_bagfile_information: {}\n')
-    with ros_helpers.ros_context(DOMAIN_REFUSE) as context:
+    with ros_helpers.ros_context(ros_domain_id) as context:
         with pytest.raises(RecorderConfigError, match='not empty'):
             RecorderNode(context=context,
                          parameter_overrides=[Parameter('output', value=str(tmp_path / 'old'))])
@@ -457,7 +462,7 @@ def test_recorder_refuses_an_existing_bag(tmp_path):
         'rosbag2_bagfile_information: {}\n'
 
 
-def test_recorder_warns_about_a_late_incompatible_publisher(tmp_path):
+def test_recorder_warns_about_a_late_incompatible_publisher(tmp_path, ros_domain_id):
     """A best-effort publisher joining a topic recorded reliably shows in diagnostics."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -466,7 +471,7 @@ def test_recorder_warns_about_a_late_incompatible_publisher(tmp_path):
 
     from crosshead_bringup.recorder_node import record
 
-    with ros_helpers.ros_context(DOMAIN_LATE_PUBLISHER) as context:
+    with ros_helpers.ros_context(ros_domain_id) as context:
         node = rclpy.create_node('first', context=context)
         seen = []
         node.create_subscription(DiagnosticArray, '/diagnostics', seen.append, 20)
@@ -497,10 +502,10 @@ def test_recorder_warns_about_a_late_incompatible_publisher(tmp_path):
 
 # ------------------------------------------------------------------ recorder as a process
 
-def test_recorder_process_refuses_an_existing_bag_with_exit_code_2(tmp_path):
+def test_recorder_process_refuses_an_existing_bag_with_exit_code_2(tmp_path, ros_domain_id):
     (tmp_path / 'old').mkdir()
     (tmp_path / 'old' / 'old_0.mcap').write_bytes(b'precious')
-    process = start_recorder_process(tmp_path / 'old', DOMAIN_REFUSE)
+    process = start_recorder_process(tmp_path / 'old', ros_domain_id)
     output, _ = process.communicate(timeout=60.0)
     assert process.returncode == 2, output
     assert 'not empty' in output
@@ -550,9 +555,9 @@ def publish_joint_states_to(process, domain_id, count):
     return sent
 
 
-@pytest.mark.parametrize('stop_signal, domain_id', [(signal.SIGINT, DOMAIN_SIGINT),
-                                                     (signal.SIGTERM, DOMAIN_SIGTERM)])
-def test_recorder_process_closes_the_bag_on_a_stop_signal(tmp_path, stop_signal, domain_id):
+@pytest.mark.parametrize('stop_signal', [signal.SIGINT, signal.SIGTERM])
+def test_recorder_process_closes_the_bag_on_a_stop_signal(tmp_path, stop_signal, ros_domain_id):
+    domain_id = ros_domain_id
     bag_dir = tmp_path / 'sigint_bag'
     process = start_recorder_process(bag_dir, domain_id)
     try:
@@ -582,17 +587,17 @@ def test_recorder_process_closes_the_bag_on_a_stop_signal(tmp_path, stop_signal,
     assert summary.chunk_indexes and all(c.compression == 'zstd' for c in summary.chunk_indexes)
 
 
-def test_recorder_process_killed_hard_leaves_a_readable_bag(tmp_path):
+def test_recorder_process_killed_hard_leaves_a_readable_bag(tmp_path, ros_domain_id):
     from mcap.records import Message, Schema
     from mcap_ros2.decoder import DecoderFactory
 
     bag_dir = tmp_path / 'killed_bag'
     # Small chunks so that several are complete when the recorder dies; no timed flush.
     # Only /joint_states (the topics parameter), so the chunk boundaries are deterministic.
-    process = start_recorder_process(bag_dir, DOMAIN_SIGKILL, '-p', 'chunk_size:=3000',
+    process = start_recorder_process(bag_dir, ros_domain_id, '-p', 'chunk_size:=3000',
                                      '-p', 'flush_period:=0.0', '-p', "topics:=['joint_states']")
     try:
-        sent = publish_joint_states_to(process, DOMAIN_SIGKILL, 80)
+        sent = publish_joint_states_to(process, ros_domain_id, 80)
         process.send_signal(signal.SIGKILL)
         process.communicate(timeout=20.0)
     finally:
@@ -610,7 +615,7 @@ def test_recorder_process_killed_hard_leaves_a_readable_bag(tmp_path):
     # Decode what the complete chunks hold, with mcap_ros2's decoder.
     factory = DecoderFactory()
     schemas, channels, received = {}, {}, []
-    for record in bag_writer.iter_complete_records(bag_dir / 'killed_bag_0.mcap'):
+    for record in bag_recover.RecordScan(bag_dir / 'killed_bag_0.mcap'):
         if isinstance(record, Schema):
             schemas[record.id] = record
         elif type(record).__name__ == 'Channel':
@@ -626,9 +631,10 @@ def test_recorder_process_killed_hard_leaves_a_readable_bag(tmp_path):
         [plain(s) for s in sent[:len(received)]]
 
     # Recovery gives a complete bag that rosbags opens, with the same messages.
-    recovered = bag_writer.recover_bag(bag_dir)
+    recovery = bag_recover.recover_bag(bag_dir)
+    assert not recovery.was_complete and recovery.message_count == len(received)
     messages, connections, total = read_with_rosbags(bag_dir)
-    assert total == recovered
+    assert total == recovery.message_count
     from_rosbags = [m for _, m in messages['/joint_states']]
     assert [plain_decoded(m, s) for m, s in zip(from_rosbags, sent)] == \
         [plain(s) for s in sent[:len(received)]]
@@ -637,13 +643,13 @@ def test_recorder_process_killed_hard_leaves_a_readable_bag(tmp_path):
         'RELIABLE'
 
 
-def test_recorder_parameters_are_fixed_once_recording(tmp_path):
+def test_recorder_parameters_are_fixed_once_recording(tmp_path, ros_domain_id):
     """Changing where or how the bag is written mid-recording is refused with a reason."""
     from rclpy.parameter import Parameter
 
     from crosshead_bringup.recorder_node import RecorderNode
 
-    with ros_helpers.ros_context(DOMAIN_REFUSE) as context:
+    with ros_helpers.ros_context(ros_domain_id) as context:
         node = RecorderNode(context=context,
                             parameter_overrides=[Parameter('output', value=str(tmp_path / 'b'))])
         try:
@@ -652,8 +658,219 @@ def test_recorder_parameters_are_fixed_once_recording(tmp_path):
             assert [r.successful for r in results] == [False, False]
             assert all('read-only' in r.reason for r in results), results
             assert node.get_parameter('chunk_size').value == 1 << 20
+            batch = node.set_parameters_atomically([Parameter('queue_depth', value=10),
+                                                    Parameter('use_sim_time', value=True)])
+            assert not batch.successful and 'read-only' in batch.reason
+            assert node.get_parameter('use_sim_time').value is False  # the batch changed nothing
+            assert node.get_parameter('queue_depth').value == 2000
+            counters = {kv.key: kv.value for kv in node.diagnostic_status().values}
+            assert counters['parameter_changes_refused'] == '3'
+            assert counters['messages_refused_too_large'] == '0'
         finally:
             node.close()
             node.destroy_node()
     assert bag_writer.read_metadata(tmp_path / 'b')['message_count'] == 0
     assert not (tmp_path / 'c').exists()
+
+
+# ------------------------------------------------------------------------- refusals
+
+BAD_PARAMETERS = [
+    ('output', 3.0, "expected a string, got 3.0"),
+    ('topics', [1, 2], 'expected a list of topic names'),
+    ('topics', ['a b'], "invalid topic name 'a b'"),
+    ('exclude_topics', True, 'expected a list of topic names'),
+    ('include_hidden_topics', 1, 'expected a bool, got 1'),
+    ('discovery_period', 1, 'expected a double in 0.01 .. 60.0, got 1'),
+    ('discovery_period', 0.0, 'expected a double in 0.01 .. 60.0, got 0.0'),
+    ('discovery_period', float('nan'), 'got nan'),
+    ('chunk_size', 'big', "expected an integer in 1 .. 1073741824, got 'big'"),
+    ('chunk_size', 0, 'expected an integer in 1 .. 1073741824, got 0'),
+    ('chunk_size', 1 << 31, 'got 2147483648'),
+    ('compression', 'gzip', "expected one of zstd, lz4, none, got 'gzip'"),
+    ('compression', 5, "expected one of zstd, lz4, none, got 5"),
+    ('flush_period', -1.0, 'expected a double in 0.0 .. 3600.0, got -1.0'),
+    ('flush_period', float('inf'), 'got inf'),
+    ('queue_depth', 2.5, 'expected an integer in 1 .. 100000, got 2.5'),
+    ('queue_depth', 100001, 'got 100001'),
+    ('diagnostics_period', 0.05, 'expected a double in 0.1 .. 60.0, got 0.05'),
+    ('max_message_size', 0, 'expected an integer in 1 .. 1073741824, got 0'),
+    ('max_message_size', 1.5, 'got 1.5'),
+]
+
+
+def test_bad_parameter_table_covers_every_parameter():
+    assert {name for name, _, _ in BAD_PARAMETERS} == set(recorder_settings.SPECS)
+
+
+@pytest.mark.parametrize('name, value, reason', BAD_PARAMETERS)
+def test_a_bad_parameter_is_refused_with_its_name_and_nothing_is_written(
+        tmp_path, ros_context, name, value, reason):
+    from rclpy.parameter import Parameter
+
+    from crosshead_bringup.recorder_node import RecorderConfigError, RecorderNode
+
+    overrides = [Parameter(name, value=value)]
+    if name != 'output':
+        overrides.append(Parameter('output', value=str(tmp_path / 'bag')))
+    with pytest.raises(RecorderConfigError, match=f"parameter '{name}'") as raised:
+        RecorderNode(context=ros_context, parameter_overrides=overrides)
+    assert reason in str(raised.value)
+    assert not (tmp_path / 'bag').exists()
+
+
+def test_a_batch_with_one_bad_parameter_is_refused_as_a_whole(tmp_path, ros_context):
+    from rclpy.parameter import Parameter
+
+    from crosshead_bringup.recorder_node import RecorderConfigError, RecorderNode
+
+    overrides = [Parameter('output', value=str(tmp_path / 'bag')),
+                 Parameter('chunk_size', value=4096), Parameter('compression', value='lz4'),
+                 Parameter('queue_depth', value=-3)]
+    with pytest.raises(RecorderConfigError, match="'queue_depth'.*got -3"):
+        RecorderNode(context=ros_context, parameter_overrides=overrides)
+    assert not (tmp_path / 'bag').exists()
+
+
+def test_settings_validate_without_ros():
+    values = recorder_settings.validate({'chunk_size': 4096, 'topics': ['/a']})
+    assert values['chunk_size'] == 4096 and values['compression'] == 'zstd'
+    with pytest.raises(recorder_settings.RecorderSettingsError, match="'colour': unknown"):
+        recorder_settings.validate({'colour': 'red'})
+    with pytest.raises(recorder_settings.RecorderSettingsError,
+                       match="'flush_period': expected a double in 0.0 .. 3600.0, got True"):
+        recorder_settings.validate({'flush_period': True})
+
+
+def test_recorder_process_refuses_a_bad_parameter_with_exit_code_2(tmp_path, ros_domain_id):
+    process = start_recorder_process(tmp_path / 'bag', ros_domain_id, '-p', 'chunk_size:=big')
+    output, _ = process.communicate(timeout=60.0)
+    assert process.returncode == 2, output
+    assert ("recorder_node: cannot start: parameter 'chunk_size': expected an integer in "
+            "1 .. 1073741824, got 'big'") in output
+    assert not (tmp_path / 'bag').exists()
+
+
+def test_writer_memory_follows_the_largest_message_not_the_recording(tmp_path):
+    """Twelve 4 MB messages: the writer's peak memory stays within a few messages."""
+    import tracemalloc
+
+    size = 4 << 20
+    rng = np.random.default_rng(3)
+    payloads = [rng.bytes(size) for _ in range(12)]  # incompressible
+    writer = bag_writer.BagWriter(tmp_path / 'big')
+    writer.add_topic('/blob', 'std_msgs/msg/UInt8MultiArray')
+    tracemalloc.start()
+    try:
+        baseline = tracemalloc.get_traced_memory()[0]
+        for k, payload in enumerate(payloads):
+            assert writer.write('/blob', payload, 1000 + k)
+        writer.close()
+        peak = tracemalloc.get_traced_memory()[1] - baseline
+    finally:
+        tracemalloc.stop()
+    assert peak < 6 * size, f'peak {peak / 2**20:.1f} MiB for {len(payloads)} x 4 MiB'
+    from mcap.reader import make_reader
+    with open(writer.mcap_path, 'rb') as handle:
+        got = [bytes(message.data) for _, _, message in make_reader(handle).iter_messages()]
+    assert got == payloads
+
+
+def test_large_messages_and_unknown_types_do_not_stop_the_recorder(
+        tmp_path, ros_domain_id, monkeypatch):
+    """A 1e5-point trajectory is recorded whole, a message above max_message_size is counted
+    and left out, a topic whose type is not installed is listed and not recorded; the
+    recording of everything else goes on."""
+    import rclpy
+    from builtin_interfaces.msg import Duration
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64MultiArray, String
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from crosshead_bringup import recorder_node
+    from crosshead_bringup.message_definitions import MessageDefinitionError
+
+    real_message_class = recorder_node.message_class
+
+    def message_class(type_name):  # as on a machine without std_msgs/String installed
+        if type_name == 'std_msgs/msg/String':
+            raise MessageDefinitionError(f'message type {type_name!r} is not installed')
+        return real_message_class(type_name)
+
+    monkeypatch.setattr(recorder_node, 'message_class', message_class)
+    limit = 12 << 20
+    point = JointTrajectoryPoint(positions=[0.01, -0.02, 0.3], velocities=[0.1, 0.0, -0.1],
+                                 accelerations=[0.0, 1.0, 0.0])
+    trajectory = JointTrajectory(joint_names=['x', 'y', 'psi'])
+    for k in range(100_000):
+        point.time_from_start = Duration(sec=k // 500, nanosec=(k % 500) * 2_000_000)
+        trajectory.points.append(JointTrajectoryPoint(
+            positions=point.positions, velocities=point.velocities,
+            accelerations=point.accelerations, time_from_start=point.time_from_start))
+    trajectory_bytes = serialize_message(trajectory)
+    oversized = Float64MultiArray(data=np.arange(2_000_000, dtype=float))  # 16 MB
+    assert len(trajectory_bytes) < limit < len(serialize_message(oversized))
+    small = [Float64MultiArray(data=[float(k)] * 3) for k in range(5)]
+
+    bag_dir = tmp_path / 'bag'
+    with ros_helpers.ros_context(ros_domain_id) as context:
+        node = rclpy.create_node('big_publisher', context=context)
+        seen = []
+        node.create_subscription(DiagnosticArray, '/diagnostics', seen.append, 20)
+        pub_trajectory = node.create_publisher(JointTrajectory, '/crosshead/trajectory', 2)
+        pub_array = node.create_publisher(Float64MultiArray, '/arrays', 10)
+        pub_chat = node.create_publisher(String, '/chat', 10)
+        stop, ready, result = threading.Event(), threading.Event(), {}
+        thread = threading.Thread(target=lambda: result.setdefault('summary', recorder_node.record(
+            ['/crosshead/trajectory', '/arrays', '/chat'], bag_dir, context=context,
+            stop_event=stop, ready_event=ready,
+            discovery_period=0.1, diagnostics_period=0.2, max_message_size=limit)))
+        thread.start()
+        try:
+            with ros_helpers.executor_for(context, node) as executor:
+                assert ready.wait(15.0)
+                assert ros_helpers.spin_until(
+                    executor, lambda: pub_trajectory.get_subscription_count() > 0 and
+                    pub_array.get_subscription_count() > 0 and
+                    'not recorded /chat' in recorder_status(seen), timeout_sec=20.0), \
+                    recorder_status(seen)
+                pub_chat.publish(String(data='not recorded'))
+                pub_trajectory.publish(trajectory)
+                pub_array.publish(small[0])
+                pub_array.publish(oversized)
+                for msg in small[1:]:
+                    pub_array.publish(msg)
+
+                def done():
+                    status = recorder_status(seen)
+                    return (int(status.get('count /arrays', 0)) == len(small) and
+                            int(status.get('count /crosshead/trajectory', 0)) == 1 and
+                            status.get('messages_refused_too_large') == '1')
+                assert ros_helpers.spin_until(executor, done, timeout_sec=30.0), \
+                    recorder_status(seen)
+                status = recorder_status(seen)
+                assert status['too large /arrays'] == '1'
+                assert int(status['largest_refused_bytes']) > limit
+                assert status['topics_not_recorded'] == '1'
+                assert 'not installed' in status['not recorded /chat']
+        finally:
+            stop.set()
+            thread.join(30.0)
+    assert result['summary'].topic_counts == {'/crosshead/trajectory': 1, '/arrays': len(small)}
+    from mcap.reader import make_reader
+    with open(bag_dir / 'bag_0.mcap', 'rb') as handle:
+        stored = {channel.topic: [] for channel in make_reader(handle).get_summary()
+                  .channels.values()}
+        for _, channel, message in make_reader(handle).iter_messages():
+            stored[channel.topic].append(bytes(message.data))
+    # Compared decoded: rclpy's serialize_message pads its buffer, the wire bytes do not.
+    [recorded] = [deserialize_message(data, JointTrajectory)
+                  for data in stored['/crosshead/trajectory']]
+    assert len(recorded.points) == len(trajectory.points)
+    assert [list(p.positions) for p in recorded.points[::9973]] == \
+        [list(p.positions) for p in trajectory.points[::9973]]
+    assert recorded.points[-1].time_from_start == trajectory.points[-1].time_from_start
+    assert [list(deserialize_message(data, Float64MultiArray).data)
+            for data in stored['/arrays']] == [list(m.data) for m in small]
+    assert '/chat' not in stored

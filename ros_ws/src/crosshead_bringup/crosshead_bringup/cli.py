@@ -3,6 +3,7 @@
     crosshead run [--scenario NAME] [--strategy NAME] [--duration S] [--seed N] [--out DIR]
     crosshead report BAG [--out DIR]
     crosshead play BAG [--rate R] [--topics T ...]
+    crosshead bag recover BAG      (an unfinished bag, its recorder killed, made readable)
     crosshead compare [--scenario NAME] [--strategies A B ...] [--out DIR]
     crosshead workspace antibacklash|conditioning [options]   (PNG maps)
 
@@ -61,6 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     from .player import add_play_arguments
     add_play_arguments(sub.add_parser("play", help="republish a bag with its original timing"))
     _add_compare(sub)
+    from .bag_recover import add_bag_arguments
+    add_bag_arguments(sub.add_parser("bag", help="bag tools: recover an unfinished bag"))
     ws = sub.add_parser("workspace", help="anti-backlash regions and conditioning maps (PNG)",
                         add_help=False)
     ws.add_argument("rest", nargs=argparse.REMAINDER)
@@ -86,6 +89,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "compare":
             from .compare import compare_command
             return compare_command(args)
+        if args.command == "bag":
+            from .bag_recover import bag_command
+            return bag_command(args)
     except KeyboardInterrupt:
         print("\ninterrupted", file=sys.stderr)
         return 130

@@ -8,7 +8,10 @@ latched again and ``/clock`` stays best effort; otherwise it offers the default
 (reliable, volatile).
 
 Bags that a killed recorder left without summary are played up to their last complete
-chunk. A bare ``.mcap`` file (without metadata.yaml) is accepted as well.
+chunk (:class:`~crosshead_bringup.bag_recover.RecordScan`), and ``crosshead play`` says so;
+the bag is not modified. A topic whose message type is not installed here is left out with
+a message (an error when it was asked for by name). A bare ``.mcap`` file (without
+metadata.yaml) is accepted as well.
 """
 
 from __future__ import annotations
@@ -22,9 +25,9 @@ import time
 from pathlib import Path
 from typing import Iterator, Sequence
 
+from crosshead_bringup.bag_recover import BagRecoveryError, RecordScan, inspect_bag, locate_bag
 from crosshead_bringup.bag_writer import (INFINITE_DURATION_NS, BagWriterError, OfferedQos,
-                                          iter_complete_records, parse_offered_qos_profiles,
-                                          read_metadata)
+                                          parse_offered_qos_profiles)
 
 
 class BagPlayError(ValueError):
@@ -64,20 +67,9 @@ def bag_files(bag) -> list[Path]:
     if not bag.is_dir():
         raise BagPlayError(f'bag {bag} does not exist')
     try:
-        info = read_metadata(bag)
-    except BagWriterError:
-        found = sorted(bag.glob('*.mcap'))
-        if not found:
-            raise BagPlayError(f'{bag} has neither metadata.yaml nor an .mcap file') from None
-        return found
-    if info.get('storage_identifier') != 'mcap':
-        raise BagPlayError(f"{bag} uses storage {info.get('storage_identifier')!r}; "
-                           "only 'mcap' bags can be played")
-    files = [bag / name for name in info.get('relative_file_paths', [])]
-    missing = [str(path) for path in files if not path.is_file()]
-    if missing or not files:
-        raise BagPlayError(f'{bag}: storage file(s) missing: {missing or "none listed"}')
-    return files
+        return list(locate_bag(bag).files)
+    except BagRecoveryError as error:
+        raise BagPlayError(str(error)) from None
 
 
 def _summary(path: Path):
@@ -92,20 +84,25 @@ def _summary(path: Path):
     return summary if summary is not None and summary.chunk_indexes else None
 
 
-def _records(path: Path):
-    """(schemas, channels, messages) of one MCAP file; messages sorted by log time."""
+def _records(path: Path, *, keep_messages: bool = True):
+    """(schemas, channels, messages, counts by channel) of the intact part of one MCAP file.
+
+    Messages sorted by log time; an empty list unless keep_messages.
+    """
     from mcap.records import Channel, Message, Schema
 
-    schemas, channels, messages = {}, {}, []
-    for record in iter_complete_records(path):
+    schemas, channels, messages, counts = {}, {}, [], {}
+    for record in RecordScan(path):
         if isinstance(record, Schema):
             schemas[record.id] = record
         elif isinstance(record, Channel):
             channels[record.id] = record
         elif isinstance(record, Message):
-            messages.append(record)
+            counts[record.channel_id] = counts.get(record.channel_id, 0) + 1
+            if keep_messages:
+                messages.append(record)
     messages.sort(key=lambda message: message.log_time)
-    return schemas, channels, messages
+    return schemas, channels, messages, counts
 
 
 def read_bag_topics(bag) -> dict[str, BagTopic]:
@@ -123,10 +120,7 @@ def read_bag_topics(bag) -> dict[str, BagTopic]:
             channel_counts = dict(summary.statistics.channel_message_counts) \
                 if summary.statistics is not None else {}
         else:
-            schemas, channels, messages = _records(path)
-            channel_counts = {}
-            for message in messages:
-                channel_counts[message.channel_id] = channel_counts.get(message.channel_id, 0) + 1
+            schemas, channels, _, channel_counts = _records(path, keep_messages=False)
         for channel_id, count in channel_counts.items():
             channel = channels.get(channel_id)
             if channel is not None:
@@ -150,6 +144,9 @@ def iter_bag_messages(bag, topics: Sequence[str] | None = None) -> Iterator[BagM
 
     A file with a summary is read chunk by chunk through its index; one without (a killed
     recorder) is read linearly up to its last complete chunk.
+
+    Raises:
+        BagPlayError: a chunk of an indexed file is damaged (after the messages before it).
     """
     from mcap.reader import make_reader
 
@@ -157,13 +154,20 @@ def iter_bag_messages(bag, topics: Sequence[str] | None = None) -> Iterator[BagM
     for path in bag_files(bag):
         if _summary(path) is not None:
             with open(path, 'rb') as handle:
-                reader = make_reader(handle)
-                for _, channel, message in reader.iter_messages(
-                        topics=None if wanted is None else sorted(wanted),
-                        log_time_order=True):
+                reader = make_reader(handle, validate_crcs=True)
+                messages = reader.iter_messages(
+                    topics=None if wanted is None else sorted(wanted), log_time_order=True)
+                while True:
+                    try:
+                        _, channel, message = next(messages)
+                    except StopIteration:
+                        break
+                    except Exception as error:  # noqa: BLE001 - any reader error is damage
+                        raise BagPlayError(f'{path} is damaged: {type(error).__name__}: '
+                                           f'{error}') from None
                     yield BagMessage(channel.topic, bytes(message.data), message.log_time)
         else:
-            _, channels, messages = _records(path)
+            _, channels, messages, _ = _records(path)
             for message in messages:
                 channel = channels.get(message.channel_id)
                 if channel is not None and (wanted is None or channel.topic in wanted):
@@ -230,12 +234,13 @@ class BagPlayer:
     Args:
         node: an rclpy node; the publishers are created on it.
         bag: bag directory or .mcap file.
-        topics: absolute topic names to play; None = all.
+        topics: absolute topic names to play; None = all whose type is installed (the
+            others are listed in :attr:`skipped_topics`).
         queue_depth: keep-last depth of the publishers.
 
     Raises:
-        BagPlayError: the bag cannot be read, a requested topic is not in it, or a type
-            is not installed.
+        BagPlayError: the bag cannot be read, a requested topic is not in it, or the type
+            of a requested topic is not installed.
     """
 
     def __init__(self, node, bag, *, topics: Sequence[str] | None = None,
@@ -254,15 +259,19 @@ class BagPlayer:
             selected = {name: available[name] for name in topics}
         else:
             selected = available
-        self.topics = selected
         self.publishers = {}
+        self.skipped_topics: dict[str, str] = {}
         for name, topic in sorted(selected.items()):
             try:
                 msg_type = message_class(topic.type_name)
             except MessageDefinitionError as error:
-                raise BagPlayError(f'cannot play {name}: {error}') from None
+                if topics is not None:
+                    raise BagPlayError(f'cannot play {name}: {error}') from None
+                self.skipped_topics[name] = str(error)
+                continue
             self.publishers[name] = node.create_publisher(
                 msg_type, name, playback_qos(topic.offered_qos_profiles, queue_depth))
+        self.topics = {name: selected[name] for name in self.publishers}
 
     def wait_for_subscribers(self, timeout_sec: float, topics: Sequence[str] | None = None,
                              stop_event: threading.Event | None = None) -> bool:
@@ -367,7 +376,11 @@ def add_play_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
 
 
 def run_play(args: argparse.Namespace) -> int:
-    """Run ``crosshead play`` with parsed arguments; returns the exit code (0 ok, 2 error)."""
+    """Run ``crosshead play`` with parsed arguments; returns the exit code.
+
+    0 played, 1 the bag turned out damaged while playing, 2 bad arguments or a bag that
+    cannot be played.
+    """
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
@@ -389,18 +402,29 @@ def run_play(args: argparse.Namespace) -> int:
     try:
         node = rclpy.create_node('crosshead_player', context=context)
         try:
+            inspection = None if Path(args.bag).is_file() else inspect_bag(args.bag)
             player = BagPlayer(node, args.bag, topics=args.topics)
-        except BagPlayError as error:
+        except (BagPlayError, BagRecoveryError) as error:
             print(f'crosshead play: {error}', file=sys.stderr)
             return 2
         total = sum(topic.message_count for topic in player.topics.values())
+        if inspection is not None and inspection.unfinished_files:
+            print(f'crosshead play: bag {args.bag} is unfinished (its recorder did not close it): '
+                  f'playing the {total} message(s) of its complete chunks; the bag is unchanged '
+                  f'(`crosshead bag recover` repairs it)', file=sys.stderr, flush=True)
+        for name, reason in sorted(player.skipped_topics.items()):
+            print(f'crosshead play: not playing {name}: {reason}', file=sys.stderr, flush=True)
         print(f'playing {args.bag}: {total} message(s) on {len(player.topics)} topic(s) '
               f'at rate {args.rate:g}', flush=True)
         if args.wait_for_subscribers > 0.0:
             player.wait_for_subscribers(args.wait_for_subscribers, stop_event=stop)
         if args.delay > 0.0:
             stop.wait(args.delay)
-        result = player.play(rate=args.rate, loop=args.loop, stop_event=stop)
+        try:
+            result = player.play(rate=args.rate, loop=args.loop, stop_event=stop)
+        except BagPlayError as error:
+            print(f'crosshead play: {error}', file=sys.stderr)
+            return 1
         print(f'published {result.message_count} message(s) in {result.elapsed_s:.2f} s'
               f'{" (stopped)" if result.stopped else ""}', flush=True)
         return 0

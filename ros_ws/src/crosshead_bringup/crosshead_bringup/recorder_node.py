@@ -20,6 +20,12 @@ MCAP storage, within what the suite needs:
 - Loss: messages the middleware reports lost (message-lost event, where the RMW supports
   it) and messages the writer could not keep are counted; ``/diagnostics`` carries the
   counts at 1 Hz.
+- Refusals: the node records serialized bytes, so no message content can hurt it. A
+  message above ``max_message_size`` is not recorded but counted (so memory stays within
+  a few times the largest message kept); a topic whose type is not installed here, or
+  that has several types, is not recorded and is listed with the reason; a parameter is
+  refused at start with a reason naming it, what was expected and what came (exit code 2),
+  and every attempt to change one while recording is refused (read-only) and counted.
 - Shutdown: SIGINT and SIGTERM stop spinning, close the MCAP (summary, footer) and write
   the final metadata.yaml; the process exits 0. Killed hard, the bag keeps every complete
   chunk and a provisional metadata.yaml (see :mod:`crosshead_bringup.bag_writer`).
@@ -40,8 +46,10 @@ from typing import Sequence
 
 import rclpy
 import rclpy.exceptions
+from rclpy.exceptions import ParameterException
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -49,6 +57,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
+from crosshead_bringup import recorder_settings as settings
 from crosshead_bringup.bag_writer import BagWriter, BagWriterError, OfferedQos
 from crosshead_bringup.message_definitions import MessageDefinitionError
 
@@ -57,7 +66,7 @@ DIAGNOSTICS_TOPIC = '/diagnostics'
 
 
 class RecorderConfigError(ValueError):
-    """A recorder parameter makes recording impossible (e.g. an existing bag directory)."""
+    """A recorder parameter is invalid or makes recording impossible (an existing bag)."""
 
 
 def message_class(type_name: str):
@@ -127,23 +136,29 @@ def default_bag_name(now: datetime.datetime | None = None) -> str:
     return now.strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
 
 
-def _descriptor(description: str, *, kind: int, read_only: bool = True,
-                integer_range: tuple[int, int] | None = None,
-                float_range: tuple[float, float] | None = None) -> ParameterDescriptor:
-    descriptor = ParameterDescriptor(description=description, type=kind, read_only=read_only)
-    if integer_range is not None:
+def _descriptor(spec) -> ParameterDescriptor:
+    """The ROS descriptor of one entry of recorder_settings.PARAMETERS."""
+    if spec.name in settings.STRING_ARRAYS:
+        kind = ParameterType.PARAMETER_STRING_ARRAY
+    else:
+        kind = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+                float: ParameterType.PARAMETER_DOUBLE,
+                str: ParameterType.PARAMETER_STRING}[type(spec.default)]
+    descriptor = ParameterDescriptor(description=spec.description, type=kind,
+                                     read_only=spec.read_only)
+    if spec.low is not None and kind == ParameterType.PARAMETER_INTEGER:
         descriptor.integer_range = [IntegerRange(
-            from_value=integer_range[0], to_value=integer_range[1], step=0)]
-    if float_range is not None:
+            from_value=int(spec.low), to_value=int(spec.high), step=0)]
+    elif spec.low is not None:
         descriptor.floating_point_range = [FloatingPointRange(
-            from_value=float_range[0], to_value=float_range[1], step=0.0)]
+            from_value=float(spec.low), to_value=float(spec.high), step=0.0)]
     return descriptor
 
 
 class RecorderNode(Node):
     """The recorder: discovers topics, subscribes raw, writes a bag.
 
-    Parameters (read-only once the node runs; an out-of-range value is refused at start):
+    Parameters (all read-only; :mod:`crosshead_bringup.recorder_settings` has the table):
         output (string): bag directory; must not exist or be empty; '' = rosbag2's
             default name in the working directory.
         topics (string[]): topics to record (relative names resolved in the node's
@@ -157,51 +172,29 @@ class RecorderNode(Node):
             a hard kill can lose; 0 = only when a chunk is full.
         queue_depth (int): history depth of each subscription.
         diagnostics_period (double) [s]: period of the /diagnostics status.
+        max_message_size (int) [bytes]: larger serialized messages are counted, not recorded.
 
     Raises:
-        RecorderConfigError: the output directory cannot be used.
+        RecorderConfigError: a parameter has the wrong type or is out of range (the message
+            names it, what was expected and what came), or the output cannot be used.
     """
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, **kwargs)
-        string_array = ParameterType.PARAMETER_STRING_ARRAY
-        self.declare_parameter('output', '', _descriptor(
-            'bag directory; must not exist or be empty', kind=ParameterType.PARAMETER_STRING))
-        self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, _descriptor(
-            'topics to record; empty = all discovered', kind=string_array))
-        self.declare_parameter('exclude_topics', Parameter.Type.STRING_ARRAY, _descriptor(
-            'topics never recorded', kind=string_array))
-        self.declare_parameter('include_hidden_topics', False, _descriptor(
-            'record hidden topics too when recording all', kind=ParameterType.PARAMETER_BOOL))
-        self.declare_parameter('discovery_period', 0.5, _descriptor(
-            'period of topic discovery [s]', kind=ParameterType.PARAMETER_DOUBLE,
-            float_range=(0.01, 60.0)))
-        self.declare_parameter('chunk_size', 1 << 20, _descriptor(
-            'uncompressed MCAP chunk size [bytes]', kind=ParameterType.PARAMETER_INTEGER,
-            integer_range=(1, 1 << 30)))
-        self.declare_parameter('compression', 'zstd', _descriptor(
-            "chunk compression: 'zstd', 'lz4' or 'none'", kind=ParameterType.PARAMETER_STRING))
-        self.declare_parameter('flush_period', 5.0, _descriptor(
-            'close the open chunk at least this often [s]; 0 = only when full',
-            kind=ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 3600.0)))
-        self.declare_parameter('queue_depth', 2000, _descriptor(
-            'history depth of each subscription', kind=ParameterType.PARAMETER_INTEGER,
-            integer_range=(1, 100000)))
-        self.declare_parameter('diagnostics_period', 1.0, _descriptor(
-            'period of the /diagnostics status [s]', kind=ParameterType.PARAMETER_DOUBLE,
-            float_range=(0.1, 60.0)))
-
-        output = self.get_parameter('output').value or default_bag_name()
-        self._wanted = {self.resolve_topic_name(name)
-                        for name in self._string_array('topics')}
-        self._excluded = {self.resolve_topic_name(name)
-                          for name in self._string_array('exclude_topics')}
-        self._include_hidden = bool(self.get_parameter('include_hidden_topics').value)
-        self._queue_depth = int(self.get_parameter('queue_depth').value)
-        compression = self.get_parameter('compression').value
         try:
-            self.writer = BagWriter(output, chunk_size=int(self.get_parameter('chunk_size').value),
-                                    compression=compression,
+            values = self._declare_parameters()
+            self._wanted = self._topic_names(values, 'topics')
+            self._excluded = self._topic_names(values, 'exclude_topics')
+        except RecorderConfigError:
+            self.destroy_node()
+            raise
+        output = values['output'] or default_bag_name()
+        self._include_hidden = values['include_hidden_topics']
+        self._queue_depth = values['queue_depth']
+        self._max_message_size = values['max_message_size']
+        try:
+            self.writer = BagWriter(output, chunk_size=values['chunk_size'],
+                                    compression=values['compression'],
                                     library='crosshead_bringup recorder_node')
         except (BagWriterError, OSError) as error:
             self.destroy_node()
@@ -212,8 +205,14 @@ class RecorderNode(Node):
         self._skipped_topics: dict[str, str] = {}
         self._requested_qos: dict[str, QoSProfile] = {}
         self._incompatible_topics: set[str] = set()
+        self._too_large: dict[str, int] = {}
+        self._largest_refused = 0
+        self._parameter_changes_refused = 0
         self._lock = threading.Lock()
         self._closed = False
+        # Every recorder parameter is read-only, so rclpy refuses any change after start;
+        # this callback sees each attempt first and counts it for the diagnostics.
+        self.add_pre_set_parameters_callback(self._count_refused_changes)
 
         from diagnostic_msgs.msg import DiagnosticArray
         self._diagnostics_publisher = self.create_publisher(
@@ -221,18 +220,59 @@ class RecorderNode(Node):
         # Timers on the steady clock: with use_sim_time the node clock stands still until the
         # first /clock, and discovery must run before that to catch the run's first messages.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._discovery_timer = self.create_timer(
-            float(self.get_parameter('discovery_period').value), self.discover, clock=steady)
+        self._discovery_timer = self.create_timer(values['discovery_period'], self.discover,
+                                                  clock=steady)
         self._diagnostics_timer = self.create_timer(
-            float(self.get_parameter('diagnostics_period').value), self.publish_diagnostics,
-            clock=steady)
-        flush_period = float(self.get_parameter('flush_period').value)
+            values['diagnostics_period'], self.publish_diagnostics, clock=steady)
+        flush_period = values['flush_period']
         self._flush_timer = (self.create_timer(flush_period, self.writer.flush, clock=steady)
                              if flush_period > 0.0 else None)
         self.get_logger().info(
             f'recording to {self.writer.bag_dir} '
             f'({"topics " + ", ".join(sorted(self._wanted)) if self._wanted else "all topics"})')
         self.discover()
+
+    def _declare_parameters(self) -> dict:
+        """Declare the table's parameters; return their checked values."""
+        for spec in settings.PARAMETERS:
+            default = (Parameter.Type.STRING_ARRAY if spec.name in settings.STRING_ARRAYS
+                       else spec.default)
+            try:
+                self.declare_parameter(spec.name, default, _descriptor(spec))
+            except ParameterException as error:
+                override = getattr(self, '_parameter_overrides', {}).get(spec.name)
+                got = repr(override.value) if override is not None else str(error)
+                raise RecorderConfigError(
+                    f"parameter '{spec.name}': expected {settings.expected(spec.name)}, "
+                    f'got {got}') from None
+        values = {spec.name: (self._string_array(spec.name)
+                              if spec.name in settings.STRING_ARRAYS
+                              else self.get_parameter(spec.name).value)
+                  for spec in settings.PARAMETERS}
+        try:
+            return settings.validate(values)
+        except settings.RecorderSettingsError as error:
+            raise RecorderConfigError(str(error)) from None
+
+    def _topic_names(self, values: dict, name: str) -> set[str]:
+        resolved = set()
+        for topic in values[name]:
+            try:
+                resolved.add(self.resolve_topic_name(topic))
+            except (rclpy.exceptions.NameValidationException, ValueError,
+                    RCLError) as error:
+                reason = str(error).split(', at ')[0]  # rcl appends its source location
+                raise RecorderConfigError(
+                    f"parameter '{name}': expected {settings.expected(name)}, got the invalid "
+                    f'topic name {topic!r} ({reason})') from None
+        return resolved
+
+    def _count_refused_changes(self, parameters: list) -> list:
+        descriptors = self._descriptors
+        self._parameter_changes_refused += sum(
+            1 for parameter in parameters
+            if parameter.name in descriptors and descriptors[parameter.name].read_only)
+        return parameters
 
     def _string_array(self, name: str) -> list[str]:
         # Declared by type without a default (an empty list would be typed as bytes):
@@ -317,9 +357,13 @@ class RecorderNode(Node):
         qos = adapt_request_to_offers(profiles, self._queue_depth)
         callbacks = SubscriptionEventCallbacks(
             message_lost=partial(self._on_message_lost, name))
-        subscription = self.create_subscription(
-            msg_type, name, partial(self._on_message, name), qos, raw=True,
-            event_callbacks=callbacks)
+        try:
+            subscription = self.create_subscription(
+                msg_type, name, partial(self._on_message, name), qos, raw=True,
+                event_callbacks=callbacks)
+        except Exception as error:  # noqa: BLE001 - e.g. a type support that fails to load
+            self._skip(name, f'cannot subscribe: {type(error).__name__}: {error}')
+            return
         self._subscriptions_by_topic[name] = subscription
         self._requested_qos[name] = qos
         self._skipped_topics.pop(name, None)
@@ -331,6 +375,13 @@ class RecorderNode(Node):
     # -------------------------------------------------------------- callbacks
 
     def _on_message(self, topic: str, data: bytes) -> None:
+        if len(data) > self._max_message_size:
+            self._too_large[topic] = self._too_large.get(topic, 0) + 1
+            self._largest_refused = max(self._largest_refused, len(data))
+            self.get_logger().warning(
+                f'not recording a {len(data)}-byte message on {topic}: above max_message_size '
+                f'({self._max_message_size} bytes)', throttle_duration_sec=5.0)
+            return
         self.writer.write(topic, data, self.get_clock().now().nanoseconds)
 
     def _on_message_lost(self, topic: str, info) -> None:
@@ -338,7 +389,15 @@ class RecorderNode(Node):
 
     def publish_diagnostics(self) -> None:
         """Publish the recorder's status and counters on /diagnostics."""
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        array = DiagnosticArray(status=[self.diagnostic_status()])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diagnostics_publisher.publish(array)
+
+    def diagnostic_status(self):
+        """The recorder's diagnostic_msgs/DiagnosticStatus: level, message and counters."""
+        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
         writer = self.writer
         status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: bag',
@@ -354,6 +413,11 @@ class RecorderNode(Node):
             status.level = DiagnosticStatus.WARN
             status.message = ('publisher(s) with incompatible QoS on '
                               f'{", ".join(sorted(self._incompatible_topics))}')
+        elif self._too_large or self._skipped_topics:
+            status.level = DiagnosticStatus.WARN
+            status.message = (f'{sum(self._too_large.values())} message(s) above '
+                              f'max_message_size, {len(self._skipped_topics)} topic(s) not '
+                              'recorded')
         else:
             status.level = DiagnosticStatus.OK
             status.message = f'recording {len(self._subscriptions_by_topic)} topic(s)'
@@ -364,7 +428,15 @@ class RecorderNode(Node):
             ('messages_lost', str(lost)),
             ('bytes_written', str(writer.bytes_written)),
             ('chunks_written', str(writer.chunks_written)),
+            ('messages_refused_too_large', str(sum(self._too_large.values()))),
+            ('largest_refused_bytes', str(self._largest_refused)),
+            ('topics_not_recorded', str(len(self._skipped_topics))),
+            ('parameter_changes_refused', str(self._parameter_changes_refused)),
         ]
+        values += [(f'not recorded {name}', reason)
+                   for name, reason in sorted(self._skipped_topics.items())]
+        values += [(f'too large {name}', str(count))
+                   for name, count in sorted(self._too_large.items())]
         values += [(f'incompatible publisher {name}', 'not recorded')
                    for name in sorted(self._incompatible_topics)]
         values += [(f'count {name}', str(record.message_count))
@@ -372,9 +444,7 @@ class RecorderNode(Node):
         values += [(f'lost {name}', str(count))
                    for name, count in sorted(writer.lost_by_topic.items())]
         status.values = [KeyValue(key=key, value=value) for key, value in values]
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self.get_clock().now().to_msg()
-        self._diagnostics_publisher.publish(array)
+        return status
 
     # --------------------------------------------------------------- shutdown
 
@@ -415,7 +485,8 @@ def record(topics: Sequence[str] = (), output='', *, context=None,
            discovery_period: float = 0.5, chunk_size: int = 1 << 20,
            compression: str = 'zstd', flush_period: float = 5.0,
            namespace: str | None = None, ready_event: threading.Event | None = None,
-           use_sim_time: bool = False) -> RecordSummary:
+           use_sim_time: bool = False, max_message_size: int = 64 << 20,
+           diagnostics_period: float = 1.0) -> RecordSummary:
     """Record into a bag in this process until told to stop (no signal handling).
 
     Args:
@@ -432,6 +503,8 @@ def record(topics: Sequence[str] = (), output='', *, context=None,
         namespace: node namespace (relative topic names resolve in it).
         ready_event: set once the recorder node exists and discovered the graph once.
         use_sim_time: stamp messages with /clock time.
+        max_message_size: larger serialized messages are counted, not recorded [bytes].
+        diagnostics_period: period of the /diagnostics status [s].
 
     Returns:
         The bag directory and its counts.
@@ -453,6 +526,8 @@ def record(topics: Sequence[str] = (), output='', *, context=None,
         Parameter('compression', value=str(compression)),
         Parameter('flush_period', value=float(flush_period)),
         Parameter('use_sim_time', value=bool(use_sim_time)),
+        Parameter('max_message_size', value=int(max_message_size)),
+        Parameter('diagnostics_period', value=float(diagnostics_period)),
     ]
     if topics:
         overrides.append(Parameter('topics', value=[str(topic) for topic in topics]))
@@ -517,9 +592,9 @@ def main(args=None) -> int:
     try:
         try:
             node = RecorderNode()
-        except (RecorderConfigError, rclpy.exceptions.InvalidParameterValueException,
-                rclpy.exceptions.ParameterException) as error:
-            print(f'recorder_node: {error}', file=sys.stderr)
+        except (RecorderConfigError, ParameterException) as error:
+            # ParameterException: one of rclpy's own parameters (use_sim_time) was refused
+            print(f'recorder_node: cannot start: {error}', file=sys.stderr)
             return 2
         executor = SingleThreadedExecutor()
         executor.add_node(node)

@@ -10,6 +10,11 @@ scenario give the same figures.
 The calibration section needs the true plant: it is rebuilt from the run's ``run.yaml``
 (seed and plant file) when the bag sits in a ``crosshead run`` output folder; otherwise only
 convergence is reported.
+
+Bad input does not stop a report: messages it cannot use are skipped and counted in
+``skipped_messages`` (per topic and reason, see :mod:`crosshead_bringup.bag_data`), and an
+unfinished bag is read up to its last complete chunk. Such a report, or one the caller marks
+(e.g. the recorder died during the run), has ``"partial": true`` and a ``partial_reason``.
 """
 from __future__ import annotations
 
@@ -82,9 +87,11 @@ def bag_run(bag: SuiteBag, nominal: RobotModel, end_time: float | None = None) -
             finished run is answered but never stepped, so commands from then on do not count.
     """
     if not len(bag.commands):
-        raise BagDataError(f"{bag.path}: no drive_commands recorded; was the controller running?")
+        raise BagDataError(f"{bag.path}: no usable drive_commands recorded{_skipped_note(bag, 'drive_commands')}; "
+                           "was the controller running?")
     if not len(bag.ground_truth):
-        raise BagDataError(f"{bag.path}: no ground_truth/pose recorded")
+        raise BagDataError(f"{bag.path}: no usable ground_truth/pose recorded"
+                           f"{_skipped_note(bag, 'ground_truth/pose')}")
     t = bag.commands.t if end_time is None else bag.commands.t[bag.commands.t < end_time - 1e-9]
     pose = _at(bag.ground_truth, t)
     keep = np.all(np.isfinite(pose), axis=1)
@@ -99,6 +106,12 @@ def bag_run(bag: SuiteBag, nominal: RobotModel, end_time: float | None = None) -
                   nominal=nominal)
 
 
+def _skipped_note(bag: SuiteBag, topic_end: str) -> str:
+    skipped = sum(sum(reasons.values()) for topic, reasons in bag.skipped.by_topic.items()
+                  if topic.endswith(topic_end))
+    return f" ({skipped} malformed message(s) skipped)" if skipped else ""
+
+
 def _latest_diagnostics(bag: SuiteBag, name_part: str) -> dict[str, str]:
     found: dict[str, str] = {}
     for _, name, values in bag.diagnostics:
@@ -108,12 +121,15 @@ def _latest_diagnostics(bag: SuiteBag, name_part: str) -> dict[str, str]:
 
 
 def _float(values: dict[str, str], *keys: str) -> float | None:
+    """The first of keys whose value is a finite number."""
     for key in keys:
         if key in values:
             try:
-                return float(values[key])
+                value = float(values[key])
             except ValueError:
                 continue
+            if np.isfinite(value):
+                return value
     return None
 
 
@@ -124,6 +140,7 @@ class Report:
     data: dict[str, Any]
     path: Path
     figures: list[Path] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)   # one line each: what was odd about the bag
 
     def summary(self) -> str:
         d = self.data
@@ -137,6 +154,11 @@ class Report:
             f"  loop      rtf {lp['rtf']:.2f}, controller step p50 {lp['controller_step_us_p50']:.0f} us / "
             f"p99 {lp['controller_step_us_p99']:.0f} us, missed steps {lp['missed_steps']}",
         ]
+        if d.get("partial"):
+            lines.append(f"  partial   {d.get('partial_reason')}")
+        skipped = d.get("skipped_messages", {}).get("total", 0)
+        if skipped:
+            lines.append(f"  skipped   {skipped} malformed message(s), by topic and reason in report.json")
         if cal.get("estimates"):
             lines.append(f"  calibration converged {cal['converged']}, parameter rms {cal['param_rms_um_before']:.1f} "
                          f"-> {cal['param_rms_um_after']:.1f} um, FK error {cal['fk_err_um_before']:.1f} -> "
@@ -197,8 +219,22 @@ def _clean(value):
 
 
 def write_report(bag_dir: str | Path, out_dir: str | Path | None = None, *, scenario: str | None = None,
-                 strategy: str | None = None, figures: bool = True) -> Report:
-    """Compute the report of a bag, write report.json (and PNG figures) to out_dir."""
+                 strategy: str | None = None, figures: bool = True,
+                 partial_reason: str | None = None) -> Report:
+    """Compute the report of a bag, write report.json (and PNG figures) to out_dir.
+
+    Args:
+        bag_dir: the bag directory (or its .mcap file).
+        out_dir: where report.json and the figures go; default beside the bag.
+        scenario, strategy: names for the report; default from the run's run.yaml.
+        figures: also write the PNG figures.
+        partial_reason: mark the report partial (``"partial": true``) for this reason,
+            e.g. that the recorder died during the run. An unfinished bag marks it partial
+            by itself; both reasons are kept.
+
+    Raises:
+        BagDataError: the bag cannot be read or lacks the commands or ground truth.
+    """
     bag_dir = Path(bag_dir)
     out_dir = Path(out_dir) if out_dir is not None else bag_dir.parent
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -221,17 +257,42 @@ def write_report(bag_dir: str | Path, out_dir: str | Path | None = None, *, scen
         v = _float(ctrl, *names)
         if v is not None:
             m["loop"][key] = v
+    reasons = [reason for reason in (partial_reason, _unfinished_reason(bag)) if reason]
     data = {"scenario": scenario or settings.get("scenario", "unknown"),
             "strategy": strategy or settings.get("strategy", "unknown"),
             "duration_s": float(run.t[-1] - run.t[0] + run.period) if run.t.size else 0.0,
             **m, "calibration": calibration_section(bag, run, settings, nominal),
-            "bag": str(bag_dir), "topics": bag.topics}
+            "bag": str(bag_dir), "topics": bag.topics,
+            "partial": bool(reasons), "partial_reason": "; ".join(reasons) if reasons else None,
+            "bag_complete": not bag.bag_problem,
+            "skipped_messages": bag.skipped.as_dict()}
     path = out_dir / "report.json"
     path.write_text(json.dumps(_clean(data), indent=2) + "\n")
-    report = Report(data=data, path=path)
+    report = Report(data=data, path=path, notes=_notes(bag))
     if figures:
         report.figures = write_figures(bag, run, nominal, out_dir)
     return report
+
+
+def _unfinished_reason(bag: SuiteBag) -> str:
+    if not bag.unfinished:
+        return ""
+    kept = bag.recovery.message_count if bag.recovery is not None else 0
+    return f"bag {bag.bag_problem}; the report reads the {kept} message(s) of its complete chunks"
+
+
+def _notes(bag: SuiteBag) -> list[str]:
+    notes = []
+    if bag.bag_problem:
+        kept = bag.recovery.message_count if bag.recovery is not None else 0
+        what = ("is unfinished (its recorder did not close it)" if bag.unfinished
+                else f"has a {bag.bag_problem}")
+        notes.append(f"bag {bag.path} {what}: reading the {kept} message(s) of its complete chunks from a "
+                     f"recovered copy; the bag is unchanged (`crosshead bag recover {bag.path}` repairs it)")
+    if bag.skipped.total:
+        topics = ", ".join(f"{topic} {sum(reasons.values())}" for topic, reasons in sorted(bag.skipped.by_topic.items()))
+        notes.append(f"skipped {bag.skipped.total} malformed message(s): {topics}")
+    return notes
 
 
 def write_figures(bag: SuiteBag, run: BagRun, nominal: RobotModel, out_dir: Path) -> list[Path]:
@@ -290,5 +351,7 @@ def report_command(args) -> int:
     except (BagDataError, OSError) as exc:
         print(f"crosshead report: {exc}", file=sys.stderr)
         return 1
+    for note in report.notes:
+        print(f"crosshead report: {note}", file=sys.stderr)
     print(report.summary())
     return 0
