@@ -163,8 +163,9 @@ class CalibrationNode(Node):
                                 f"{type(exc).__name__}: {exc}"))))
         self.add_post_set_parameters_callback(self.guard.wrap(self._after_set_parameters))
         stream = QoSProfile(depth=STREAM_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+        lost = SubscriptionEventCallbacks(message_lost=self.guard.wrap(self._on_lost))
         self.create_subscription(JointState, "joint_states", self.guard.wrap(self._on_joint_state), stream,
-                                 event_callbacks=SubscriptionEventCallbacks(message_lost=self.guard.wrap(self._on_lost)))
+                                 event_callbacks=lost)
         if self.mode == "external":
             self.create_subscription(PoseStamped, "ground_truth/pose", self.guard.wrap(self._on_pose), stream)
         self.estimate_pub = self.create_publisher(Float64MultiArray, "calibration/estimate", ESTIMATE_DEPTH)

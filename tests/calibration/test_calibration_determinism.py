@@ -66,8 +66,8 @@ def calibrate(messages, final_time, *, slow):
             ros_helpers.spin_until(executor, lambda: False, timeout_sec=0.3)
             values = probe.status()[1]
         estimates = [tuple(m.data) for m in probe.estimates]
-        calls = {name: [{k: (tuple(v) if isinstance(v, list) else v) for k, v in call.items()}
-                        for call in target.calls] for name, target in (("controller", controller), ("planner", planner))}
+        calls = {name: [{k: (tuple(v) if isinstance(v, list) else v) for k, v in call.items()} for call in target.calls]
+                 for name, target in (("controller", controller), ("planner", planner))}
         return estimates, calls, node.counters, values, max(queued, default=0)
 
 

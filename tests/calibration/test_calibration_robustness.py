@@ -31,7 +31,8 @@ def malformed_joint_states(stamp_ns):
             joint_state(np.zeros(100_000), stamp_ns),
             joint_state(good, stamp_ns, names=("drive_1", "drive_2", "drive_3", "drive_9")),
             joint_state(good, stamp_ns, names=("drive_1",) * 4), joint_state(good, stamp_ns, names=DRIVE_NAMES[:3]),
-            joint_state(good, stamp_ns, names=()), joint_state(good[:1] * 4, stamp_ns, names=[f"d{k}" for k in range(100_000)])]
+            joint_state(good, stamp_ns, names=()),
+            joint_state(good, stamp_ns, names=[f"d{k}" for k in range(100_000)])]
     wrong_velocity = joint_state(good, stamp_ns)
     wrong_velocity.velocity = [0.0] * 3
     out.append(wrong_velocity)
