@@ -332,10 +332,12 @@ class CalibrationNode(Node):
         self._counts["adopted"] += 1
         # correctly rounded: the nearest double to the sim time in whole nanoseconds
         apply_time = (outcome.batch.close_ns + cfg.seconds_to_ns(self.values["apply_delay"])) / 1e9
+        what = (f"applying calibrated geometry from t = {apply_time:.3f} s" if self.values["apply"]
+                else "adopting calibrated geometry (apply is false)")
         self.get_logger().info(
-            f"adopting calibrated geometry (batch closed at t = {outcome.batch.close_ns * 1e-9:.3f} s, applied from "
-            f"t = {apply_time:.3f} s): held-out error {holdout[0] * 1e6:.2f} urad vs {holdout[1] * 1e6:.2f} urad, "
-            f"rank {result.rank}/{result.free_count}, {result.fit_samples} samples")
+            f"{what}, batch closed at t = {outcome.batch.close_ns * 1e-9:.3f} s: held-out error "
+            f"{holdout[0] * 1e6:.2f} urad vs {holdout[1] * 1e6:.2f} urad, rank {result.rank}/{result.free_count}, "
+            f"{result.fit_samples} samples")
         path = self.values["output_file"]
         if path:
             try:
