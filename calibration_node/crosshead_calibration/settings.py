@@ -7,7 +7,6 @@ a clock of the node.
 """
 from __future__ import annotations
 
-import math
 import re
 from pathlib import Path
 from typing import Any, Mapping
@@ -93,10 +92,6 @@ def expected(spec: ParameterSpec) -> str:
     return spec.expected()
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
 def check_target_nodes(names: Any) -> str | None:
     """Why ``names`` cannot be the target_nodes (None: it can)."""
     if not isinstance(names, (list, tuple)) or not all(isinstance(n, str) for n in names):
@@ -140,16 +135,11 @@ def validate(values: Mapping[str, Any]) -> None:
     for spec in PARAMETERS:
         if spec.name not in values:
             raise SettingsError(spec.name, "missing")
-        value = values[spec.name]
-        if spec.low is not None:
-            if not _is_number(value) or (spec.is_integer and not isinstance(value, int)):
-                raise SettingsError(spec.name, f"expected {expected(spec)}, got {value!r}")
-            if not spec.low <= value <= spec.high:
-                raise SettingsError(spec.name, f"expected {expected(spec)}, got {value!r}")
-        elif isinstance(spec.default, bool) and not isinstance(value, bool):
-            raise SettingsError(spec.name, f"expected a bool, got {value!r}")
-        elif isinstance(spec.default, str) and not isinstance(value, str):
-            raise SettingsError(spec.name, f"expected a string, got {value!r}")
+        if isinstance(spec.default, list):
+            continue                    # target_nodes, a list of names: checked below
+        reason = spec.check(values[spec.name])
+        if reason:
+            raise SettingsError(spec.name, reason.removeprefix(f"parameter '{spec.name}': "))
     if values["mode"] not in MODES:
         raise SettingsError("mode", f"expected one of {', '.join(MODES)}, got {values['mode']!r}")
     if values["reject_threshold"] <= values["huber_threshold"]:
