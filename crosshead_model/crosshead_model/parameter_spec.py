@@ -65,9 +65,12 @@ class ParameterSpec:
                   and all(isinstance(v, float) and math.isfinite(v) and self._in_range(v) for v in value))
         if ok:
             return None
-        got = list(value) if hasattr(value, "__len__") and not isinstance(value, (str, bytes)) else value
-        text = repr(got)
-        return f"parameter '{self.name}': expected {self.expected()}, got {text[:120]}{'...' if len(text) > 120 else ''}"
+        sequence = hasattr(value, "__len__") and not isinstance(value, (str, bytes))
+        text = repr(list(value) if sequence else value)
+        text = text[:120] + ("..." if len(text) > 120 else "")
+        if isinstance(d, list) and sequence and len(value) != len(d):
+            text += f" ({len(value)} entries; it must have {len(d)} entries)"
+        return f"parameter '{self.name}': expected {self.expected()}, got {text}"
 
     def _in_range(self, value: float) -> bool:
         return (self.low is None or value >= self.low) and (self.high is None or value <= self.high)
