@@ -6,9 +6,11 @@ answered (DESIGN §3), never a clock.
 
 Per step: validate the sample; apply settings, strategy or geometry changes requested since
 the last step (bumpless: the new strategy, or the old one on a new model, is reset from the
-last command); estimate the state; sample the reference (IK set-points for drive-space laws);
-run the strategy; saturate (the strategies saturate with anti-windup; the core clips once more
-as a guard). An emergency stop gives zero torque until ``reset``.
+last command; a geometry may wait for its apply time); estimate the state (a NaN reading is a
+missing one: three encoders still give the pose, fewer give zero torque); sample the reference
+(IK set-points for drive-space laws); run the strategy; saturate (the strategies saturate with
+anti-windup; the core clips once more, and a non-finite torque becomes zero torque, counted).
+An emergency stop gives zero torque until ``reset``.
 """
 from __future__ import annotations
 
@@ -27,14 +29,15 @@ from crosshead_model.kinematics import SINGULAR_COS, packed_geometry
 from crosshead_model.redundancy_resolution import RESOLUTION_METHODS, check_sign_pattern
 from crosshead_model.trajectory import Trajectory
 
-from .errors import SettingsError
-from .estimator import VELOCITY_SOURCES, Estimate, StateEstimator
+from .errors import InputError, SettingsError
+from .estimator import VELOCITY_SOURCES, Estimate, MissingReadingsError, StateEstimator
 from .reference import DEFAULT_LOWER, DEFAULT_UPPER, Reference, ReferenceFollower
 from .strategies import DEFAULT_SIGN, parse_gain
 from .strategy import ControlInput, Strategy, make_strategy, strategy_class, strategy_gains, strategy_names
 
 #: Step statuses.
 OK, REPEATED, ESTOP, INVALID, STALE, FK_FAILED = "ok", "repeated", "estop", "invalid", "stale", "fk_failed"
+NO_POSE, NONFINITE = "no_pose", "nonfinite_torque"
 
 
 @dataclass(frozen=True)
@@ -158,7 +161,9 @@ class StepOutput:
     Attributes:
         torques: (4,) [N m], within the limit (zero on estop, invalid or stale input).
         status: one of ok, repeated (same stamp as the last step: the last command again),
-            estop, invalid, stale (stamp older than the last), fk_failed.
+            estop, invalid, stale (stamp older than the last), fk_failed, no_pose (fewer
+            than three encoders report), nonfinite_torque (the law gave NaN or inf: zero
+            torque instead).
         saturated: (4,) bool, drives at the limit in this step.
         estimate: the state estimate (None when the input was refused).
         reference: the reference used (None when the step did not run the law).
@@ -197,10 +202,12 @@ class Controller:
         self.follower = ReferenceFollower(self.settings.workspace_lower, self.settings.workspace_upper)
         self._pending_settings: tuple[ControllerSettings, Strategy] | None = None
         self._pending_model: RobotModel | None = None
+        self._pending_apply_time = 0.0
         self._needs_reset = False
         self._estopped = False
         self._reset_hold = False
         self._last_stamp: float | None = None
+        self._last_answered: float | None = None
         self._last_output: StepOutput | None = None
         self.last_command = np.zeros(4)
         self._last_ref_drive = None
@@ -210,7 +217,8 @@ class Controller:
         self.compute_times: deque[float] = deque(maxlen=int(window))
         self.counters = {"steps": 0, "invalid": 0, "stale": 0, "repeated": 0, "fk_failed": 0,
                          "saturated_steps": 0, "clamped": 0, "unreachable_reference": 0,
-                         "resolution_infeasible": 0, "estop_steps": 0}
+                         "resolution_infeasible": 0, "estop_steps": 0, "missing_readings": 0, "no_pose": 0,
+                         "nonfinite_torque": 0, "late_geometry_applies": 0}
         self.last_residual = np.nan
         self._note = ""
 
@@ -224,13 +232,47 @@ class Controller:
         strategy = settings.validate(self.model)
         self._pending_settings = (settings, strategy)
 
-    def set_geometry(self, geometry: Geometry) -> None:
-        """Swap the model's geometry before the next step; error states are re-initialised."""
-        self._pending_model = self.model.with_geometry(geometry)
+    def set_geometry(self, geometry: Geometry, apply_time: float = 0.0) -> bool:
+        """Swap the model's geometry between two steps; error states are re-initialised.
+
+        Args:
+            geometry: the new geometry (validated by its constructor).
+            apply_time: sim time [s]: the swap happens before the first step whose stamp is
+                at or after it. 0 (or a time the last answered state already reached): before
+                the next step. A newer request replaces a pending one.
+
+        Returns:
+            True when ``apply_time`` > 0 had already passed (the swap is then at the next step
+            and counted in ``counters["late_geometry_applies"]``: such a run is not
+            reproducible).
+        """
+        model = self.model.with_geometry(geometry)
+        late = apply_time > 0 and self._last_answered is not None and self._last_answered >= apply_time
+        if late:
+            self.counters["late_geometry_applies"] += 1
+        self._pending_model = model
+        self._pending_apply_time = 0.0 if late else float(apply_time)
+        return late
+
+    @property
+    def pending_geometry_time(self) -> float | None:
+        """The apply time of a geometry waiting to be swapped in [s], None when none waits."""
+        return None if self._pending_model is None else self._pending_apply_time
+
+    @property
+    def last_stamp(self) -> float | None:
+        """Stamp of the last answered state [s] (None before the first): the present."""
+        return self._last_answered
 
     def set_trajectory(self, trajectory: Trajectory) -> None:
-        """Queue a trajectory; it takes over at its absolute start time."""
-        self.follower.add(trajectory)
+        """Queue a trajectory; it takes over at its absolute start time.
+
+        Raises:
+            InputError: the queue is full of trajectories that start later (nothing changes).
+        """
+        if not self.follower.add(trajectory):
+            raise InputError(f"trajectory starting at {trajectory.start_time:.6f} s not queued: "
+                             f"{self.follower.keep} trajectories that start earlier are waiting")
 
     def estop(self) -> None:
         """Zero torque from the next step until ``reset``."""
@@ -261,8 +303,8 @@ class Controller:
                          _time.perf_counter() - start, message)
         return out
 
-    def _apply_pending(self) -> None:
-        if self._pending_model is not None:
+    def _apply_pending(self, stamp: float) -> None:
+        if self._pending_model is not None and stamp >= self._pending_apply_time:
             model, self._pending_model = self._pending_model, None
             settings = self._pending_settings[0] if self._pending_settings else self.settings
             try:
@@ -315,31 +357,42 @@ class Controller:
             phi = np.asarray(positions, dtype=float).reshape(-1)
         except (TypeError, ValueError):
             return self._refuse(INVALID, f"positions must be 4 numbers, got {positions!r}", start)
-        if phi.shape != (4,) or not np.isfinite(phi).all():
-            return self._refuse(INVALID, f"positions must be 4 finite numbers, got {phi.tolist()}", start)
+        if phi.shape != (4,) or np.isinf(phi).any():
+            return self._refuse(INVALID, f"positions must be 4 numbers, finite or NaN (no reading), "
+                                         f"got {phi.tolist()}", start)
         rates = None
         if velocities is not None:
             try:
                 rates = np.asarray(velocities, dtype=float).reshape(-1)
             except (TypeError, ValueError):
                 rates = None
-            if rates is not None and rates.shape != (4,):
-                return self._refuse(INVALID, f"velocities must be 4 numbers, got {rates.size}", start)
+            if rates is not None and (rates.shape != (4,) or np.isinf(rates).any()):
+                return self._refuse(INVALID, f"velocities must be 4 numbers, finite or NaN (no reading), "
+                                             f"got {rates.tolist()}", start)
         stamp = float(stamp)
         if not np.isfinite(stamp):
             return self._refuse(INVALID, f"stamp must be finite, got {stamp}", start)
-        if self._last_stamp is not None and stamp < self._last_stamp:
+        if self._last_answered is not None and stamp < self._last_answered:
             return self._refuse(STALE, f"state stamped {stamp:.6f} s is older than the last one answered "
-                                       f"({self._last_stamp:.6f} s): zero torque", start)
+                                       f"({self._last_answered:.6f} s): zero torque", start)
         if self._last_stamp is not None and stamp == self._last_stamp and self._last_output is not None:
             self.counters["repeated"] += 1
             prev = self._last_output
             return dataclasses.replace(prev, status=REPEATED, compute_time=_time.perf_counter() - start)
 
         self._note = ""
-        self._apply_pending()
+        self._last_answered = stamp
+        self._apply_pending(stamp)
+        missing = not np.isfinite(phi).all() or (rates is not None and not np.isfinite(rates).all())
+        if missing:
+            self.counters["missing_readings"] += 1
         try:
             est = self.estimator.update(stamp, phi, rates)
+        except MissingReadingsError as exc:
+            # the warm start stays: the pose is found again when the readings return
+            self._needs_reset = True
+            self.last_command = np.zeros(4)
+            return self._refuse(NO_POSE, f"{exc}: zero torque until they return", start)
         except ForwardKinematicsError as exc:
             self.estimator.reset()
             self._needs_reset = True
@@ -352,6 +405,9 @@ class Controller:
         self.follower.prune(stamp)
         ref = self.follower.sample(stamp)
         messages = [self._note] if self._note else []
+        if est.missing is not None:
+            messages.append(f"no reading from {', '.join(f'drive_{i + 1}' for i in np.flatnonzero(est.missing))}: "
+                            "pose from the other three encoders")
         if ref.was_clamped:
             self.counters["clamped"] += 1
             messages.append(f"reference clamped to the soft workspace limits on axes "
@@ -370,6 +426,12 @@ class Controller:
         ref_angles, ref_rates, ref_accel, _ = drive_ref
         # the drive rates the laws see follow velocity_source too: filtered J v when differenced
         meas_rates = rates if est.velocity_from_rates else est.jacobian @ est.velocity
+        if missing:
+            # a drive without a reading is seen at the model's angle and rate of the estimate
+            if est.drive_angles is not None:
+                phi = est.drive_angles
+            if est.velocity_from_rates and not np.isfinite(rates).all():
+                meas_rates = np.where(np.isfinite(rates), rates, est.jacobian @ est.velocity)
         follower, t_now = self.follower, stamp
         inp = ControlInput(
             time=stamp, period=self.settings.period, pose=est.pose, velocity=est.velocity,
@@ -396,6 +458,15 @@ class Controller:
         sat = getattr(self.strategy, "saturated", None)
         sat = np.abs(u) >= limit * (1 - 1e-9) if sat is None else np.asarray(sat, dtype=bool)
         u = np.minimum(np.maximum(u, -limit), limit)
+        if not np.isfinite(u).all():
+            self.counters["nonfinite_torque"] += 1
+            self._needs_reset = True
+            self.last_command = np.zeros(4)
+            out = StepOutput(np.zeros(4), NONFINITE, np.zeros(4, dtype=bool), est, ref,
+                             _time.perf_counter() - start, f"the {self.settings.strategy} law gave torques "
+                             f"{u.tolist()}: zero torque, the strategy restarts")
+            self._last_output = out
+            return out
         res = getattr(self.strategy, "resolution", None)
         if res is not None and not res.feasible and res.message:
             self.counters["resolution_infeasible"] += 1

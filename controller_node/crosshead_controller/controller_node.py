@@ -14,15 +14,23 @@ Time is the stamp of the state being answered; the node's clock is used only for
 wall-time diagnostics and the missing-state watchdog. Parameters are described in
 ``parameters.py``; changes are validated as a whole (a refused change names the reason)
 and applied between two steps, bumpless; the seven ``geometry.*`` set in one atomic call
-swap the model between two steps.
+swap the model between two steps, at once or, with ``geometry_apply_time`` in the same
+call, at the first state stamped at or after that time.
+
+Bad input (``messages.py`` holds the rules) is refused with the reason, counted in
+/diagnostics and warned about (throttled); the node keeps everything it held. Every callback
+runs inside a guard: an unexpected exception is logged with its traceback, counted
+(``internal_errors``) and never ends the node.
 """
 from __future__ import annotations
 
 import math
 import sys
 import time
-from typing import Any
+import traceback
+from typing import Any, Callable
 
+import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
@@ -32,6 +40,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -41,10 +50,12 @@ from trajectory_msgs.msg import JointTrajectory
 from crosshead_model.errors import CrossheadError
 from crosshead_model.geometry import DRIVE_NAMES, load_robot
 
-from .controller import Controller
-from .errors import InputError
-from .messages import joint_state_arrays, trajectory_from_msg
-from .parameters import ParameterSpec, geometry_from_values, parameter_specs, settings_from_values
+from .controller import FK_FAILED, INVALID, NO_POSE, NONFINITE, Controller
+from .errors import InputError, SettingsError
+from .messages import (check_state_stamp, check_trajectory_timing, joint_state_arrays, stamp_seconds,
+                       trajectory_from_msg)
+from .parameters import (ParameterSpec, check_changes, geometry_from_values, parameter_specs,
+                         settings_from_values)
 
 
 def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
@@ -98,18 +109,22 @@ class ControllerNode(Node):
                     got = repr(override.value) if override is not None else str(exc)
                     raise ValueError(f"parameter {spec.name}: expected {spec.expected()}, got {got}") from None
         self.values = {name: self.get_parameter(name).value for name in self.specs}
+        check_changes(self.specs, self.values, running=False)
         settings = settings_from_values(self.values)
         self.model = self.model.with_geometry(geometry_from_values(self.model, self.values))
         self.controller = Controller(self.model, settings, window=int(self.values["compute_window"]))
         self.throttle = Throttle(float(self.values["warn_period"]))
         self.refused = {"joint_states": 0, "trajectory": 0, "parameters": 0}
+        self.internal_errors = 0
         self.answered = 0
         self.last_status = "waiting for joint_states"
         self.last_message = ""
+        self.last_missing = ""
         self._last_state_wall: float | None = None
         self._watchdog_active = False
         self.watchdog_events = 0
-        self._pending: tuple[dict[str, Any], Any, Any] | None = None
+        self._pending: tuple[dict[str, Any], Any, Any, float] | None = None
+        self._refusal: str | None = None
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         # a deep writer history for the streams a recorder keeps: a reliable reader that lags
@@ -123,17 +138,20 @@ class ControllerNode(Node):
                            if self.values["publish_effort_commands"] else None)
         self.pub_pose = self.create_publisher(PoseStamped, "estimated_pose", streamed)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", reliable)
-        self.create_subscription(JointState, "joint_states", self._on_joint_state, reliable)
-        self.create_subscription(JointTrajectory, "trajectory", self._on_trajectory, latched)
-        self.create_service(Trigger, "estop", self._on_estop)
-        self.create_service(Trigger, "reset", self._on_reset)
-        self.add_on_set_parameters_callback(self._check_parameters)
-        self.add_post_set_parameters_callback(self._apply_parameters)
+        guard = self._guarded
+        self.create_subscription(JointState, "joint_states", guard("joint_states", self._on_joint_state), reliable)
+        self.create_subscription(JointTrajectory, "trajectory", guard("trajectory", self._on_trajectory), latched)
+        self.create_service(Trigger, "estop", guard("estop", self._on_estop, self._failed_service))
+        self.create_service(Trigger, "reset", guard("reset", self._on_reset, self._failed_service))
+        self.add_pre_set_parameters_callback(guard("parameters", self._precheck_parameters,
+                                                   lambda exc, params: params))
+        self.add_on_set_parameters_callback(guard("parameters", self._check_parameters, self._failed_parameters))
+        self.add_post_set_parameters_callback(guard("parameters", self._apply_parameters))
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._diag_timer = self.create_timer(float(self.values["diagnostics_period"]), self.publish_diagnostics,
-                                             clock=steady)
+        self._diag_timer = self.create_timer(float(self.values["diagnostics_period"]),
+                                             guard("diagnostics", self.publish_diagnostics), clock=steady)
         self._watchdog_timer = self.create_timer(min(0.02, float(self.values["state_timeout"]) / 2),
-                                                 self._on_watchdog, clock=steady)
+                                                 guard("watchdog", self._on_watchdog), clock=steady)
         self._command = JointState()
         self._command.name = list(DRIVE_NAMES)
         self._pose = PoseStamped()
@@ -142,16 +160,43 @@ class ControllerNode(Node):
         self.get_logger().info(f"strategy {settings.strategy}, redundancy {settings.redundancy}, "
                                f"Ts = {settings.period} s, robot {robot_file or 'default'}")
 
-    # -- warnings --------------------------------------------------------------------------------
+    # -- warnings and the guard --------------------------------------------------------------------
     def _warn(self, key: str, text: str) -> None:
         self.last_message = text
         if self.throttle.ready(key):
             self.get_logger().warning(text)
 
+    def _guarded(self, what: str, callback: Callable, on_error: Callable | None = None) -> Callable:
+        """``callback`` inside the last line of defence: an exception that validation did not
+        foresee is logged with its traceback (throttled), counted, and answered by
+        ``on_error(exc, *args)`` (None when not given) instead of ending the node."""
+        def run(*args):
+            try:
+                return callback(*args)
+            except Exception as exc:  # noqa: BLE001 - nothing may end the node
+                self.internal_errors += 1
+                self.last_message = f"internal error in {what}: {type(exc).__name__}: {exc}"
+                if self.throttle.ready(f"internal {what}"):
+                    self.get_logger().error(f"{self.last_message}\n{traceback.format_exc()}")
+                return None if on_error is None else on_error(exc, *args)
+        return run
+
+    @staticmethod
+    def _failed_service(exc: Exception, request, response):
+        response.success = False
+        response.message = f"internal error: {type(exc).__name__}: {exc}"
+        return response
+
+    @staticmethod
+    def _failed_parameters(exc: Exception, params) -> SetParametersResult:
+        return SetParametersResult(successful=False, reason=f"internal error: {type(exc).__name__}: {exc}")
+
     # -- inputs ----------------------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
         try:
             positions, velocities = joint_state_arrays(msg)
+            stamp_s = stamp_seconds(msg.header.stamp, "joint_states header.stamp")
+            check_state_stamp(stamp_s, self.controller.last_stamp, float(self.values["max_state_gap"]))
         except InputError as exc:
             self.refused["joint_states"] += 1
             self._warn("joint_states", f"dropped joint_states: {exc}")
@@ -161,10 +206,13 @@ class ControllerNode(Node):
             self._watchdog_active = False
             self.get_logger().info("joint_states are back")
         stamp = msg.header.stamp
-        out = self.controller.step(stamp.sec + stamp.nanosec * 1e-9, positions, velocities)
+        out = self.controller.step(stamp_s, positions, velocities)
         self.last_status = out.status
+        missing = out.estimate.missing if out.estimate is not None else None
+        self.last_missing = "" if missing is None else ", ".join(f"drive_{i + 1}" for i in np.flatnonzero(missing))
         if out.message:
-            self._warn(out.status if out.status != "ok" else "note", out.message)
+            self._warn(out.status if out.status != "ok" else ("missing" if self.last_missing else "note"),
+                       out.message)
         cmd = self._command
         cmd.header.stamp = stamp
         cmd.effort = out.torques.tolist()
@@ -183,12 +231,13 @@ class ControllerNode(Node):
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
         try:
-            traj = trajectory_from_msg(msg)
+            traj = trajectory_from_msg(msg, max_points=int(self.values["max_trajectory_points"]))
+            check_trajectory_timing(traj, self.controller.last_stamp)
+            self.controller.set_trajectory(traj)
         except InputError as exc:
             self.refused["trajectory"] += 1
-            self._warn("trajectory", f"dropped trajectory: {exc}")
+            self._warn("trajectory", f"dropped trajectory (the running one stays): {exc}")
             return
-        self.controller.set_trajectory(traj)
         self.get_logger().info(f"trajectory of {traj.num_knots} knots from t = {traj.start_time:.3f} s "
                                f"to {traj.end_time:.3f} s")
 
@@ -223,16 +272,34 @@ class ControllerNode(Node):
         return response
 
     # -- parameters --------------------------------------------------------------------------------
+    def _precheck_parameters(self, params: list[Parameter]) -> list[Parameter]:
+        """Check every value on its own before rclpy does (``parameters.check_changes``).
+
+        rclpy's own type check names neither the parameter nor, for a read-only one, what is
+        allowed; so a refused set is handed on as a harmless stand-in (the current value of
+        ``warn_period``), which reaches ``_check_parameters``, and that refuses it with this
+        reason. Names rclpy declares itself (``use_sim_time``) are left to rclpy.
+        """
+        changes = {p.name: p.value for p in params if p.name in self.specs or not self.has_parameter(p.name)}
+        try:
+            check_changes(self.specs, changes)
+        except SettingsError as exc:
+            self._refusal = str(exc)
+            self.refused["parameters"] += 1
+            self._warn("parameters", f"refused parameter change: {exc}")
+            return [Parameter("warn_period", Parameter.Type.DOUBLE, float(self.values["warn_period"]))]
+        self._refusal = None
+        return params
+
     def _check_parameters(self, params) -> SetParametersResult:
+        if self._refusal is not None:
+            reason, self._refusal = self._refusal, None
+            return SetParametersResult(successful=False, reason=reason)
         changes = {p.name: p.value for p in params if p.name in self.specs}
         if not changes:
             return SetParametersResult(successful=True)
         values = {**self.values, **changes}
         try:
-            for name, value in changes.items():
-                default = self.specs[name].default
-                if isinstance(default, list) and (value is None or len(value) == 0):
-                    raise ValueError(f"{name} must be a list of numbers, got {value!r}")
             settings = settings_from_values(values)
             geometry = None
             model = self.controller.model
@@ -245,18 +312,23 @@ class ControllerNode(Node):
             reason = str(exc)
             self._warn("parameters", f"refused parameter change: {reason}")
             return SetParametersResult(successful=False, reason=reason)
-        self._pending = (values, settings, geometry)
+        # an apply time counts for the geometry set in the same call only
+        apply_time = float(changes.get("geometry_apply_time", 0.0))
+        self._pending = (values, settings, geometry, apply_time)
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, params) -> None:
         if self._pending is None:
             return
-        values, settings, geometry = self._pending
+        values, settings, geometry, apply_time = self._pending
         self._pending = None
         self.values = values
         self.throttle.period = float(values["warn_period"])
         if geometry is not None:
-            self.controller.set_geometry(geometry)
+            if self.controller.set_geometry(geometry, apply_time):
+                self._warn("late geometry", f"geometry arrived after its apply time {apply_time:.6f} s (the last "
+                                            f"answered state is stamped {self.controller.last_stamp:.6f} s): "
+                                            "it is swapped in at the next step, so this run is not reproducible")
         if settings != self.controller.settings:
             self.controller.configure(settings)
 
@@ -271,12 +343,16 @@ class ControllerNode(Node):
         elif self.last_status == "stale":
             status.level, status.message = DiagnosticStatus.WARN, \
                 f"no joint_states for more than {self.values['state_timeout']} s: zero torque"
-        elif self.last_status in ("fk_failed", "invalid"):
+        elif self.last_status in (FK_FAILED, INVALID, NO_POSE, NONFINITE):
             status.level, status.message = DiagnosticStatus.ERROR, self.last_message
         elif self.answered == 0:
             status.level, status.message = DiagnosticStatus.WARN, "waiting for joint_states"
+        elif self.last_missing:
+            status.level, status.message = DiagnosticStatus.WARN, \
+                f"running {c.settings.strategy}; no reading from {self.last_missing}: pose from three encoders"
         else:
             status.level, status.message = DiagnosticStatus.OK, f"running {c.settings.strategy}"
+        pending = c.pending_geometry_time
         kv = {
             "strategy": c.settings.strategy, "redundancy": c.settings.redundancy,
             "answered_states": self.answered,
@@ -292,6 +368,11 @@ class ControllerNode(Node):
             "clamped_references": c.counters["clamped"],
             "unreachable_references": c.counters["unreachable_reference"],
             "antibacklash_infeasible": c.counters["resolution_infeasible"],
+            "missing_readings": c.counters["missing_readings"], "no_pose_steps": c.counters["no_pose"],
+            "nonfinite_torques": c.counters["nonfinite_torque"],
+            "late_geometry_applies": c.counters["late_geometry_applies"],
+            "pending_geometry_apply_time": "" if pending is None else f"{pending:.6f}",
+            "internal_errors": self.internal_errors,
             "estop": c.estopped, "last_message": self.last_message,
         }
         status.values = [KeyValue(key=k, value=str(v)) for k, v in kv.items()]

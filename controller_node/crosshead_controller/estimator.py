@@ -7,8 +7,14 @@ residual (inner-arm length errors at the least-squares pose) measures their inco
 a few micrometres from geometric errors of the model, much more for a failing encoder.
 
 Velocity: least squares on phi_dot = J q_dot from the drives' reported rates, or (rates
-absent, NaN, or ``velocity_source="differenced"``) a first-order low-pass filter of the
-differenced FK poses.
+absent, fewer than three of them, or ``velocity_source="differenced"``) a first-order
+low-pass filter of the differenced FK poses.
+
+Missing readings: a NaN position or rate is "no reading from that drive" (an encoder
+dropout). Three encoders still fix the three DOF: the pose is then the Gauss-Newton solution
+of the three drive-angle equations phi_i = IK_i(q) (exact, no redundancy left), warm-started
+like the four-encoder solve, and the velocity comes from the remaining rates. With fewer
+than three encoders there is no pose (``MissingReadingsError``).
 """
 from __future__ import annotations
 
@@ -29,6 +35,14 @@ VELOCITY_SOURCES = ("rates", "differenced")
 _SMALL_STEP = np.array([2e-3, 2e-3, 2e-2])
 _FK_TOLERANCE = 1e-12
 _FK_ITERATIONS = 30
+#: Starting poses of a three-encoder solve without a previous pose: home first, then a
+#: coarse grid of the workspace (the solution nearest home is taken).
+_THREE_ENCODER_STARTS = [np.zeros(3)] + [np.array([x, y, r]) for r in (0.0, -0.4, 0.4)
+                                         for x in (-0.1, 0.0, 0.1) for y in (-0.1, 0.0, 0.1)]
+
+
+class MissingReadingsError(ForwardKinematicsError):
+    """Fewer than three encoders report: the pose cannot be estimated."""
 
 
 @dataclass(frozen=True)
@@ -41,6 +55,9 @@ class Estimate:
         residual: FK residual per leg (4,) [m]; ``residual_norm`` its norm.
         cold_start: this sample needed a cold start.
         velocity_from_rates: the velocity came from the drive rates (else from differences).
+        drive_angles: the encoder readings (4,) [rad] with a missing one replaced by the
+            model's drive angle at ``pose``; None when all four reported.
+        missing: (4,) bool, the drives whose position reading was missing (None: none was).
     """
 
     pose: np.ndarray
@@ -49,6 +66,8 @@ class Estimate:
     residual: np.ndarray
     cold_start: bool
     velocity_from_rates: bool
+    drive_angles: np.ndarray | None = None
+    missing: np.ndarray | None = None
 
     @property
     def residual_norm(self) -> float:
@@ -102,41 +121,42 @@ class StateEstimator:
 
         Args:
             time: the sample's stamp [s].
-            positions: encoder readings (4,) [rad], finite.
+            positions: encoder readings (4,) [rad]; NaN = no reading from that drive.
             velocities: drive rates (4,) [rad/s], or None / NaN entries when absent.
 
         Raises:
+            MissingReadingsError: fewer than three encoders report.
             ForwardKinematicsError: no pose in the robot's assembly mode matches the readings.
         """
-        geometry = self.model.geometry
-        packed = packed_geometry(geometry)
-        cold = self._pose is None
-        pose = resid = None
-        if not cold:
-            it = kernels.forward_kinematics_lm(packed, np.asarray(positions, dtype=float), self._pose,
-                                               _FK_ITERATIONS, _FK_TOLERANCE, self._fk_pose, self._fk_resid)
-            if it > 0 and (np.abs(self._fk_pose - self._pose) < _SMALL_STEP).all():
-                pose, resid = self._fk_pose.copy(), self._fk_resid.copy()
-        if pose is None:
-            fk = forward_kinematics(geometry, positions, guess=self._pose)
-            if not cold and np.linalg.norm(fk.pose[:2] - self._pose[:2]) > 0.05:
-                # a warm start that jumped 5 cm in one sample found another solution branch
-                fk = forward_kinematics(geometry, positions)
-                cold = True
-            pose, resid = fk.pose, fk.residual
+        phi = np.asarray(positions, dtype=float)
+        present = np.isfinite(phi)
+        if present.all():
+            pose, resid, cold = self._four_encoder_pose(phi)
+        elif present.sum() >= 3:
+            pose, resid, cold = self._three_encoder_pose(phi, present)
+        else:
+            missing = ", ".join(f"drive_{i + 1}" for i in np.flatnonzero(~present))
+            raise MissingReadingsError(f"only {int(present.sum())} of 4 encoders report ({missing} missing): "
+                                       "the pose cannot be estimated")
         if cold:
             self.cold_starts += 1
+        packed = packed_geometry(self.model.geometry)
         bad = kernels.leg_table(packed, pose, self._table)
         if bad or (np.abs(self._table[:, kernels.L_COSG]) >= SINGULAR_COS).any():
             raise ForwardKinematicsError(f"forward kinematics gave an unreachable pose {pose.tolist()}")
         jac = np.empty((4, 3))
         kernels.jacobian_from_table(self._table, jac)
-        use_rates = (self.velocity_source == "rates" and velocities is not None
-                     and np.isfinite(velocities).all())
-        if use_rates:
+        rate_ok = None if velocities is None else np.isfinite(velocities)
+        use_rates = self.velocity_source == "rates" and rate_ok is not None and rate_ok.sum() >= 3
+        if use_rates and rate_ok.all():
             rates = np.asarray(velocities, dtype=float)
             vel = np.empty(3)
             kernels.solve3_spd(jac.T @ jac, jac.T @ rates, vel)
+        elif use_rates:
+            # three rates: the least squares of the remaining rows (exact for three)
+            rows = jac[rate_ok]
+            vel = np.empty(3)
+            kernels.solve3_spd(rows.T @ rows, rows.T @ np.asarray(velocities, dtype=float)[rate_ok], vel)
         elif self._pose is None or self._time is None or time <= self._time:
             vel = np.zeros(3) if cold else self._velocity
         else:
@@ -147,4 +167,78 @@ class StateEstimator:
         self._pose = pose
         self._time = float(time)
         self._velocity = vel
-        return Estimate(pose.copy(), vel.copy(), jac, resid, cold, bool(use_rates))
+        if present.all():
+            return Estimate(pose.copy(), vel.copy(), jac, resid, cold, bool(use_rates))
+        filled = np.where(present, phi, self._table[:, kernels.L_DRIVE])
+        return Estimate(pose.copy(), vel.copy(), jac, resid, cold, bool(use_rates), filled, ~present)
+
+    def _four_encoder_pose(self, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Least-squares FK of all four readings: (pose, residual per leg, cold start)."""
+        geometry = self.model.geometry
+        packed = packed_geometry(geometry)
+        cold = self._pose is None
+        if not cold:
+            it = kernels.forward_kinematics_lm(packed, phi, self._pose, _FK_ITERATIONS, _FK_TOLERANCE,
+                                               self._fk_pose, self._fk_resid)
+            if it > 0 and (np.abs(self._fk_pose - self._pose) < _SMALL_STEP).all():
+                return self._fk_pose.copy(), self._fk_resid.copy(), False
+        fk = forward_kinematics(geometry, phi, guess=self._pose)
+        if not cold and np.linalg.norm(fk.pose[:2] - self._pose[:2]) > 0.05:
+            # a warm start that jumped 5 cm in one sample found another solution branch
+            fk = forward_kinematics(geometry, phi)
+            cold = True
+        return fk.pose, fk.residual, cold
+
+    def _three_encoder_pose(self, phi: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The pose that the three reporting encoders fix: (pose, residual per leg, cold start).
+
+        The residual is the inner-arm length error of each reporting leg at the solution
+        (zero up to the tolerance: three equations, three unknowns), 0 for the missing one.
+        """
+        packed = packed_geometry(self.model.geometry)
+        cold = self._pose is None
+        pose = None if cold else self._solve_three(packed, phi, present, self._pose)
+        if pose is not None and not (np.abs(pose - self._pose) < _SMALL_STEP).all() \
+                and np.linalg.norm(pose[:2] - self._pose[:2]) > 0.05:
+            pose = None         # another solution branch: search like a cold start
+        if pose is None:
+            cold = True
+            found = [q for q in (self._solve_three(packed, phi, present, start)
+                                 for start in _THREE_ENCODER_STARTS) if q is not None]
+            if not found:
+                raise ForwardKinematicsError(
+                    f"no pose in the robot's assembly mode matches the drive angles {np.round(phi, 6).tolist()} "
+                    "of the three reporting encoders")
+            ref = np.zeros(3) if self._pose is None else self._pose
+            pose = min(found, key=lambda q: float(np.linalg.norm(q[:2] - ref[:2])))
+        kernels.leg_table(packed, pose, self._table)
+        geometry = self.model.geometry
+        arm = np.where(present, phi, 0.0) - geometry.encoder_offset
+        elbow_x = geometry.base_x + geometry.outer_length * np.cos(arm)
+        elbow_y = geometry.base_y + geometry.outer_length * np.sin(arm)
+        length = np.hypot(self._table[:, kernels.L_BX] - elbow_x, self._table[:, kernels.L_BY] - elbow_y)
+        resid = np.where(present, length - geometry.inner_length, 0.0)
+        return pose, resid, cold
+
+    def _solve_three(self, packed: np.ndarray, phi: np.ndarray, present: np.ndarray,
+                     start: np.ndarray) -> np.ndarray | None:
+        """Gauss-Newton on phi_i = IK_i(q) over the reporting drives; None if it does not converge."""
+        q = np.array(start, dtype=float)
+        jac = np.empty((4, 3))
+        for _ in range(_FK_ITERATIONS):
+            bad = kernels.leg_table(packed, q, self._table)
+            if bad or (np.abs(self._table[:, kernels.L_COSG]) >= SINGULAR_COS).any():
+                return None
+            kernels.jacobian_from_table(self._table, jac)
+            diff = phi[present] - self._table[present, kernels.L_DRIVE]
+            diff = (diff + np.pi) % (2.0 * np.pi) - np.pi      # readings are continuous, IK may wrap
+            try:
+                dq = np.linalg.solve(jac[present], diff)
+            except np.linalg.LinAlgError:
+                return None
+            if not np.all(np.isfinite(dq)):
+                return None
+            q += dq
+            if np.sqrt(dq[0] ** 2 + dq[1] ** 2 + (0.1 * dq[2]) ** 2) < _FK_TOLERANCE:
+                return q
+        return None

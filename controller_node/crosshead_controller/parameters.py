@@ -13,16 +13,26 @@ Names:
   ``gains.idc.kp`` = [kx, ky, kpsi]);
 - ``geometry.<field>`` (DESIGN §3), initialised from ``robot_file``;
 - node-only: ``robot_file``, ``publish_effort_commands``, ``state_timeout``,
-  ``diagnostics_period``, ``compute_window``, ``warn_period``.
+  ``diagnostics_period``, ``compute_window``, ``warn_period``, ``max_trajectory_points``,
+  ``max_state_gap``, ``geometry_apply_time``.
+
+Every function here raises ``SettingsError`` (a ``ValueError``) for a bad value, with the
+parameter's name, what was expected and what came.
 """
 from __future__ import annotations
 
 from typing import Any, Mapping
 
+import numpy as np
+
+from crosshead_model.errors import CrossheadError
 from crosshead_model.geometry import GEOMETRY_FIELDS, Geometry, RobotModel
+from crosshead_model.kinematics import inverse_kinematics
 from crosshead_model.parameter_spec import ParameterSpec
 
 from .controller import ControllerSettings
+from .errors import SettingsError
+from .messages import MAX_TRAJECTORY_POINTS
 from .reference import DEFAULT_LOWER, DEFAULT_UPPER
 from .strategies import DEFAULT_SIGN
 from .strategy import strategy_gains, strategy_names
@@ -63,6 +73,14 @@ def _base_specs() -> list[ParameterSpec]:
         ParameterSpec("compute_window", 1000, "steps the compute-time percentiles cover", 10, 1000000,
                       read_only=True),
         ParameterSpec("warn_period", 2.0, "least wall time between two warnings of one kind [s]", 0.0, 3600.0),
+        ParameterSpec("max_trajectory_points", MAX_TRAJECTORY_POINTS,
+                      "most points a trajectory message may have; a longer one is refused unread", 1, 10_000_000),
+        ParameterSpec("max_state_gap", 1.0,
+                      "a joint state stamped more than this after the last answered one is refused [s sim time]",
+                      1e-3, 1e9),
+        ParameterSpec("geometry_apply_time", 0.0,
+                      "sim time at which geometry.* set in the same atomic call are swapped in (the first "
+                      "state stamped at or after it) [s]; 0 = at the next step", 0.0, 1e9),
     ]
 
 
@@ -74,10 +92,9 @@ def gain_specs() -> list[ParameterSpec]:
             default = [float(v) for v in spec.default] if isinstance(spec.default, tuple) else float(spec.default)
             rng = f"; range [{spec.low:g}, {spec.high:g}]"
             size = f" ({spec.size} entries)" if spec.size > 1 else ""
-            scalar = spec.size == 1
+            # an unbounded gain is capped at 1e12 so that nothing computed from it overflows
             out.append(ParameterSpec(f"gains.{name}.{gain}", default, spec.description + size + rng,
-                                     spec.low if scalar else None,
-                                     (spec.high if spec.high != float("inf") else 1e12) if scalar else None))
+                                     spec.low, spec.high if spec.high != float("inf") else 1e12))
     return out
 
 
@@ -100,27 +117,70 @@ def parameter_specs(geometry: Geometry) -> list[ParameterSpec]:
     return _base_specs() + gain_specs() + geometry_specs(geometry)
 
 
+def check_changes(specs: Mapping[str, ParameterSpec], changes: Mapping[str, Any], *, running: bool = True) -> None:
+    """Check each changed value on its own: a declared name, writable while ``running``, the
+    type, length and range of its spec (``ParameterSpec.check``).
+
+    Raises:
+        SettingsError: the first bad one, named.
+    """
+    for name, value in changes.items():
+        spec = specs.get(name)
+        if spec is None:
+            raise SettingsError(f"parameter '{name}' is not declared by controller_node")
+        if running and spec.read_only:
+            raise SettingsError(f"parameter '{name}' is read-only: it is fixed once the node runs")
+        reason = spec.check(value)
+        if reason is not None:
+            raise SettingsError(reason)
+
+
 def settings_from_values(values: Mapping[str, Any]) -> ControllerSettings:
-    """ControllerSettings from a complete set of parameter values (not validated yet)."""
-    gains: dict[str, dict[str, Any]] = {}
-    for key, value in values.items():
-        if key.startswith("gains."):
-            _, strategy, gain = key.split(".", 2)
-            gains.setdefault(strategy, {})[gain] = list(value) if isinstance(value, (list, tuple)) else value
-    limit = float(values["torque_limit"])
-    return ControllerSettings(
-        strategy=str(values["strategy"]), redundancy=str(values["redundancy"]), period=float(values["period"]),
-        torque_limit=None if limit == 0.0 else limit,
-        antibacklash_sign=tuple(float(v) for v in values["antibacklash_sign"]),
-        antibacklash_min=float(values["antibacklash_min"]), preload=float(values["preload"]),
-        bumpless_time=float(values["bumpless_time"]), velocity_source=str(values["velocity_source"]),
-        velocity_filter_time=float(values["velocity_filter_time"]),
-        workspace_lower=tuple(float(v) for v in values["workspace_lower"]),
-        workspace_upper=tuple(float(v) for v in values["workspace_upper"]),
-        gains=gains,
-    )
+    """ControllerSettings from a complete set of parameter values (not validated yet).
+
+    Raises:
+        SettingsError: a value is missing or of a kind that cannot be converted.
+    """
+    try:
+        gains: dict[str, dict[str, Any]] = {}
+        for key, value in values.items():
+            if key.startswith("gains."):
+                _, strategy, gain = key.split(".", 2)
+                gains.setdefault(strategy, {})[gain] = list(value) if isinstance(value, (list, tuple)) else value
+        limit = float(values["torque_limit"])
+        return ControllerSettings(
+            strategy=str(values["strategy"]), redundancy=str(values["redundancy"]), period=float(values["period"]),
+            torque_limit=None if limit == 0.0 else limit,
+            antibacklash_sign=tuple(float(v) for v in values["antibacklash_sign"]),
+            antibacklash_min=float(values["antibacklash_min"]), preload=float(values["preload"]),
+            bumpless_time=float(values["bumpless_time"]), velocity_source=str(values["velocity_source"]),
+            velocity_filter_time=float(values["velocity_filter_time"]),
+            workspace_lower=tuple(float(v) for v in values["workspace_lower"]),
+            workspace_upper=tuple(float(v) for v in values["workspace_upper"]),
+            gains=gains,
+        )
+    except KeyError as exc:
+        raise SettingsError(f"parameter {exc.args[0]!r} is missing") from None
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise SettingsError(f"parameters cannot make controller settings: {exc}") from None
 
 
 def geometry_from_values(model: RobotModel, values: Mapping[str, Any]) -> Geometry:
-    """The geometry the ``geometry.*`` values describe (validated: GeometryError names the field)."""
-    return model.geometry.with_parameters({k: list(v) for k, v in values.items() if k.startswith("geometry.")})
+    """The geometry the ``geometry.*`` values describe, checked: 4 finite entries per field,
+    positive arm lengths (the geometry's own rules) and the home pose reachable and away from
+    a leg singularity, so that forward kinematics can work with it.
+
+    Raises:
+        SettingsError: the message names the field or the leg.
+    """
+    try:
+        geometry = model.geometry.with_parameters(
+            {k: list(v) for k, v in values.items() if k.startswith("geometry.")})
+    except (CrossheadError, TypeError, ValueError) as exc:
+        raise SettingsError(str(exc)) from None
+    try:
+        with np.errstate(all="ignore"):
+            inverse_kinematics(geometry, np.zeros(3))
+    except (CrossheadError, ValueError) as exc:
+        raise SettingsError(f"with this geometry the home pose is unreachable: {exc}") from None
+    return geometry

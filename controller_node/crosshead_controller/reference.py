@@ -3,7 +3,9 @@
 Rules (DESIGN §3):
 - A trajectory is active from its absolute ``start_time`` on; the latest-starting trajectory
   whose start has passed wins, so a new plan takes over exactly at its start and a plan
-  received late (start already past) takes over at once.
+  received late (start already past) takes over at once. At most ``keep`` trajectories are
+  held: superseded ones go first, then the latest-starting; the one in force is never dropped
+  for one that starts later.
 - After its end a trajectory holds its last knot (zero velocity and acceleration).
 - Before any trajectory is active the controller holds a pose: the pose it found at
   power-up (or at the last ``hold``).
@@ -56,6 +58,7 @@ class ReferenceFollower:
         self.keep = int(keep)
         self._trajectories: list[Trajectory] = []
         self._hold: np.ndarray | None = None
+        self._now: float | None = None
         self.clamped_count = 0
 
     def set_limits(self, lower, upper) -> None:
@@ -65,11 +68,21 @@ class ReferenceFollower:
         self.lower, self.upper = lo, hi
 
     # -- inputs --------------------------------------------------------------------------------
-    def add(self, trajectory: Trajectory) -> None:
-        """Queue a trajectory; it becomes active at its start time."""
+    def add(self, trajectory: Trajectory) -> bool:
+        """Queue a trajectory; it becomes active at its start time.
+
+        Returns:
+            False when ``keep`` trajectories that start earlier are already held (then
+            nothing changes).
+        """
         self._trajectories.append(trajectory)
         self._trajectories.sort(key=lambda tr: tr.start_time)
-        del self._trajectories[:-self.keep]
+        if self._now is not None:
+            self.prune(self._now)
+        if len(self._trajectories) > self.keep:
+            dropped = self._trajectories.pop()      # the latest-starting one waits longest
+            return dropped is not trajectory
+        return True
 
     def hold(self, pose, *, drop_before: float | None = None) -> None:
         """Hold ``pose`` while no trajectory is active; optionally drop trajectories starting
@@ -91,7 +104,8 @@ class ReferenceFollower:
         return current
 
     def prune(self, time: float) -> None:
-        """Drop trajectories superseded by one already active at ``time``."""
+        """Drop trajectories superseded by one already active at ``time`` (the present)."""
+        self._now = float(time)
         current = self.active(time)
         if current is not None:
             self._trajectories = [tr for tr in self._trajectories if tr.start_time >= current.start_time]

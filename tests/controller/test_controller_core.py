@@ -150,7 +150,7 @@ def test_older_stamp_is_stale_and_gets_zero_torque(controller):
     assert controller.counters["stale"] == 1
 
 
-@pytest.mark.parametrize("positions", [[0.0, 1.0, 2.0], [np.nan, 0.0, 0.0, 0.0], "abcd"])
+@pytest.mark.parametrize("positions", [[0.0, 1.0, 2.0], [np.inf, 0.0, 0.0, 0.0], "abcd"])
 def test_invalid_positions_are_refused(controller, positions):
     out = controller.step(0.0, positions)
     assert out.status == "invalid" and np.all(out.torques == 0)

@@ -78,7 +78,7 @@ def test_bad_input_is_dropped_and_counted(graph):
     phi = drive_angles(load_robot().geometry, (0.0, 0.0, 0.0))
     bad = [
         _state(2_000_000, phi[:3]),                                         # wrong length
-        _state(4_000_000, [math.nan, *phi[1:]]),                            # NaN
+        _state(4_000_000, [math.inf, *phi[1:]]),                            # inf (NaN is a missing reading)
         _state(6_000_000, phi, names=("a", "b", "c", "d")),                 # wrong names
     ]
     for msg in bad:
