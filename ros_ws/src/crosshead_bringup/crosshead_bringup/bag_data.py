@@ -245,9 +245,12 @@ def trajectory_from_message(msg) -> Trajectory:
         raise MalformedMessage("no points")
     if len(points) > MAX_TRAJECTORY_POINTS:
         raise MalformedMessage("too many points", f"{len(points)} > {MAX_TRAJECTORY_POINTS}")
-    times = np.array([_seconds(point.time_from_start, "time_from_start") for point in points])
-    positions, velocities, accelerations = (_knot_array(points, name, order) for name in
-                                            ("positions", "velocities", "accelerations"))
+    try:
+        times = np.array([_seconds(point.time_from_start, "time_from_start") for point in points])
+        positions, velocities, accelerations = (_knot_array(points, name, order) for name in
+                                                ("positions", "velocities", "accelerations"))
+    except AttributeError:
+        raise MalformedMessage("points", "not trajectory points") from None
     if len(points) > 1:
         steps = np.diff(times)
         period = float(np.median(steps))
@@ -289,7 +292,7 @@ def diagnostic_statuses(msg) -> list[tuple[float, str, dict[str, str]]]:
                                                     for k, v in values.items()):
                 raise MalformedMessage("status", "name, keys and values must be strings")
             out.append((t, name, values))
-    except TypeError as exc:  # status or values not iterable, a key not hashable
+    except (TypeError, AttributeError) as exc:  # not statuses, not key-value pairs
         raise MalformedMessage("status", str(exc)) from None
     return out
 
