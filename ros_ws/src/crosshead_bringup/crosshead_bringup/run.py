@@ -351,7 +351,7 @@ def is_final_calibration_status(status) -> bool:
     if "calibration" not in status.name:
         return False
     values = {kv.key: kv.value for kv in status.values}
-    return values.get("state") == "final"
+    return values.get("final") == "True"
 
 
 class _ClockMonitor:
