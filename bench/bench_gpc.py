@@ -12,6 +12,7 @@ plant, the stadium_fast stand-in whose torques reach the drive limit):
 The step time is the strategy's ``step`` alone (the loop precomputes the reference so that
 the preview costs a table lookup). A second table times the parts of one step. Prints
 figures, asserts nothing. Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_gpc.py``.
+OSQP stays silent (only the tables are printed); ``--qp-verbose`` lets it print its own output.
 """
 from __future__ import annotations
 
@@ -38,7 +39,7 @@ VARIANTS = {
 }
 
 
-def main(horizons=(5, 10, 15, 20), period=0.002, duration=None):
+def main(horizons=(5, 10, 15, 20), period=0.002, duration=None, *, qp_verbose=False, parts_repeat=400):
     model = load_robot()
     traj = stadium_fast_trajectory(model)
     print(f"GPC step time [us], Ts = {period * 1e3:g} ms, stadium_fast stand-in "
@@ -48,7 +49,7 @@ def main(horizons=(5, 10, 15, 20), period=0.002, duration=None):
           f"{'cpu max':>8} {'QP solves':>10} {'QP iter/solve':>13} {'fallbacks':>9} {'e_xy max mm':>11}")
     for n in horizons:
         for name, extra in VARIANTS.items():
-            strat = GpcStrategy(model, {"horizon": n, **extra})
+            strat = GpcStrategy(model, {"horizon": n, "qp_verbose": qp_verbose, **extra})
             res = run_closed_loop(strat, traj, period=period, duration=duration)
             d = strat.diagnostics
             us, cpu = res.step_us, res.step_cpu_us
@@ -57,7 +58,7 @@ def main(horizons=(5, 10, 15, 20), period=0.002, duration=None):
             print(f"{n:>3} {name:<18} {np.percentile(us, 50):8.0f} {np.percentile(us, 99):8.0f} "
                   f"{np.percentile(cpu, 50):8.0f} {np.percentile(cpu, 99):8.0f} {cpu.max():8.0f} "
                   f"{solves:>10} {it50:>13.0f} {d['fallbacks']:>9} {res.metrics['e_xy_max_mm']:>11.3f}")
-    parts(model, period)
+    parts(model, period, repeat=parts_repeat, qp_verbose=qp_verbose)
 
 
 def far_input(model, period, ramp=0.03):
@@ -86,11 +87,11 @@ def far_input(model, period, ramp=0.03):
                         ref_drive_angles=drive_angles(g, zero), ref_drive_rates=np.zeros(4))
 
 
-def parts(model, period, n=10, repeat=400):
+def parts(model, period, n=10, repeat=400, qp_verbose=False):
     """Time the parts of one step at N = 10 on a fixed state."""
     from crosshead_controller.gpc_model import assemble
     from crosshead_controller.gpc_qp import solve_min_norm, solve_qr
-    strat = GpcStrategy(model, {"horizon": n, "always_solve_qp": True})
+    strat = GpcStrategy(model, {"horizon": n, "always_solve_qp": True, "qp_verbose": qp_verbose})
     inp = far_input(model, period)
     strat.reset(inp, np.zeros(4))
     strat.step(inp)
@@ -130,4 +131,4 @@ def parts(model, period, n=10, repeat=400):
 
 
 if __name__ == "__main__":
-    main()
+    main(qp_verbose="--qp-verbose" in sys.argv[1:])

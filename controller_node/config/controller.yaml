@@ -40,6 +40,12 @@
     compute_window: 1000
     # least wall time between two warnings of one kind [s]
     warn_period: 2.0
+    # most points a trajectory message may have; a longer one is refused unread
+    max_trajectory_points: 200000
+    # a joint state stamped more than this after the last answered one is refused [s sim time]
+    max_state_gap: 1.0
+    # sim time at which geometry.* set in the same atomic call are swapped in [s]; 0 = at the next step
+    geometry_apply_time: 0.0
     # prediction horizon N [steps]; range [1, 60]
     gains.gpc.horizon: 10.0
     # prediction step as a multiple of Ts; range [1, 20]

@@ -70,6 +70,7 @@ class GpcSettings:
         qp_eps_abs, qp_eps_rel: OSQP tolerances (in the normalised z of ``gpc_qp``).
         qp_max_iter: OSQP iteration cap (reaching it is a failure: fallback, counted).
         qp_polish: OSQP polishing.
+        qp_verbose: let OSQP print (off: nothing it prints reaches stdout).
         qp_solver: "osqp" (the default) or "active_set": an exact primal active-set solve of
             the torque box (``gpc_qp.BoxActiveSet``); with increment limits OSQP is used
             whatever this says.
@@ -102,6 +103,7 @@ class GpcSettings:
     qp_eps_rel: float = 1e-8
     qp_max_iter: int = 4000
     qp_polish: bool = True
+    qp_verbose: bool = False
     qp_solver: str = "osqp"
     always_solve_qp: bool = False
     period: float = 0.002
@@ -112,7 +114,7 @@ class GpcSettings:
     bumpless_time: float = 0.0
 
     _INTS = ("horizon", "prediction_multiple", "qp_max_iter")
-    _BOOLS = ("paper_units", "constrained", "feedforward", "qp_polish", "always_solve_qp")
+    _BOOLS = ("paper_units", "constrained", "feedforward", "qp_polish", "qp_verbose", "always_solve_qp")
 
     @classmethod
     def from_mapping(cls, settings: Mapping[str, Any] | None) -> "GpcSettings":
@@ -242,7 +244,7 @@ class _Workspace:
         elif s.constrained:
             self.qp = TriangularQP(n, increments=strategy.increment_limit is not None,
                                    eps_abs=s.qp_eps_abs, eps_rel=s.qp_eps_rel,
-                                   max_iter=s.qp_max_iter, polish=s.qp_polish)
+                                   max_iter=s.qp_max_iter, polish=s.qp_polish, verbose=s.qp_verbose)
 
 
 class GpcStrategy:

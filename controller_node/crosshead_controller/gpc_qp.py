@@ -21,10 +21,19 @@ and e = (u_prev, 0, ...). It is never solved through the normal equations G^T G 
   limits). R^-1 is upper triangular and D R^-1 has lower bandwidth 4 whatever the numbers,
   so the sparsity pattern is fixed: OSQP is set up once and afterwards only Ax, q, l, u
   are updated, warm-started from the previous solution shifted by one step.
+
+OSQP stays silent unless asked (``verbose``): besides ``verbose=False`` its solves run with
+the process's standard output pointed at /dev/null, because OSQP 1.1 prints "Polishing not
+needed" from C whatever ``verbose`` says (``c_stdout_silenced``).
 """
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import math
+import os
+import sys
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +41,48 @@ import osqp
 import scipy.sparse as sp
 from numba import njit
 from scipy.linalg import lapack
+
+
+try:
+    _LIBC = ctypes.CDLL(None)       # the C library of this process: its stdout buffer
+except OSError:
+    _LIBC = None
+_SILENCE_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def c_stdout_silenced():
+    """File descriptor 1 points at /dev/null inside the block (C-level prints vanish).
+
+    C output buffered before the block is flushed to the real stdout first, and what C code
+    printed inside is flushed into /dev/null before the descriptor is restored, so nothing
+    leaks out later. Python's sys.stdout is flushed first for the same reason. Without a
+    file descriptor 1 (or a C library to flush) the block runs as is.
+    """
+    try:
+        sys.stdout.flush()
+    except (AttributeError, OSError, ValueError):
+        pass
+    with _SILENCE_LOCK:
+        try:
+            saved = os.dup(1)
+        except OSError:
+            yield
+            return
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            if _LIBC is not None:
+                _LIBC.fflush(None)
+            os.dup2(devnull, 1)
+            try:
+                yield
+            finally:
+                if _LIBC is not None:
+                    _LIBC.fflush(None)
+                os.dup2(saved, 1)
+        finally:
+            os.close(devnull)
+            os.close(saved)
 
 
 def solve_qr(stacked: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -113,18 +164,21 @@ class TriangularQP:
         max_iter: OSQP iteration cap; hitting it counts as a failure.
         polish: OSQP solution polishing (an active-set refinement; makes the answer exact to
             rounding when the active set is found).
+        verbose: let OSQP print (its banner, iterations and polishing notes); off by default,
+            and then nothing it prints reaches stdout (``c_stdout_silenced``).
     """
 
     def __init__(self, n: int, *, increments: bool, eps_abs: float, eps_rel: float,
-                 max_iter: int, polish: bool = True):
+                 max_iter: int, polish: bool = True, verbose: bool = False):
         self.n = n
         self.increments = increments
+        self.verbose = bool(verbose)
         # scaling = 0: z is already normalised (see ``solve``) and the Hessian is the identity;
         # OSQP's Ruiz equilibration then only spoils the conditioning (measured: 5-20x more
         # iterations and failures with it). A fixed adaptive-rho interval keeps the iterates,
         # and so the closed loop, independent of machine speed (OSQP's default times itself).
         self.settings = dict(eps_abs=eps_abs, eps_rel=eps_rel, max_iter=max_iter, polishing=polish,
-                             verbose=False, warm_starting=True, check_termination=5,
+                             verbose=self.verbose, warm_starting=True, check_termination=5,
                              polish_refine_iter=3, scaling=0, adaptive_rho_interval=25)
         rows = 2 * n if increments else n
         pattern = np.zeros((rows, n), dtype=bool)
@@ -176,17 +230,18 @@ class TriangularQP:
             return QPResult(np.full(n, np.nan), False, "singular R", 0, np.nan, np.nan)
         ax = self._constraint_values(r_inv)
         q = -c
-        if self._solver is None:
-            a_mat = sp.csc_matrix((ax, self._rows, self._indptr), shape=(self._rows_total, n))
-            p_mat = sp.identity(n, format="csc")
-            self._solver = osqp.OSQP()
-            self._solver.setup(p_mat, q, a_mat, lo, hi, **self.settings)
-            self.setups += 1
-        else:
-            self._solver.update(q=q, l=lo, u=hi, Ax=ax)
-        if u_guess is not None:
-            self._solver.warm_start(x=r @ u_guess, y=self._y)
-        res = self._solver.solve(raise_error=False)
+        with contextlib.nullcontext() if self.verbose else c_stdout_silenced():
+            if self._solver is None:
+                a_mat = sp.csc_matrix((ax, self._rows, self._indptr), shape=(self._rows_total, n))
+                p_mat = sp.identity(n, format="csc")
+                self._solver = osqp.OSQP()
+                self._solver.setup(p_mat, q, a_mat, lo, hi, **self.settings)
+                self.setups += 1
+            else:
+                self._solver.update(q=q, l=lo, u=hi, Ax=ax)
+            if u_guess is not None:
+                self._solver.warm_start(x=r @ u_guess, y=self._y)
+            res = self._solver.solve(raise_error=False)
         status = str(res.info.status)
         ok = res.info.status_val == 1   # OSQP_SOLVED
         if ok:

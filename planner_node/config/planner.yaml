@@ -18,4 +18,7 @@ planner_node:
     leg_margin: 0.2
     platform_margin: 0.15
     inverse_condition: 0.15
+    max_waypoints: 100         # most poses of a path_request
+    max_knots: 200000          # most knots of a plan (400 s at 2 ms)
+    geometry_apply_time: 0.0   # given by the calibration node with a geometry; plans use a new geometry at once
     robot_file: ""

@@ -55,3 +55,8 @@ class PlanningError(PlannerError):
         self.segment = segment
         self.s = s
         self.point = point
+
+
+class InputError(PlannerError):
+    """A message or parameter value handed to the planner is malformed or out of range; the
+    message names the field, what was expected and what came."""

@@ -37,6 +37,13 @@ from .time_law import BaseTimeLaw, Limits, TimeLaw, TimeLawSettings, build_time_
 
 #: Knot velocities/accelerations below this are a rest [m/s, m/s^2 and rad equivalents].
 REST_TOLERANCE = 1e-9
+#: Largest |coordinate| of a waypoint [m]: far outside any reachable workspace, small enough
+#: that no length, square or ratio of the path arithmetic overflows.
+POSITION_LIMIT = 10.0
+#: Default of ``max_knots``: most knots a plan may have (400 s at 2 ms, the controller's
+#: default ``max_trajectory_points``); a plan that would need more is refused before its knots
+#: are made.
+MAX_KNOTS = 200_000
 
 
 @dataclass(frozen=True)
@@ -130,7 +137,7 @@ def knots_from_law(path: Path, law: TimeLaw, hold: float) -> tuple[np.ndarray, n
     acceleration are set to exactly zero (they are zero up to rounding).
     """
     h = law.knot_period
-    n = int(round(law.motion_end / h)) + int(math.ceil(hold / h - 1e-9))
+    n = int(round(law.motion_end / h)) + int(math.ceil(hold / h - 1e-9))   # checked by _check_knots
     t = h * np.arange(n + 1)
     s, sd, sdd, _ = law.evaluate(t)
     q, dq, ddq = path.evaluate(s)
@@ -143,6 +150,19 @@ def knots_from_law(path: Path, law: TimeLaw, hold: float) -> tuple[np.ndarray, n
     return q, vel, acc, rest
 
 
+def _check_knots(law: TimeLaw, hold: float, max_knots: int | None) -> None:
+    """Refuse a law whose knots (as ``knots_from_law`` makes them) would exceed ``max_knots``;
+    an absurdly long law is refused before its knot count is formed as an integer."""
+    h = law.knot_period
+    motion, rest = law.motion_end / h, hold / h
+    limit = 1e15 if max_knots is None else max_knots
+    count = (int(round(motion)) + int(math.ceil(rest - 1e-9)) + 1
+             if math.isfinite(motion + rest) and motion + rest < 1e15 else math.inf)
+    if count > limit:
+        raise PlanningError(f"the plan would last {law.motion_end + hold:.6g} s, {count:.6g} knots at "
+                            f"{h:g} s, more than the limit of {max_knots} knots (parameter max_knots)")
+
+
 def _trajectory(path: Path, law: TimeLaw, start_time: float, hold: float) -> tuple[Trajectory, np.ndarray]:
     q, vel, acc, rest = knots_from_law(path, law, hold)
     traj = Trajectory(float(start_time), law.knot_period, q, vel, acc)
@@ -151,7 +171,8 @@ def _trajectory(path: Path, law: TimeLaw, start_time: float, hold: float) -> tup
 
 
 def plan_path(path: Path, limits: Limits, model: RobotModel, *, settings: PlannerSettings | None = None,
-              start_time: float = 0.0, hold: float = 0.0, duration: float | None = None) -> PlanResult:
+              start_time: float = 0.0, hold: float = 0.0, duration: float | None = None,
+              max_knots: int | None = MAX_KNOTS) -> PlanResult:
     """Plan a feasible trajectory along a path.
 
     Args:
@@ -163,10 +184,12 @@ def plan_path(path: Path, limits: Limits, model: RobotModel, *, settings: Planne
         hold: rest at the end pose after the motion [s].
         duration: if given, the total duration [s] (motion plus hold, rounded to knots):
             the law is slowed to fill it, and a torque excess is refused.
+        max_knots: most knots the trajectory may have (None: no limit).
 
     Raises:
         PlanningError: unreachable or near-singular path (segment and point named),
-            a fixed duration that the limits or torques cannot meet.
+            a fixed duration that the limits or torques cannot meet, more knots than
+            ``max_knots``.
         LimitsError: invalid settings.
     """
     settings = settings or PlannerSettings()
@@ -181,6 +204,7 @@ def plan_path(path: Path, limits: Limits, model: RobotModel, *, settings: Planne
 
     def attempt(scale: float) -> tuple[TimeLaw, Trajectory, np.ndarray, TorqueReport]:
         law = base.timed(scale, h)
+        _check_knots(law, hold_for(law), max_knots)
         traj, rest = _trajectory(path, law, start_time, hold_for(law))
         return law, traj, rest, torque_check(model, traj, settings.period)
 
@@ -288,8 +312,9 @@ def waypoint_path(start, waypoints, blend_radius: float) -> Path:
     one's, and stays constant along the blends. A reversal of direction is a stop.
 
     Raises:
-        PathError: no waypoint, non-finite values, a waypoint that only changes psi
-            (pure rotations have no arc length), a negative radius.
+        PathError: no waypoint, non-finite values or coordinates beyond ``POSITION_LIMIT``,
+            a waypoint that only changes psi (pure rotations have no arc length), a negative
+            radius.
     """
     q0 = np.asarray(start, dtype=float).reshape(3)
     pts = np.asarray(waypoints, dtype=float)
@@ -298,6 +323,12 @@ def waypoint_path(start, waypoints, blend_radius: float) -> Path:
     if not np.all(np.isfinite(pts)):
         bad = int(np.argmax(~np.all(np.isfinite(pts), axis=1)))
         raise PathError(f"waypoint {bad} is not finite: {pts[bad].tolist()}", segment=bad)
+    far = np.abs(pts) > POSITION_LIMIT
+    if far.any() or not np.all(np.abs(q0) <= POSITION_LIMIT):
+        bad = int(np.argmax(far.any(axis=1))) if far.any() else -1
+        what = f"waypoint {bad} {pts[bad].tolist()}" if bad >= 0 else f"start {q0.tolist()}"
+        raise PathError(f"{what} lies beyond +-{POSITION_LIMIT:g} (m, rad), far outside the workspace",
+                        segment=max(bad, 0))
     if not (math.isfinite(blend_radius) and blend_radius >= 0.0):
         raise PathError(f"blend_radius must be non-negative [m], got {blend_radius}")
     chain = [q0]
@@ -343,7 +374,7 @@ def waypoint_path(start, waypoints, blend_radius: float) -> Path:
 
 def plan_continuation(previous: PlanResult | None, now: float, make_path: Callable[[np.ndarray], Path],
                       limits: Limits, model: RobotModel, *, settings: PlannerSettings | None = None,
-                      hold: float = 0.0, default_pose=None) -> PlanResult:
+                      hold: float = 0.0, default_pose=None, max_knots: int | None = MAX_KNOTS) -> PlanResult:
     """Plan a new path from the reference state of a running plan at time ``now``.
 
     The new trajectory starts at the last knot of the running one at or before ``now``, so
@@ -361,15 +392,19 @@ def plan_continuation(previous: PlanResult | None, now: float, make_path: Callab
             at ``now``).
         now: the current sim time [s].
         make_path: builds the new path from its start pose (3,).
-        limits, model, settings, hold: as for :func:`plan_path`.
+        limits, model, settings, hold, max_knots: as for :func:`plan_path` (``max_knots``
+            bounds the spliced trajectory too).
 
     Raises:
         PlanningError, PathError: the new path is refused; ``previous`` stays valid.
     """
     settings = settings or PlannerSettings()
+    if not math.isfinite(now):
+        raise PlanningError(f"the present time must be finite [s], got {now}")
     if previous is None:
         pose = np.zeros(3) if default_pose is None else np.asarray(default_pose, dtype=float)
-        return plan_path(make_path(pose), limits, model, settings=settings, start_time=now, hold=hold)
+        return plan_path(make_path(pose), limits, model, settings=settings, start_time=now, hold=hold,
+                         max_knots=max_knots)
     old = previous.trajectory
     h = old.knot_period
     last = old.num_knots - 1
@@ -384,15 +419,19 @@ def plan_continuation(previous: PlanResult | None, now: float, make_path: Callab
     at_rest = rests(a) and rests(b) and np.array_equal(old.positions[a], old.positions[b])
     if at_rest:
         return plan_path(make_path(old.positions[a].copy()), limits, model, settings=settings,
-                         start_time=t0, hold=hold)
+                         start_time=t0, hold=hold, max_knots=max_knots)
     if abs(settings.knot_period - h) > 1e-12:
         raise PlanningError(f"knot_period {settings.knot_period} s differs from the running trajectory's "
                             f"{h} s while it moves; wait for a stop")
     rest_idx = np.round((previous.rest_times - old.start_time) / h).astype(int)
     later = rest_idx[rest_idx > k0]
     kr = int(later.min()) if later.size else last
+    budget = None if max_knots is None else max_knots - (kr - k0)
+    if budget is not None and budget < 1:
+        raise PlanningError(f"the running trajectory keeps {kr - k0} knots until its next stop, the limit is "
+                            f"{max_knots} knots (parameter max_knots)")
     new = plan_path(make_path(old.positions[kr].copy()), limits, model, settings=settings,
-                    start_time=old.start_time + kr * h, hold=hold)
+                    start_time=old.start_time + kr * h, hold=hold, max_knots=budget)
     traj = Trajectory(t0, h,
                       np.vstack([old.positions[k0:kr], new.trajectory.positions]),
                       np.vstack([old.velocities[k0:kr], new.trajectory.velocities]),

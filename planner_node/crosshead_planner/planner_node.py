@@ -8,30 +8,38 @@ Publishes
     knot with positions, velocities, accelerations and time_from_start; header.stamp =
     the absolute start time on the sim clock.
     ``planned_path`` (nav_msgs/Path, transient local): the path geometry every ~5 mm.
-    ``/diagnostics``: the plan's figures, accepted/refused requests, malformed messages.
+    ``/diagnostics``: the plan's figures, accepted/refused requests, malformed messages,
+    refused parameter updates, internal errors.
 Subscribes
-    ``path_request`` (nav_msgs/Path): waypoints (position and yaw -> psi) become lines
-    with arc blends of radius ``blend_radius``. The new trajectory starts at the first
+    ``path_request`` (nav_msgs/Path, checked by ``messages.waypoints_from_message``: at
+    most ``max_waypoints`` poses, finite, within the workspace's reach, unit quaternions
+    about z): waypoints (position and yaw -> psi) become lines with arc blends of radius
+    ``blend_radius``. The new trajectory starts at the first
     knot of the running one at or after the current time (the node clock: sim time from
     /clock under use_sim_time). If the reference is at rest there, the new path starts at
     that pose; if it moves, the running knots are kept until its next stop (or end) and
     the new path follows from there, so position, velocity and acceleration stay
     continuous. A refused request (empty, NaN, outside the workspace, infeasible) leaves
-    the running trajectory untouched and says why in the log and on /diagnostics.
+    the running trajectory untouched and says why in the log and on /diagnostics. A plan
+    longer than ``max_knots`` is refused too.
 Parameters
-    See ``PARAMETERS``; ``geometry.*`` (DESIGN §3) default to the robot file and may be
+    See ``parameters.py``; ``geometry.*`` (DESIGN §3) default to the robot file and may be
     changed at runtime (validated; used for plans made after the change), as may the
     limits, margins, torque fraction and blend radius. A 0 for a limit, ``laps``,
     ``torque_fraction`` or ``knot_period`` means the scenario's value (Ts for the knot
-    period). Invalid values are refused with a reason.
+    period). Invalid values are refused with a reason naming the parameter, counted and
+    warned about.
+
+Every callback runs inside a guard: an unexpected exception is logged with its traceback,
+counted (``internal_errors``) and never ends the node.
 """
 from __future__ import annotations
 
 import math
 import time
-from typing import Any
+import traceback
+from typing import Any, Callable
 
-import numpy as np
 import rclpy
 from rclpy.clock import Clock, ClockType
 from builtin_interfaces.msg import Duration as DurationMsg
@@ -43,50 +51,26 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 SetParametersResult)
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from crosshead_model.errors import GeometryError, UnreachablePoseError
+from crosshead_model.errors import CrossheadError, GeometryError
 from crosshead_model.geometry import GEOMETRY_FIELDS, RobotModel, load_robot
-from crosshead_model.kinematics import inverse_kinematics
 from crosshead_model.parameter_spec import ParameterSpec
 
-from .errors import PlannerError
-from .feasibility import MarginSettings
+from .errors import InputError, PlannerError
+from .messages import waypoints_from_message
+from .parameters import (PARAMETERS, check_changes, geometry_specs, limits_from_values, model_from_values,
+                         settings_from_values)
 from .path_file import load_path_file
-from .planner import PlannerSettings, PlanResult, plan_continuation, plan_path, waypoint_path
-from .scenarios import Scenario, get_scenario, scenario_names
+from .planner import PlanResult, plan_continuation, plan_path, waypoint_path
+from .scenarios import Scenario, get_scenario
 from .segments import Path
-from .time_law import Limits
 
 NODE_NAME = "planner_node"
 JOINT_NAMES = ("x", "y", "psi")
-LIMIT_NAMES = ("v_max", "a_max", "j_max", "omega_max", "alpha_max")
 
-
-PARAMETERS = (
-    ParameterSpec("scenario", "stadium", f"preset of DESIGN §9: {', '.join(scenario_names())}", read_only=True),
-    ParameterSpec("path_file", "", "YAML path file; overrides scenario when set", read_only=True),
-    ParameterSpec("start_time", 0.5, "absolute sim time of the trajectory start [s]", 0.0, 1e9, read_only=True),
-    ParameterSpec("period", 0.002, "control period Ts [s]; torques are checked at this period", 1e-4, 1.0),
-    ParameterSpec("knot_period", 0.0, "time between knots [s], a multiple of period; 0 = period", 0.0, 1.0),
-    ParameterSpec("laps", 0, "lap count; 0 = the scenario's", 0, 1000, read_only=True),
-    ParameterSpec("torque_fraction", 0.0, "allowed share of the drive torque limit; 0 = the scenario's", 0.0, 1.0),
-    ParameterSpec("v_max", 0.0, "path speed limit [m/s]; 0 = the scenario's", 0.0, 100.0),
-    ParameterSpec("a_max", 0.0, "total acceleration limit [m/s^2]; 0 = the scenario's", 0.0, 1e4),
-    ParameterSpec("j_max", 0.0, "jerk limit along the path [m/s^3]; 0 = the scenario's", 0.0, 1e7),
-    ParameterSpec("omega_max", 0.0, "psi rate limit [rad/s]; 0 = the scenario's", 0.0, 1e3),
-    ParameterSpec("alpha_max", 0.0, "psi acceleration limit [rad/s^2]; 0 = the scenario's", 0.0, 1e5),
-    ParameterSpec("blend_radius", 0.02, "arc radius at path_request corners [m]; 0 = stop there", 0.0, 1.0),
-    ParameterSpec("request_hold", 0.5, "rest after a path_request's motion [s]", 0.0, 3600.0),
-    ParameterSpec("leg_margin", 0.2, "smallest |sin| between outer and inner arm", 0.0, 0.99),
-    ParameterSpec("platform_margin", 0.15, "smallest inverse condition of the platform constraints", 0.0, 0.99),
-    ParameterSpec("inverse_condition", 0.15, "smallest inverse condition of the scaled Jacobian", 0.0, 0.99),
-    ParameterSpec("frame_id", "world", "frame of planned_path and the trajectory header", read_only=True),
-    ParameterSpec("diagnostics_period", 1.0, "period of /diagnostics [s] (wall time)", 0.05, 3600.0,
-                  read_only=True),
-    ParameterSpec("robot_file", "", "nominal robot YAML; '' = the default robot", read_only=True),
-)
 
 
 def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
@@ -143,32 +127,6 @@ def path_message(path: Path, stamp: float, frame_id: str, spacing: float = 5e-3)
     return msg
 
 
-def waypoints_from_message(msg: PathMsg) -> np.ndarray:
-    """Waypoints (M, 3) [m, m, rad] from a nav_msgs/Path.
-
-    Raises:
-        ValueError: no poses, a non-finite value, a zero or non-planar orientation
-            (the message names the pose index and field).
-    """
-    if not msg.poses:
-        raise ValueError("path_request has no poses")
-    out = np.empty((len(msg.poses), 3))
-    for i, ps in enumerate(msg.poses):
-        p, o = ps.pose.position, ps.pose.orientation
-        values = (p.x, p.y, p.z, o.x, o.y, o.z, o.w)
-        if not all(math.isfinite(v) for v in values):
-            raise ValueError(f"path_request pose {i} is not finite: position ({p.x}, {p.y}, {p.z}), "
-                             f"orientation ({o.x}, {o.y}, {o.z}, {o.w})")
-        norm = math.sqrt(o.x ** 2 + o.y ** 2 + o.z ** 2 + o.w ** 2)
-        if norm < 1e-9:
-            raise ValueError(f"path_request pose {i}: orientation is a zero quaternion")
-        if math.hypot(o.x, o.y) > 1e-6 * norm:
-            raise ValueError(f"path_request pose {i}: orientation ({o.x}, {o.y}, {o.z}, {o.w}) is not a rotation "
-                             "about z (the platform moves in the plane)")
-        out[i] = (p.x, p.y, 2.0 * math.atan2(o.z, o.w))
-    return out
-
-
 # -- the node ----------------------------------------------------------------------------------
 class PlannerNode(Node):
     """The planner node (see the module docstring)."""
@@ -180,21 +138,21 @@ class PlannerNode(Node):
         self.values = {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}
         self.status_level, self.status_message = DiagnosticStatus.OK, "starting"
         self.counters = {"requests_accepted": 0, "requests_refused": 0, "malformed_messages": 0,
-                         "parameter_updates_refused": 0, "plans": 0}
+                         "parameter_updates_refused": 0, "plans": 0, "internal_errors": 0}
         self.last_refusal = ""
         self.last_plan_ms = 0.0
         self.result: PlanResult | None = None
         self.scenario: Scenario | None = None
-        self._last_warning = -math.inf
+        self._last_warning: dict[str, float] = {}
+        self._refusal: str | None = None
         try:
             self.base_model = load_robot(self.values["robot_file"] or None)
         except GeometryError as exc:
             self.get_logger().error(f"parameter 'robot_file': {exc}; using the default robot")
             self.base_model = load_robot()
-        for name, value in self.base_model.geometry.to_parameters().items():
-            self.declare_parameter(name, value, ParameterDescriptor(
-                description=f"nominal {name} per drive 1..4 (DESIGN §3) [m or rad]; runtime updates apply "
-                            "to plans made after the change"))
+        for spec in geometry_specs(self.base_model.geometry):
+            self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        self.specs = {spec.name: spec for spec in PARAMETERS + tuple(geometry_specs(self.base_model.geometry))}
         self.model = self._initial_model()
 
         transient = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -202,45 +160,77 @@ class PlannerNode(Node):
         self.pub_trajectory = self.create_publisher(JointTrajectory, "trajectory", transient)
         self.pub_path = self.create_publisher(PathMsg, "planned_path", transient)
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(PathMsg, "path_request", self._on_path_request,
+        guard = self._guarded
+        self.create_subscription(PathMsg, "path_request", guard("path_request", self._on_path_request),
                                  QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_pre_set_parameters_callback(guard("parameters", self._precheck_parameters,
+                                                   lambda exc, params: params))
+        self.add_on_set_parameters_callback(guard("parameters", self._on_set_parameters,
+                                                  lambda exc, params: SetParametersResult(
+                                                      successful=False,
+                                                      reason=f"internal error: {type(exc).__name__}: {exc}")))
         # steady clock: with use_sim_time the node clock stands still until the first /clock
-        self.create_timer(float(self.values["diagnostics_period"]), self._publish_diagnostics,
+        self.create_timer(float(self.values["diagnostics_period"]), guard("diagnostics", self._publish_diagnostics),
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._plan_initial()
+
+    # -- warnings and the guard ------------------------------------------------------------
+    def _warn(self, key: str, text: str) -> None:
+        """A warning, at most one per key and second (a flood of bad input stays readable)."""
+        now = time.monotonic()
+        if now - self._last_warning.get(key, -math.inf) >= 1.0:
+            self._last_warning[key] = now
+            self.get_logger().warning(text)
+
+    def _guarded(self, what: str, callback: Callable, on_error: Callable | None = None) -> Callable:
+        """``callback`` inside the last line of defence: an exception that validation did not
+        foresee is logged with its traceback (throttled), counted, and answered by
+        ``on_error(exc, *args)`` (None when not given) instead of ending the node."""
+        def run(*args):
+            try:
+                return callback(*args)
+            except Exception as exc:  # noqa: BLE001 - nothing may end the node
+                self.counters["internal_errors"] += 1
+                now = time.monotonic()
+                if now - self._last_warning.get(f"internal {what}", -math.inf) >= 1.0:
+                    self._last_warning[f"internal {what}"] = now
+                    self.get_logger().error(f"internal error in {what}: {type(exc).__name__}: {exc}\n"
+                                            f"{traceback.format_exc()}")
+                return None if on_error is None else on_error(exc, *args)
+        return run
 
     # -- configuration ---------------------------------------------------------------------
     def _initial_model(self) -> RobotModel:
         params = {f"geometry.{f}": self.get_parameter(f"geometry.{f}").value for f in GEOMETRY_FIELDS}
         try:
-            return self._model_from(params)
-        except (GeometryError, ValueError) as exc:
+            return model_from_values(self.base_model, params)
+        except PlannerError as exc:
             self.get_logger().error(f"geometry parameters refused: {exc}; using the robot file's geometry")
             return self.base_model
 
-    def _model_from(self, params: dict[str, Any]) -> RobotModel:
-        geometry = self.base_model.geometry.with_parameters(
-            {k: [float(x) for x in v] for k, v in params.items()})
+    def _precheck_parameters(self, params: list[Parameter]) -> list[Parameter]:
+        """Check every value on its own before rclpy does (``parameters.check_changes``).
+
+        rclpy's own type check names neither the parameter nor, for a read-only one, what is
+        allowed; so a refused set is handed on as a harmless stand-in (the current value of
+        ``blend_radius``), which reaches ``_on_set_parameters``, and that refuses it with
+        this reason. Names rclpy declares itself (``use_sim_time``) are left to rclpy.
+        """
+        changes = {p.name: p.value for p in params if p.name in self.specs or not self.has_parameter(p.name)}
         try:
-            inverse_kinematics(geometry, np.zeros(3))
-        except UnreachablePoseError as exc:
-            raise GeometryError(f"with this geometry the home pose is unreachable: {exc.reason}") from None
-        return self.base_model.with_geometry(geometry)
-
-    def _settings(self, values: dict[str, Any], scenario: Scenario | None) -> PlannerSettings:
-        period = float(values["period"])
-        knot = float(values["knot_period"]) or period
-        fraction = float(values["torque_fraction"]) or (scenario.torque_fraction if scenario else 0.8)
-        return PlannerSettings(period=period, knot_period=knot, torque_fraction=fraction,
-                               margins=MarginSettings(float(values["leg_margin"]), float(values["platform_margin"]),
-                                                      float(values["inverse_condition"])))
-
-    def _limits(self, values: dict[str, Any], scenario: Scenario | None) -> Limits:
-        base = scenario.limits if scenario else get_scenario("stadium").limits
-        return base.with_overrides(**{k: float(values[k]) for k in LIMIT_NAMES})
+            check_changes(self.specs, changes)
+        except InputError as exc:
+            self._refusal = str(exc)
+            self.counters["parameter_updates_refused"] += 1
+            self._warn("parameters", f"parameter update refused: {exc}")
+            return [Parameter("blend_radius", Parameter.Type.DOUBLE, float(self.values["blend_radius"]))]
+        self._refusal = None
+        return params
 
     def _on_set_parameters(self, params) -> SetParametersResult:
+        if self._refusal is not None:
+            reason, self._refusal = self._refusal, None
+            return SetParametersResult(successful=False, reason=reason)
         values = dict(self.values)
         geometry = {}
         for p in params:
@@ -249,17 +239,17 @@ class PlannerNode(Node):
             elif p.name in values:
                 values[p.name] = p.value
         try:
-            self._settings(values, self.scenario)
-            self._limits(values, self.scenario)
+            settings_from_values(values, self.scenario)
+            limits_from_values(values, self.scenario)
             model = None
             if geometry:
                 current = {f"geometry.{f}": self.get_parameter(f"geometry.{f}").value for f in GEOMETRY_FIELDS}
                 current.update(geometry)
-                model = self._model_from(current)
-        except (ValueError, TypeError) as exc:
+                model = model_from_values(self.base_model, current)
+        except (PlannerError, CrossheadError, ValueError, TypeError) as exc:
             self.counters["parameter_updates_refused"] += 1
             reason = str(exc)
-            self.get_logger().warning(f"parameter update refused: {reason}")
+            self._warn("parameters", f"parameter update refused: {reason}")
             return SetParametersResult(successful=False, reason=reason)
         self.values = values
         if model is not None:
@@ -276,9 +266,10 @@ class PlannerNode(Node):
             else:
                 self.scenario = get_scenario(self.values["scenario"])
             laps = int(self.values["laps"]) or None
-            result = plan_path(self.scenario.path(laps), self._limits(self.values, self.scenario), self.model,
-                               settings=self._settings(self.values, self.scenario),
-                               start_time=float(self.values["start_time"]), hold=self.scenario.hold)
+            result = plan_path(self.scenario.path(laps), limits_from_values(self.values, self.scenario), self.model,
+                               settings=settings_from_values(self.values, self.scenario),
+                               start_time=float(self.values["start_time"]), hold=self.scenario.hold,
+                               max_knots=int(self.values["max_knots"]))
         except (KeyError, ValueError) as exc:
             reason = exc.args[0] if isinstance(exc, KeyError) else str(exc)
             self.status_level, self.status_message = DiagnosticStatus.ERROR, f"no trajectory: {reason}"
@@ -305,18 +296,15 @@ class PlannerNode(Node):
         if malformed:
             self.counters["malformed_messages"] += 1
         self.last_refusal = reason
-        now = time.monotonic()
-        if now - self._last_warning >= 1.0:     # throttled: a flood of bad requests stays readable
-            self._last_warning = now
-            self.get_logger().warning(f"path_request refused (the running trajectory is unchanged): {reason}")
+        self._warn("path_request", f"path_request refused (the running trajectory is unchanged): {reason}")
         self.status_level = DiagnosticStatus.WARN
         self.status_message = f"last path_request refused: {reason}"
         self._publish_diagnostics()
 
     def _on_path_request(self, msg: PathMsg) -> None:
         try:
-            waypoints = waypoints_from_message(msg)
-        except ValueError as exc:
+            waypoints = waypoints_from_message(msg, max_poses=int(self.values["max_waypoints"]))
+        except InputError as exc:
             self._refuse(str(exc), malformed=True)
             return
         if self.result is None:
@@ -329,8 +317,9 @@ class PlannerNode(Node):
         try:
             result = plan_continuation(
                 self.result, now, lambda start: waypoint_path(start, waypoints, float(values["blend_radius"])),
-                self._limits(values, self.scenario), self.model, settings=self._settings(values, self.scenario),
-                hold=float(values["request_hold"]))
+                limits_from_values(values, self.scenario), self.model,
+                settings=settings_from_values(values, self.scenario), hold=float(values["request_hold"]),
+                max_knots=int(values["max_knots"]))
         except PlannerError as exc:
             self._refuse(str(exc))
             return

@@ -1,0 +1,156 @@
+"""The planner node's parameters: one table, and their translation into planner settings.
+
+Plain Python (no rclpy): the node declares every entry of :func:`parameter_specs` with its
+description and range and calls these functions on every change, so the rules are testable
+without ROS. Each raises only planner errors (``InputError`` or ``LimitsError``, both
+``PlannerError``), naming the parameter, what was expected and what came.
+
+A 0 for a limit, ``laps``, ``torque_fraction`` or ``knot_period`` means the scenario's value
+(Ts for the knot period). ``geometry.*`` (DESIGN §3) default to the robot file; a new set
+must reach the home pose. ``geometry_apply_time`` is accepted for the calibration node's
+atomic calls and changes nothing here: a new geometry is used for the plans made after it.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from crosshead_model.errors import CrossheadError
+from crosshead_model.geometry import GEOMETRY_FIELDS, Geometry, RobotModel
+from crosshead_model.kinematics import inverse_kinematics
+from crosshead_model.parameter_spec import ParameterSpec
+
+from .errors import InputError, PlannerError
+from .feasibility import MarginSettings
+from .messages import MAX_WAYPOINTS
+from .planner import MAX_KNOTS, PlannerSettings
+from .scenarios import Scenario, get_scenario, scenario_names
+from .time_law import Limits
+
+LIMIT_NAMES = ("v_max", "a_max", "j_max", "omega_max", "alpha_max")
+
+PARAMETERS = (
+    ParameterSpec("scenario", "stadium", f"preset of DESIGN §9: {', '.join(scenario_names())}", read_only=True),
+    ParameterSpec("path_file", "", "YAML path file; overrides scenario when set", read_only=True),
+    ParameterSpec("start_time", 0.5, "absolute sim time of the trajectory start [s]", 0.0, 1e9, read_only=True),
+    ParameterSpec("period", 0.002, "control period Ts [s]; torques are checked at this period", 1e-4, 1.0),
+    ParameterSpec("knot_period", 0.0, "time between knots [s], a multiple of period; 0 = period", 0.0, 1.0),
+    ParameterSpec("laps", 0, "lap count; 0 = the scenario's", 0, 1000, read_only=True),
+    ParameterSpec("torque_fraction", 0.0, "allowed share of the drive torque limit; 0 = the scenario's", 0.0, 1.0),
+    ParameterSpec("v_max", 0.0, "path speed limit [m/s]; 0 = the scenario's", 0.0, 100.0),
+    ParameterSpec("a_max", 0.0, "total acceleration limit [m/s^2]; 0 = the scenario's", 0.0, 1e4),
+    ParameterSpec("j_max", 0.0, "jerk limit along the path [m/s^3]; 0 = the scenario's", 0.0, 1e7),
+    ParameterSpec("omega_max", 0.0, "psi rate limit [rad/s]; 0 = the scenario's", 0.0, 1e3),
+    ParameterSpec("alpha_max", 0.0, "psi acceleration limit [rad/s^2]; 0 = the scenario's", 0.0, 1e5),
+    ParameterSpec("blend_radius", 0.02, "arc radius at path_request corners [m]; 0 = stop there", 0.0, 1.0),
+    ParameterSpec("request_hold", 0.5, "rest after a path_request's motion [s]", 0.0, 3600.0),
+    ParameterSpec("leg_margin", 0.2, "smallest |sin| between outer and inner arm", 0.0, 0.99),
+    ParameterSpec("platform_margin", 0.15, "smallest inverse condition of the platform constraints", 0.0, 0.99),
+    ParameterSpec("inverse_condition", 0.15, "smallest inverse condition of the scaled Jacobian", 0.0, 0.99),
+    ParameterSpec("max_waypoints", MAX_WAYPOINTS, "most poses a path_request may have; more are refused unread",
+                  1, 100_000),
+    ParameterSpec("max_knots", MAX_KNOTS, "most knots a plan may have; a longer plan is refused", 1, 10_000_000),
+    ParameterSpec("geometry_apply_time", 0.0, "sim time the calibration node gives with a geometry [s]; the "
+                  "planner uses a new geometry for the plans made after it, whatever this says", 0.0, 1e9),
+    ParameterSpec("frame_id", "world", "frame of planned_path and the trajectory header", read_only=True),
+    ParameterSpec("diagnostics_period", 1.0, "period of /diagnostics [s] (wall time)", 0.05, 3600.0,
+                  read_only=True),
+    ParameterSpec("robot_file", "", "nominal robot YAML; '' = the default robot", read_only=True),
+)
+
+
+def geometry_specs(geometry: Geometry) -> list[ParameterSpec]:
+    """The seven ``geometry.*`` double arrays, defaults from ``geometry``."""
+    return [ParameterSpec(name, value, f"nominal {name} per drive 1..4 (DESIGN §3) [m or rad]; runtime updates "
+                                       "apply to plans made after the change")
+            for name, value in geometry.to_parameters().items()]
+
+
+def parameter_specs(geometry: Geometry) -> list[ParameterSpec]:
+    """Every parameter of the planner node."""
+    return list(PARAMETERS) + geometry_specs(geometry)
+
+
+def check_changes(specs: Mapping[str, ParameterSpec], changes: Mapping[str, Any], *, running: bool = True) -> None:
+    """Check each changed value on its own: declared, writable while ``running``, the type,
+    length and range of its spec.
+
+    Raises:
+        InputError: the first bad one, named.
+    """
+    for name, value in changes.items():
+        spec = specs.get(name)
+        if spec is None:
+            raise InputError(f"parameter '{name}' is not declared by planner_node")
+        if running and spec.read_only:
+            raise InputError(f"parameter '{name}' is read-only: it is fixed once the node runs")
+        reason = spec.check(value)
+        if reason is not None:
+            raise InputError(reason)
+
+
+def settings_from_values(values: Mapping[str, Any], scenario: Scenario | None) -> PlannerSettings:
+    """PlannerSettings from the parameter values (0 = the scenario's, as the table says).
+
+    Raises:
+        PlannerError: a value is missing or invalid; cross-field rules (the knot period a
+            multiple of the period) included.
+    """
+    try:
+        period = float(values["period"])
+        knot = float(values["knot_period"]) or period
+        fraction = float(values["torque_fraction"]) or (scenario.torque_fraction if scenario else 0.8)
+        margins = MarginSettings(float(values["leg_margin"]), float(values["platform_margin"]),
+                                 float(values["inverse_condition"]))
+        return PlannerSettings(period=period, knot_period=knot, torque_fraction=fraction, margins=margins)
+    except PlannerError:
+        raise
+    except KeyError as exc:
+        raise InputError(f"parameter {exc.args[0]!r} is missing") from None
+    except (TypeError, ValueError, OverflowError, ZeroDivisionError) as exc:
+        raise InputError(f"parameters cannot make planner settings: {exc}") from None
+
+
+def limits_from_values(values: Mapping[str, Any], scenario: Scenario | None) -> Limits:
+    """The time-law limits: the scenario's with the non-zero overrides.
+
+    Raises:
+        PlannerError: a value is missing or not a positive finite number.
+    """
+    base = scenario.limits if scenario else get_scenario("stadium").limits
+    try:
+        return base.with_overrides(**{k: float(values[k]) for k in LIMIT_NAMES})
+    except PlannerError:
+        raise
+    except KeyError as exc:
+        raise InputError(f"parameter {exc.args[0]!r} is missing") from None
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise InputError(f"limits: {exc}") from None
+
+
+def model_from_values(base: RobotModel, values: Mapping[str, Any]) -> RobotModel:
+    """``base`` with the geometry the ``geometry.*`` values describe (others are ignored).
+
+    Raises:
+        InputError: a field without 4 finite entries, non-positive arm lengths, or a
+            geometry with which the home pose is unreachable.
+    """
+    params = {k: v for k, v in values.items() if k.startswith("geometry.")}
+    try:
+        geometry = base.geometry.with_parameters({k: [float(x) for x in v] for k, v in params.items()})
+    except (CrossheadError, TypeError, ValueError) as exc:
+        raise InputError(str(exc)) from None
+    try:
+        with np.errstate(all="ignore"):
+            inverse_kinematics(geometry, np.zeros(3))
+    except (CrossheadError, ValueError) as exc:
+        reason = getattr(exc, "reason", str(exc))
+        raise InputError(f"with this geometry the home pose is unreachable: {reason}") from None
+    return base.with_geometry(geometry)
+
+
+def geometry_values(model: RobotModel) -> dict[str, list[float]]:
+    """The ``geometry.*`` values of a model, in ``GEOMETRY_FIELDS`` order."""
+    params = model.geometry.to_parameters()
+    return {f"geometry.{f}": params[f"geometry.{f}"] for f in GEOMETRY_FIELDS}
