@@ -3,6 +3,9 @@
 The bag is recorded by the recorder from real publishers (known header stamps, 40 ms
 apart); playback goes to real subscribers. Timing tolerances are loose on purpose: this
 checks that the rate scales the recorded spacing, not how fast the machine is.
+
+Every ROS test draws its domain id from ros_helpers.next_domain_id (the ros_domain_id
+fixture), so no two tests meet on one domain.
 """
 
 import shutil
@@ -23,12 +26,6 @@ if str(PACKAGE_DIR) not in sys.path:
 import ros_helpers  # noqa: E402
 
 from crosshead_bringup import bag_writer, player  # noqa: E402
-
-# Domain ids 80-89 belong to the recorder and player tests (test_recorder uses 80-83).
-DOMAIN_RECORD = 85
-DOMAIN_RATE = 86
-DOMAIN_FILTER = 87
-DOMAIN_CLI = 88
 
 JS = '/crosshead/joint_states'
 POSE = '/crosshead/estimated_pose'
@@ -86,7 +83,7 @@ def recorded_bag(tmp_path_factory):
 
     bag_dir = tmp_path_factory.mktemp('play') / 'stream'
     joint_states, poses, trajectory = make_stream()
-    with ros_helpers.ros_context(DOMAIN_RECORD) as context:
+    with ros_helpers.ros_context(ros_helpers.next_domain_id()) as context:
         node = rclpy.create_node('sim', namespace='/crosshead', context=context)
         js_pub = node.create_publisher(JointState, 'joint_states', 50)
         pose_pub = node.create_publisher(PoseStamped, 'estimated_pose', 50)
@@ -136,7 +133,7 @@ def play_in_thread(play):
     return thread, result
 
 
-def test_play_at_double_rate_keeps_content_and_halves_spacing(recorded_bag):
+def test_play_at_double_rate_keeps_content_and_halves_spacing(recorded_bag, ros_domain_id):
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import JointState
@@ -147,7 +144,7 @@ def test_play_at_double_rate_keeps_content_and_halves_spacing(recorded_bag):
     recorded_span = (log_times[-1] - log_times[0]) * 1e-9
     assert recorded_span > 0.6  # the 40 ms spacing made it into the log times
 
-    with ros_helpers.ros_context(DOMAIN_RATE) as context:
+    with ros_helpers.ros_context(ros_domain_id) as context:
         listener = rclpy.create_node('listener', context=context)
         got_js = subscribe(listener, JointState, JS)
         got_pose = subscribe(listener, PoseStamped, POSE)
@@ -179,7 +176,7 @@ def test_play_at_double_rate_keeps_content_and_halves_spacing(recorded_bag):
     assert 0.3 < np.median(gaps) / np.median(recorded_gaps) < 0.75
 
 
-def test_topic_filter_and_recorded_qos(recorded_bag):
+def test_topic_filter_and_recorded_qos(recorded_bag, ros_domain_id):
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from rclpy.qos import DurabilityPolicy, QoSProfile
@@ -187,7 +184,7 @@ def test_topic_filter_and_recorded_qos(recorded_bag):
     from trajectory_msgs.msg import JointTrajectory
 
     bag_dir, joint_states, _, trajectory = recorded_bag
-    with ros_helpers.ros_context(DOMAIN_FILTER) as context:
+    with ros_helpers.ros_context(ros_domain_id) as context:
         listener = rclpy.create_node('listener', context=context)
         got_js = subscribe(listener, JointState, JS)
         got_pose = subscribe(listener, PoseStamped, POSE)
@@ -214,14 +211,14 @@ def test_topic_filter_and_recorded_qos(recorded_bag):
     assert [plain(m) for _, m in got_js] == [plain(m) for m in joint_states[-len(got_js):]]
 
 
-def test_play_command_in_its_own_process(recorded_bag):
+def test_play_command_in_its_own_process(recorded_bag, ros_domain_id):
     import rclpy
     from sensor_msgs.msg import JointState
 
     bag_dir, joint_states, _, _ = recorded_bag
-    env = ros_helpers.ros_env(DOMAIN_CLI)
+    env = ros_helpers.ros_env(ros_domain_id)
     env['PYTHONPATH'] = str(PACKAGE_DIR)
-    with ros_helpers.ros_context(DOMAIN_CLI) as context:
+    with ros_helpers.ros_context(ros_domain_id) as context:
         listener = rclpy.create_node('listener', context=context)
         got_js = subscribe(listener, JointState, JS)
         with ros_helpers.executor_for(context, listener) as executor:
@@ -242,7 +239,9 @@ def test_play_command_in_its_own_process(recorded_bag):
     assert [plain(m) for _, m in got_js] == [plain(m) for m in joint_states]
 
 
-def test_play_command_refuses_bad_input(recorded_bag, tmp_path, capsys):
+def test_play_command_refuses_bad_input(recorded_bag, tmp_path, capsys, monkeypatch,
+                                        ros_domain_id):
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(ros_domain_id))  # the player's own context
     bag_dir = recorded_bag[0]
     assert player.main([str(tmp_path / 'nothing_here')]) == 2
     assert 'does not exist' in capsys.readouterr().err
@@ -257,23 +256,66 @@ def test_play_command_refuses_bad_input(recorded_bag, tmp_path, capsys):
 
 def test_bag_of_a_killed_recorder_plays_its_complete_chunks(recorded_bag, tmp_path):
     """No summary, no footer: the reader falls back to the complete chunks."""
+    bag, original = unfinished_copy(recorded_bag, tmp_path)
+    cut = list(player.iter_bag_messages(bag))
+    assert 0 < len(cut) < len(original)
+    assert [(m.data, m.log_time_ns) for m in cut] == \
+        [(m.data, m.log_time_ns) for m in original[:len(cut)]]
+    topics = player.read_bag_topics(bag)
+    assert topics[JS].message_count == len(cut)
+    assert bag_writer.read_metadata(bag)['message_count'] == len(cut)
+
+
+def unfinished_copy(recorded_bag, tmp_path):
+    """A copy of the recorded stream as a recorder killed mid-recording leaves it, and the
+    messages of its complete chunks."""
     bag_dir = recorded_bag[0]
     writer = bag_writer.BagWriter(tmp_path / 'cut', chunk_size=1500)
     original = list(player.iter_bag_messages(bag_dir, [JS]))
     writer.add_topic(JS, 'sensor_msgs/msg/JointState')
     for message in original:
         writer.write(JS, message.data, message.log_time_ns)
-    # A copy taken now is what SIGKILL would leave: the open chunk is not in it.
     shutil.copytree(tmp_path / 'cut', tmp_path / 'copy')
     writer.close()
     (tmp_path / 'copy' / 'cut_0.mcap').rename(tmp_path / 'copy' / 'copy_0.mcap')
     metadata = (tmp_path / 'copy' / 'metadata.yaml').read_text()
     (tmp_path / 'copy' / 'metadata.yaml').write_text(metadata.replace('cut_0', 'copy_0'))
+    return tmp_path / 'copy', original
 
-    cut = list(player.iter_bag_messages(tmp_path / 'copy'))
-    assert 0 < len(cut) < len(original)
-    assert [(m.data, m.log_time_ns) for m in cut] == \
-        [(m.data, m.log_time_ns) for m in original[:len(cut)]]
-    topics = player.read_bag_topics(tmp_path / 'copy')
-    assert topics[JS].message_count == len(cut)
-    assert bag_writer.read_metadata(tmp_path / 'copy')['message_count'] == len(cut)
+
+def test_play_command_on_an_unfinished_bag_says_so_and_plays_its_complete_chunks(
+        recorded_bag, tmp_path, capsys, monkeypatch, ros_domain_id):
+    import rclpy
+    from sensor_msgs.msg import JointState
+
+    bag, original = unfinished_copy(recorded_bag, tmp_path)
+    kept = len(list(player.iter_bag_messages(bag)))
+    assert 0 < kept < len(original)
+    before = {p.name: p.read_bytes() for p in bag.iterdir()}
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(ros_domain_id))
+    with ros_helpers.ros_context(ros_domain_id) as context:
+        listener = rclpy.create_node('listener', context=context)
+        got_js = subscribe(listener, JointState, JS)
+        with ros_helpers.executor_for(context, listener) as executor:
+            thread, result = play_in_thread(lambda: player.main(
+                [str(bag), '--rate', '8', '--delay', '0', '--wait-for-subscribers', '20']))
+            ros_helpers.spin_until(executor, lambda: not thread.is_alive(), timeout_sec=60.0)
+            thread.join()
+            ros_helpers.spin_until(executor, lambda: len(got_js) == kept, timeout_sec=5.0)
+    assert result['result'] == 0
+    captured = capsys.readouterr()
+    notes = [line for line in captured.err.splitlines() if 'unfinished' in line]
+    assert len(notes) == 1 and f'playing the {kept} message(s) of its complete chunks' in notes[0]
+    assert f'published {kept} message(s)' in captured.out
+    assert len(got_js) == kept
+    assert {p.name: p.read_bytes() for p in bag.iterdir()} == before, 'play modified the bag'
+
+
+def test_play_command_refuses_garbage_with_a_reason(tmp_path, capsys, monkeypatch,
+                                                    ros_domain_id):
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(ros_domain_id))
+    (tmp_path / 'bag').mkdir()
+    (tmp_path / 'bag' / 'bag_0.mcap').write_bytes(b'no MCAP in here' * 20)
+    assert player.main([str(tmp_path / 'bag')]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and 'is not an MCAP file' in err
