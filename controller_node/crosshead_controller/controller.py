@@ -38,6 +38,9 @@ from .strategy import ControlInput, Strategy, make_strategy, strategy_class, str
 #: Step statuses.
 OK, REPEATED, ESTOP, INVALID, STALE, FK_FAILED = "ok", "repeated", "estop", "invalid", "stale", "fk_failed"
 NO_POSE, NONFINITE = "no_pose", "nonfinite_torque"
+#: Stamps are whole nanoseconds, and sec + nanosec * 1e-9 may land just below the decimal
+#: time it stands for: an apply time is reached within half a nanosecond.
+STAMP_TOLERANCE = 0.5e-9
 
 
 @dataclass(frozen=True)
@@ -247,7 +250,8 @@ class Controller:
             reproducible).
         """
         model = self.model.with_geometry(geometry)
-        late = apply_time > 0 and self._last_answered is not None and self._last_answered >= apply_time
+        late = (apply_time > 0 and self._last_answered is not None
+                and self._last_answered >= apply_time - STAMP_TOLERANCE)
         if late:
             self.counters["late_geometry_applies"] += 1
         self._pending_model = model
@@ -304,7 +308,7 @@ class Controller:
         return out
 
     def _apply_pending(self, stamp: float) -> None:
-        if self._pending_model is not None and stamp >= self._pending_apply_time:
+        if self._pending_model is not None and stamp >= self._pending_apply_time - STAMP_TOLERANCE:
             model, self._pending_model = self._pending_model, None
             settings = self._pending_settings[0] if self._pending_settings else self.settings
             try:
