@@ -497,3 +497,18 @@ def test_a_file_cut_anywhere_keeps_the_chunks_before_the_cut(tmp_path, cut):
     # what is left out starts after the last whole chunk (and its message indexes)
     end_of_whole = whole[-1].chunk_start_offset + whole[-1].chunk_length if whole else 0
     assert 0 <= result.dropped_bytes <= cut - end_of_whole
+
+
+def test_a_bag_still_being_recorded_is_not_rewritten(tmp_path):
+    writer = write_bag(tmp_path / 'live', 300, close=False)
+    before = digest(tmp_path / 'live')
+    inspection = bag_recover.inspect_bag(tmp_path / 'live')
+    assert inspection.files_in_use and 'running recorder' in inspection.describe()
+    with pytest.raises(bag_recover.BagRecoveryError, match='still being recorded'):
+        bag_recover.recover_bag(tmp_path / 'live')
+    assert digest(tmp_path / 'live') == before
+    # its complete chunks can still be read into a copy (what report does)
+    copy = bag_recover.recover_bag(tmp_path / 'live', output=tmp_path / 'copy')
+    assert 0 < copy.message_count < 300
+    writer.close()
+    assert bag_recover.inspect_bag(tmp_path / 'live').complete

@@ -337,7 +337,7 @@ class SuiteBag:
     diagnostics: list[tuple[float, str, dict[str, str]]] = field(default_factory=list)
     topics: dict[str, int] = field(default_factory=dict)
     skipped: SkippedMessages = field(default_factory=SkippedMessages)
-    recovery: Any = None                     # bag_recover.BagRecovery when read from a recovered copy
+    recovery: Any = None                     # bag_recover.BagRecovery: read from a recovered copy
     bag_problem: str = ""                    # why the bag was not complete ('' = it was)
     unfinished: bool = False                 # a storage file had no footer: its open chunk is lost
 

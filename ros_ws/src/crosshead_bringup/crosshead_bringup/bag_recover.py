@@ -436,11 +436,13 @@ class BagInspection:
         unfinished_files: storage files without an intact footer and summary.
         metadata_problem: why metadata.yaml does not describe the files ('' when it does;
             checked only when every file is intact).
+        files_in_use: unfinished files that a running writer still holds (its lock).
     """
 
     location: BagLocation
     unfinished_files: tuple[Path, ...]
     metadata_problem: str
+    files_in_use: tuple[Path, ...] = ()
 
     @property
     def complete(self) -> bool:
@@ -449,6 +451,9 @@ class BagInspection:
 
     def describe(self) -> str:
         """What is wrong, in a few words ('complete' when nothing is)."""
+        if self.files_in_use:
+            names = ', '.join(item.name for item in self.files_in_use)
+            return f'unfinished: {names} is still being written by a running recorder'
         if self.unfinished_files:
             names = ', '.join(item.name for item in self.unfinished_files)
             return f'unfinished: {names} has no footer and summary (its recorder did not close it)'
@@ -471,7 +476,21 @@ def _inspect(location: BagLocation) -> tuple[BagInspection, dict[Path, _FileCont
     unfinished = tuple(path for path, content in contents.items() if content is None)
     problem = '' if unfinished else _metadata_problem(
         location.metadata, location.files, [contents[path] for path in location.files])
-    return BagInspection(location, unfinished, problem), contents
+    in_use = tuple(path for path in unfinished if _locked(path))
+    return BagInspection(location, unfinished, problem, in_use), contents
+
+
+def _locked(path: Path) -> bool:
+    """True while a writer holds the file's lock (bag_writer.BagWriter takes it)."""
+    import fcntl
+
+    with open(path, 'rb') as handle:
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
+    return False
 
 
 def inspect_bag(bag) -> BagInspection:
@@ -523,7 +542,8 @@ class BagRecovery:
         if self.was_complete:
             done = f'copied to {self.output_dir}' if copied else 'nothing changed'
             return f'{self.bag_dir} is complete ({topics}); {done}'
-        text = f'recovered {self.bag_dir}{f" into {self.output_dir}" if copied else ""}: kept {topics}'
+        where = f' into {self.output_dir}' if copied else ''
+        text = f'recovered {self.bag_dir}{where}: kept {topics}'
         if self.rewritten_files:
             text += (f' from {self.chunks} complete chunk(s) of '
                      f'{", ".join(self.rewritten_files)}')
@@ -667,18 +687,26 @@ def _recover_in_place(location: BagLocation, chunk_size: int) -> BagRecovery:
     inspection, contents = _inspect(location)
     if inspection.complete:
         return _result(location, bag_dir, contents, was_complete=True)
+    if inspection.files_in_use:
+        raise BagRecoveryError(f'{bag_dir} is still being recorded '
+                               f'({", ".join(p.name for p in inspection.files_in_use)} is open '
+                               'in a running writer); stop the recorder first')
     staging = bag_dir / STAGING_DIR
     # A staging folder left by an interrupted recovery holds only copies: the bag's own
     # files are replaced by rename, never written.
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir()
     scans = []
-    for path in inspection.unfinished_files:
-        contents[path], scan = _rewrite(path, staging / path.name, chunk_size=chunk_size,
-                                        original=location.metadata)
-        scans.append(scan)
-    ordered = [contents[path] for path in location.files]
-    _write_yaml(staging / 'metadata.yaml', _bag_metadata(ordered, location.metadata))
+    try:
+        for path in inspection.unfinished_files:
+            contents[path], scan = _rewrite(path, staging / path.name, chunk_size=chunk_size,
+                                            original=location.metadata)
+            scans.append(scan)
+        ordered = [contents[path] for path in location.files]
+        _write_yaml(staging / 'metadata.yaml', _bag_metadata(ordered, location.metadata))
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)  # nothing of the bag was touched yet
+        raise
     for path in inspection.unfinished_files:
         os.replace(staging / path.name, path)
     _fsync_directory(bag_dir)
@@ -694,8 +722,8 @@ def _recover_in_place(location: BagLocation, chunk_size: int) -> BagRecovery:
 def _recover_copy(location: BagLocation, output: Path, chunk_size: int) -> BagRecovery:
     if output.exists() and (not output.is_dir() or any(output.iterdir())):
         raise BagRecoveryError(f'recovery output {output} exists and is not an empty directory')
-    output.mkdir(parents=True, exist_ok=True)
     inspection, contents = _inspect(location)
+    output.mkdir(parents=True, exist_ok=True)
     scans = []
     for path in location.files:
         if contents[path] is None:

@@ -18,11 +18,14 @@ The bag is the directory rosbag2 (Jazzy) writes: ``<name>/<name>_0.mcap`` and
   :func:`crosshead_bringup.bag_recover.recover_bag` then rewrites the MCAP with a summary.
 - Times: log time and publish time are both the receive time in nanoseconds, as rosbag2's
   recorder stores them when the middleware gives no source timestamp.
+- The MCAP file carries an exclusive advisory lock (flock) while it is written, so that a
+  bag still being recorded is told apart from one whose recorder died.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import os
 import threading
 import time
@@ -296,6 +299,9 @@ class BagWriter:
         self._flushed_end_ns: int | None = None
 
         self._file = open(self.mcap_path, 'wb')
+        # Held while the file is written: tools that rewrite a bag (bag_recover) see that it
+        # is still being recorded. The kernel drops the lock when the process dies.
+        fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         self._stream = _CountingStream(self._file)
         compression_type = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
                             'none': CompressionType.NONE}[compression]

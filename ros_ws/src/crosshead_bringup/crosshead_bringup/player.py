@@ -409,9 +409,9 @@ def run_play(args: argparse.Namespace) -> int:
             return 2
         total = sum(topic.message_count for topic in player.topics.values())
         if inspection is not None and inspection.unfinished_files:
-            print(f'crosshead play: bag {args.bag} is unfinished (its recorder did not close it): '
-                  f'playing the {total} message(s) of its complete chunks; the bag is unchanged '
-                  f'(`crosshead bag recover` repairs it)', file=sys.stderr, flush=True)
+            print(f'crosshead play: bag {args.bag} is {inspection.describe()}; playing the '
+                  f'{total} message(s) of its complete chunks; the bag is unchanged',
+                  file=sys.stderr, flush=True)
         for name, reason in sorted(player.skipped_topics.items()):
             print(f'crosshead play: not playing {name}: {reason}', file=sys.stderr, flush=True)
         print(f'playing {args.bag}: {total} message(s) on {len(player.topics)} topic(s) '

@@ -198,8 +198,8 @@ class RecorderNode(Node):
                                     library='crosshead_bringup recorder_node')
         except (BagWriterError, OSError) as error:
             self.destroy_node()
-            raise RecorderConfigError(f'recorder cannot write to output {output!r}: {error}') \
-                from None
+            raise RecorderConfigError(f"parameter 'output': cannot write a bag to {output!r}: "
+                                      f'{error}') from None
 
         self._subscriptions_by_topic: dict = {}
         self._skipped_topics: dict[str, str] = {}

@@ -107,9 +107,14 @@ def bag_run(bag: SuiteBag, nominal: RobotModel, end_time: float | None = None) -
 
 
 def _skipped_note(bag: SuiteBag, topic_end: str) -> str:
+    """Why a topic may have come out empty: skipped messages, an unfinished bag."""
     skipped = sum(sum(reasons.values()) for topic, reasons in bag.skipped.by_topic.items()
                   if topic.endswith(topic_end))
-    return f" ({skipped} malformed message(s) skipped)" if skipped else ""
+    notes = [f"{skipped} malformed message(s) skipped"] if skipped else []
+    if bag.unfinished and bag.recovery is not None:
+        notes.append(f"the bag is unfinished and its complete chunks hold only "
+                     f"{bag.recovery.message_count} message(s)")
+    return f" ({'; '.join(notes)})" if notes else ""
 
 
 def _latest_diagnostics(bag: SuiteBag, name_part: str) -> dict[str, str]:
@@ -285,12 +290,12 @@ def _notes(bag: SuiteBag) -> list[str]:
     notes = []
     if bag.bag_problem:
         kept = bag.recovery.message_count if bag.recovery is not None else 0
-        what = ("is unfinished (its recorder did not close it)" if bag.unfinished
-                else f"has a {bag.bag_problem}")
-        notes.append(f"bag {bag.path} {what}: reading the {kept} message(s) of its complete chunks from a "
+        what = f"is {bag.bag_problem}" if bag.unfinished else f"has a {bag.bag_problem}"
+        notes.append(f"bag {bag.path} {what}; reading the {kept} message(s) of its complete chunks from a "
                      f"recovered copy; the bag is unchanged (`crosshead bag recover {bag.path}` repairs it)")
     if bag.skipped.total:
-        topics = ", ".join(f"{topic} {sum(reasons.values())}" for topic, reasons in sorted(bag.skipped.by_topic.items()))
+        topics = ", ".join(f"{topic} {sum(reasons.values())}"
+                           for topic, reasons in sorted(bag.skipped.by_topic.items()))
         notes.append(f"skipped {bag.skipped.total} malformed message(s): {topics}")
     return notes
 
