@@ -17,6 +17,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -30,9 +31,33 @@ def _env():
     return dict(os.environ, AMENT_PREFIX_PATH=str(Path(sys.prefix)))
 
 
-def _start_run(out: Path, *args: str) -> subprocess.Popen:
-    cmd = [str(VENV_BIN / "crosshead"), "run", "--duration", "6", "--out", str(out), *args]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+class _Run:
+    """A `crosshead run` process whose error output (progress lines among it) is collected
+    as it comes."""
+
+    def __init__(self, out: Path, *args: str):
+        cmd = [str(VENV_BIN / "crosshead"), "run", "--duration", "6", "--out", str(out), *args]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=_env())
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stderr), daemon=True)
+        self._reader.start()
+
+    def err(self) -> str:
+        return "".join(self.lines)
+
+    def finish(self, timeout: float = 120.0) -> str:
+        try:
+            self.proc.wait(timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            self._reader.join(10.0)
+        return self.err()
+
+
+def _start_run(out: Path, *args: str) -> _Run:
+    return _Run(out, *args)
 
 
 def _run_processes(out: Path) -> list[psutil.Process]:
@@ -58,17 +83,15 @@ def _pid_of(out: Path, executable: str, timeout: float = 90.0) -> int:
     raise AssertionError(f"{executable} of {out} did not start")
 
 
-def _wait_until_looping(out: Path, proc: subprocess.Popen, timeout: float = 120.0) -> None:
-    """Until the sim has stepped (the recorder's bag or the sim log show it)."""
+def _wait_until_looping(run: _Run, timeout: float = 120.0) -> None:
+    """Until the loop has run a fifth of the run (the CLI's progress lines say so)."""
     deadline = time.monotonic() + timeout
-    log = out / "logs" / "controller_node.log"
     while time.monotonic() < deadline:
-        assert proc.poll() is None, proc.communicate()
-        if log.exists() and "trajectory of" in log.read_text() and (out / "logs" / "sim_node.log").exists():
-            time.sleep(1.5)       # a second or so of the loop
+        assert run.proc.poll() is None, run.err()
+        if any(line.lstrip().startswith("20 %") for line in run.lines):
             return
-        time.sleep(0.2)
-    raise AssertionError("the run did not start its loop")
+        time.sleep(0.1)
+    raise AssertionError(f"the run did not start its loop: {run.err()}")
 
 
 def _assert_nothing_left(out: Path, timeout: float = 15.0) -> None:
@@ -79,25 +102,16 @@ def _assert_nothing_left(out: Path, timeout: float = 15.0) -> None:
     assert not left, f"processes of the run still running: {left}"
 
 
-def _finish(proc: subprocess.Popen, timeout: float = 120.0) -> tuple[str, str]:
-    try:
-        return proc.communicate(timeout=timeout)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-
-
 @pytest.mark.slow
 def test_a_child_killed_during_the_run_is_named_and_every_other_child_stops(tmp_path):
     out = tmp_path / "run"
-    proc = _start_run(out, "--no-calibration")
+    run = _start_run(out, "--no-calibration")
     try:
-        _wait_until_looping(out, proc)
+        _wait_until_looping(run)
         os.kill(_pid_of(out, "planner_node"), signal.SIGKILL)
     finally:
-        _, err = _finish(proc)
-    assert proc.returncode == 1, err
+        err = run.finish()
+    assert run.proc.returncode == 1, err
     assert "planner_node stopped (killed by signal SIGKILL)" in err
     _assert_nothing_left(out)
 
@@ -105,13 +119,13 @@ def test_a_child_killed_during_the_run_is_named_and_every_other_child_stops(tmp_
 @pytest.mark.slow
 def test_sigterm_to_the_cli_stops_every_child_and_exits_143(tmp_path):
     out = tmp_path / "run"
-    proc = _start_run(out, "--no-calibration")
+    run = _start_run(out, "--no-calibration")
     try:
-        _wait_until_looping(out, proc)
-        proc.send_signal(signal.SIGTERM)
+        _wait_until_looping(run)
+        run.proc.send_signal(signal.SIGTERM)
     finally:
-        _, err = _finish(proc)
-    assert proc.returncode == 143, err
+        err = run.finish()
+    assert run.proc.returncode == 143, err
     assert "terminated" in err
     _assert_nothing_left(out)
     assert (out / "bag" / "metadata.yaml").exists()           # the recorder closed its bag
@@ -120,30 +134,28 @@ def test_sigterm_to_the_cli_stops_every_child_and_exits_143(tmp_path):
 @pytest.mark.slow
 def test_a_killed_cli_takes_its_children_with_it(tmp_path):
     out = tmp_path / "run"
-    proc = _start_run(out, "--no-calibration")
+    run = _start_run(out, "--no-calibration")
     try:
-        _wait_until_looping(out, proc)
+        _wait_until_looping(run)
         assert _run_processes(out)
-        proc.kill()                     # no clean-up of its own: the kernel's parent-death signal
-        proc.communicate()
+        run.proc.kill()                 # no clean-up of its own: the kernel's parent-death signal
+        run.finish()
         _assert_nothing_left(out, timeout=30.0)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        run.finish()
 
 
 @pytest.mark.slow
 def test_a_killed_recorder_gives_a_recovered_bag_and_a_partial_report(tmp_path):
     out = tmp_path / "run"
-    proc = _start_run(out, "--no-calibration")
+    run = _start_run(out, "--no-calibration")
     try:
-        _wait_until_looping(out, proc)
-        time.sleep(1.0)
+        _wait_until_looping(run)
+        time.sleep(1.5)                 # past the recorder's first flush of the loop's messages
         os.kill(_pid_of(out, "recorder_node"), signal.SIGKILL)
     finally:
-        _, err = _finish(proc)
-    assert proc.returncode == 1, err
+        err = run.finish()
+    assert run.proc.returncode == 1, err
     assert "recorder_node stopped (killed by signal SIGKILL)" in err
     _assert_nothing_left(out)
     report = json.loads((out / "report.json").read_text())

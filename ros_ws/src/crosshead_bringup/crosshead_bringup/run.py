@@ -211,12 +211,11 @@ def _finish_report(bag_dir: Path, out: Path, scenario: str, strategy: str, outco
     if not (bag_dir / "metadata.yaml").exists() and not list(bag_dir.glob("*.mcap")):
         return outcome.status
     if outcome.recorder_failed:
-        from .bag_writer import recover_bag
+        from .bag_recover import BagRecoveryError, recover_bag
         try:
-            kept = recover_bag(bag_dir)
-            print(f"crosshead run: the recorder did not close the bag; recovered {kept} messages "
-                  f"from its complete chunks", file=sys.stderr)
-        except Exception as exc:      # the report below says what it can; the run fails anyway
+            recovery = recover_bag(bag_dir)
+            print(f"crosshead run: the recorder did not close the bag; {recovery.summary()}", file=sys.stderr)
+        except (BagRecoveryError, OSError) as exc:
             print(f"crosshead run: could not recover the bag {bag_dir}: {exc}", file=sys.stderr)
             return outcome.status or EXIT_FAILED
     from .report import write_report

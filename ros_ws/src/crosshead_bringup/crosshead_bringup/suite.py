@@ -75,7 +75,8 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
     controller = {**common, **model, "strategy": strategy, "period": settings.period}
     controller.update(settings.controller if strategy == settings.strategy else {})
     return {
-        "recorder_node": {**common, "output": bag_dir},
+        # a chunk closed every second at least: a killed recorder loses at most that much
+        "recorder_node": {**common, "output": bag_dir, "flush_period": 1.0},
         # the final solve, with every sample, once the run's last state has been taken
         "calibration_node": {**common, "apply": settings.calibration_apply, "final_time": duration,
                              **({"output_file": calibration_output} if calibration_output else {})},
