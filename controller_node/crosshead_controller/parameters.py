@@ -11,7 +11,8 @@ Names:
   ``velocity_source``, ``velocity_filter_time``, ``workspace_lower``, ``workspace_upper``;
 - ``gains.<strategy>.<gain>`` for every strategy that declares ``GAINS`` (e.g.
   ``gains.idc.kp`` = [kx, ky, kpsi]);
-- ``geometry.<field>`` (DESIGN §3), initialised from ``robot_file``;
+- ``geometry.<field>`` (DESIGN §3), initialised from ``robot_file``, every entry within
+  +-``GEOMETRY_LIMIT``;
 - node-only: ``robot_file``, ``publish_effort_commands``, ``state_timeout``,
   ``diagnostics_period``, ``compute_window``, ``warn_period``, ``max_trajectory_points``,
   ``max_state_gap``, ``geometry_apply_time``.
@@ -36,6 +37,11 @@ from .messages import MAX_TRAJECTORY_POINTS
 from .reference import DEFAULT_LOWER, DEFAULT_UPPER
 from .strategies import DEFAULT_SIGN
 from .strategy import strategy_gains, strategy_names
+
+
+#: Largest |entry| of a geometry.* parameter [m or rad]: far beyond any robot of this kind,
+#: small enough that the kinematics cannot overflow.
+GEOMETRY_LIMIT = 10.0
 
 
 def _base_specs() -> list[ParameterSpec]:
@@ -108,7 +114,8 @@ def geometry_specs(geometry: Geometry) -> list[ParameterSpec]:
         "encoder_offset": "encoder reading minus true arm angle [rad]",
     }
     params = geometry.to_parameters()
-    return [ParameterSpec(f"geometry.{f}", params[f"geometry.{f}"], doc[f] + ", drives 1..4")
+    return [ParameterSpec(f"geometry.{f}", params[f"geometry.{f}"], doc[f] + ", drives 1..4",
+                          -GEOMETRY_LIMIT, GEOMETRY_LIMIT)
             for f in GEOMETRY_FIELDS]
 
 

@@ -29,6 +29,12 @@ from .scenarios import Scenario, get_scenario, scenario_names
 from .time_law import Limits
 
 LIMIT_NAMES = ("v_max", "a_max", "j_max", "omega_max", "alpha_max")
+#: Largest |entry| of a geometry.* parameter [m or rad]: far beyond any robot of this kind,
+#: small enough that the kinematics cannot overflow.
+GEOMETRY_LIMIT = 10.0
+#: Smallest non-zero override of each limit [m/s, m/s^2, m/s^3, rad/s, rad/s^2]: slower laws
+#: last longer than any plan may (``max_knots``) and only overflow the time law.
+MIN_LIMIT = 1e-3
 
 PARAMETERS = (
     ParameterSpec("scenario", "stadium", f"preset of DESIGN §9: {', '.join(scenario_names())}", read_only=True),
@@ -61,9 +67,10 @@ PARAMETERS = (
 
 
 def geometry_specs(geometry: Geometry) -> list[ParameterSpec]:
-    """The seven ``geometry.*`` double arrays, defaults from ``geometry``."""
+    """The seven ``geometry.*`` double arrays, defaults from ``geometry``, entries within
+    +-``GEOMETRY_LIMIT``."""
     return [ParameterSpec(name, value, f"nominal {name} per drive 1..4 (DESIGN §3) [m or rad]; runtime updates "
-                                       "apply to plans made after the change")
+                                       "apply to plans made after the change", -GEOMETRY_LIMIT, GEOMETRY_LIMIT)
             for name, value in geometry.to_parameters().items()]
 
 
@@ -119,6 +126,11 @@ def limits_from_values(values: Mapping[str, Any], scenario: Scenario | None) -> 
         PlannerError: a value is missing or not a positive finite number.
     """
     base = scenario.limits if scenario else get_scenario("stadium").limits
+    for name in LIMIT_NAMES:
+        value = values.get(name)
+        if isinstance(value, (int, float)) and 0.0 < value < MIN_LIMIT:
+            raise InputError(f"parameter '{name}': expected 0 (the scenario's) or at least {MIN_LIMIT:g}, "
+                             f"got {value!r}")
     try:
         return base.with_overrides(**{k: float(values[k]) for k in LIMIT_NAMES})
     except PlannerError:
