@@ -198,6 +198,17 @@ def plan_path(path: Path, limits: Limits, model: RobotModel, *, settings: Planne
     if not math.isfinite(start_time):
         raise LimitsError(f"start_time must be finite [s], got {start_time}")
     margins = check_reachable(path, model.geometry, settings.margins)
+    try:
+        with np.errstate(all="ignore"):
+            return _plan_reachable(path, limits, model, settings, start_time, hold, duration, max_knots, margins)
+    except (OverflowError, ZeroDivisionError) as exc:
+        # limits so small (or a scale so low) that the law's times leave the floating point range
+        raise PlanningError(f"the time law cannot be formed with these limits ({limits.as_dict()}): {exc}") from None
+
+
+def _plan_reachable(path: Path, limits: Limits, model: RobotModel, settings: PlannerSettings, start_time: float,
+                    hold: float, duration: float | None, max_knots: int | None, margins: MarginReport) -> PlanResult:
+    """:func:`plan_path` after the reachability check."""
     base = build_time_law(path, limits, settings.time_law)
     h = settings.knot_period
     allowed = settings.torque_fraction
