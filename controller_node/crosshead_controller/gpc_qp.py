@@ -23,15 +23,13 @@ and e = (u_prev, 0, ...). It is never solved through the normal equations G^T G 
   are updated, warm-started from the previous solution shifted by one step.
 
 OSQP stays silent unless asked (``verbose``): besides ``verbose=False`` its solves run with
-the process's standard output pointed at /dev/null, because OSQP 1.1 prints "Polishing not
-needed" from C whatever ``verbose`` says (``c_stdout_silenced``).
+``sys.stdout`` dropping what is written, because OSQP 1.1 prints "Polishing not needed"
+whatever ``verbose`` says (``osqp_output_silenced``).
 """
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import math
-import os
 import sys
 import threading
 from dataclasses import dataclass
@@ -43,46 +41,35 @@ from numba import njit
 from scipy.linalg import lapack
 
 
-try:
-    _LIBC = ctypes.CDLL(None)       # the C library of this process: its stdout buffer
-except OSError:
-    _LIBC = None
+class _Discard:
+    """A text stream that drops what is written to it."""
+
+    def write(self, text: str) -> int:
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+
 _SILENCE_LOCK = threading.Lock()
 
 
 @contextlib.contextmanager
-def c_stdout_silenced():
-    """File descriptor 1 points at /dev/null inside the block (C-level prints vanish).
+def osqp_output_silenced():
+    """Inside the block, what OSQP prints is dropped.
 
-    C output buffered before the block is flushed to the real stdout first, and what C code
-    printed inside is flushed into /dev/null before the descriptor is restored, so nothing
-    leaks out later. Python's sys.stdout is flushed first for the same reason. Without a
-    file descriptor 1 (or a C library to flush) the block runs as is.
+    OSQP's Python extension prints through ``PySys_WriteStdout``, that is to whatever
+    ``sys.stdout`` is, and version 1.1 does so ("Polishing not needed") whatever its
+    ``verbose`` setting; so ``sys.stdout`` is a discarding stream for the length of a solve
+    (a solve takes microseconds; other threads' prints meanwhile are lost with it).
     """
-    try:
-        sys.stdout.flush()
-    except (AttributeError, OSError, ValueError):
-        pass
     with _SILENCE_LOCK:
+        saved = sys.stdout
+        sys.stdout = _Discard()
         try:
-            saved = os.dup(1)
-        except OSError:
             yield
-            return
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        try:
-            if _LIBC is not None:
-                _LIBC.fflush(None)
-            os.dup2(devnull, 1)
-            try:
-                yield
-            finally:
-                if _LIBC is not None:
-                    _LIBC.fflush(None)
-                os.dup2(saved, 1)
         finally:
-            os.close(devnull)
-            os.close(saved)
+            sys.stdout = saved
 
 
 def solve_qr(stacked: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -165,7 +152,7 @@ class TriangularQP:
         polish: OSQP solution polishing (an active-set refinement; makes the answer exact to
             rounding when the active set is found).
         verbose: let OSQP print (its banner, iterations and polishing notes); off by default,
-            and then nothing it prints reaches stdout (``c_stdout_silenced``).
+            and then nothing it prints reaches stdout (``osqp_output_silenced``).
     """
 
     def __init__(self, n: int, *, increments: bool, eps_abs: float, eps_rel: float,
@@ -230,7 +217,7 @@ class TriangularQP:
             return QPResult(np.full(n, np.nan), False, "singular R", 0, np.nan, np.nan)
         ax = self._constraint_values(r_inv)
         q = -c
-        with contextlib.nullcontext() if self.verbose else c_stdout_silenced():
+        with contextlib.nullcontext() if self.verbose else osqp_output_silenced():
             if self._solver is None:
                 a_mat = sp.csc_matrix((ax, self._rows, self._indptr), shape=(self._rows_total, n))
                 p_mat = sp.identity(n, format="csc")
