@@ -53,8 +53,8 @@ def _state(stamp_ns, positions, velocities=(0.0,) * 4, names=DRIVE_NAMES, effort
 class Loop:
     """Node, probe and plant: ``run(n)`` answers n more states."""
 
-    def __init__(self, context, **params):
-        overrides = [Parameter("diagnostics_period", value=0.1), Parameter("max_trajectory_points", value=1000)]
+    def __init__(self, context, max_points=1000, **params):
+        overrides = [Parameter("diagnostics_period", value=0.1), Parameter("max_trajectory_points", value=max_points)]
         overrides += [Parameter(k, value=v) for k, v in params.items()]
         self.node = ControllerNode(context=context, parameter_overrides=overrides)
         self.probe = rclpy.create_node("probe", context=context)
@@ -216,6 +216,22 @@ def test_malformed_trajectories_are_refused_and_the_running_one_stays(loop):
     loop.run(100)
     assert loop.reaches_the_goal()
     assert loop.counters()["refused_trajectories"] == str(len(bad))
+
+
+def test_a_trajectory_of_1e5_points_is_taken_over_by_a_running_node(ros_context):
+    loop = Loop(ros_context, max_points=200_000)
+    with executor_for(ros_context, loop.node, loop.probe) as executor:
+        loop.start(executor)
+        loop.run(20)
+        n = 100_000                    # 200 s of holding GOAL from t = 0.1 s
+        big = Trajectory(0.1, 0.002, np.tile(GOAL, (n, 1)), np.zeros((n, 3)), np.zeros((n, 3)))
+        loop.trajectories.publish(trajectory_to_msg(big, JointTrajectory, JointTrajectoryPoint, Duration, Time))
+        assert spin_until(executor, lambda: len(loop.node.controller.follower._trajectories) == 2, timeout_sec=30.0)
+        taken = loop.node.controller.follower._trajectories[1]
+        assert taken.num_knots == n and taken.start_time == pytest.approx(0.1)
+        loop.run(60)                   # t = 0.16 s: the new one is in force (a step towards GOAL)
+        assert loop.node.controller.follower._trajectories == [taken]
+        assert loop.counters()["refused_trajectories"] == "0"
 
 
 def test_estop_and_reset_called_repeatedly_during_motion(loop):
