@@ -350,7 +350,8 @@ class Controller:
 
         Args:
             stamp: the state's stamp [s] (sim time): the controller's "now".
-            positions: encoder readings (4,) [rad].
+            positions: encoder readings (4,) [rad]; a NaN entry is a missing reading (three
+                encoders still give the pose, fewer give status ``no_pose``).
             velocities: drive rates (4,) [rad/s]; None or NaN entries when not reported.
 
         Returns:
