@@ -25,7 +25,7 @@ REFUSED_KEYS = ("refused", "dropped", "malformed", "rejected", "internal_errors"
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--bursts", type=int, default=3)
-    parser.add_argument("--duration", type=float, default=25.0, help="sim time of the run [s]")
+    parser.add_argument("--duration", type=float, default=40.0, help="sim time of the run [s]")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="run folder (default: a temporary one)")
     args = parser.parse_args()
@@ -55,6 +55,8 @@ def main() -> int:
         print(f"| {name} | {counters or '-'} |")
     if result.counts.accepted_details:
         print("\naccepted invalid parameters:\n  " + "\n  ".join(result.counts.accepted_details))
+    if result.not_taken:
+        print(f"\nsteps not taken (the run ended first; give a longer --duration): {', '.join(result.not_taken)}")
     died = any(result.silent_after.values())
     print(f"\nnodes that died or fell silent: {'some, see above' if died else 'none'}")
     return 0 if result.exit_code == 0 and not result.counts.accepted_details and not died else 1

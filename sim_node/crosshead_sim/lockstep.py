@@ -31,9 +31,13 @@ DROP_REASONS = ("wrong_length", "wrong_names", "not_finite", "out_of_range", "wr
 MAX_ABS_TORQUE = 1e6
 
 
+def _clip(text: str, limit: int = 40) -> str:
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def preview(values: Sequence, limit: int = 6) -> str:
     """At most ``limit`` entries of a sequence for a message, with the total when longer."""
-    items = [repr(v) for v in list(values[:limit])]
+    items = [_clip(repr(v)) for v in list(values[:limit])]
     more = f", ... ({len(values)} in all)" if len(values) > limit else ""
     return "[" + ", ".join(items) + more + "]"
 

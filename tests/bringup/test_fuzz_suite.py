@@ -12,7 +12,7 @@ from crosshead_bringup.fuzz import PARAMETER_NODES, TOPIC_INPUTS, run_fuzzed_sui
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_every_node_survives_bursts_of_malformed_input(tmp_path):
-    result = run_fuzzed_suite(tmp_path / "run", duration=20.0, bursts=2, seed=3,
+    result = run_fuzzed_suite(tmp_path / "run", duration=40.0, bursts=2, seed=3,
                               large_points=100_000, large_poses=10_000)
     assert result.exit_code == 0, result.stderr[-3000:]
     for topic, *_ in TOPIC_INPUTS:
@@ -21,7 +21,7 @@ def test_every_node_survives_bursts_of_malformed_input(tmp_path):
         assert result.counts.parameter_sets[name] > 20, name
     assert not result.counts.accepted_details, result.counts.accepted_details
     assert len(result.statuses) >= len(PARAMETER_NODES), result.statuses
-    assert len(result.silent_after) == len(PARAMETER_NODES) + 2          # every step was taken
+    assert not result.not_taken, f"the run ended before these steps: {result.not_taken}"
     assert not any(result.silent_after.values()), result.silent_after     # and every node lived on
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     assert not report.get("partial", False)

@@ -307,14 +307,23 @@ class Series:
     values: np.ndarray
 
     @classmethod
-    def from_lists(cls, times: list[float], values: list) -> "Series":
+    def from_lists(cls, times: list[float], values: list, *, unique_times: bool = True) -> "Series":
+        """A series sorted by time (ties keep the bag's order).
+
+        Args:
+            unique_times: keep the first sample of each time only (a re-published state comes
+                twice); False keeps them all (calibration estimates share the log time of the
+                last state when they come after the run's end).
+        """
         if not times:
             return cls(np.zeros(0), np.zeros((0, 0)))
         t = np.asarray(times, dtype=float)
         v = np.asarray(values, dtype=float)
         order = np.argsort(t, kind="stable")
         t, v = t[order], v[order]
-        keep = np.concatenate([[True], np.diff(t) > 0])   # a re-published state comes twice
+        if not unique_times:
+            return cls(t, v)
+        keep = np.concatenate([[True], np.diff(t) > 0])
         return cls(t[keep], v[keep])
 
     def __len__(self) -> int:
@@ -442,7 +451,7 @@ class SuiteSeriesReader:
             applied_torques=Series.from_lists(js_t, js_e),
             commands=Series.from_lists(*self._cmd),
             estimated_pose=Series.from_lists(*self._est),
-            calibration=Series.from_lists(*self._cal),
+            calibration=Series.from_lists(*self._cal, unique_times=False),
             trajectories=list(self._trajectories), diagnostics=list(self._diagnostics),
             topics=dict(topics), skipped=self.skipped)
 

@@ -357,11 +357,11 @@ class SuiteFuzzer:
         described = self._call(node_name, "describe", T["describe"].Request(names=names), spin)
         if described is None:
             return
-        current = self._call(node_name, "get", T["get"].Request(names=names), spin)
-        if current is None:
-            return
         candidates: list[ParameterMsg] = []
-        for name, descriptor, value in zip(names, described.descriptors, current.values):
+        for name, descriptor in zip(names, described.descriptors):
+            # one at a time: a parameter declared without a value makes a whole get call fail
+            got = self._call(node_name, "get", T["get"].Request(names=[name]), spin)
+            value = got.values[0] if got is not None and got.values else ParameterValue(type=descriptor.type)
             for label, bad in bad_parameter_values(descriptor, value):
                 candidates.append(ParameterMsg(name=name, value=bad))
                 answer = self._call(node_name, "set", T["set"].Request(parameters=[candidates[-1]]), spin)
@@ -394,6 +394,7 @@ class FuzzedRun:
             node statuses that published nothing in the seconds after it, and "joint_states"
             if no state came: empty lists mean every node lived on and kept publishing.
         statuses: every node status name seen.
+        not_taken: fuzzing steps the run ended before (its duration was too short for them).
         stderr: the CLI's error output.
         out: the run's output folder.
     """
@@ -403,22 +404,24 @@ class FuzzedRun:
     diagnostics: dict[str, dict[str, str]]
     silent_after: dict[str, list[str]]
     statuses: list[str]
+    not_taken: list[str]
     stderr: str
     out: object
 
 
-def run_fuzzed_suite(out, *, duration: float = 20.0, bursts: int = 3, seed: int = 0,
+def run_fuzzed_suite(out, *, duration: float = 40.0, bursts: int = 3, seed: int = 0,
                      large_points: int = 100_000, large_poses: int = 10_000, extra_args=(),
                      timeout: float = 600.0, alive_within: float = 5.0) -> FuzzedRun:
-    """Start ``crosshead run`` as processes, and while its loop runs fuzz every input: the
-    parameters of each node in turn, then ``bursts`` bursts of every malformed message and
-    of service calls. After each step, every node must publish a fresh /diagnostics status
+    """Start ``crosshead run`` as processes, and while its loop runs fuzz every input: a burst
+    of every malformed message and of service calls, the parameters of each node in turn,
+    then ``bursts - 1`` more bursts. After each step, every node must publish a fresh /diagnostics status
     and joint_states must flow within ``alive_within`` s. Then wait for the run to end.
 
     Args:
         out: the run's output folder (must not hold a bag).
-        duration: sim time of the run [s]: long enough for the fuzzing (about 15-20 s of
-            wall time with the default sizes) to end before the run does.
+        duration: sim time of the run [s]: long enough for the fuzzing (about 20-30 s of
+            wall time with the default sizes) to end before the run does; steps the run
+            ended before are listed in ``not_taken``.
     """
     import os
     import subprocess
@@ -466,6 +469,7 @@ def run_fuzzed_suite(out, *, duration: float = 20.0, bursts: int = 3, seed: int 
                 return
 
     silent_after: dict[str, list[str]] = {}
+    skipped: list[str] = []
 
     def check_alive(step: str) -> None:
         """Which node statuses (and joint_states) stay silent for alive_within s after a step."""
@@ -485,17 +489,17 @@ def run_fuzzed_suite(out, *, duration: float = 20.0, bursts: int = 3, seed: int 
         while (last_state["t"] < 0 or len(seen) < len(PARAMETER_NODES)) and time.monotonic() < deadline \
                 and proc.poll() is None:
             spin(0.1)               # the loop runs and every node has reported once
-        for name in PARAMETER_NODES:
+        steps = [("burst 1", lambda: (fuzzer.publish_burst(spin), fuzzer.call_services(spin)))]
+        steps += [(f"parameters of {name}", lambda name=name: fuzzer.fuzz_parameters(name, spin))
+                  for name in PARAMETER_NODES]
+        steps += [(f"burst {k + 1}", lambda: (fuzzer.publish_burst(spin), fuzzer.call_services(spin)))
+                  for k in range(1, bursts)]
+        for step, action in steps:
             if proc.poll() is not None:
-                break
-            fuzzer.fuzz_parameters(name, spin)
-            check_alive(f"parameters of {name}")
-        for burst in range(bursts):
-            if proc.poll() is not None:
-                break
-            fuzzer.publish_burst(spin)
-            fuzzer.call_services(spin)
-            check_alive(f"burst {burst + 1}")
+                skipped.append(step)
+                continue
+            action()
+            check_alive(step)
         _, err = proc.communicate(timeout=timeout)
     finally:
         if proc.poll() is None:
@@ -505,4 +509,4 @@ def run_fuzzed_suite(out, *, duration: float = 20.0, bursts: int = 3, seed: int 
         node.destroy_node()
         context.try_shutdown()
     return FuzzedRun(proc.returncode, fuzzer.counts, {name: values for name, (_, values) in seen.items()},
-                     silent_after, sorted(seen), err, out)
+                     silent_after, sorted(seen), skipped, err, out)
