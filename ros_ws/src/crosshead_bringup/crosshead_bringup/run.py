@@ -119,31 +119,34 @@ class ChildDied(RuntimeError):
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_SIGINT, EXIT_SIGTERM = 0, 1, 2, 130, 143
 
 
-@contextmanager
-def _stop_signals():
-    """SIGINT and SIGTERM raise RunStopped in the main thread while the block runs; inside
-    ``_ignoring_signals`` they are noted and ignored (the clean-up that follows is bounded)."""
-    def on_signal(signum, _frame):
-        raise RunStopped(signum)
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
+class StopSignals:
+    """Notes SIGINT and SIGTERM while the run goes on; ``check()`` raises RunStopped at a point
+    of the CLI's own choosing. (Raised from the handler, the exception could surface inside
+    an rclpy callback, which turns it into another error.) A second signal while the nodes
+    are being stopped only says that the stop is bounded."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict = {}
+
+    def __enter__(self) -> "StopSignals":
+        self._previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
             signal.signal(sig, handler)
 
+    def _on_signal(self, signum, _frame) -> None:
+        if self.signum is None:
+            self.signum = signum
+        else:
+            print(f"crosshead run: {signal.Signals(signum).name} again; stopping the nodes (bounded), "
+                  "please wait", file=sys.stderr)
 
-@contextmanager
-def _ignoring_signals():
-    def on_signal(signum, _frame):
-        print(f"crosshead run: {signal.Signals(signum).name} while stopping the nodes; "
-              "the stop is bounded, please wait", file=sys.stderr)
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    def check(self) -> None:
+        if self.signum is not None:
+            raise RunStopped(self.signum)
 
 
 @dataclass
@@ -237,35 +240,46 @@ def _finish_report(bag_dir: Path, out: Path, scenario: str, strategy: str, outco
 def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain: int) -> RunOutcome:
     """Run the nodes as processes until the sim ends the run, a child dies, or the CLI is
     stopped; every child is stopped on every way out."""
-    env = ros_environment(domain)
-    sup = Supervisor(out / "logs", env)
-    progress = _Progress(duration)
+    sup = Supervisor(out / "logs", ros_environment(domain))
+    with StopSignals() as stop:
+        return _supervise(sup, nodes, params_file, duration, domain, _Progress(duration), stop)
+
+
+def _start_and_watch(sup: Supervisor, nodes, params_file: Path, duration: float, monitor: "_ClockMonitor",
+                     progress: "_Progress", stop: StopSignals) -> None:
+    """Start the nodes in order and watch them until the sim has ended the run (and the
+    calibration has made its final estimate). Raises ChildDied, RunStopped or RunError."""
+    for spec in nodes:
+        stop.check()
+        if spec.name == "sim_node":
+            # the sim starts the loop: first the controller (and the recorder) must hold
+            # the trajectory, or the controller would join a reference already under way
+            _wait_until_ready(sup, monitor, subscribers=2 if any(n.name == "recorder_node" for n in nodes) else 1)
+        argv = find_executable(spec) + ["--ros-args", "-r", f"__ns:={NAMESPACE}", "-r",
+                                        f"__node:={spec.name}", "--params-file", str(params_file)]
+        sup.start(spec.name, argv)
+    while True:
+        monitor.spin(0.1)
+        progress.draw()
+        exited = dict(sup.exited())
+        if exited.get("sim_node") == 0:
+            progress.sim_time = max(progress.sim_time, duration)
+            progress.done()
+            break
+        for name, code in exited.items():
+            raise ChildDied(name, code)
+    if any(spec.name == "calibration_node" for spec in nodes):
+        _wait_for_final_calibration(sup, monitor)
+
+
+def _supervise(sup: Supervisor, nodes, params_file: Path, duration: float, domain: int, progress: "_Progress",
+               stop: StopSignals) -> RunOutcome:
+    """Run the suite; whatever happens, stop every child and say how the run ended."""
     monitor = None
     outcome = RunOutcome()
     try:
-        with _stop_signals():
-            monitor = _ClockMonitor(domain, progress)
-            for spec in nodes:
-                if spec.name == "sim_node":
-                    # the sim starts the loop: first the controller (and the recorder) must hold
-                    # the trajectory, or the controller would join a reference already under way
-                    _wait_until_ready(sup, monitor,
-                                      subscribers=2 if any(n.name == "recorder_node" for n in nodes) else 1)
-                argv = find_executable(spec) + ["--ros-args", "-r", f"__ns:={NAMESPACE}", "-r",
-                                                f"__node:={spec.name}", "--params-file", str(params_file)]
-                sup.start(spec.name, argv)
-            while True:
-                monitor.spin(0.1)
-                progress.draw()
-                exited = dict(sup.exited())
-                if exited.get("sim_node") == 0:
-                    progress.sim_time = max(progress.sim_time, duration)
-                    progress.done()
-                    break
-                for name, code in exited.items():
-                    raise ChildDied(name, code)
-            if any(spec.name == "calibration_node" for spec in nodes):
-                _wait_for_final_calibration(sup, monitor)
+        monitor = _ClockMonitor(domain, progress, stop)
+        _start_and_watch(sup, nodes, params_file, duration, monitor, progress, stop)
     except ChildDied as exc:
         progress.done()
         print(f"crosshead run: {sup.death_notice(exc.name)}", file=sys.stderr)
@@ -287,10 +301,9 @@ def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain:
               file=sys.stderr)
         outcome = RunOutcome(EXIT_FAILED, f"internal error: {type(exc).__name__}: {exc}")
     finally:
-        with _ignoring_signals():
-            if monitor is not None:
-                monitor.close()
-            recorder_code = _stop_in_order(sup)
+        if monitor is not None:
+            monitor.close()
+        recorder_code = _stop_in_order(sup)
     if recorder_code not in (None, 0):
         outcome.recorder_failed = True
         if outcome.status == EXIT_OK:
@@ -305,11 +318,15 @@ def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain:
 
 
 def _stop_in_order(sup: Supervisor) -> int | None:
-    """The recorder first, while the others still run: it drains what it has queued (it may
-    lag the loop) and closes the bag; then every other child at once. Returns the recorder's
-    exit code (None when it was not started)."""
+    """The drive node first (if it still runs: the drives stop before anything else), then
+    the recorder, while the others still run: it drains what it has queued (it may lag the
+    loop) and closes the bag; then every other child at once. Returns the recorder's exit
+    code (None when it was not started)."""
+    names = [c.name for c in sup.children]
+    if "sim_node" in names:
+        sup.stop("sim_node")
     code = None
-    if any(c.name == "recorder_node" for c in sup.children):
+    if "recorder_node" in names:
         code = sup.stop("recorder_node", timeout=40.0)
     sup.stop_all()
     return code
@@ -357,7 +374,7 @@ class _ClockMonitor:
     """Listens on the run's domain (never holding the loop up): /clock for the progress bar,
     /diagnostics for the calibration node's final estimate."""
 
-    def __init__(self, domain: int, progress: _Progress):
+    def __init__(self, domain: int, progress: _Progress, stop: StopSignals | None = None):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.context import Context
@@ -373,6 +390,7 @@ class _ClockMonitor:
         self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(self._node)
         self.calibration_final = False
+        self._stop = stop
 
         def on_clock(msg):
             progress.sim_time = msg.clock.sec + 1e-9 * msg.clock.nanosec
@@ -389,9 +407,12 @@ class _ClockMonitor:
         return self._node
 
     def spin(self, seconds: float) -> None:
+        """Serve the subscriptions for ``seconds``; raises RunStopped once a stop signal came."""
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            self._executor.spin_once(timeout_sec=max(0.0, end - time.monotonic()))
+            self._executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
+            if self._stop is not None:
+                self._stop.check()
 
     def close(self) -> None:
         self._executor.shutdown()

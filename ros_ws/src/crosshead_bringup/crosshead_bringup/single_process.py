@@ -12,8 +12,8 @@ import time
 import traceback
 
 from .launcher import NodeSpec, private_domain_id
-from .run import (EXIT_FAILED, EXIT_SIGINT, EXIT_SIGTERM, RunOutcome, RunStopped, _ignoring_signals, _Progress,
-                  _stop_signals, is_final_calibration_status)
+from .run import (EXIT_FAILED, EXIT_SIGINT, EXIT_SIGTERM, RunOutcome, RunStopped, StopSignals, _Progress,
+                  is_final_calibration_status)
 from .suite import NAMESPACE
 
 _CLASSES = {
@@ -44,8 +44,8 @@ def run_single_process(nodes: list[NodeSpec], params: dict[str, dict], duration:
     outcome = RunOutcome()
     progress = _Progress(duration)
     final_seen = []
-    try:
-        with _stop_signals():
+    with StopSignals() as stop:
+        try:
             for spec in nodes:
                 cls = getattr(importlib.import_module(spec.module), _CLASSES[spec.name])
                 overrides = [Parameter(k, value=v) for k, v in params[spec.name].items()
@@ -57,6 +57,7 @@ def run_single_process(nodes: list[NodeSpec], params: dict[str, dict], duration:
                 end = time.monotonic() + 0.3
                 while time.monotonic() < end:
                     executor.spin_once(timeout_sec=0.05)
+                    stop.check()
             sim = created[-1]
             watcher = created[0]
             watcher.create_subscription(
@@ -65,6 +66,7 @@ def run_single_process(nodes: list[NodeSpec], params: dict[str, dict], duration:
             loop_start = first_step = None
             while not sim.done.done():
                 executor.spin_once(timeout_sec=0.1)
+                stop.check()
                 if loop_start is None and sim.step > 0:
                     loop_start, first_step = time.monotonic(), sim.step
                 progress.sim_time = sim.step * sim.period
@@ -82,17 +84,21 @@ def run_single_process(nodes: list[NodeSpec], params: dict[str, dict], duration:
                 deadline = time.monotonic() + final_calibration_timeout
                 while not final_seen and time.monotonic() < deadline:
                     executor.spin_once(timeout_sec=0.05)
-    except RunStopped as exc:
-        progress.done()
-        print(f"\ncrosshead run: {'interrupted' if exc.signum == signal.SIGINT else 'terminated'}",
-              file=sys.stderr)
-        outcome = RunOutcome(EXIT_SIGINT if exc.signum == signal.SIGINT else EXIT_SIGTERM, f"stopped by {exc}")
-    except Exception as exc:
-        progress.done()
-        traceback.print_exc()
-        outcome = RunOutcome(EXIT_FAILED, f"internal error: {type(exc).__name__}: {exc}")
-    finally:
-        with _ignoring_signals():
+                    stop.check()
+        except RunStopped as exc:
+            progress.done()
+            print(f"\ncrosshead run: {'interrupted' if exc.signum == signal.SIGINT else 'terminated'}",
+                  file=sys.stderr)
+            outcome = RunOutcome(EXIT_SIGINT if exc.signum == signal.SIGINT else EXIT_SIGTERM, f"stopped by {exc}")
+        except Exception as exc:
+            progress.done()
+            traceback.print_exc()
+            outcome = RunOutcome(EXIT_FAILED, f"internal error: {type(exc).__name__}: {exc}")
+        finally:
+            # a signal from here on only says that the clean-up is bounded
+            sims = [node for node in created if node.get_name() == "sim_node" and node in executor.get_nodes()]
+            for sim_node in sims:
+                executor.remove_node(sim_node)      # the drives stop first: no more steps
             from .recorder_node import RecorderNode, drain
             for node in created:
                 if isinstance(node, RecorderNode):
