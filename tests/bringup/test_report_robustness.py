@@ -190,6 +190,7 @@ def malformed_run(m: Messages):
             (m.joint_state(t, good, names=DRIVES[:3] + ['drive_5']), 'joint names'),
             (m.joint_state(t, good[:3]), 'position length'),
             (m.joint_state(t, [0.1, np.inf, 0.3, 0.4]), 'non-finite position'),
+            (m.joint_state(t, [0.1, -1e308, 0.3, 0.4]), 'position out of range'),
             (m.joint_state(t, good, velocity=[1.0, 2.0]), 'velocity length'),
             (m.joint_state(None, good, sec=1, nanosec=2_000_000_000), 'stamp'),
             (garbage, 'undecodable'),
@@ -207,6 +208,7 @@ def malformed_run(m: Messages):
             (m.pose(t, 0.0, 0.0, 0.0, quaternion=(0.0, 0.0, 0.0, 0.0)), 'orientation'),
             (m.pose(t, 0.0, 0.0, 0.0, quaternion=(0.0, 0.0, np.nan, 1.0)),
              'non-finite orientation'),
+            (m.pose(t, 1e308, 0.0, 0.0), 'position out of range'),
         ],
         'estimated_pose': [  # recorded as another type by someone else's publisher
             (m.string('hello'), 'type std_msgs/msg/String'),
@@ -221,6 +223,7 @@ def malformed_run(m: Messages):
             (m.trajectory(t, reference, times=[0.0, 0.002, 0.002, 0.004, 0.006]),
              'knot spacing'),
             (m.trajectory(t, [[0.0, 0.0, np.nan]] * 5), 'non-finite positions'),
+            (m.trajectory(t, [[1e308, 0.0, 0.0]] * 5), 'positions out of range'),
             (m.trajectory(t, reference, velocities=[[0.0, 0.0]] * 5), 'velocities length'),
             (bad_stamp_trajectory, 'stamp'),
             (garbage, 'undecodable'),

@@ -22,6 +22,7 @@ folder (:mod:`crosshead_bringup.bag_recover`); the bag itself is left as it is, 
 """
 from __future__ import annotations
 
+import math
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from crosshead_controller.messages import KNOT_LIMITS, MAX_DRIVE_ANGLE, MAX_DRIVE_RATE, MAX_EFFORT
 from crosshead_model.geometry import DRIVE_NAMES
 from crosshead_model.trajectory import Trajectory, TrajectoryError
 
@@ -121,8 +123,10 @@ def stamp_seconds(header) -> float:
     return _seconds(header.stamp, "stamp")
 
 
-def _numbers(values, name: str, sizes: tuple[int, ...], *, allow_nan: bool = False) -> np.ndarray:
-    """A 1-D float array of one of ``sizes`` entries; infinity (and NaN unless allowed) refused."""
+def _numbers(values, name: str, sizes: tuple[int, ...], *, allow_nan: bool = False,
+             limit: float = math.inf) -> np.ndarray:
+    """A 1-D float array of one of ``sizes`` entries; infinity (and NaN unless allowed) and
+    magnitudes above ``limit`` refused."""
     try:
         array = np.asarray(values, dtype=float)
     except (TypeError, ValueError, OverflowError):
@@ -133,6 +137,9 @@ def _numbers(values, name: str, sizes: tuple[int, ...], *, allow_nan: bool = Fal
     bad = np.isinf(array) if allow_nan else ~np.isfinite(array)
     if np.any(bad):
         raise MalformedMessage(f"non-finite {name}", f"got {array.tolist()!r:.80}")
+    if np.any(np.abs(array[np.isfinite(array)]) > limit):
+        raise MalformedMessage(f"{name} out of range", f"|value| must be at most {limit:g}, "
+                                                       f"got {array.tolist()!r:.80}")
     return array
 
 
@@ -164,9 +171,9 @@ def joint_state_reading(msg) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]
     """
     t = stamp_seconds(msg.header)
     order = _order(msg.name, DRIVE_NAMES, "joint names")
-    position = _numbers(msg.position, "position", (4,), allow_nan=True)
-    velocity = _numbers(msg.velocity, "velocity", (0, 4), allow_nan=True)
-    effort = _numbers(msg.effort, "effort", (0, 4), allow_nan=True)
+    position = _numbers(msg.position, "position", (4,), allow_nan=True, limit=MAX_DRIVE_ANGLE)
+    velocity = _numbers(msg.velocity, "velocity", (0, 4), allow_nan=True, limit=MAX_DRIVE_RATE)
+    effort = _numbers(msg.effort, "effort", (0, 4), allow_nan=True, limit=MAX_EFFORT)
     missing = np.full(4, np.nan)
     return (t, position[order], velocity[order] if velocity.size else missing,
             effort[order] if effort.size else missing)
@@ -180,7 +187,7 @@ def drive_command(msg) -> tuple[float, np.ndarray]:
     """
     t = stamp_seconds(msg.header)
     order = _order(msg.name, DRIVE_NAMES, "joint names")
-    return t, _numbers(msg.effort, "effort", (4,))[order]
+    return t, _numbers(msg.effort, "effort", (4,), limit=MAX_EFFORT)[order]
 
 
 def pose_reading(msg) -> tuple[float, np.ndarray]:
@@ -194,7 +201,7 @@ def pose_reading(msg) -> tuple[float, np.ndarray]:
     """
     t = stamp_seconds(msg.header)
     position, orientation = msg.pose.position, msg.pose.orientation
-    x, y = _numbers([position.x, position.y], "position", (2,))
+    x, y = _numbers([position.x, position.y], "position", (2,), limit=KNOT_LIMITS["positions"])
     q = _numbers([orientation.x, orientation.y, orientation.z, orientation.w],
                  "orientation", (4,))
     if q[2] == 0.0 and q[3] == 0.0:
@@ -221,6 +228,8 @@ def _knot_array(points, name: str, order: np.ndarray) -> np.ndarray:
         raise MalformedMessage(f"{name} length", f"expected 3 per point, got shape {array.shape}")
     if not np.all(np.isfinite(array)):
         raise MalformedMessage(f"non-finite {name}")
+    if np.any(np.abs(array) > KNOT_LIMITS[name]):
+        raise MalformedMessage(f"{name} out of range", f"|value| must be at most {KNOT_LIMITS[name]:g}")
     return array[:, order]
 
 

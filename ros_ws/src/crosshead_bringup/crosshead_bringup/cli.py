@@ -7,8 +7,8 @@
     crosshead compare [--scenario NAME] [--strategies A B ...] [--out DIR]
     crosshead workspace antibacklash|conditioning [options]   (PNG maps)
 
-Exit codes: 0 success, 1 a run or report failed (the message says why), 2 bad arguments,
-130 interrupted.
+Exit codes: 0 success; 1 a run, recovery or report failed or a node died (the message says
+why); 2 bad arguments; 130 interrupted (SIGINT); 143 terminated (SIGTERM).
 """
 from __future__ import annotations
 
