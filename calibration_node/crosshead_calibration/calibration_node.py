@@ -53,10 +53,11 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from builtin_interfaces.msg import Time
+from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
 from crosshead_model.errors import GeometryError
 from crosshead_model.geometry import DATUM, Geometry, load_robot, save_robot
@@ -78,6 +79,8 @@ ESTIMATE_DEPTH = 100
 FLUSH_TIMEOUT = 3.0
 #: How often unreachable targets are retried and finished solves looked for [s wall].
 RETRY_PERIOD = 0.2
+#: The horizon of a node that will not act on the loop any more (as the sim's HORIZON_NEVER_NS).
+HORIZON_NEVER_NS = (2**31 - 1) * 1_000_000_000 + 999_999_999
 
 
 def _descriptor(spec) -> ParameterDescriptor:
@@ -152,11 +155,16 @@ class CalibrationNode(Node):
         # Per target, every adopted estimate is sent, one call at a time and in order, so the
         # targets see the same sequence however late they come up; clients are made at start
         # so that they are discovered before the first estimate is adopted.
-        self._apply_queue: dict[str, collections.deque[tuple[np.ndarray, float]]] = {}  # (parameters, apply time)
+        # per target: (parameters, apply time [s], closing stamp of the batch [ns])
+        self._apply_queue: dict[str, collections.deque[tuple[np.ndarray, float, int]]] = {}
         self._apply_calls: dict[str, rclpy.task.Future] = {}
         self._apply_status: dict[str, str] = {}
         self._target_clients: dict[str, rclpy.client.Client] = {}
         self._update_targets()
+        # Batches whose decision is not complete yet, by closing stamp: None while solving,
+        # then the targets that have still to answer the apply call (empty: done).
+        self._undecided: dict[int, set[str] | None] = {}
+        self._horizon_ns: int | None = None
 
         self.add_on_set_parameters_callback(self.guard.wrap(self._on_set_parameters, lambda exc, params: (
             SetParametersResult(successful=False, reason=f"internal error checking the parameters: "
@@ -170,6 +178,11 @@ class CalibrationNode(Node):
             self.create_subscription(PoseStamped, "ground_truth/pose", self.guard.wrap(self._on_pose), stream)
         self.estimate_pub = self.create_publisher(Float64MultiArray, "calibration/estimate", ESTIMATE_DEPTH)
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # lockstep: how far the loop may run before this node may change it (a sim with this
+        # node in its horizon_nodes holds later states); latched for a sim that starts later
+        self.horizon_pub = self.create_publisher(Header, "lockstep/horizon", QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self._publish_horizon()
         # Wall-clock timers for reporting and retries only: they decide nothing about the
         # estimate, and must go on (and report) even when /clock stops.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -231,6 +244,7 @@ class CalibrationNode(Node):
         self.monitor.required = int(v["convergence.required"])
         self.pipeline.apply_min_improvement = float(v["apply_min_improvement"])
         self._update_targets()
+        self._publish_horizon()
 
     # -- input -------------------------------------------------------------------------------------
     def _malformed(self, topic: str, exc: InputError) -> None:
@@ -251,6 +265,8 @@ class CalibrationNode(Node):
             return
         if batch is not None:
             self._submit(batch)
+        else:
+            self._publish_horizon()
 
     def _on_pose(self, msg: PoseStamped) -> None:
         self._counts["poses"] += 1
@@ -275,6 +291,8 @@ class CalibrationNode(Node):
 
     # -- solves (worker thread) and their results (in submission order) ---------------------------
     def _submit(self, batch: Batch) -> None:
+        self._undecided[batch.close_ns] = None
+        self._publish_horizon()
         future = self._worker.submit(self.pipeline.process, batch)
         future.add_done_callback(self._wake)
         self._jobs.append((batch, future))
@@ -299,15 +317,21 @@ class CalibrationNode(Node):
                 self._counts["solve_errors"] += 1
                 self.get_logger().error(f"estimation failed: {type(exc).__name__}: {exc}", throttle_duration_sec=5.0)
                 outcome = None
-            if outcome is not None:
-                self._accept(outcome)
+            waiting = self._accept(outcome) if outcome is not None else set()
+            if waiting:
+                self._undecided[batch.close_ns] = waiting
+            else:
+                self._undecided.pop(batch.close_ns, None)
+            self._publish_horizon()
             if batch.final:
                 self.final_done = True
                 self.final_time_s = batch.close_ns * 1e-9
                 self.get_logger().info(f"final solve at t = {self.final_time_s:.3f} s with "
                                        f"{self.estimator.fit_count} fit samples: {self.state}")
 
-    def _accept(self, outcome: SolveOutcome) -> None:
+    def _accept(self, outcome: SolveOutcome) -> set[str]:
+        """Publish a solve's estimate and adopt it if it is better; returns the targets whose
+        answer to the apply call is awaited."""
         result = outcome.result
         self.result, self.holdout, self.last_solve_s = result, outcome.holdout, outcome.solve_s
         self.converged, self.state = outcome.converged, outcome.state
@@ -318,15 +342,14 @@ class CalibrationNode(Node):
         msg.data = [float(x) for x in np.concatenate([result.parameters, result.std])]
         self.estimate_pub.publish(msg)
         self._counts["estimates_published"] += 1
-        if outcome.adopted:
-            self._adopt(outcome)
+        return self._adopt(outcome) if outcome.adopted else set()
 
     def _on_retry_timer(self) -> None:
         self._handle_results()
         self._retry_apply()
 
     # -- applying ------------------------------------------------------------------------------------
-    def _adopt(self, outcome: SolveOutcome) -> None:
+    def _adopt(self, outcome: SolveOutcome) -> set[str]:
         result, holdout = outcome.result, outcome.holdout
         self.current_parameters = result.parameters.copy()
         self._counts["adopted"] += 1
@@ -344,12 +367,33 @@ class CalibrationNode(Node):
                 self.write_calibration(Path(path).expanduser(), result, holdout)
             except OSError as exc:
                 self.get_logger().error(f"cannot write output_file {path}: {exc}")
-        if self.values["apply"]:
-            self._counts["applied"] += 1
-            for name in self.values["target_nodes"]:
-                self._apply_queue[name].append((result.parameters.copy(), apply_time))
-                self._apply_status[name] = "pending"
-            self._retry_apply()
+        if not self.values["apply"]:
+            return set()
+        self._counts["applied"] += 1
+        for name in self.values["target_nodes"]:
+            self._apply_queue[name].append((result.parameters.copy(), apply_time, outcome.batch.close_ns))
+            self._apply_status[name] = "pending"
+        # the loop waits for the targets that are there (one that is not gets it when it comes)
+        waiting = {name for name in self.values["target_nodes"] if self._target_clients[name].service_is_ready()}
+        self._retry_apply()
+        return waiting
+
+    def _publish_horizon(self) -> None:
+        """Publish the lockstep horizon when it changed: the apply time of the earliest batch
+        whose decision is not complete, else of the next batch that can close."""
+        delay_ns = cfg.seconds_to_ns(self.values["apply_delay"])
+        if not self.values["apply"]:
+            horizon = HORIZON_NEVER_NS
+        elif self._undecided:
+            horizon = min(self._undecided) + delay_ns
+        else:
+            close = self.collector.earliest_close_ns()
+            horizon = HORIZON_NEVER_NS if close is None else close + delay_ns
+        if horizon == self._horizon_ns:
+            return
+        self._horizon_ns = horizon
+        self.horizon_pub.publish(Header(stamp=Time(sec=horizon // 1_000_000_000, nanosec=horizon % 1_000_000_000),
+                                        frame_id=self.get_name()))
 
     def _update_targets(self) -> None:
         """A client and a queue per node of target_nodes; queues of nodes no longer listed go."""
@@ -370,7 +414,7 @@ class CalibrationNode(Node):
             if not self._target_clients[name].service_is_ready():
                 self._apply_status[name] = "waiting for the node"
                 continue
-            params, apply_time = queue[0]
+            params, apply_time, _ = queue[0]
             geometry = Geometry.from_vector(params, elbow=self.model.geometry.elbow)
             request = SetParametersAtomically.Request()
             request.parameters = [
@@ -393,7 +437,13 @@ class CalibrationNode(Node):
         except Exception as exc:        # the service went away mid-call: sent again later
             self._apply_status[name] = f"call failed: {exc}"
             return
-        _, apply_time = queue.popleft()
+        _, apply_time, close_ns = queue.popleft()
+        waiting = self._undecided.get(close_ns)
+        if waiting:
+            waiting.discard(name)
+            if not waiting:
+                del self._undecided[close_ns]
+                self._publish_horizon()
         if response.result.successful:
             self._apply_status[name] = f"applied (from t = {apply_time:.3f} s)"
         else:

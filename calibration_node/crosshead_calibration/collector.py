@@ -101,6 +101,14 @@ class SampleCollector:
         """Samples kept since the last batch."""
         return len(self._angles)
 
+    def earliest_close_ns(self) -> int | None:
+        """The earliest stamp at which the next batch can close (None once the final one has):
+        its due time, or, before the first sample, one period after stamp 0 at the soonest."""
+        if self.finished:
+            return None
+        due = self.estimate_period_ns if self._next_due_ns is None else self._next_due_ns
+        return min(due, self.final_time_ns) if self.final_time_ns > 0 else due
+
     def add_state(self, t_ns: int, angles: np.ndarray) -> Batch | None:
         """Take the readings (4,) [rad] (NaN = missing) stamped t_ns; the batch they close, if any.
 

@@ -291,3 +291,72 @@ class RingStats:
         if n == 0:
             return [math.nan for _ in qs]
         return [float(v) for v in np.percentile(self._data[:n], qs)]
+
+
+#: A horizon that never holds the loop (a node that will not act on it any more).
+HORIZON_NEVER_NS = (2**31 - 1) * 1_000_000_000 + 999_999_999
+
+
+@dataclass
+class HorizonGate:
+    """Lockstep with nodes that act on the loop at sim times of their own choosing.
+
+    A node that changes the loop at a sim time it fixes in advance (the calibration applies a
+    geometry at ``geometry_apply_time``) publishes its *horizon* H: states stamped before H
+    may go out, the state stamped H or later must wait until the node has made and delivered
+    its decision and moved H on. The sim holds a stepped state until every listed node's
+    horizon is past its stamp, so that the change lands at the same step however long the
+    decision took: the run is the same on any machine. A node that does not move its horizon
+    on within ``timeout`` s of wall time (dead, or far too slow) is no longer waited for,
+    and the run is then no longer reproducible; ``timeouts`` counts those.
+
+    Attributes:
+        names: the nodes waited for.
+        timeout: wall time a state may be held for one node [s].
+    """
+
+    names: tuple[str, ...]
+    timeout: float
+    horizons: dict[str, int | None] = field(default_factory=dict)
+    ignored: set[str] = field(default_factory=set)
+    held_since: float | None = None
+    holds: int = 0
+    held_wall: float = 0.0
+    timeouts: int = 0
+
+    def __post_init__(self) -> None:
+        self.horizons = {name: None for name in self.names}
+
+    def update(self, name: str, horizon_ns: int) -> bool:
+        """A node's new horizon; False if it is not one of the nodes waited for."""
+        if name not in self.horizons:
+            return False
+        self.horizons[name] = int(horizon_ns)
+        return True
+
+    def blocking(self, stamp_ns: int) -> list[str]:
+        """The nodes that do not (yet) let a state stamped stamp_ns go out."""
+        return [name for name, h in self.horizons.items()
+                if name not in self.ignored and (h is None or stamp_ns >= h)]
+
+    def allows(self, stamp_ns: int, now: float) -> bool:
+        """May the state stamped stamp_ns go out at wall time now? Starts or ends a hold."""
+        if self.blocking(stamp_ns):
+            if self.held_since is None:
+                self.held_since = now
+                self.holds += 1
+            return False
+        if self.held_since is not None:
+            self.held_wall += now - self.held_since
+            self.held_since = None
+        return True
+
+    def expire(self, stamp_ns: int, now: float) -> list[str]:
+        """The nodes that have held a state for longer than ``timeout``: they are no longer
+        waited for (returned once, so that the caller can say so)."""
+        if self.held_since is None or now - self.held_since < self.timeout:
+            return []
+        late = self.blocking(stamp_ns)
+        self.ignored.update(late)
+        self.timeouts += len(late)
+        return late

@@ -52,6 +52,8 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("diagnostics_period", 1.0, "/diagnostics period in wall time [s]", 0.05, 3600.0),
     ParameterSpec("wait_for_subscribers", 0, "publish the first state only once joint_states has this many "
                   "subscribers (controller, calibration, recorder: none of them misses the start)", 0, 1000, True),
+    ParameterSpec("horizon_timeout", 30.0, "lockstep: longest wall time a node of horizon_nodes may hold a "
+                  "state; then it is no longer waited for [s]", 0.01, 86400.0),
     ParameterSpec("start_delay", 0.5, "with wait_for_subscribers: wall time to wait after they are there, so "
                   "a recorder's subscriptions to the other topics come up too [s]", 0.0, 600.0, True),
 )

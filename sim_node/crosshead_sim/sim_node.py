@@ -48,27 +48,27 @@ import numpy as np
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
+from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.duration import Duration as RclpyDuration
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, Header
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from . import settings as cfg
 from .backend import BackendError, BackendSettings, backend_class
 from .guard import CallbackGuard
-from .lockstep import (DROP_REASONS, CommandError, CommandParser, GateAction, LockstepGate, RingStats,
-                       Throttle, Watchdog, format_stamp, stamp_to_ns)
+from .lockstep import (DROP_REASONS, CommandError, CommandParser, GateAction, HorizonGate, LockstepGate,
+                       RingStats, Throttle, Watchdog, format_stamp, stamp_to_ns)
 from .messages import RobotMarkers, StateMessages, diagnostics
 
 #: Free-run: most steps taken in one timer tick to catch up with the wall clock; a longer
@@ -114,7 +114,7 @@ class SimNode(Node):
         # every callback behind the last resort; the parameter and service callbacks answer
         # with a refusal instead of nothing
         for name in ("_on_drive_command", "_on_forward_command", "_on_gate_timer", "_on_tick", "_on_wait_timer",
-                     "publish_diagnostics", "_apply_parameters"):
+                     "_on_horizon", "publish_diagnostics", "_apply_parameters"):
             setattr(self, name, self.guard.wrap(getattr(self, name)))
         self._check_parameters = self.guard.wrap(self._check_parameters, lambda exc, params: SetParametersResult(
             successful=False, reason=f"internal error checking the parameters: {type(exc).__name__}: {exc}"))
@@ -150,6 +150,8 @@ class SimNode(Node):
         self._publish_time = 0.0
         self._diag_wall = time.monotonic()
         self._diag_step = 0
+        self._loop_start: tuple[float, int] | None = None     # (wall time, step) of the first state
+        self.horizon = HorizonGate(self._horizon_nodes(), self.values["horizon_timeout"])
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         # a deep writer history for the per-step streams: a reliable reader that lags (a
@@ -165,6 +167,11 @@ class SimNode(Node):
         if self.mode == "free_run":
             self.create_subscription(Float64MultiArray, "effort_controller/commands",
                                      self._on_forward_command, reliable)
+        elif self.horizon.names:
+            # each node's last horizon, also for a sim that starts after it
+            latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            self.create_subscription(Header, "lockstep/horizon", self._on_horizon, latched)
         # node-private: the controller offers its own reset (of an estop) in the namespace
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -193,13 +200,44 @@ class SimNode(Node):
 
     def _begin(self) -> None:
         """Publish the first state and start the loop (lockstep gate or free-run ticks)."""
-        self._publish_current()
+        self._loop_start = (time.monotonic(), self.step)
         if self.mode == "lockstep":
-            self.gate.published(self._stamp(), time.monotonic())
             self._gate_timer = self.create_timer(self._gate_check_period(), self._on_gate_timer,
                                                  clock=self._steady)
+            self._release()
         else:
+            self._publish_current()
             self._start_free_run()
+
+    def _horizon_nodes(self) -> tuple[str, ...]:
+        """The ``horizon_nodes`` parameter (a string array, declared by type: unset = none)."""
+        self.declare_parameter("horizon_nodes", Parameter.Type.STRING_ARRAY, ParameterDescriptor(
+            description="lockstep: nodes whose lockstep/horizon the sim waits for before it publishes a state "
+                        "(a node that acts on the loop at sim times it fixes in advance, such as an applying "
+                        "calibration); empty = none", read_only=True))
+        try:
+            value = self.get_parameter("horizon_nodes").value
+        except ParameterUninitializedException:
+            return ()
+        return tuple(str(v) for v in (value or ()))
+
+    def _release(self) -> None:
+        """Lockstep: publish the stepped state unless a horizon node holds it (then the
+        horizon callback or the gate timer releases it later)."""
+        if not self.horizon.allows(self._stamp(), time.monotonic()):
+            return
+        self._publish_current()
+        if not self._check_duration():
+            self.gate.published(self._stamp(), time.monotonic())
+
+    @property
+    def _held(self) -> bool:
+        return self.horizon.held_since is not None
+
+    def _on_horizon(self, msg: Header) -> None:
+        horizon_ns = stamp_to_ns(msg.stamp.sec, msg.stamp.nanosec)
+        if self.horizon.update(msg.frame_id, horizon_ns) and self._held and self.state == RUNNING:
+            self._release()
 
     def _on_wait_timer(self) -> None:
         """Hold the start until the state's subscribers are there (then start_delay more)."""
@@ -343,8 +381,9 @@ class SimNode(Node):
             self._markers.fill(t_ns, *points)
             self.pub_markers.publish(self._markers.array)
 
-    def _advance(self, torques: np.ndarray) -> bool:
-        """Apply torques over one period, publish the new state; False when the loop stopped."""
+    def _advance(self, torques: np.ndarray, *, publish: bool = True) -> bool:
+        """Apply torques over one period and publish the new state (lockstep leaves that to
+        ``_release``); False when the loop stopped."""
         try:
             clipped = self.backend.write(self._stamp() * 1e-9, self.period, torques)
         except BackendError as exc:
@@ -354,6 +393,8 @@ class SimNode(Node):
             self.saturated_steps += 1
             self.saturated_samples += int(clipped.sum())
         self.step += 1
+        if not publish:
+            return True
         self._publish_current()
         return not self._check_duration()
 
@@ -412,10 +453,10 @@ class SimNode(Node):
             return
         if self.mode == "lockstep":
             self.round_trip.add(time.perf_counter() - self._publish_time)
-            advanced = self._advance(torques)      # should it raise, the gate still waits for this stamp
+            advanced = self._advance(torques, publish=False)   # should it raise, the gate still waits
             self.gate.answered()
             if advanced:
-                self.gate.published(self._stamp(), time.monotonic())
+                self._release()
         else:
             # free-run holds a command from its arrival; a stamp after the current state's
             # (or before 0) answers no state the sim published
@@ -441,6 +482,15 @@ class SimNode(Node):
         if self.state != RUNNING:
             return
         now = time.monotonic()
+        if self._held:
+            late = self.horizon.expire(self._stamp(), now)
+            if late:
+                self.get_logger().warning(
+                    f"{', '.join(late)} held the state {format_stamp(self._stamp())} for more than "
+                    f"horizon_timeout = {self.values['horizon_timeout']} s; no longer waiting for "
+                    f"{'it' if len(late) == 1 else 'them'}: this run is not reproducible")
+                self._release()
+            return
         action = self.gate.poll(now)
         if action == GateAction.REPUBLISH:
             ok, _ = self.throttle.ready("republish", now)
@@ -538,10 +588,17 @@ class SimNode(Node):
         for reason, count in self.dropped.items():
             values[f"dropped.{reason}"] = count
         values["dropped_total"] = sum(self.dropped.values())
+        if self._loop_start is not None and now > self._loop_start[0]:
+            # the whole run's real-time factor (rtf above is since the last status)
+            values["loop_rtf"] = (self.step - self._loop_start[1]) * self.period / (now - self._loop_start[0])
         if self.mode == "lockstep":
             p50, p99 = self.round_trip.percentiles(50, 99)
             values.update({"republishes": self.gate.republishes, "waiting_for": format_stamp(self._stamp()),
                            "round_trip_us_p50": p50 * 1e6, "round_trip_us_p99": p99 * 1e6})
+            if self.horizon.names:
+                values.update({"horizon_holds": self.horizon.holds, "horizon_held_s": self.horizon.held_wall,
+                               "horizon_timeouts": self.horizon.timeouts,
+                               "holding_for": ", ".join(self.horizon.blocking(self._stamp())) if self._held else ""})
         else:
             p50, p99 = self.tick_interval.percentiles(50, 99)
             values.update({"watchdog_trips": self.watchdog.trips, "watchdog_active": self.watchdog.tripped,

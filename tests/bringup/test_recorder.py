@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import rclpy
 import pytest
 import yaml
 
@@ -694,6 +695,9 @@ BAD_PARAMETERS = [
     ('queue_depth', 2.5, 'expected an integer in 1 .. 100000, got 2.5'),
     ('queue_depth', 100001, 'got 100001'),
     ('diagnostics_period', 0.05, 'expected a double in 0.1 .. 60.0, got 0.05'),
+    ('lockstep_lag', -0.5, 'expected a double in 0.0 .. 3600.0, got -0.5'),
+    ('lockstep_lag', float('nan'), 'got nan'),
+    ('horizon_topic', 7, 'expected a string, got 7'),
     ('max_message_size', 0, 'expected an integer in 1 .. 1073741824, got 0'),
     ('max_message_size', 1.5, 'got 1.5'),
 ]
@@ -874,3 +878,47 @@ def test_large_messages_and_unknown_types_do_not_stop_the_recorder(
     assert [list(deserialize_message(data, Float64MultiArray).data)
             for data in stored['/arrays']] == [list(m.data) for m in small]
     assert '/chat' not in stored
+
+
+def test_recorder_horizon_follows_the_recorded_stamps_and_lets_go_at_close(tmp_path, ros_domain_id):
+    """With lockstep_lag, lockstep/horizon is never more than the lag past the newest recorded
+    joint_states stamp and follows it; closing the bag releases every loop."""
+    from builtin_interfaces.msg import Time
+    from rclpy.parameter import Parameter
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Header
+
+    from crosshead_bringup.recorder_node import HORIZON_NEVER_NS, RecorderNode
+
+    lag = 500_000_000
+    with ros_helpers.ros_context(ros_domain_id) as context:
+        node = RecorderNode(context=context, parameter_overrides=[
+            Parameter('output', value=str(tmp_path / 'b')), Parameter('lockstep_lag', value=0.5),
+            Parameter('topics', value=['/joint_states'])])
+        probe = rclpy.create_node('probe', context=context)
+        horizons = []
+        probe.create_subscription(Header, 'lockstep/horizon', lambda m: horizons.append(
+            m.stamp.sec * 10**9 + m.stamp.nanosec), QoSProfile(
+                depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        pub = probe.create_publisher(JointState, 'joint_states',
+                                     QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE))
+        with ros_helpers.executor_for(context, probe) as executor:
+            executor.add_node(node)
+            assert ros_helpers.spin_until(executor, lambda: horizons and pub.get_subscription_count(), 10.0)
+            assert horizons == [lag]                           # nothing recorded yet: the lag from 0
+            stamps = [k * 2_000_000 for k in range(800)]       # 1.6 s of states
+            for stamp in stamps:
+                msg = JointState(name=['drive_1'], position=[0.0])
+                msg.header.stamp = Time(sec=stamp // 10**9, nanosec=stamp % 10**9)
+                pub.publish(msg)
+                executor.spin_once(timeout_sec=0.0)
+            assert ros_helpers.spin_until(executor, lambda: node.writer.message_count == len(stamps), 10.0)
+            ros_helpers.spin_until(executor, lambda: False, 0.2)
+            assert horizons == sorted(horizons)
+            assert all(b - a >= lag // 10 for a, b in zip(horizons, horizons[1:]))
+            assert stamps[-1] + lag - lag // 10 < horizons[-1] <= stamps[-1] + lag
+            node.close()
+            assert ros_helpers.spin_until(executor, lambda: horizons[-1] == HORIZON_NEVER_NS, 5.0)
+            executor.remove_node(node)
+        node.destroy_node()

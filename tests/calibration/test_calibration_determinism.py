@@ -14,7 +14,9 @@ import pytest
 from rclpy.parameter import Parameter
 
 from crosshead_model.plant import load_plant
-from crosshead_calibration.calibration_node import CalibrationNode
+from rcl_interfaces.msg import SetParametersResult
+
+from crosshead_calibration.calibration_node import HORIZON_NEVER_NS, CalibrationNode
 from crosshead_calibration.estimator import CalibrationEstimator
 from crosshead_calibration.sampling import encoder_samples
 
@@ -49,6 +51,10 @@ def calibrate(messages, final_time, *, slow):
         controller = FakeTarget("controller_node", context)
         planner = FakeTarget("planner_node", context)
         probe = Probe(context)
+        # the lockstep horizon the node showed when each call reached the controller
+        horizons_at_call = []
+        controller.node.add_on_set_parameters_callback(
+            lambda params: horizons_at_call.append(node._horizon_ns) or SetParametersResult(successful=True))
         queued = []
         submit = node._submit
 
@@ -68,6 +74,11 @@ def calibrate(messages, final_time, *, slow):
         estimates = [tuple(m.data) for m in probe.estimates]
         calls = {name: [{k: (tuple(v) if isinstance(v, list) else v) for k, v in call.items()} for call in target.calls]
                  for name, target in (("controller", controller), ("planner", planner))}
+        apply_ns = [round(call["geometry_apply_time"] * 1e9) for call in calls["controller"]]
+        # no state stamped at or after an apply time could go out before the controller had it
+        assert all(h <= a for h, a in zip(horizons_at_call, apply_ns)), (horizons_at_call, apply_ns)
+        assert len(horizons_at_call) == len(apply_ns)
+        assert node._horizon_ns == HORIZON_NEVER_NS           # after the final solve: holds nothing
         return estimates, calls, node.counters, values, max(queued, default=0)
 
 

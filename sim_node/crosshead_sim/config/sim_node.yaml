@@ -23,3 +23,6 @@
     wait_for_subscribers: 0
     # with wait_for_subscribers: wall time to wait after they are there [s]
     start_delay: 0.5
+    # lockstep: the longest wall time a node of horizon_nodes may hold a state [s]
+    # (horizon_nodes, a string array, is unset by default: the sim waits for no node)
+    horizon_timeout: 30.0

@@ -37,6 +37,7 @@ import dataclasses
 import datetime
 import importlib
 import signal
+import struct
 import sys
 import threading
 import time
@@ -63,6 +64,20 @@ from crosshead_bringup.message_definitions import MessageDefinitionError
 
 NODE_NAME = 'recorder_node'
 DIAGNOSTICS_TOPIC = '/diagnostics'
+
+
+#: A horizon that holds no loop (the sim's HORIZON_NEVER_NS).
+HORIZON_NEVER_NS = (2**31 - 1) * 1_000_000_000 + 999_999_999
+
+
+def header_stamp_ns(data: bytes) -> int | None:
+    """The header stamp [ns] of a serialized message whose first field is a std_msgs/Header
+    (JointState, PoseStamped, ...): after the 4-byte CDR encapsulation, int32 sec and uint32
+    nanosec. None for data too short to hold one."""
+    if len(data) < 12:
+        return None
+    sec, nanosec = struct.unpack_from('<iI' if data[1] & 1 else '>iI', data, 4)
+    return sec * 1_000_000_000 + nanosec
 
 
 class RecorderConfigError(ValueError):
@@ -192,6 +207,9 @@ class RecorderNode(Node):
         self._include_hidden = values['include_hidden_topics']
         self._queue_depth = values['queue_depth']
         self._max_message_size = values['max_message_size']
+        self._lag_ns = int(round(values['lockstep_lag'] * 1e9))
+        self._horizon_topic = self.resolve_topic_name(values['horizon_topic'])
+        self._horizon_ns: int | None = None
         try:
             self.writer = BagWriter(output, chunk_size=values['chunk_size'],
                                     compression=values['compression'],
@@ -217,6 +235,13 @@ class RecorderNode(Node):
         from diagnostic_msgs.msg import DiagnosticArray
         self._diagnostics_publisher = self.create_publisher(
             DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self._horizon_publisher = None
+        if self._lag_ns > 0:
+            from std_msgs.msg import Header
+            self._horizon_publisher = self.create_publisher(Header, 'lockstep/horizon', QoSProfile(
+                depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL))
+            self._publish_horizon(self._lag_ns)
         # Timers on the steady clock: with use_sim_time the node clock stands still until the
         # first /clock, and discovery must run before that to catch the run's first messages.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -383,6 +408,19 @@ class RecorderNode(Node):
                 f'({self._max_message_size} bytes)', throttle_duration_sec=5.0)
             return
         self.writer.write(topic, data, self.get_clock().now().nanoseconds)
+        if self._horizon_publisher is not None and topic == self._horizon_topic:
+            stamp = header_stamp_ns(data)
+            # in steps of a tenth of the lag: the horizon need not follow every message
+            if stamp is not None and stamp + self._lag_ns >= self._horizon_ns + self._lag_ns // 10:
+                self._publish_horizon(stamp + self._lag_ns)
+
+    def _publish_horizon(self, horizon_ns: int) -> None:
+        from std_msgs.msg import Header
+        from builtin_interfaces.msg import Time
+        self._horizon_ns = horizon_ns
+        self._horizon_publisher.publish(Header(
+            stamp=Time(sec=horizon_ns // 1_000_000_000, nanosec=horizon_ns % 1_000_000_000),
+            frame_id=self.get_name()))
 
     def _on_message_lost(self, topic: str, info) -> None:
         self.writer.count_lost(topic, int(getattr(info, 'total_count_change', 1)))
@@ -464,6 +502,8 @@ class RecorderNode(Node):
                 self.destroy_timer(timer)
         for subscription in self._subscriptions_by_topic.values():
             self.destroy_subscription(subscription)
+        if self._horizon_publisher is not None:
+            self._publish_horizon(HORIZON_NEVER_NS)     # recording no more: hold no loop
         self.writer.close()
         self.get_logger().info(
             f'bag {self.writer.bag_dir} closed: {self.writer.message_count} message(s) on '

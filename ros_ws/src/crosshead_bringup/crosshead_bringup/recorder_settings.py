@@ -35,6 +35,12 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec('queue_depth', 2000, 'history depth of each subscription', 1, 100000, True),
     ParameterSpec('diagnostics_period', 1.0, 'period of the /diagnostics status [s]', 0.1, 60.0,
                   True),
+    ParameterSpec('lockstep_lag', 0.0, 'lockstep: publish lockstep/horizon = the stamp of the last '
+                  'recorded message of horizon_topic plus this, so that a sim waiting for this node '
+                  '(its horizon_nodes) never runs further ahead and no writer history overflows '
+                  'before the recorder has the message; 0 = publish no horizon [s]', 0.0, 3600.0, True),
+    ParameterSpec('horizon_topic', 'joint_states', 'with lockstep_lag: the stamped topic whose '
+                  'recorded stamps the horizon follows', read_only=True),
     ParameterSpec('max_message_size', 64 << 20, 'a serialized message larger than this is not '
                   'recorded, only counted [bytes]', 1, 1 << 30, True),
 )

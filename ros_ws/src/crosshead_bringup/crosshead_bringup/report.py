@@ -250,7 +250,7 @@ def write_report(bag_dir: str | Path, out_dir: str | Path | None = None, *, scen
     run = bag_run(bag, nominal, float(end) if end is not None else None)
     m = metrics(run, nominal)
     sim = _latest_diagnostics(bag, "sim")
-    rtf = _float(sim, "rtf", "real_time_factor")
+    rtf = _float(sim, "loop_rtf", "rtf")     # the whole run's, else the last status's
     if rtf is not None:
         m["loop"]["rtf"] = rtf
     missed = _float(sim, "republishes")   # states whose command did not come in time

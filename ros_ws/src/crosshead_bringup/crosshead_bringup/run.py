@@ -185,11 +185,9 @@ def run_suite(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     params = node_parameters(settings, strategy=strategy, seed=args.seed, duration=duration,
                              bag_dir=str(bag_dir), plant_file=args.plant, robot_file=args.robot,
-                             calibration_output=str(out / "calibrated_robot.yaml"))
-    nodes = [n for n in NODES if not (args.no_calibration and n.name == "calibration_node")]
-    if args.no_calibration:
-        params.pop("calibration_node")
-        params["sim_node"]["wait_for_subscribers"] = 2
+                             calibration_output=str(out / "calibrated_robot.yaml"),
+                             calibration=not args.no_calibration)
+    nodes = [n for n in NODES if n.name in params]
     params_file = out / "params.yaml"
     write_params_file(params_file, params)
     (out / "run.yaml").write_text(yaml.safe_dump({

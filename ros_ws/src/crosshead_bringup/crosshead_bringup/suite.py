@@ -68,21 +68,40 @@ SCENARIOS: dict[str, ScenarioSettings] = {s.name: s for s in (
 
 def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, duration: float,
                     bag_dir: str, plant_file: str = "", robot_file: str = "",
-                    calibration_output: str = "") -> dict[str, dict[str, Any]]:
-    """Parameters per node name for one run (``use_sim_time`` everywhere)."""
+                    calibration_output: str = "", calibration: bool = True) -> dict[str, dict[str, Any]]:
+    """Parameters per node name for one run (``use_sim_time`` everywhere).
+
+    Args:
+        calibration: start the calibration node.
+
+    The sim waits for the lockstep horizons of the recorder (so that it never runs so far
+    ahead that a writer history overflows before the bag has the message) and, when it
+    applies its estimate during the run, of the calibration node (so that the estimate lands
+    at the same step in every run): the run is the same on any machine, however loaded.
+    """
     common = {"use_sim_time": True}
     model = {"robot_file": robot_file} if robot_file else {}
     controller = {**common, **model, "strategy": strategy, "period": settings.period}
     controller.update(settings.controller if strategy == settings.strategy else {})
-    return {
+    sim = {**common, "mode": "lockstep", "period": settings.period, "seed": seed,
+           "plant_file": plant_file, "duration": duration,
+           # the first state waits for the controller, the recorder and the calibration
+           "wait_for_subscribers": 3 if calibration else 2}
+    params = {
         # a chunk closed every second at least: a killed recorder loses at most that much
-        "recorder_node": {**common, "output": bag_dir, "flush_period": 1.0},
+        # and never more than 1 s of sim time behind the loop (the writers keep 4 s)
+        "recorder_node": {**common, "output": bag_dir, "flush_period": 1.0, "lockstep_lag": 1.0},
         # the final solve, with every sample, once the run's last state has been taken
         "calibration_node": {**common, "apply": settings.calibration_apply, "final_time": duration,
                              **({"output_file": calibration_output} if calibration_output else {})},
         "planner_node": {**common, **model, "scenario": settings.planner_scenario,
                          "start_time": settings.start_time, "period": settings.period, **settings.planner},
         "controller_node": controller,
-        "sim_node": {**common, "mode": "lockstep", "period": settings.period, "seed": seed,
-                     "plant_file": plant_file, "duration": duration, "wait_for_subscribers": 3},
+        "sim_node": sim,
     }
+    sim["horizon_nodes"] = ["recorder_node"]
+    if not calibration:
+        del params["calibration_node"]
+    elif settings.calibration_apply:
+        sim["horizon_nodes"].append("calibration_node")
+    return params
