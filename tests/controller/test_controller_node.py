@@ -1,9 +1,8 @@
 """The controller node in-process: one answer per joint state with its stamp, bad input
 counted, parameters validated, estop and reset, trajectory following through messages.
 
-Every test has its own rclpy Context on a domain id of this suite's range (30-39).
+Every test has its own rclpy Context on a domain of its own (ros_helpers.next_domain_id).
 """
-import itertools
 import math
 
 import numpy as np
@@ -24,14 +23,13 @@ from crosshead_model.kinematics import drive_angles
 from crosshead_model.plant import load_plant
 from crosshead_model.trajectory import Trajectory
 from crosshead_sim.plant_simulator import PlantSimulator
-from ros_helpers import executor_for, ros_context, spin_until
+from ros_helpers import executor_for, next_domain_id, ros_context, spin_until
 
-DOMAINS = itertools.cycle(range(30, 37))
 
 
 @pytest.fixture
 def ctx():
-    with ros_context(next(DOMAINS)) as context:
+    with ros_context(next_domain_id()) as context:
         yield context
 
 

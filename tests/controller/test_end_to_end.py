@@ -20,9 +20,10 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from controller_helpers import circle_trajectory
 from crosshead_controller.messages import trajectory_to_msg
-from ros_helpers import executor_for, ros_context, ros_env, spin_until
+from ros_helpers import executor_for, next_domain_id, ros_context, ros_env, spin_until
 
-DOMAIN = 38
+#: one domain for this module's two tests, drawn like every other test's
+DOMAIN = next_domain_id()
 BIN = Path(sys.executable).parent
 
 

@@ -1,5 +1,4 @@
 """Planner node in-process: latched trajectory, path requests, parameters, diagnostics."""
-import itertools
 import math
 import re
 
@@ -15,18 +14,17 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
-from ros_helpers import executor_for, ros_context, spin_until  # noqa: E402
+from ros_helpers import executor_for, next_domain_id, ros_context, spin_until  # noqa: E402
 
 from crosshead_planner.planner_node import PlannerNode  # noqa: E402
 
 # this module's domain ids (the planner's share of the suite's range)
-_DOMAINS = itertools.cycle(range(20, 30))
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 @pytest.fixture
 def context():
-    with ros_context(next(_DOMAINS)) as ctx:
+    with ros_context(next_domain_id()) as ctx:
         yield ctx
 
 

@@ -1,6 +1,5 @@
 """The sim node in-process: topics on sim time, the lockstep protocol, bad input, free-run watchdog,
-parameters, reset and faults. Each test has its own rclpy Context on a domain in 10..19."""
-import itertools
+parameters, reset and faults. Each test has its own rclpy Context on a domain of its own (ros_helpers.next_domain_id)."""
 from pathlib import Path
 import math
 import time
@@ -31,12 +30,11 @@ from crosshead_sim.torque_driver import TorqueDriver
 
 TS_NS = 2_000_000
 NAMES = ["drive_1", "drive_2", "drive_3", "drive_4"]
-_DOMAINS = itertools.cycle(range(10, 18))     # 18 and 19: test_sim_two_process.py
 
 
 @pytest.fixture
 def ctx():
-    with ros_helpers.ros_context(next(_DOMAINS)) as context:
+    with ros_helpers.ros_context(ros_helpers.next_domain_id()) as context:
         yield context
 
 
