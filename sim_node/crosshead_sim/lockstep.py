@@ -323,13 +323,20 @@ class HorizonGate:
     holds: int = 0
     held_wall: float = 0.0
     timeouts: int = 0
+    refused: int = 0
 
     def __post_init__(self) -> None:
         self.horizons = {name: None for name in self.names}
 
     def update(self, name: str, horizon_ns: int) -> bool:
-        """A node's new horizon; False if it is not one of the nodes waited for."""
+        """A node's new horizon; False if it is not one of the nodes waited for, or if it
+        goes back (a horizon only moves on: one that went back would hold the loop for
+        nothing, and comes from a confused or foreign publisher)."""
         if name not in self.horizons:
+            return False
+        previous = self.horizons[name]
+        if previous is not None and horizon_ns < previous:
+            self.refused += 1
             return False
         self.horizons[name] = int(horizon_ns)
         return True

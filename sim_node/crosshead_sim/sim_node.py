@@ -597,7 +597,7 @@ class SimNode(Node):
                            "round_trip_us_p50": p50 * 1e6, "round_trip_us_p99": p99 * 1e6})
             if self.horizon.names:
                 values.update({"horizon_holds": self.horizon.holds, "horizon_held_s": self.horizon.held_wall,
-                               "horizon_timeouts": self.horizon.timeouts,
+                               "horizon_timeouts": self.horizon.timeouts, "horizons_refused": self.horizon.refused,
                                "holding_for": ", ".join(self.horizon.blocking(self._stamp())) if self._held else ""})
         else:
             p50, p99 = self.tick_interval.percentiles(50, 99)

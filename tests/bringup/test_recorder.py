@@ -918,6 +918,15 @@ def test_recorder_horizon_follows_the_recorded_stamps_and_lets_go_at_close(tmp_p
             assert horizons == sorted(horizons)
             assert all(b - a >= lag // 10 for a, b in zip(horizons, horizons[1:]))
             assert stamps[-1] + lag - lag // 10 < horizons[-1] <= stamps[-1] + lag
+            # a stamp at or past the horizon is not the waiting sim's: it moves nothing
+            count = len(horizons)
+            for stamp in (horizons[-1], 2**31 * 10**9):
+                msg = JointState(name=['drive_1'], position=[0.0])
+                msg.header.stamp = Time(sec=stamp // 10**9 % 2**31, nanosec=stamp % 10**9)
+                pub.publish(msg)
+            assert ros_helpers.spin_until(executor, lambda: node.writer.message_count == len(stamps) + 2, 10.0)
+            ros_helpers.spin_until(executor, lambda: False, 0.2)
+            assert len(horizons) == count
             node.close()
             assert ros_helpers.spin_until(executor, lambda: horizons[-1] == HORIZON_NEVER_NS, 5.0)
             executor.remove_node(node)

@@ -119,3 +119,10 @@ def test_other_nodes_horizons_do_not_hold_the_sim(ros_context):
         assert spin_until(ex, lambda: probe.stamps[-1:] == [7 * TS_NS], 10.0)
         _spin_for(ex, 0.3)
         assert len(probe.stamps) == 8
+
+
+def test_a_horizon_never_goes_back():
+    gate = HorizonGate(("a",), timeout=1.0)
+    gate.update("a", 100)
+    assert not gate.update("a", 50) and gate.refused == 1     # a step back would hold for nothing
+    assert gate.allows(99, now=0.0)

@@ -29,7 +29,7 @@ from nav_msgs.msg import Path
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, ParameterValue
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, Header
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from .suite import NAMESPACE
@@ -189,6 +189,15 @@ def poses(rng: random.Random) -> Iterator[tuple[str, PoseStamped]]:
         yield label, msg
 
 
+def horizons(rng: random.Random) -> Iterator[tuple[str, Header]]:
+    """lockstep/horizon messages the sim must not be held by: horizons going back for the
+    nodes it waits for, and horizons of nodes it does not wait for."""
+    for name in ("recorder_node", "calibration_node"):
+        yield f"{name} going back", Header(stamp=_time(0, 1), frame_id=name)
+    for name in ("", "someone_else", "r" * 10_000):
+        yield f"node {name[:12]!r}", Header(stamp=_time(0, 0), frame_id=name)
+
+
 # -- parameters ---------------------------------------------------------------------------------
 def _value(kind: int, value) -> ParameterValue:
     v = ParameterValue(type=kind)
@@ -262,7 +271,10 @@ TOPIC_INPUTS: tuple[tuple[str, type, Callable, str], ...] = (
     ("trajectory", JointTrajectory, trajectories, "controller_node"),
     ("path_request", Path, path_requests, "planner_node"),
     ("ground_truth/pose", PoseStamped, poses, "calibration_node (external), reports"),
+    ("lockstep/horizon", Header, horizons, "sim_node"),
 )
+#: Topics read with transient-local QoS: a volatile publisher would not be matched.
+LATCHED_TOPICS = ("trajectory", "lockstep/horizon")
 #: Services the suite offers (std_srvs/Trigger), called repeatedly during motion.
 SERVICE_INPUTS = ("estop", "reset", "sim_node/reset")
 #: Nodes whose parameters are fuzzed.
@@ -292,7 +304,7 @@ class SuiteFuzzer:
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self._publishers = {topic: node.create_publisher(kind, f"{namespace}/{topic}",
-                                                        latched if topic == "trajectory" else reliable)
+                                                        latched if topic in LATCHED_TOPICS else reliable)
                             for topic, kind, _, _ in TOPIC_INPUTS}
         self._services = {name: node.create_client(Trigger, f"{namespace}/{name}") for name in SERVICE_INPUTS}
         self._trigger = Trigger

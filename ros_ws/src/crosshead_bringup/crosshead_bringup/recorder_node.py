@@ -410,14 +410,17 @@ class RecorderNode(Node):
         self.writer.write(topic, data, self.get_clock().now().nanoseconds)
         if self._horizon_publisher is not None and topic == self._horizon_topic:
             stamp = header_stamp_ns(data)
-            # in steps of a tenth of the lag: the horizon need not follow every message
-            if stamp is not None and stamp + self._lag_ns >= self._horizon_ns + self._lag_ns // 10:
+            # A sim waiting for this horizon publishes nothing stamped at or past it, so such
+            # a stamp is someone else's and moves nothing. The horizon follows in steps of a
+            # tenth of the lag: it need not follow every message.
+            if (stamp is not None and stamp < self._horizon_ns
+                    and stamp + self._lag_ns >= self._horizon_ns + self._lag_ns // 10):
                 self._publish_horizon(stamp + self._lag_ns)
 
     def _publish_horizon(self, horizon_ns: int) -> None:
         from std_msgs.msg import Header
         from builtin_interfaces.msg import Time
-        self._horizon_ns = horizon_ns
+        self._horizon_ns = horizon_ns = min(horizon_ns, HORIZON_NEVER_NS)
         self._horizon_publisher.publish(Header(
             stamp=Time(sec=horizon_ns // 1_000_000_000, nanosec=horizon_ns % 1_000_000_000),
             frame_id=self.get_name()))
