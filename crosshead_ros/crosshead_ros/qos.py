@@ -1,0 +1,29 @@
+"""The suite's QoS profiles, one definition each (README "Topics")."""
+from __future__ import annotations
+
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+#: Writer history of the per-step streams: 4 s at 500 Hz. A reliable reader that lags (a
+#: recorder) loses nothing until it is this far behind.
+STREAM_DEPTH = 2000
+
+
+def stream() -> QoSProfile:
+    """The per-step streams (joint_states, drive_commands, ground truth, estimated pose)."""
+    return QoSProfile(depth=STREAM_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def reliable(depth: int = 10) -> QoSProfile:
+    """Commands, requests, diagnostics, markers."""
+    return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def latched(depth: int = 1) -> QoSProfile:
+    """What a late subscriber must still get (trajectory, planned path, lockstep horizon)."""
+    return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def clock() -> QoSProfile:
+    """/clock: best effort, the latest only, as ROS' clock subscribers expect."""
+    return QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
