@@ -63,6 +63,7 @@ def run_node(factory: Callable[[], object], name: str, args=None, *,
         The exit code.
     """
     import rclpy
+    from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
 
@@ -78,7 +79,11 @@ def run_node(factory: Callable[[], object], name: str, args=None, *,
     node = executor = None
     code = EXIT_OK
     try:
-        node = factory()
+        try:
+            node = factory()
+        except ParameterException as exc:
+            # one of rclpy's own parameters (use_sim_time) refused before the node's table
+            raise StartupError("", str(exc)) from None
         executor = executor_factory()
         executor.add_node(node)
         done = getattr(node, "done", None)

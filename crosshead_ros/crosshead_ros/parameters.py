@@ -53,11 +53,22 @@ def declare(node, specs: Iterable[ParameterSpec]) -> dict[str, Any]:
     return values
 
 
-def declare_string_array(node, name: str, description: str, *, read_only: bool = True) -> list[str]:
+def declare_string_array(node, name: str, description: str, *, read_only: bool = True,
+                         expected: str = "a list of strings") -> list[str]:
     """Declare a string-array parameter without a default (rclpy would type an empty list as
-    bytes); unset means empty. Returns its value."""
-    node.declare_parameter(name, Parameter.Type.STRING_ARRAY,
-                           ParameterDescriptor(description=description, read_only=read_only))
+    bytes); unset means empty. Returns its value.
+
+    Raises:
+        StartupError: a value of another type given at start-up, "parameter 'x': expected
+            <expected>, got <what came>".
+    """
+    try:
+        node.declare_parameter(name, Parameter.Type.STRING_ARRAY,
+                               ParameterDescriptor(description=description, read_only=read_only))
+    except ParameterException as exc:
+        override = getattr(node, "_parameter_overrides", {}).get(name)
+        got = repr(override.value) if override is not None else str(exc)
+        raise StartupError(name, f"expected {expected}, got {got}") from None
     try:
         value = node.get_parameter(name).value
     except ParameterUninitializedException:
