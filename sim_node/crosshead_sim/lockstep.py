@@ -22,6 +22,8 @@ from typing import Sequence
 import numpy as np
 
 from crosshead_model.geometry import DRIVE_NAMES
+from crosshead_ros.conversions import format_stamp, preview
+from crosshead_ros.errors import InputError
 
 #: Reasons a command is dropped; each has its counter in diagnostics.
 DROP_REASONS = ("wrong_length", "wrong_names", "not_finite", "out_of_range", "wrong_stamp", "not_running")
@@ -31,23 +33,8 @@ DROP_REASONS = ("wrong_length", "wrong_names", "not_finite", "out_of_range", "wr
 MAX_ABS_TORQUE = 1e6
 
 
-def _clip(text: str, limit: int = 40) -> str:
-    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
-
-
-def preview(values: Sequence, limit: int = 6) -> str:
-    """At most ``limit`` entries of a sequence for a message, with the total when longer."""
-    items = [_clip(repr(v)) for v in list(values[:limit])]
-    more = f", ... ({len(values)} in all)" if len(values) > limit else ""
-    return "[" + ", ".join(items) + more + "]"
-
-
-class CommandError(ValueError):
+class CommandError(InputError):
     """A command is malformed; ``reason`` is one of DROP_REASONS."""
-
-    def __init__(self, reason: str, message: str):
-        super().__init__(message)
-        self.reason = reason
 
 
 class CommandParser:
@@ -116,22 +103,6 @@ class CommandParser:
         """
         self._check_length(data, "data")
         return self._check_values(np.array(data, dtype=float), "data")
-
-
-def stamp_to_ns(sec: int, nanosec: int) -> int:
-    """A builtin_interfaces/Time as integer nanoseconds."""
-    return sec * 1_000_000_000 + nanosec
-
-
-def ns_to_stamp(t_ns: int) -> tuple[int, int]:
-    """Integer nanoseconds as (sec, nanosec)."""
-    return divmod(t_ns, 1_000_000_000)
-
-
-def format_stamp(t_ns: int) -> str:
-    """A stamp as "12.346000000 s (sec 12, nanosec 346000000)" for messages."""
-    sec, nsec = ns_to_stamp(t_ns)
-    return f"{sec}.{nsec:09d} s (sec {sec}, nanosec {nsec})"
 
 
 class GateAction:
@@ -251,24 +222,6 @@ class Watchdog:
                 self.trips += 1
             return np.zeros_like(self._torques)
         return self._torques
-
-
-class Throttle:
-    """At most one message per key per ``period`` seconds; counts what it suppressed."""
-
-    def __init__(self, period: float = 1.0):
-        self.period = period
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-
-    def ready(self, key: str, now: float) -> tuple[bool, int]:
-        """(may log now, how many were suppressed since the last logged one)."""
-        last = self._last.get(key)
-        if last is not None and now - last < self.period:
-            self._suppressed[key] = self._suppressed.get(key, 0) + 1
-            return False, 0
-        self._last[key] = now
-        return True, self._suppressed.pop(key, 0)
 
 
 class RingStats:

@@ -10,22 +10,15 @@ import array
 import math
 
 import numpy as np
-from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, PoseStamped
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from .lockstep import ns_to_stamp
+from crosshead_ros.conversions import set_stamp
 
 WORLD_FRAME = "world"
-
-
-def set_stamp(stamp: Time, t_ns: int) -> None:
-    """Write integer nanoseconds into a builtin_interfaces/Time."""
-    stamp.sec, stamp.nanosec = ns_to_stamp(t_ns)
 
 
 def _doubles(values: np.ndarray) -> array.array:
@@ -120,18 +113,3 @@ class RobotMarkers:
         for point, xy in pairs:
             point.x = float(xy[0])
             point.y = float(xy[1])
-
-
-LEVELS = {"ok": DiagnosticStatus.OK, "warn": DiagnosticStatus.WARN, "error": DiagnosticStatus.ERROR}
-
-
-def diagnostics(t_ns: int, name: str, hardware_id: str, level: str, message: str,
-                values: dict) -> DiagnosticArray:
-    """One DiagnosticArray with one status; values are turned into strings."""
-    msg = DiagnosticArray()
-    set_stamp(msg.header.stamp, t_ns)
-    status = DiagnosticStatus(level=LEVELS[level], name=name, message=message, hardware_id=hardware_id)
-    status.values = [KeyValue(key=str(k), value=(f"{v:.6g}" if isinstance(v, float) else str(v)))
-                     for k, v in values.items()]
-    msg.status = [status]
-    return msg

@@ -24,6 +24,8 @@ class SettingsError(ValueError):
 
 
 PARAMETERS: tuple[ParameterSpec, ...] = (
+    ParameterSpec("autostart", True, "configure and activate the drives at start (a managed node: false "
+                  "leaves it unconfigured for a bringup that drives the transitions)", read_only=True),
     ParameterSpec("period", 0.002, "control period Ts [s]; states are stamped k * Ts", 1e-4, 1.0, True),
     ParameterSpec("substeps", 0, "RK4 substeps per period; 0 = automatic from the friction stiffness",
                   0, 10000, True),

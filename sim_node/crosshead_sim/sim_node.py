@@ -39,53 +39,47 @@ parameter (alone or in a batch) is refused with a reason naming it and changes n
 """
 from __future__ import annotations
 
-import signal
 import sys
 import time
 from typing import Any
 
 import numpy as np
-import rclpy
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException, ParameterUninitializedException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.duration import Duration as RclpyDuration
-from rclpy.node import Node
-from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
-from rclpy.task import Future
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration as RclpyDuration
+from rclpy.exceptions import ParameterException
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.parameter import Parameter
+from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
+from crosshead_ros import diagnostics as diag
+from crosshead_ros import qos
+from crosshead_ros.conversions import format_stamp, set_stamp, stamp_to_ns
+from crosshead_ros.errors import StartupError
+from crosshead_ros.guard import CallbackGuard, failed_parameters
+from crosshead_ros.main import EXIT_FAULT, EXIT_OK, run_node
+from crosshead_ros.parameters import NamedRefusals, declare, declare_string_array
+from crosshead_ros.throttle import Throttle
+
 from . import settings as cfg
 from .backend import BackendError, BackendSettings, backend_class
-from .guard import CallbackGuard
 from .lockstep import (DROP_REASONS, CommandError, CommandParser, GateAction, HorizonGate, LockstepGate,
-                       RingStats, Throttle, Watchdog, format_stamp, stamp_to_ns)
-from .messages import RobotMarkers, StateMessages, diagnostics
+                       RingStats, Watchdog)
+from .messages import RobotMarkers, StateMessages
 
 #: Free-run: most steps taken in one timer tick to catch up with the wall clock; a longer
 #: lag is dropped (counted as overrun steps) rather than replayed as a burst.
 MAX_CATCHUP = 5
 
-RUNNING, FAULTED, FINISHED = "running", "faulted", "finished"
-#: Writer history of the per-step streams (4 s at 500 Hz).
-STREAM_DEPTH = 2000
-
-
-class StartupError(RuntimeError):
-    """The node cannot start; ``field`` names the parameter at fault."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"parameter '{field}': {message}")
-        self.field = field
+RUNNING, FAULTED, FINISHED, INACTIVE = "running", "faulted", "finished", "inactive"
 
 
 def _reset_failed(exc: Exception, request, response):
@@ -94,19 +88,13 @@ def _reset_failed(exc: Exception, request, response):
     return response
 
 
-def _descriptor(spec: cfg.ParameterSpec) -> ParameterDescriptor:
-    desc = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
-    if spec.low is not None:
-        if isinstance(spec.default, int) and not isinstance(spec.default, bool):
-            desc.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
-        else:
-            desc.floating_point_range = [FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high),
-                                                            step=0.0)]
-    return desc
+class SimNode(NamedRefusals, LifecycleNode):
+    """The sim node, a managed drive node (see the module docstring).
 
-
-class SimNode(Node):
-    """The sim node (see the module docstring). Raises StartupError on invalid settings."""
+    Raises:
+        StartupError: an invalid parameter, or (with ``autostart``) a backend that cannot be
+            configured; the message names the parameter.
+    """
 
     def __init__(self, **node_kwargs: Any):
         super().__init__("sim_node", **node_kwargs)
@@ -116,8 +104,7 @@ class SimNode(Node):
         for name in ("_on_drive_command", "_on_forward_command", "_on_gate_timer", "_on_tick", "_on_wait_timer",
                      "_on_horizon", "publish_diagnostics", "_apply_parameters"):
             setattr(self, name, self.guard.wrap(getattr(self, name)))
-        self._check_parameters = self.guard.wrap(self._check_parameters, lambda exc, params: SetParametersResult(
-            successful=False, reason=f"internal error checking the parameters: {type(exc).__name__}: {exc}"))
+        self._check_parameters = self.guard.wrap(self._check_parameters, failed_parameters)
         self._on_reset = self.guard.wrap(self._on_reset, _reset_failed)
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         if self.get_parameter("use_sim_time").value:
@@ -129,11 +116,14 @@ class SimNode(Node):
         self.period = self.period_ns * 1e-9
         self.mode = self.values["mode"]
         self.step = 0
-        self.state = RUNNING
+        self.state = INACTIVE
         self.fault_message = ""
-        self.backend = self._make_backend()
+        self.backend = None
+        self._backend_cls, self._backend_options = self._backend_parameters()
+        self.parser = CommandParser()
+        self._configure_error: StartupError | None = None
+        self._fault_pending = False
 
-        self.parser = CommandParser(self.backend.joint_names)
         self.dropped = {reason: 0 for reason in DROP_REASONS}
         self.saturated_steps = 0
         self.saturated_samples = 0
@@ -144,7 +134,7 @@ class SimNode(Node):
         self.gate = LockstepGate(self.values["command_timeout"], self.values["stop_timeout"],
                                  self.values["start_timeout"])
         self.watchdog = Watchdog(int(round(self.values["watchdog_timeout"] * 1e9)))
-        self._messages = StateMessages(self.backend.joint_names)
+        self._messages = StateMessages(self.parser.names)
         self._markers = RobotMarkers()
         self._next_marker_ns = 0
         self._publish_time = 0.0
@@ -153,25 +143,18 @@ class SimNode(Node):
         self._loop_start: tuple[float, int] | None = None     # (wall time, step) of the first state
         self.horizon = HorizonGate(self._horizon_nodes(), self.values["horizon_timeout"])
 
-        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        # a deep writer history for the per-step streams: a reliable reader that lags (a
-        # recorder, which never holds the loop up) loses nothing until it is this far behind
-        streamed = QoSProfile(depth=STREAM_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
-        self.pub_joint_states = self.create_publisher(JointState, "joint_states", streamed)
-        self.pub_clock = self.create_publisher(
-            ClockMsg, "/clock", QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
-        self.pub_pose = self.create_publisher(PoseStamped, "ground_truth/pose", streamed)
-        self.pub_markers = self.create_publisher(MarkerArray, "robot_markers", reliable)
-        self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", reliable)
-        self.create_subscription(JointState, "drive_commands", self._on_drive_command, reliable)
+        self.pub_joint_states = self.create_publisher(JointState, "joint_states", qos.stream())
+        self.pub_clock = self.create_publisher(ClockMsg, "/clock", qos.clock())
+        self.pub_pose = self.create_publisher(PoseStamped, "ground_truth/pose", qos.stream())
+        self.pub_markers = self.create_publisher(MarkerArray, "robot_markers", qos.reliable())
+        self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", qos.reliable())
+        self.create_subscription(JointState, "drive_commands", self._on_drive_command, qos.reliable())
         if self.mode == "free_run":
             self.create_subscription(Float64MultiArray, "effort_controller/commands",
-                                     self._on_forward_command, reliable)
+                                     self._on_forward_command, qos.reliable())
         elif self.horizon.names:
             # each node's last horizon, also for a sim that starts after it
-            latched = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            self.create_subscription(Header, "lockstep/horizon", self._on_horizon, latched)
+            self.create_subscription(Header, "lockstep/horizon", self._on_horizon, qos.latched(10))
         # node-private: the controller offers its own reset (of an estop) in the namespace
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.add_on_set_parameters_callback(self._check_parameters)
@@ -182,15 +165,103 @@ class SimNode(Node):
         self._gate_timer = None
         self._wait_timer = None
         self._subscribers_seen_at: float | None = None
-        if self.values["wait_for_subscribers"] > 0:
+        if self.values["autostart"]:
+            if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                raise self._configure_error or StartupError("backend", "the drives could not be configured")
+            self.trigger_activate()
+
+    # -- lifecycle: configure (backend connected, no torque), activate (drives enabled, loop
+    #    runs), deactivate (zero torque, drives disabled), error processing (zero torque first)
+    @property
+    def lifecycle_state(self) -> str:
+        """The managed-node state: unconfigured, inactive, active, finalized (or a transition)."""
+        return self._state_machine.current_state[1]
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._configure_error = None
+        try:
+            self.backend = self._make_backend()
+        except StartupError as exc:
+            self._configure_error = exc
+            self.get_logger().error(f"cannot configure the drives: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self.parser = CommandParser(self.backend.joint_names)
+        self._messages = StateMessages(self.backend.joint_names)
+        if self.step > 0:
+            # configured again (after a fault): the plant starts over at rest at the initial
+            # pose, and sim time goes on from the next step (it never goes back)
+            self.step += 1
+            self.backend.reset(list(self.values["initial_pose"]), self._stamp() * 1e-9)
+        self.state = INACTIVE
+        self.get_logger().info(
+            f"configured: {self.mode}, Ts = {self.period} s, backend {self.values['backend']}"
+            + (f", {self.backend.simulator.substeps} substeps" if hasattr(self.backend, "simulator") else ""))
+        if self.mode == "free_run":
+            self._start_free_run()      # states go on with zero torque while inactive
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self.backend.activate()
+        except BackendError as exc:
+            self.get_logger().error(f"cannot enable the drives: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self.state = RUNNING
+        self.fault_message = ""
+        self.watchdog.clear()
+        if self.values["wait_for_subscribers"] > 0 and self._loop_start is None:
             self.get_logger().info(f"waiting for {self.values['wait_for_subscribers']} subscriber(s) of "
                                    f"joint_states before the first state")
             self._wait_timer = self.create_timer(0.05, self._on_wait_timer, clock=self._steady)
         else:
             self._begin()
-        self.get_logger().info(
-            f"{self.mode}, Ts = {self.period} s, backend {self.values['backend']}"
-            + (f", {self.backend.simulator.substeps} substeps" if hasattr(self.backend, "simulator") else ""))
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._disable_drives()
+        if self.state == RUNNING:
+            self.state = INACTIVE
+        if self._fault_pending:         # a fault during the run: on to error processing
+            self._fault_pending = False
+            return TransitionCallbackReturn.ERROR
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._disable_drives()
+        self._stop_free_run()
+        self.backend = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._disable_drives()
+        self._stop_free_run()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._disable_drives()          # zero torque first, whatever went wrong
+        self._stop_free_run()
+        self.backend = None
+        self.get_logger().error(f"error processing: drives at zero torque and disabled; "
+                                f"{self.fault_message or 'a transition failed'}; the node is unconfigured")
+        self.publish_diagnostics()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _disable_drives(self) -> None:
+        """Zero torque and drives disabled (the loop stops); states go on in free-run."""
+        self._stop_timers()
+        if self._wait_timer is not None:
+            self.destroy_timer(self._wait_timer)
+            self._wait_timer = None
+        if self.backend is not None:
+            try:
+                self.backend.deactivate()
+            except BackendError as exc:
+                self.get_logger().error(f"disabling the drives: {exc}")
+
+    def _stop_free_run(self) -> None:
+        if self._tick_timer is not None:
+            self.destroy_timer(self._tick_timer)
+            self._tick_timer = None
 
     def flush_streams(self, timeout: float = 2.0) -> None:
         """Before exiting: let reliable readers (a recorder) acknowledge the last states,
@@ -200,26 +271,22 @@ class SimNode(Node):
 
     def _begin(self) -> None:
         """Publish the first state and start the loop (lockstep gate or free-run ticks)."""
-        self._loop_start = (time.monotonic(), self.step)
+        if self._loop_start is None:
+            self._loop_start = (time.monotonic(), self.step)
         if self.mode == "lockstep":
             self._gate_timer = self.create_timer(self._gate_check_period(), self._on_gate_timer,
                                                  clock=self._steady)
             self._release()
-        else:
+        elif self._tick_timer is None:
             self._publish_current()
             self._start_free_run()
 
     def _horizon_nodes(self) -> tuple[str, ...]:
         """The ``horizon_nodes`` parameter (a string array, declared by type: unset = none)."""
-        self.declare_parameter("horizon_nodes", Parameter.Type.STRING_ARRAY, ParameterDescriptor(
-            description="lockstep: nodes whose lockstep/horizon the sim waits for before it publishes a state "
-                        "(a node that acts on the loop at sim times it fixes in advance, such as an applying "
-                        "calibration); empty = none", read_only=True))
-        try:
-            value = self.get_parameter("horizon_nodes").value
-        except ParameterUninitializedException:
-            return ()
-        return tuple(str(v) for v in (value or ()))
+        return tuple(declare_string_array(
+            self, "horizon_nodes", "lockstep: nodes whose lockstep/horizon the sim waits for before it publishes "
+            "a state (a node that acts on the loop at sim times it fixes in advance, such as an applying "
+            "calibration); empty = none"))
 
     def _release(self) -> None:
         """Lockstep: publish the stepped state unless a horizon node holds it (then the
@@ -254,14 +321,7 @@ class SimNode(Node):
 
     # -- set-up ------------------------------------------------------------------------------
     def _declare_parameters(self) -> dict[str, Any]:
-        for spec in cfg.PARAMETERS:
-            try:
-                self.declare_parameter(spec.name, spec.default, _descriptor(spec))
-            except ParameterException as exc:
-                override = getattr(self, "_parameter_overrides", {}).get(spec.name)
-                got = repr(override.value) if override is not None else str(exc)
-                raise StartupError(spec.name, f"expected {spec.expected()}, got {got}") from None
-        values = {spec.name: self.get_parameter(spec.name).value for spec in cfg.PARAMETERS}
+        values = declare(self, cfg.PARAMETERS)
         values["initial_pose"] = [float(v) for v in values["initial_pose"]]
         try:
             cfg.validate(values)
@@ -269,7 +329,13 @@ class SimNode(Node):
             raise StartupError(exc.field, exc.message) from None
         return values
 
-    def _make_backend(self):
+    def _backend_parameters(self) -> tuple[type, dict[str, str]]:
+        """The backend class named by ``backend`` and its ``backend_options.*`` (declared here).
+
+        Raises:
+            StartupError: an unknown backend (the message lists the known ones) or an option
+                of the wrong type.
+        """
         try:
             cls = backend_class(self.values["backend"])
         except BackendError as exc:
@@ -285,13 +351,17 @@ class SimNode(Node):
                 got = repr(override.value) if override is not None else str(exc)
                 raise StartupError(full, f"expected a string, got {got}") from None
             options[name] = self.get_parameter(full).value
+        return cls, options
+
+    def _make_backend(self):
+        """A configured backend (connected, drives not enabled). Raises StartupError."""
         substeps = self.values["substeps"] or None
-        backend = cls()
+        backend = self._backend_cls()
         try:
             backend.configure(BackendSettings(period=self.period, substeps=substeps,
                                               plant_file=self.values["plant_file"], seed=self.values["seed"],
-                                              initial_pose=tuple(self.values["initial_pose"]), options=options))
-            backend.activate()
+                                              initial_pose=tuple(self.values["initial_pose"]),
+                                              options=self._backend_options))
         except BackendError as exc:
             raise StartupError(exc.field or "backend", str(exc)) from None
         return backend
@@ -300,14 +370,6 @@ class SimNode(Node):
         return max(1e-3, min(0.025, self.values["command_timeout"] / 4.0))
 
     # -- parameters at run time -----------------------------------------------------------------
-    def _apply_descriptor(self, parameter, descriptor=None, check_read_only=True):
-        # rclpy's own refusals (type, range, read-only) do not all name the parameter, which a
-        # batch needs to say which of its entries was refused
-        result = super()._apply_descriptor(parameter, descriptor, check_read_only)
-        if not result.successful and parameter.name not in result.reason:
-            result.reason = f"parameter '{parameter.name}': {result.reason}"
-        return result
-
     def _check_parameters(self, params: list[Parameter]) -> SetParametersResult:
         candidate = dict(self.values)
         for p in params:
@@ -321,7 +383,7 @@ class SimNode(Node):
             cfg.validate(candidate)
         except (cfg.SettingsError, TypeError, ValueError) as exc:
             return SetParametersResult(successful=False, reason=str(exc))
-        if candidate["initial_pose"] != self.values["initial_pose"]:
+        if candidate["initial_pose"] != self.values["initial_pose"] and self.backend is not None:
             reason = self.backend.check_pose(candidate["initial_pose"])
             if reason:
                 return SetParametersResult(successful=False,
@@ -404,27 +466,35 @@ class SimNode(Node):
             self.state = FINISHED
             self.get_logger().info(f"duration {duration} s reached at step {self.step}; stopping")
             self._stop_timers()
+            self._stop_free_run()
             self.publish_diagnostics()
             if not self.done.done():
-                self.done.set_result(0)
+                self.done.set_result(EXIT_OK)
             return True
         return False
 
     def _fault(self, message: str) -> None:
+        """A fault in the loop: zero torque before anything else, then report it; a batch
+        run (``duration``) ends with EXIT_FAULT, otherwise the node goes through error
+        processing to unconfigured (``reset``, or configure and activate, recovers)."""
+        self._disable_drives()
+        self._stop_free_run()
         self.state = FAULTED
         self.fault_message = message
         self.get_logger().error(message)
-        self._stop_timers()
         self.publish_diagnostics()
-        if self.values["duration"] > 0.0 and not self.done.done():
-            self.done.set_result(1)
+        if self.values["duration"] > 0.0:
+            if not self.done.done():
+                self.done.set_result(EXIT_FAULT)
+        elif self.lifecycle_state == "active":
+            self._fault_pending = True
+            self.trigger_deactivate()
 
     def _stop_timers(self) -> None:
-        for name in ("_tick_timer", "_gate_timer"):
-            timer = getattr(self, name)
-            if timer is not None:
-                self.destroy_timer(timer)
-                setattr(self, name, None)
+        """Stop the lockstep gate (the free-run ticks are ``_stop_free_run``'s)."""
+        if self._gate_timer is not None:
+            self.destroy_timer(self._gate_timer)
+            self._gate_timer = None
 
     def _drop(self, reason: str, message: str) -> None:
         self.dropped[reason] += 1
@@ -512,7 +582,7 @@ class SimNode(Node):
                                              clock=self._steady)
 
     def _on_tick(self) -> None:
-        if self.state != RUNNING:
+        if self.state not in (RUNNING, INACTIVE) or self.backend is None:
             return
         now = time.monotonic()
         if self._last_tick is not None:
@@ -525,7 +595,10 @@ class SimNode(Node):
             owed = MAX_CATCHUP
         trips = self.watchdog.trips
         for _ in range(owed):
-            if not self._advance(self.watchdog.torques(self._stamp())):
+            # inactive: the drives are disabled (the backend delivers no torque) and the
+            # readings go on
+            torques = self.watchdog.torques(self._stamp()) if self.state == RUNNING else np.zeros(4)
+            if not self._advance(torques):
                 return
         if self.watchdog.trips != trips:
             ok, suppressed = self.throttle.ready("watchdog", now)
@@ -539,6 +612,25 @@ class SimNode(Node):
         if self.state == FINISHED:
             response.success = False
             response.message = "the run is finished (duration reached); nothing to reset"
+            return response
+        if self.state == FAULTED and self.lifecycle_state == "unconfigured":
+            # after error processing: configure the drives again (the plant starts over at the
+            # initial pose, at rest, at the next step) and enable them
+            was = self.fault_message
+            if (self.trigger_configure() != TransitionCallbackReturn.SUCCESS
+                    or self.trigger_activate() != TransitionCallbackReturn.SUCCESS):
+                response.success = False
+                response.message = f"reset: the drives could not be configured and enabled again ({was})"
+                return response
+            response.success = True
+            response.message = (f"reset to pose {list(self.values['initial_pose'])} at rest; sim time continues "
+                                f"at {format_stamp(self._stamp())} (cleared fault: {was}; drives configured "
+                                f"and enabled again)")
+            self.get_logger().info(response.message)
+            return response
+        if self.lifecycle_state != "active":
+            response.success = False
+            response.message = f"the drives are {self.lifecycle_state}: activate the node first"
             return response
         if self._wait_timer is not None:
             response.success = False
@@ -582,7 +674,8 @@ class SimNode(Node):
         wall = now - self._diag_wall
         rtf = (self.step - self._diag_step) * self.period / wall if wall > 0 else 0.0
         self._diag_wall, self._diag_step = now, self.step
-        values = {"mode": self.mode, "state": self.state, "backend": self.values["backend"], "step": self.step,
+        values = {"mode": self.mode, "state": self.state, "lifecycle": self.lifecycle_state,
+                  "backend": self.values["backend"], "step": self.step,
                   "sim_time": self._stamp() * 1e-9, "rtf": rtf,
                   "saturated_steps": self.saturated_steps, "saturated_samples": self.saturated_samples}
         for reason, count in self.dropped.items():
@@ -619,86 +712,33 @@ class SimNode(Node):
             level, message = "warn", "watchdog: command too old, zero torque"
         elif self.state == FINISHED:
             level, message = "ok", "finished"
+        elif self.state == INACTIVE:
+            level, message = "ok", f"{self.lifecycle_state}: zero torque"
         else:
             level, message = "ok", "running"
         hardware = f"crosshead_sim/{self.values['backend']}"
-        self.pub_diagnostics.publish(diagnostics(self._stamp(), f"{self.get_name()}: drives", hardware,
-                                                 level, message, values))
+        stamp = Time()
+        set_stamp(stamp, self._stamp())
+        self.pub_diagnostics.publish(diag.array(stamp, [diag.status(self.get_name(), "drives", level, message,
+                                                                    values, hardware)]))
 
     def close(self) -> None:
-        """Deactivate the backend (drives stop delivering torque)."""
-        try:
-            self.backend.deactivate()
-        except BackendError as exc:
-            self.get_logger().error(f"deactivating the backend: {exc}")
-
-
-def make_executor(context=None):
-    """The executor the node spins in: rclpy's EventsExecutor where available, else SingleThreaded.
-
-    The events executor (rclpy.experimental, C++) dispatches a callback in a few
-    microseconds, where the Python SingleThreadedExecutor rebuilds its wait set on every
-    spin (about 100 us); in lockstep that is a large share of a step. CROSSHEAD_EXECUTOR=single
-    forces the classic executor.
-    """
-    import os
-    if os.environ.get("CROSSHEAD_EXECUTOR", "events") != "single":
-        try:
-            from rclpy.experimental import EventsExecutor
-            return EventsExecutor(context=context)
-        except ImportError:
-            pass
-    return SingleThreadedExecutor(context=context)
+        """On the way out: let readers acknowledge a finished run's last states, then zero
+        torque and drives disabled."""
+        if self.state == FINISHED:
+            self.flush_streams()
+        self._disable_drives()
 
 
 def main(args=None) -> int:
     """Console script ``sim_node``: run the node until stopped, ``duration`` or a fault.
 
-    SIGINT and SIGTERM set a flag that the spin loop checks every 0.1 s at most; the node
-    then shuts down in order (backend deactivated, node and context destroyed). rclpy's own
-    signal handlers are not installed: shutting the context down under a spinning events
-    executor raised errors from inside rclpy 7.1.
-
     Returns:
-        0 after SIGINT/SIGTERM or ``duration``; 1 after a fault in a run with ``duration``;
-        2 when start-up fails (the message names the parameter).
+        EXIT_OK (0) after SIGINT/SIGTERM or ``duration``; EXIT_FAULT (1) after a fault in a
+        run with ``duration``; EXIT_STARTUP (2) when start-up fails (the message names the
+        parameter).
     """
-    stop: list[int] = []
-
-    def on_signal(signum, frame):
-        stop.append(signum)
-
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    node = executor = None
-    code = 0
-    try:
-        node = SimNode()
-        executor = make_executor()
-        executor.add_node(node)
-        # spin_once in a loop rather than spin_until_future_complete: with the events
-        # executor of rclpy 7.1 the latter stopped dispatching after the first callback
-        while not node.done.done() and not stop:
-            executor.spin_once(timeout_sec=0.1)
-        code = node.done.result() if node.done.done() else 0
-        if node.done.done():
-            node.flush_streams()
-    except StartupError as exc:
-        print(f"sim_node: cannot start: {exc}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        code = 0
-    finally:
-        if node is not None:
-            node.close()
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return code
+    return run_node(SimNode, "sim_node", args)
 
 
 if __name__ == "__main__":

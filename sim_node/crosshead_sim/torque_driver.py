@@ -16,7 +16,7 @@ from sensor_msgs.msg import JointState
 
 from crosshead_model.geometry import DRIVE_NAMES
 
-from .lockstep import stamp_to_ns
+from crosshead_ros.conversions import stamp_to_ns
 
 
 def default_profile(t: float) -> np.ndarray:

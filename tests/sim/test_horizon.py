@@ -13,7 +13,8 @@ from std_msgs.msg import Header
 
 import ros_helpers
 from ros_helpers import executor_for, spin_until
-from crosshead_sim.lockstep import HorizonGate, stamp_to_ns
+from crosshead_ros.conversions import stamp_to_ns
+from crosshead_sim.lockstep import HorizonGate
 from crosshead_sim.sim_node import SimNode
 
 TS_NS = 2_000_000

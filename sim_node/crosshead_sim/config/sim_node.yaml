@@ -3,6 +3,7 @@
 # Ranges and meanings: docs/sim_node.md, or `ros2 param describe /crosshead/sim_node <name>`.
 /**/sim_node:
   ros__parameters:
+    autostart: true            # configure and activate at start (false: a bringup drives the lifecycle)
     period: 0.002              # control period Ts [s]; states are stamped k * Ts
     substeps: 0                # RK4 substeps per period; 0 = automatic
     mode: lockstep             # lockstep | free_run
