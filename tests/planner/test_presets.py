@@ -13,8 +13,10 @@ from crosshead_model.geometry import load_robot
 from crosshead_planner.errors import PlanningError
 from crosshead_planner.planner import PlannerSettings, plan_path
 from crosshead_planner.scenarios import get_scenario, scenario_names
+from dae_torques import dae_torques
 
 TOL = 1e-6          # relative tolerance on limits at the knots (rounding only)
+TORQUE_RTOL = 1e-9  # planner's torque figures against the DAE's (see _independent_peak)
 PERIOD = 0.002
 
 
@@ -228,24 +230,97 @@ def test_hold_holds(model):
 
 
 # -- torque-driven time scaling -------------------------------------------------------------------
-def _independent_peak(model, traj):
-    times = traj.start_time + PERIOD * np.arange(int(round(traj.duration / PERIOD)) + 1)
-    q, qd, qdd = traj.sample_many(times)
-    u = inverse_dynamics_batch(model, q, qd, qdd)
+# The planner's torque figure (feasibility.torque_check: the compiled independent-coordinate
+# inverse dynamics) is checked against the body-coordinate DAE (dae_torques.py), another
+# formulation of the same robot that shares none of the mass matrix, velocity terms, input map
+# or redundancy resolution with it. Both see the same states: the planner samples the reference
+# at every control period, and with knots at that period (PERIOD here) the samples are the knots,
+# all of them, so the DAE's peak is over the planner's own samples.
+def _independent_torques(model, res):
+    """DAE torques (N, 4) [N m] at every knot of a plan."""
+    traj = res.trajectory
+    assert traj.knot_period == PERIOD            # the planner's samples are exactly these knots
+    u, residual = dae_torques(model, traj.positions, traj.velocities, traj.accelerations)
+    assert residual < 1e-12                      # the bodies fit together: the shared IK is right
     assert np.all(np.isfinite(u))
-    return float((np.abs(u) / model.drives.torque_limit).max())
+    return u
+
+
+_dae = {}
+
+
+def _preset_torques(name, model):
+    """:func:`_independent_torques` of a preset planned at PERIOD (computed once per module)."""
+    if name not in _dae:
+        _dae[name] = _independent_torques(model, planned(name, model)[1])
+    return _dae[name]
+
+
+def _independent_peak(model, res, torques=None):
+    """The DAE's peak fraction of a plan, after checking the planner's figures against it.
+
+    Two exact formulations at the same states differ only by the rounding of their linear
+    solves (below 1e-13 N m on these plans); no sampling and no finite differences enter. So
+    TORQUE_RTOL (1e-9) is loose for rounding, yet a million times below the modelling errors
+    :func:`test_the_dae_check_sees_a_wrong_torque_figure` tries (0.4 % to 0.7 % of the peak).
+    """
+    u = _independent_torques(model, res) if torques is None else torques
+    peak = np.abs(u).max(axis=0)
+    fraction = float((peak / model.drives.torque_limit).max())
+    np.testing.assert_allclose(res.peak_torque, peak, rtol=TORQUE_RTOL)
+    assert res.peak_torque_fraction == pytest.approx(fraction, rel=TORQUE_RTOL)
+    return fraction
+
+
+def _preset_peak(name, model):
+    return _independent_peak(model, planned(name, model)[1], _preset_torques(name, model))
+
+
+def test_documented_torque_figures(model):
+    """The figures README and docs/planner.md quote, to their last digit: the peaks from the
+    DAE, the slow-down and duration from the plan."""
+    fast = planned("stadium_fast", model)[1]
+    assert round(100 * _preset_peak("stadium", model), 1) == 12.3
+    assert not planned("stadium", model)[1].time_scaled
+    assert round(100 * _preset_peak("stadium_fast", model), 1) == 98.4
+    assert round(float(np.abs(_preset_torques("stadium_fast", model)).max()), 2) == 14.76
+    assert round(1.0 / fast.time_scale, 3) == 1.209 and round(fast.duration, 2) == 1.72
 
 
 def test_stadium_fast_preset_is_slowed_to_the_drive_limit(model):
     sc, res = planned("stadium_fast", model)
     assert sc.torque_fraction == 1.0
     assert sc.limits.as_dict() == dict(v_max=1.2, a_max=50.0, j_max=5000.0, omega_max=10.0, alpha_max=200.0)
-    peak = _independent_peak(model, res.trajectory)
-    assert peak == pytest.approx(res.peak_torque_fraction, rel=1e-9)
+    peak = _preset_peak("stadium_fast", model)
     assert res.time_scaled and res.time_scale < 1.0 and "time-scaled" in res.summary()
     assert 0.97 <= peak <= 1.0                      # the scaled law touches the drive limit
     # the fast stadium asks much more than the stadium
-    assert peak > 4 * planned("stadium", model)[1].peak_torque_fraction
+    assert peak > 4 * _preset_peak("stadium", model)
+
+
+def _wrong_torques(error, model, q, qd, qdd):
+    """Inverse dynamics with one deliberate error, (N, 4) [N m]."""
+    if error == "platform 1 % heavier":
+        inertia = dataclasses.replace(model.inertia, platform_mass=1.01 * model.inertia.platform_mass)
+        return inverse_dynamics_batch(dataclasses.replace(model, inertia=inertia), q, qd, qdd)
+    if error == "friction left out":
+        return inverse_dynamics_batch(model, q, qd, qdd, with_friction=False)
+    # Coriolis and centripetal forces dropped, friction kept at the true drive rates (the
+    # torques are affine in q_ddot: their difference with and without friction is friction)
+    rest = np.zeros_like(qdd)
+    friction = inverse_dynamics_batch(model, q, qd, rest) - inverse_dynamics_batch(model, q, qd, rest,
+                                                                                  with_friction=False)
+    return inverse_dynamics_batch(model, q, np.zeros_like(qd), qdd, with_friction=False) + friction
+
+
+@pytest.mark.parametrize("error", ["platform 1 % heavier", "friction left out", "velocity terms left out"])
+def test_the_dae_check_sees_a_wrong_torque_figure(error, model):
+    """Peaks from a subtly wrong dynamics, at the same knots, miss the DAE's by a million
+    times the tolerance of :func:`_independent_peak`."""
+    traj = planned("stadium_fast", model)[1].trajectory
+    wrong = np.abs(_wrong_torques(error, model, traj.positions, traj.velocities, traj.accelerations)).max(axis=0)
+    peak = np.abs(_preset_torques("stadium_fast", model)).max(axis=0)
+    assert np.abs(wrong - peak).max() > 1e6 * TORQUE_RTOL * peak.max()
 
 
 @pytest.mark.parametrize("fraction", [0.6, 0.3])
@@ -258,7 +333,7 @@ def test_stadium_fast_is_slowed_until_the_torques_fit(fraction, model):
     assert res.time_scaled and 0.0 < res.time_scale < 1.0
     assert res.duration > full.duration
     assert "time-scaled" in res.summary()
-    peak = _independent_peak(model, res.trajectory)
+    peak = _independent_peak(model, res)
     assert peak <= fraction * (1 + 1e-9)
     assert peak >= settings.touch * fraction           # touches the limit, does not crawl
     # the scaled law is the same law, slower: the limits scale with it
