@@ -5,8 +5,8 @@ Prints markdown tables; asserts nothing. Samples are the plants' quantized encod
 at 500 Hz along the planner's `calibration` scenario (the Lissajous excitation when the
 planner is missing), near-duplicates skipped as the node does; the closed-loop table runs
 the in-process harness when crosshead_bringup is importable. The schedule table feeds the
-stamped readings of the bringup's two laps through the node's own collector and pipeline
-(what the node estimates and adopts, solve by solve; it depends on the stamps only).
+stamped readings of the bringup's two laps through the node's own session (what the node
+estimates and adopts, solve by solve; it depends on the stamps only).
 
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_calibration.py [--quick]
 """
@@ -29,9 +29,8 @@ import numpy as np  # noqa: E402
 from crosshead_model.geometry import load_robot  # noqa: E402
 from crosshead_model.plant import generate_plant, load_plant  # noqa: E402
 from crosshead_calibration import settings as node_settings  # noqa: E402
-from crosshead_calibration.collector import SampleCollector  # noqa: E402
-from crosshead_calibration.estimator import CalibrationEstimator, ConvergenceMonitor, EstimatorSettings  # noqa: E402
-from crosshead_calibration.pipeline import CalibrationPipeline  # noqa: E402
+from crosshead_calibration.estimator import CalibrationEstimator, EstimatorSettings  # noqa: E402
+from crosshead_calibration.session import CalibrationSession, InlineRunner  # noqa: E402
 from crosshead_calibration.sampling import (DistinctSampleFilter, encoder_samples, excitation_poses,  # noqa: E402
                                             poses_from_trajectory)
 from crosshead_calibration.scoring import align, fk_pose_errors, held_out_poses, parameter_report  # noqa: E402
@@ -54,31 +53,24 @@ def scenario_poses(laps=None):
 
 def online_schedule(plant, readings, *, start_ns=0, period_ns=2_000_000) -> None:
     """Print what the node does with these readings stamped every period_ns from start_ns, with
-    its default parameters: one row per solve, the final one last."""
+    its default parameters: one row per solve, the final one last (the node's own session,
+    solving inline)."""
     d = node_settings.defaults()
-    est = CalibrationEstimator(plant.nominal.geometry, encoder_resolution=plant.model.encoder_resolution)
-    monitor = ConvergenceMonitor(min_samples=d["min_samples"], change_threshold=d["convergence.change_threshold"],
-                                 holdout_tolerance=d["convergence.holdout_tolerance"],
-                                 required=d["convergence.required"])
     last_ns = start_ns + (len(readings) - 1) * period_ns
-    collector = SampleCollector(estimate_period_ns=node_settings.seconds_to_ns(d["estimate_period"]),
-                                min_step=d["sample.min_step"], final_time_ns=last_ns)
-    pipeline = CalibrationPipeline(est, monitor, plant.nominal.geometry.to_vector(),
-                                   apply_min_improvement=d["apply_min_improvement"])
+    session = CalibrationSession({**d, "final_time": last_ns * 1e-9, "apply": False}, plant.nominal,
+                                 runner=InlineRunner())
     print(f"estimate_period {d['estimate_period']} s, apply_delay {d['apply_delay']} s, min_samples "
           f"{d['min_samples']}, final_time {last_ns * 1e-9:.3f} s\n")
     print("| batch closed [s] | fit samples | rank | state | adopted (applied from [s]) | N |\n"
           "| --- | --- | --- | --- | --- | --- |")
     for k, angles in enumerate(readings):
-        batch = collector.add_state(start_ns + k * period_ns, angles)
-        outcome = pipeline.process(batch) if batch is not None else None
-        if outcome is None:
-            continue
-        n = parameter_report(outcome.result.parameters, plant.model.geometry.to_vector(), plant.nominal.geometry,
-                             plant.model.encoder_resolution)["accuracy_ratio"]
-        applied = f"yes ({batch.close_ns * 1e-9 + d['apply_delay']:.3f})" if outcome.adopted else ""
-        print(f"| {batch.close_ns * 1e-9:.3f}{' (final)' if batch.final else ''} | {outcome.result.fit_samples} | "
-              f"{outcome.result.rank}/{outcome.result.free_count} | {outcome.state} | {applied} | {n:.2f} |")
+        for outcome in session.joint_state(start_ns + k * period_ns, angles).solved:
+            batch = outcome.batch
+            n = parameter_report(outcome.result.parameters, plant.model.geometry.to_vector(),
+                                 plant.nominal.geometry, plant.model.encoder_resolution)["accuracy_ratio"]
+            applied = f"yes ({batch.close_ns * 1e-9 + d['apply_delay']:.3f})" if outcome.adopted else ""
+            print(f"| {batch.close_ns * 1e-9:.3f}{' (final)' if batch.final else ''} | {outcome.result.fit_samples} | "
+                  f"{outcome.result.rank}/{outcome.result.free_count} | {outcome.state} | {applied} | {n:.2f} |")
 
 
 def calibrate(plant, readings, measured=None, settings=None):

@@ -12,8 +12,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from crosshead_model.parameter_spec import ParameterSpec
-
-from .estimator import CalibrationError
+from crosshead_ros.errors import StartupError
 
 MODES = ("self", "external")
 #: A node name relative to the calibration node's namespace, or absolute: ROS name tokens.
@@ -21,13 +20,10 @@ _NODE_NAME = re.compile(r"/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
 MAX_TARGETS = 100
 
 
-class SettingsError(CalibrationError):
-    """A parameter value is invalid; ``field`` names the parameter."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"parameter '{field}': {message}")
-        self.field = field
-        self.message = message
+class SettingsError(StartupError):
+    """A parameter value is invalid: "parameter 'field': expected ..., got ..."; ``field``
+    names the parameter. At start-up the node cannot start; at run time the change is
+    refused with this text as the reason."""
 
 
 PARAMETERS: tuple[ParameterSpec, ...] = (
@@ -150,7 +146,3 @@ def validate(values: Mapping[str, Any]) -> None:
         if reason:
             raise SettingsError(name, reason)
 
-
-def seconds_to_ns(seconds: float) -> int:
-    """Sim time [s] as integer nanoseconds (the unit of stamps)."""
-    return int(round(seconds * 1e9))

@@ -81,11 +81,11 @@ def feed(executor, node, publisher, messages, *, rng=None, timeout=60.0):
     Without rng, as fast as possible; with rng, in bursts of random size with random spins
     and sleeps between them. Returns when the node has taken every message (or on timeout).
     """
-    base = node.counters["joint_states"]
+    base = node.session.counters["joint_states"]
     sent = 0
     deadline = time.monotonic() + timeout
     while sent < len(messages) and time.monotonic() < deadline:
-        room = MAX_OUTSTANDING - (sent - (node.counters["joint_states"] - base))
+        room = MAX_OUTSTANDING - (sent - (node.session.counters["joint_states"] - base))
         burst = room if rng is None else min(room, int(rng.integers(1, 300)))
         for msg in messages[sent:sent + max(burst, 0)]:
             publisher.publish(msg)
@@ -96,5 +96,5 @@ def feed(executor, node, publisher, messages, *, rng=None, timeout=60.0):
             for _ in range(int(rng.integers(0, 20))):
                 executor.spin_once(timeout_sec=0.001)
             time.sleep(float(rng.uniform(0.0, 0.01)))
-    return ros_helpers.spin_until(executor, lambda: node.counters["joint_states"] - base >= len(messages),
+    return ros_helpers.spin_until(executor, lambda: node.session.counters["joint_states"] - base >= len(messages),
                                   timeout_sec=max(deadline - time.monotonic(), 1.0), step_sec=0.005)

@@ -16,7 +16,8 @@ from rclpy.parameter import Parameter
 from crosshead_model.plant import load_plant
 from rcl_interfaces.msg import SetParametersResult
 
-from crosshead_calibration.calibration_node import HORIZON_NEVER_NS, CalibrationNode
+from crosshead_calibration.calibration_node import CalibrationNode
+from crosshead_calibration.session import HORIZON_NEVER_NS
 from crosshead_calibration.estimator import CalibrationEstimator
 from crosshead_calibration.sampling import encoder_samples
 
@@ -54,21 +55,22 @@ def calibrate(messages, final_time, *, slow):
         # the lockstep horizon the node showed when each call reached the controller
         horizons_at_call = []
         controller.node.add_on_set_parameters_callback(
-            lambda params: horizons_at_call.append(node._horizon_ns) or SetParametersResult(successful=True))
+            lambda params: horizons_at_call.append(node.session.horizon_ns) or SetParametersResult(successful=True))
         queued = []
-        submit = node._submit
+        submit = node.session._submit
 
         def recording_submit(batch):
-            submit(batch)
-            queued.append(len(node._jobs))
+            actions = submit(batch)
+            queued.append(node.session.solves_queued)
+            return actions
 
-        node._submit = recording_submit
+        node.session._submit = recording_submit
         with ros_helpers.executor_for(context, node, controller.node, planner.node, probe.node) as executor:
             assert ros_helpers.spin_until(executor, lambda: probe.pub.get_subscription_count() > 0, 10.0)
             assert feed(executor, node, probe.pub, messages, rng=rng)
             assert ros_helpers.spin_until(
-                executor, lambda: node.final_done and not any(node._apply_queue.values())
-                and len(probe.estimates) == node.counters["estimates_published"], timeout_sec=60.0)
+                executor, lambda: node.session.final_done and not node.session.queued_calls()
+                and len(probe.estimates) == node.session.counters["estimates_published"], timeout_sec=60.0)
             ros_helpers.spin_until(executor, lambda: False, timeout_sec=0.3)
             values = probe.status()[1]
         estimates = [tuple(m.data) for m in probe.estimates]
@@ -78,8 +80,8 @@ def calibrate(messages, final_time, *, slow):
         # no state stamped at or after an apply time could go out before the controller had it
         assert all(h <= a for h, a in zip(horizons_at_call, apply_ns)), (horizons_at_call, apply_ns)
         assert len(horizons_at_call) == len(apply_ns)
-        assert node._horizon_ns == HORIZON_NEVER_NS           # after the final solve: holds nothing
-        return estimates, calls, node.counters, values, max(queued, default=0)
+        assert node.session.horizon_ns == HORIZON_NEVER_NS           # after the final solve: holds nothing
+        return estimates, calls, node.session.counters, values, max(queued, default=0)
 
 
 @pytest.mark.timeout(240)
@@ -135,21 +137,21 @@ def test_the_final_solve_uses_every_sample_is_reported_at_once_and_later_input_i
     with ros_helpers.executor_for(ros_context, node, probe.node) as executor:
         assert ros_helpers.spin_until(executor, lambda: probe.pub.get_subscription_count() > 0, 10.0)
         assert feed(executor, node, probe.pub, messages)
-        assert node.final_done and node.state != "collecting"
+        assert node.session.final_done and node.session.state != "collecting"
         assert ros_helpers.spin_until(executor, lambda: probe.diagnostics
-                                      and len(probe.estimates) == node.counters["estimates_published"], 10.0)
+                                      and len(probe.estimates) == node.session.counters["estimates_published"], 10.0)
         status, values = probe.status()
         assert feed(executor, node, probe.pub, later)
         ros_helpers.spin_until(executor, lambda: False, timeout_sec=0.3)
     assert values["final"] == "True" and status.message.startswith(f"final estimate at t = {final_time:.3f} s")
-    kept = node.counters["kept"]
+    kept = node.session.counters["kept"]
     assert int(values["samples_kept"]) == kept and int(values["rejected_samples"]) == 0
     assert int(values["samples_fit"]) == kept - int(values["samples_held_out"]) and kept > 1000
-    assert node.result.fit_samples == int(values["samples_fit"])
-    np.testing.assert_array_equal(probe.estimates[-1].data[:28], node.result.parameters)
+    assert node.session.result.fit_samples == int(values["samples_fit"])
+    np.testing.assert_array_equal(probe.estimates[-1].data[:28], node.session.result.parameters)
     # solves at 1, 2 and 3 s, then the final one
-    assert node.counters["solves"] == 4 == len(probe.estimates)
-    assert node.counters["ignored_after_final"] == len(later) and node.counters["kept"] == kept
+    assert node.session.counters["solves"] == 4 == len(probe.estimates)
+    assert node.session.counters["ignored_after_final"] == len(later) and node.session.counters["kept"] == kept
 
 
 @pytest.mark.timeout(60)
@@ -160,11 +162,11 @@ def test_close_without_a_final_time_solves_with_what_came_and_waits_for_acknowle
     with ros_helpers.executor_for(ros_context, node, probe.node) as executor:
         assert ros_helpers.spin_until(executor, lambda: probe.pub.get_subscription_count() > 0, 10.0)
         assert feed(executor, node, probe.pub, messages[:600])
-        assert node.counters["solves"] == 0 and not node.final_done
+        assert node.session.counters["solves"] == 0 and not node.session.final_done
         assert node.close(timeout=3.0)                   # the probe acknowledged estimate and status
-        assert node.final_done and node.counters["solves"] == 1
+        assert node.session.final_done and node.session.counters["solves"] == 1
         assert ros_helpers.spin_until(executor, lambda: probe.estimates and probe.diagnostics, 5.0)
-        assert node.close(timeout=1.0) and node.counters["solves"] == 1     # once only
+        assert node.close(timeout=1.0) and node.session.counters["solves"] == 1     # once only
     status, values = probe.status()
     assert values["final"] == "True"
-    assert int(values["samples_fit"]) + int(values["samples_held_out"]) == node.counters["kept"]
+    assert int(values["samples_fit"]) + int(values["samples_held_out"]) == node.session.counters["kept"]

@@ -1,21 +1,41 @@
 """The calibration node's ROS-free parts: message checks, stamp clock, tracker noise, batching by
 stamps (pairing in either order), the sequential pipeline and the parameter rules."""
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
 from crosshead_model.geometry import DRIVE_NAMES, load_robot
+from crosshead_ros.conversions import stamp_ns
+from crosshead_ros.errors import InputError
 from crosshead_calibration import settings as cfg
 from crosshead_calibration.collector import SampleCollector
 from crosshead_calibration.estimator import CalibrationEstimator, ConvergenceMonitor
-from crosshead_calibration.inputs import (MAX_ABS_ANGLE, REASONS, InputError, StampClock, parse_joint_state,
-                                          parse_pose, stamp_ns, tracker_noise)
+from crosshead_calibration.inputs import (MAX_DRIVE_ANGLE, REASONS, StampClock, parse_joint_state, parse_pose,
+                                          tracker_noise)
 from crosshead_calibration.pipeline import CalibrationPipeline
 
 MS = 1_000_000
 BAD = [math.inf, -math.inf, 1e308, -1e308]
+
+
+def stamp(t_ns=0):
+    return SimpleNamespace(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
+
+
+def joint_state(names, positions, velocities=(), efforts=(), t_ns=0):
+    """An object with the fields of a sensor_msgs/JointState."""
+    return SimpleNamespace(header=SimpleNamespace(stamp=stamp(t_ns)), name=list(names), position=list(positions),
+                           velocity=list(velocities), effort=list(efforts))
+
+
+def pose_msg(position, orientation, t_ns=0):
+    """An object with the fields of a geometry_msgs/PoseStamped."""
+    return SimpleNamespace(header=SimpleNamespace(stamp=stamp(t_ns)), pose=SimpleNamespace(
+        position=SimpleNamespace(**dict(zip("xyz", position))),
+        orientation=SimpleNamespace(**dict(zip("xyzw", orientation)))))
 
 
 # -- joint_states ------------------------------------------------------------------------------------
@@ -26,14 +46,14 @@ BAD = [math.inf, -math.inf, 1e308, -1e308]
 def test_joint_states_are_accepted_exactly_when_well_formed_and_nan_is_a_missing_reading(names, positions,
                                                                                         velocities):
     well_formed = (sorted(names) == sorted(DRIVE_NAMES) and len(positions) == 4 and velocities != 3
-                   and all(math.isnan(p) or (math.isfinite(p) and abs(p) <= MAX_ABS_ANGLE) for p in positions))
+                   and all(math.isnan(p) or (math.isfinite(p) and abs(p) <= MAX_DRIVE_ANGLE) for p in positions))
     try:
-        angles = parse_joint_state(names, positions, [0.0] * velocities)
+        t_ns, angles = parse_joint_state(joint_state(names, positions, [0.0] * velocities, t_ns=7 * MS))
     except InputError as exc:
         assert not well_formed, exc
         assert exc.reason in REASONS
         return
-    assert well_formed
+    assert well_formed and t_ns == 7 * MS
     for name, value in zip(names, positions):
         got = angles[DRIVE_NAMES.index(name)]
         assert (math.isnan(got) and math.isnan(value)) or got == value
@@ -41,12 +61,20 @@ def test_joint_states_are_accepted_exactly_when_well_formed_and_nan_is_a_missing
 
 def test_a_huge_joint_state_is_refused_by_its_length_with_a_short_message():
     with pytest.raises(InputError, match=r"100000 in all") as info:
-        parse_joint_state([f"drive_{k}" for k in range(100_000)], np.zeros(100_000))
+        parse_joint_state(joint_state([f"drive_{k}" for k in range(100_000)], np.zeros(100_000)))
     assert info.value.reason == "wrong_names" and len(str(info.value)) < 300
-    with pytest.raises(InputError, match="4 positions, got 100000"):
-        parse_joint_state(list(DRIVE_NAMES), np.zeros(100_000))
-    with pytest.raises(InputError, match="effort must be empty or have 4 entries, got 100000"):
-        parse_joint_state(list(DRIVE_NAMES), np.zeros(4), (), np.zeros(100_000))
+    with pytest.raises(InputError, match="position must have 4 entries, got 100000"):
+        parse_joint_state(joint_state(DRIVE_NAMES, np.zeros(100_000)))
+    with pytest.raises(InputError, match="effort must have empty or 4 entries, got 100000"):
+        parse_joint_state(joint_state(DRIVE_NAMES, np.zeros(4), (), np.zeros(100_000)))
+
+
+def test_a_joint_state_with_a_bad_stamp_is_refused():
+    msg = joint_state(DRIVE_NAMES, np.zeros(4))
+    msg.header.stamp.nanosec = 1_000_000_000
+    with pytest.raises(InputError, match="nanosec") as info:
+        parse_joint_state(msg)
+    assert info.value.reason == "bad_stamp"
 
 
 # -- poses -------------------------------------------------------------------------------------------
@@ -57,8 +85,9 @@ def quaternion(psi):
 @pytest.mark.parametrize("psi", [0.0, 0.3, -0.5, 3.0, -3.0])
 def test_a_pose_and_its_negated_quaternion_give_the_same_psi(psi):
     q = quaternion(psi)
-    a = parse_pose((0.01, -0.02, 0.0), q)
-    b = parse_pose((0.01, -0.02, 0.0), tuple(-v for v in q))
+    t_ns, a = parse_pose(pose_msg((0.01, -0.02, 0.0), q, t_ns=4 * MS))
+    _, b = parse_pose(pose_msg((0.01, -0.02, 0.0), tuple(-v for v in q)))
+    assert t_ns == 4 * MS
     np.testing.assert_allclose(a, [0.01, -0.02, psi], atol=1e-15)
     assert b[2] == pytest.approx(a[2], abs=1e-12)
 
@@ -72,11 +101,10 @@ def test_a_pose_and_its_negated_quaternion_give_the_same_psi(psi):
     ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0), "bad_orientation"),
     ((0.0, 0.0, 0.0), (0.0, 0.0, 0.5, 0.5), "bad_orientation"),
     ((0.0, 0.0, 0.0), (0.6, 0.0, 0.0, 0.8), "bad_orientation"),
-    ((0.0, 0.0), quaternion(0.0), "wrong_length"),
 ])
 def test_malformed_poses_are_refused_with_a_reason(position, orientation, reason):
     with pytest.raises(InputError) as info:
-        parse_pose(position, orientation)
+        parse_pose(pose_msg(position, orientation))
     assert info.value.reason == reason
 
 
@@ -90,8 +118,8 @@ def test_stamp_clock_takes_repeats_and_refuses_going_back_jumps_and_negative_sta
             clock.advance(bad)
         assert info.value.reason == "bad_stamp" and clock.last_ns == 7 * MS       # nothing changed
     with pytest.raises(InputError, match="nanosec"):
-        stamp_ns(1, 1_000_000_000)
-    assert stamp_ns(2, 5) == 2_000_000_005
+        stamp_ns(SimpleNamespace(sec=1, nanosec=1_000_000_000))
+    assert stamp_ns(SimpleNamespace(sec=2, nanosec=5)) == 2_000_000_005
 
 
 def test_tracker_noise_depends_on_seed_and_stamp_only():

@@ -21,8 +21,8 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from crosshead_model.geometry import GEOMETRY_FIELDS, load_robot
 from crosshead_model.plant import load_plant
+from crosshead_ros.errors import StartupError
 from crosshead_calibration.calibration_node import CalibrationNode
-from crosshead_calibration.estimator import CalibrationError
 from crosshead_calibration.sampling import encoder_samples
 from crosshead_calibration.scoring import parameter_report
 
@@ -53,8 +53,8 @@ def test_node_calibrates_applies_atomically_at_a_sim_time_and_writes_a_loadable_
                     joint_state([0.0, 0.1, 0.2, 0.3], names=("a", "b", "c", "d"))):
             probe.pub.publish(msg)
         assert feed(executor, node, probe.pub, scenario_messages(readings))
-        assert ros_helpers.spin_until(executor, lambda: node.final_done and controller.calls and planner.calls
-                                      and not any(node._apply_queue.values()), timeout_sec=60.0)
+        assert ros_helpers.spin_until(executor, lambda: node.session.final_done and controller.calls and planner.calls
+                                      and not node.session.queued_calls(), timeout_sec=60.0)
         ros_helpers.spin_until(executor, lambda: False, timeout_sec=0.5)
         status, values = probe.status()
     print(f"\nnode status: {status.message}; {values}")
@@ -64,12 +64,12 @@ def test_node_calibrates_applies_atomically_at_a_sim_time_and_writes_a_loadable_
     assert status.message.startswith(f"final estimate at t = {final_time:.3f} s: converged")
     # estimates: 28 values then 28 std; the last one published is the final solve's
     assert probe.estimates and all(len(m.data) == 56 for m in probe.estimates)
-    assert len(probe.estimates) == node.counters["estimates_published"]
-    np.testing.assert_array_equal(probe.estimates[-1].data[:28], node.result.parameters)
+    assert len(probe.estimates) == node.session.counters["estimates_published"]
+    np.testing.assert_array_equal(probe.estimates[-1].data[:28], node.session.result.parameters)
     assert np.all(np.array(probe.estimates[-1].data[28:]) >= 0.0)
     # one atomic call per target and adoption: the seven geometry arrays and the apply time,
     # a batch's closing stamp (on the 0.5 s grid) plus apply_delay
-    applications = node.counters["applied"]
+    applications = node.session.counters["applied"]
     assert applications >= 1 and len(controller.calls) == len(planner.calls) == applications
     for call in controller.calls:
         assert set(call) == GEOMETRY_KEYS | {"geometry_apply_time"}
@@ -77,7 +77,7 @@ def test_node_calibrates_applies_atomically_at_a_sim_time_and_writes_a_loadable_
         assert closing == pytest.approx(round(closing / 0.5) * 0.5, abs=1e-9) and 0.5 <= closing <= final_time
     assert controller.node.get_parameter("geometry_apply_time").value == controller.calls[-1]["geometry_apply_time"]
     applied = controller.geometry_vector()
-    np.testing.assert_array_equal(applied, node.current_parameters)
+    np.testing.assert_array_equal(applied, node.session.current_parameters)
     assert np.max(np.abs(applied - load_robot().geometry.to_vector())) > 1e-4
     # a refusal is reported with its reason and leaves that node's model untouched (atomic)
     np.testing.assert_array_equal(planner.geometry_vector(), load_robot().geometry.to_vector())
@@ -114,7 +114,7 @@ def test_low_excitation_is_reported_and_never_applied(ros_context, tmp_path):
     with ros_helpers.executor_for(ros_context, node, controller.node, probe.node) as executor:
         assert ros_helpers.spin_until(executor, lambda: probe.pub.get_subscription_count() > 0, 10.0)
         assert feed(executor, node, probe.pub, scenario_messages(readings))
-        assert ros_helpers.spin_until(executor, lambda: node.final_done, timeout_sec=60.0)
+        assert ros_helpers.spin_until(executor, lambda: node.session.final_done, timeout_sec=60.0)
         ros_helpers.spin_until(executor, lambda: False, timeout_sec=0.3)
         status, values = probe.status()
     print(f"\nlow excitation status: {status.message}")
@@ -160,14 +160,14 @@ def test_external_mode_pairs_poses_by_stamp_in_either_order_and_counts_glitches(
                     probe.pub.publish(joint_state(readings[k], stamp_ns=TS_NS * k))
                     pose_pub.publish(msg)
             target = min(start + 100, len(readings))
-            ros_helpers.spin_until(executor, lambda: node.counters["joint_states"] >= target
-                                   and node.counters["poses"] >= target + 1, 5.0, step_sec=0.001)
-        assert ros_helpers.spin_until(executor, lambda: node.final_done, timeout_sec=60.0)
+            ros_helpers.spin_until(executor, lambda: node.session.counters["joint_states"] >= target
+                                   and node.session.counters["poses"] >= target + 1, 5.0, step_sec=0.001)
+        assert ros_helpers.spin_until(executor, lambda: node.session.final_done, timeout_sec=60.0)
         ros_helpers.spin_until(executor, lambda: False, timeout_sec=0.3)
         status, values = probe.status()
     print(f"\nexternal mode: {status.message}; outliers {values['outliers']}")
     assert int(values["malformed_poses"]) == 1 and int(values["unmatched_dropped"]) == 0
-    assert node.counters["samples"] == len(readings) and node.counters["kept"] > 1500
+    assert node.session.counters["samples"] == len(readings) and node.session.counters["kept"] > 1500
     assert 20 <= int(values["outliers"]) <= 40          # the fit share of the 40 glitches
     assert values["converged"] == "True"
     report = parameter_report(np.array(probe.estimates[-1].data[:28]), plant.model.geometry.to_vector(),
@@ -192,7 +192,7 @@ def calibration_process(domain, *params):
     env["PYTHONPATH"] = os.pathsep.join([str(root / "crosshead_model"), str(root / "calibration_node"),
                                          env.get("PYTHONPATH", "")])
     args = [a for p in params for a in ("-p", p)]
-    return subprocess.Popen([sys.executable, "-c", "from crosshead_calibration.calibration_node import main; main()",
+    return subprocess.Popen([sys.executable, "-c", "from crosshead_calibration.calibration_node import main; raise SystemExit(main())",
                              "--ros-args", *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
 
@@ -247,7 +247,7 @@ def test_sigint_makes_the_final_solve_with_every_sample_and_a_recorder_gets_it(r
     ("output_file", "/nonexistent/folder/out.yaml", "parameter 'output_file'.*does not exist"),
 ])
 def test_bad_start_configuration_is_refused_with_the_parameter_named(ros_context, name, value, match):
-    with pytest.raises(CalibrationError, match=match):
+    with pytest.raises(StartupError, match=match):
         CalibrationNode(context=ros_context, parameter_overrides=[Parameter(name, value=value)])
 
 
@@ -272,11 +272,11 @@ def test_the_real_controller_and_planner_nodes_take_the_calibrated_geometry(ros_
         assert ros_helpers.spin_until(executor, lambda: probe.pub.get_subscription_count() > 0, 10.0)
         assert feed(executor, node, probe.pub, scenario_messages(readings))
         done = ros_helpers.spin_until(
-            executor, lambda: node.final_done and node._apply_status
-            and all(v.startswith("applied") for v in node._apply_status.values()), timeout_sec=60.0)
+            executor, lambda: node.session.final_done and node.session.apply_status
+            and all(v.startswith("applied") for v in node.session.apply_status.values()), timeout_sec=60.0)
         assert done, node.status().message
         ros_helpers.spin_until(executor, lambda: False, timeout_sec=0.3)
-    applied = node.current_parameters
+    applied = node.session.current_parameters
     assert np.max(np.abs(applied - nominal)) > 1e-4
     np.testing.assert_allclose(geometry_of(controller), applied)
     np.testing.assert_allclose(geometry_of(planner), applied)

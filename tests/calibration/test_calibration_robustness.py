@@ -54,17 +54,17 @@ def test_malformed_joint_states_are_dropped_counted_and_every_sample_is_kept(ros
     with ros_helpers.executor_for(ros_context, node, probe.node) as executor:
         assert ros_helpers.spin_until(executor, lambda: probe.pub.get_subscription_count() > 0, 10.0)
         assert feed(executor, node, probe.pub, good[:600] + bad + good[600:])
-        ros_helpers.spin_until(executor, lambda: node.counters["solves"] >= 4, 20.0)
+        ros_helpers.spin_until(executor, lambda: node.session.counters["solves"] >= 4, 20.0)
         status = node.status()
     values = {kv.key: kv.value for kv in status.values}
-    assert node.counters["malformed_joint_states"] == len(bad)
+    assert node.session.counters["malformed_joint_states"] == len(bad)
     assert "joint_states" in values["last_malformed"] and values["internal_errors"] == "0"
     # exactly what the good messages alone give
     reference = SampleCollector(estimate_period_ns=500_000_000, min_step=5e-4)
     for k, r in enumerate(readings):
         reference.add_state(k * TS_NS, r)
-    assert node.collector.counters == reference.counters
-    assert node.counters["solves"] == 4 and node.state != "collecting"
+    assert node.session.collector.counters == reference.counters
+    assert node.session.counters["solves"] == 4 and node.session.state != "collecting"
 
 
 @pytest.mark.timeout(60)
@@ -98,11 +98,11 @@ def test_malformed_poses_are_dropped_and_counted_in_external_mode(ros_context, s
                     pose_pub.publish(msg)
             pose_pub.publish(pose(k))
             probe.pub.publish(joint_state(readings[k], TS_NS * k))
-        assert ros_helpers.spin_until(executor, lambda: node.counters["poses"] == len(poses) + len(bad)
-                                      and node.counters["joint_states"] == len(poses), 20.0)
-    assert node.counters["malformed_poses"] == len(bad)
-    assert node.counters["samples"] == len(poses) and node.counters["unmatched_dropped"] == 0
-    assert "ground_truth/pose" in node.last_malformed and node.guard.count == 0
+        assert ros_helpers.spin_until(executor, lambda: node.session.counters["poses"] == len(poses) + len(bad)
+                                      and node.session.counters["joint_states"] == len(poses), 20.0)
+    assert node.session.counters["malformed_poses"] == len(bad)
+    assert node.session.counters["samples"] == len(poses) and node.session.counters["unmatched_dropped"] == 0
+    assert "ground_truth/pose" in node.session.last_malformed and node.guard.count == 0
 
 
 # -- parameters ---------------------------------------------------------------------------------------------
@@ -132,9 +132,10 @@ def calibration_node(ros_context):
 
 
 def settings_of(node):
-    return (node.collector.filter.min_step, node.monitor.min_samples, node.monitor.change_threshold,
-            node.monitor.holdout_tolerance, node.monitor.required, node.pipeline.apply_min_improvement,
-            sorted(node._apply_queue))
+    session = node.session
+    return (session.collector.filter.min_step, session.monitor.min_samples, session.monitor.change_threshold,
+            session.monitor.holdout_tolerance, session.monitor.required, session.pipeline.apply_min_improvement,
+            sorted(session.targets))
 
 
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -173,7 +174,7 @@ def test_a_bug_in_a_callback_is_counted_reported_and_the_samples_survive(ros_con
     readings = encoder_samples(load_plant(), scenario_poses[:300])
     node = CalibrationNode(context=ros_context)
     probe = Probe(ros_context)
-    real_add = node.collector.add_state
+    real_add = node.session.collector.add_state
     calls = []
 
     def broken_once(t_ns, angles):
@@ -182,7 +183,7 @@ def test_a_bug_in_a_callback_is_counted_reported_and_the_samples_survive(ros_con
             raise ZeroDivisionError("a bug in the collector")
         return real_add(t_ns, angles)
 
-    monkeypatch.setattr(node.collector, "add_state", broken_once)
+    monkeypatch.setattr(node.session.collector, "add_state", broken_once)
     with ros_helpers.executor_for(ros_context, node, probe.node) as executor:
         assert ros_helpers.spin_until(executor, lambda: probe.pub.get_subscription_count() > 0, 10.0)
         assert feed(executor, node, probe.pub, scenario_messages(readings))
@@ -190,8 +191,8 @@ def test_a_bug_in_a_callback_is_counted_reported_and_the_samples_survive(ros_con
         result = node.set_parameters([Parameter("min_samples", value=600)])[0]
         status = node.status()
     # a bug in the parameter check refuses the change with a reason, and is counted
-    assert not result.successful and "internal error" in result.reason and node.monitor.min_samples == 1000
+    assert not result.successful and "internal error" in result.reason and node.session.monitor.min_samples == 1000
     assert node.guard.count == 2 and "ZeroDivisionError" in node.guard.last
-    assert node.counters["samples"] == len(readings) - 1          # only the one sample the bug hit
+    assert node.session.counters["samples"] == len(readings) - 1          # only the one sample the bug hit
     values = {kv.key: kv.value for kv in status.values}
     assert values["internal_errors"] == "2" and status.level == status.WARN
