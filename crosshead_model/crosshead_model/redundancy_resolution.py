@@ -172,12 +172,12 @@ def _best_effort(base: np.ndarray, n: np.ndarray, sign: np.ndarray, min_magnitud
                  limit: np.ndarray | None) -> float:
     """t maximising the worst constraint margin: min over S_i u_i - m and, with a limit,
     lim_i - |u_i| (concave piecewise linear in t; the optimum is at a crossing of two lines)."""
-    c = [sign * base - min_magnitude]
-    d = [sign * n]
+    offsets = [sign * base - min_magnitude]
+    slopes = [sign * n]
     if limit is not None:
-        c += [limit - base, limit + base]
-        d += [-n, n]
-    c, d = np.concatenate(c), np.concatenate(d)
+        offsets += [limit - base, limit + base]
+        slopes += [-n, n]
+    c, d = np.concatenate(offsets), np.concatenate(slopes)
     cands = [0.0]
     for i in range(c.size):
         for k in range(i + 1, c.size):
@@ -313,11 +313,11 @@ def _resolve_4x3(jac, force, offset, limit, sign, method, orient_by_sign, min_ma
     # u0 = J (J^T J)^-1 F by Cholesky of the 3x3 normal matrix
     g = np.empty((3, 3))
     for r in range(3):
-        for c in range(3):
+        for col in range(3):
             acc = 0.0
             for i in range(4):
-                acc += a[i, r] * a[i, c]
-            g[r, c] = acc
+                acc += a[i, r] * a[i, col]
+            g[r, col] = acc
     w = np.empty(3)
     solve3_spd(g, force, w)
     base = np.empty(4)
