@@ -1,5 +1,6 @@
-"""Quality gates as tests: ruff over the whole tree (ruff.toml: the rule set) and mypy on the
-model library (mypy.ini). Each fails with the tool's own report."""
+"""Quality gates as tests: ruff over the whole tree (ruff.toml: the rule set, which also bans a
+blanket ``# noqa``) and mypy on the model library (mypy.ini). Each fails with the tool's own
+report."""
 import subprocess
 import sys
 from pathlib import Path
@@ -15,14 +16,6 @@ def _run(*args):
 def test_ruff_finds_nothing_in_the_tree():
     proc = _run(BIN / "ruff", "check", "--no-cache", ".")
     assert proc.returncode == 0, proc.stdout + proc.stderr
-
-
-def test_no_source_file_silences_every_rule_at_once():
-    blanket = [f"{path.relative_to(ROOT)}:{n}" for path in ROOT.rglob("*.py")
-               if ".venv" not in path.parts and "build" not in path.parts
-               for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1)
-               if line.rstrip().endswith("# noqa") or "# noqa " in line and ":" not in line.split("# noqa")[1][:2]]
-    assert not blanket, blanket
 
 
 def test_mypy_finds_nothing_in_the_model_library():
