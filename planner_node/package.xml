@@ -7,6 +7,7 @@
   <maintainer email="maintainers@crosshead.invalid">Crosshead suite maintainers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>crosshead_model</exec_depend>
+  <exec_depend>crosshead_ros</exec_depend>
 
   <exec_depend>rclpy</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>

@@ -1,6 +1,8 @@
 """Errors of the planner. Each subclasses ValueError, so callers may catch either."""
 from __future__ import annotations
 
+from crosshead_ros.errors import InputError as MessageError
+
 
 class PlannerError(ValueError):
     """Base of the planner's errors."""
@@ -57,6 +59,14 @@ class PlanningError(PlannerError):
         self.point = point
 
 
-class InputError(PlannerError):
+class InputError(PlannerError, MessageError):
     """A message or parameter value handed to the planner is malformed or out of range; the
-    message names the field, what was expected and what came."""
+    message names the field, what was expected and what came.
+
+    Also a ``crosshead_ros.errors.InputError``: ``reason`` is the short key it is counted
+    under ("not_finite", "bad_orientation", "too_many_poses", ...; "invalid_value" for a
+    parameter value).
+    """
+
+    def __init__(self, message: str, reason: str = "invalid_value"):
+        MessageError.__init__(self, reason, message)

@@ -17,10 +17,12 @@ from nav_msgs.msg import Path as PathMsg
 
 from crosshead_model.geometry import load_robot
 from crosshead_planner.errors import InputError, PathError, PlannerError, PlanningError
-from crosshead_planner.messages import MAX_WAYPOINTS, QUATERNION_TOLERANCE, waypoints_from_message
+from crosshead_planner.messages import MAX_WAYPOINTS, waypoints_from_message
+from crosshead_ros.conversions import MAX_POSITION, QUATERNION_TOLERANCE
+from crosshead_ros.errors import InputError as MessageError
 from crosshead_planner.parameters import (MIN_LIMIT, check_changes, limits_from_values, model_from_values,
                                           parameter_specs, settings_from_values)
-from crosshead_planner.planner import (MAX_KNOTS, POSITION_LIMIT, PlannerSettings, plan_continuation, plan_path,
+from crosshead_planner.planner import (MAX_KNOTS, PlannerSettings, plan_continuation, plan_path,
                                        waypoint_path)
 from crosshead_planner.scenarios import get_scenario
 
@@ -72,7 +74,7 @@ def test_path_requests_are_refused_or_give_finite_waypoints_in_reach(poses):
         return
     assert waypoints.shape == (len(poses), 3)
     assert np.all(np.isfinite(waypoints))
-    assert np.all(np.abs(waypoints[:, :2]) <= POSITION_LIMIT)
+    assert np.all(np.abs(waypoints[:, :2]) <= MAX_POSITION)
     assert np.all(np.abs(waypoints[:, 2]) <= math.pi + 1e-12)
 
 
@@ -84,18 +86,37 @@ def test_every_well_formed_path_request_is_accepted_as_sent(points):
     np.testing.assert_allclose(waypoints, np.array(points), atol=1e-12)
 
 
-@pytest.mark.parametrize("pose, words", [
-    (_pose(math.nan, 0.0), "pose 0 is not finite"),
-    (_pose(0.0, math.inf), "pose 0 is not finite"),
-    (_pose(1e308, 1e308), "more than 10 m from the origin"),        # once an OverflowError deep in the planner
-    (_pose(0.0, 0.0, -1e308), "more than 10 m from the origin"),
-    (_pose(0.0, 0.0, 0.0, (0.0, 0.0, 0.0, 0.0)), "norm 0, expected a unit quaternion"),
-    (_pose(0.0, 0.0, 0.0, (0.0, 0.0, 0.0, 1.01)), "norm 1.01, expected a unit quaternion"),
-    (_pose(0.0, 0.0, 0.0, (0.0, 0.1, 0.0, math.sqrt(0.99))), "not a rotation about z"),
+@pytest.mark.parametrize("pose, reason, words", [
+    (_pose(math.nan, 0.0), "not_finite", r"pose 1 must be finite, got position \[nan, 0.0, 0.0\]"),
+    (_pose(0.0, math.inf), "not_finite", r"pose 1 must be finite, got position \[0.0, inf, 0.0\]"),
+    # 1e308 would overflow the path arithmetic
+    (_pose(1e308, 1e308), "out_of_range", r"pose 1 position must be within \+-10 m, got \[1e\+308"),
+    (_pose(0.0, 0.0, -1e308), "out_of_range", r"pose 1 position must be within \+-10 m"),
+    (_pose(0.0, 0.0, 0.0, (0.0, 0.0, 0.0, 0.0)), "bad_orientation", "must be a unit quaternion .* got norm 0 "),
+    (_pose(0.0, 0.0, 0.0, (0.0, 0.0, 0.0, 1.01)), "bad_orientation", "must be a unit quaternion .* got norm 1.01 "),
+    (_pose(0.0, 0.0, 0.0, (0.0, 0.1, 0.0, math.sqrt(0.99))), "bad_orientation", "must be a rotation about z"),
 ])
-def test_malformed_poses_are_refused_with_a_reason(pose, words):
-    with pytest.raises(InputError, match=words):
-        waypoints_from_message(_path([_pose(0.01, 0.0), pose]) if "pose 0" not in words else _path([pose]))
+def test_malformed_poses_are_refused_with_a_reason(pose, reason, words):
+    with pytest.raises(InputError, match=words) as refused:
+        waypoints_from_message(_path([_pose(0.01, 0.0), pose]))
+    # the reason key of the shared pose check, and catchable as the plumbing's InputError
+    assert refused.value.reason == reason
+    assert isinstance(refused.value, MessageError) and isinstance(refused.value, PlannerError)
+
+
+def test_an_empty_or_too_long_request_is_refused_with_its_reason():
+    with pytest.raises(InputError, match="path_request has no poses") as refused:
+        waypoints_from_message(_path([]))
+    assert refused.value.reason == "no_poses"
+    with pytest.raises(InputError, match="101 poses, more than the limit of 100") as refused:
+        waypoints_from_message(_path([_pose(0.01, 0.0)] * 101))
+    assert refused.value.reason == "too_many_poses"
+
+
+def test_a_yaw_beyond_pi_is_read_as_the_same_rotation_within_pi():
+    # q and -q are one rotation: psi = 3.5 rad comes out as 3.5 - 2 pi
+    waypoints = waypoints_from_message(_path([_pose(0.01, 0.0, 0.0, _yaw(3.5))]))
+    assert waypoints[0, 2] == pytest.approx(3.5 - 2.0 * math.pi, abs=1e-12)
 
 
 def test_a_slightly_imperfect_quaternion_within_the_tolerance_is_accepted():

@@ -89,7 +89,7 @@ def test_late_subscriber_gets_the_trajectory(context):
 
 @pytest.mark.parametrize("waypoints, words", [
     ([], "no poses"),
-    ([(0.01, float("nan"), 0.0)], "not finite"),
+    ([(0.01, float("nan"), 0.0)], "must be finite"),
     ([(0.4, 0.0, 0.0)], "stretched|unreachable"),
     ([(0.0, 0.0, 1.5)], "singularity|ill-conditioned"),
     ([(-0.05, -0.05, 0.3)], "pure rotations"),      # the square ends at (-0.05, -0.05)
@@ -163,17 +163,71 @@ def test_geometry_update_accepted_and_refused(context):
         planner.destroy_node()
 
 
-def test_invalid_scenario_does_not_kill_the_node(context):
-    planner = _planner(context, scenario="nope")
+@pytest.mark.parametrize("params, words", [
+    ({"scenario": "nope"}, "parameter 'scenario': unknown scenario 'nope' (expected one of stadium, "),
+    ({"period": 0.0}, "parameter 'period': expected a double in 0.0001 .. 1.0, got 0.0"),
+    ({"max_waypoints": 2.5}, "parameter 'max_waypoints': expected an integer in 1 .. 100000, got 2.5"),
+    ({"robot_file": "/no/such/robot.yaml"}, "parameter 'robot_file': cannot read robot file /no/such/robot.yaml"),
+    ({"geometry.base_x": [-2.0, 0.35, 0.35, -0.35]},
+     "parameter 'geometry.*': with this geometry the home pose is unreachable"),
+    ({"geometry.outer_length": [0.3, 0.3, 0.3]}, "parameter 'geometry.outer_length': expected a list of 4 doubles"),
+    ({"max_knots": 10}, "parameter 'scenario': cannot plan 'square': the plan would last 2.872 s, 1437 knots"),
+    ({"path_file": "/no/such/path.yaml"}, "parameter 'path_file': /no/such/path.yaml: cannot read the path file"),
+])
+def test_a_node_that_cannot_plan_its_job_does_not_start(context, params, words):
+    from crosshead_ros.errors import StartupError
+
+    with pytest.raises(StartupError) as refused:
+        _planner(context, **params)
+    assert words in str(refused.value)
+
+
+def test_the_executable_refuses_a_bad_parameter_with_exit_code_2(ros_domain_id):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from ros_helpers import ros_env
+
+    exe = Path(sys.executable).parent / "planner_node"
+    proc = subprocess.run([str(exe), "--ros-args", "-p", "period:=0.0"], capture_output=True, text=True,
+                          timeout=60, env=ros_env(ros_domain_id))
+    assert proc.returncode == 2, proc.stderr
+    assert ("planner_node: cannot start: parameter 'period': expected a double in 0.0001 .. 1.0, got 0.0"
+            in proc.stderr)
+    assert "Traceback" not in proc.stderr
+
+
+PRESETS = ["stadium", "stadium_fast", "paper", "calibration", "circle", "square", "figure_eight", "hold"]
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_the_published_trajectory_of_every_preset_carries_the_plan_exactly(context, name):
+    """Field by field: the knots of the plan, times to the nanosecond, the start as the stamp."""
+    from crosshead_planner.scenarios import plan_scenario, scenario_names
+
+    assert sorted(PRESETS) == sorted(scenario_names())
+    period = 0.01 if name == "paper" else 0.002
+    planner = _planner(context, scenario=name, period=period, start_time=0.2)
     with executor_for(context, planner) as executor:
-        assert planner.result is None
-        assert "unknown scenario 'nope'" in planner.status_message
         probe = Probe(context)
         executor.add_node(probe.node)
-        probe.request([(0.01, 0.0, 0.0)])
-        assert spin_until(executor, lambda: planner.counters["requests_refused"] == 1, timeout_sec=10.0)
-        assert "reference state is unknown" in planner.last_refusal
-        assert planner.result is None and not probe.trajectories
+        assert spin_until(executor, lambda: probe.trajectories, timeout_sec=10.0)
+    msg = probe.trajectories[0]
+    # the node plans what the ROS-free planner plans with the same settings
+    trajectory = plan_scenario(name, period=period, start_time=0.2).trajectory
+    assert msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 200_000_000
+    assert msg.header.frame_id == "world" and list(msg.joint_names) == ["x", "y", "psi"]
+    assert len(msg.points) == trajectory.num_knots
+    q, v, a = _knots(msg)
+    np.testing.assert_array_equal(q, trajectory.positions)
+    np.testing.assert_array_equal(v, trajectory.velocities)
+    np.testing.assert_array_equal(a, trajectory.accelerations)
+    step_ns = int(round(trajectory.knot_period * 1e9))
+    times_ns = [p.time_from_start.sec * 10**9 + p.time_from_start.nanosec for p in msg.points]
+    assert times_ns == [int(round(k * trajectory.knot_period * 1e9)) for k in range(trajectory.num_knots)]
+    assert set(np.diff(times_ns)) <= {step_ns - 1, step_ns, step_ns + 1}
+    assert all(len(p.effort) == 0 for p in msg.points)
 
 
 def test_path_file_parameter(context, tmp_path):

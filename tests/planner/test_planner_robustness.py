@@ -63,16 +63,16 @@ def test_malformed_path_requests_are_refused_and_the_trajectory_stays(graph):
     before = planner.result
     bad = [
         (_request(), "no poses"),
-        (_request(_pose(math.nan, 0.0)), "not finite"),
-        (_request(_pose(0.0, -math.inf)), "not finite"),
-        (_request(_pose(1e308, 1e308)), "far outside the workspace"),
-        (_request(_pose(-1e308, 0.0)), "far outside the workspace"),
-        (_request(_pose(0.01, 0.0, 1e308)), "far outside the workspace"),
-        (_request(_pose(50.0, 0.0)), "far outside the workspace"),
-        (_request(_pose(0.01, 0.0, 0.0, (0.0, 0.0, 0.0, 0.0))), "norm 0, expected a unit quaternion"),
-        (_request(_pose(0.01, 0.0, 0.0, (0.0, 0.0, 0.0, 3.0))), "norm 3, expected a unit quaternion"),
-        (_request(_pose(0.01, 0.0, 0.0, (0.0, 0.0, 1e308, 1.0))), "expected a unit quaternion"),
-        (_request(_pose(0.01, 0.0, 0.0, (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)))), "not a rotation about z"),
+        (_request(_pose(math.nan, 0.0)), "pose 0 must be finite"),
+        (_request(_pose(0.0, -math.inf)), "pose 0 must be finite"),
+        (_request(_pose(1e308, 1e308)), "position must be within +-10 m"),
+        (_request(_pose(-1e308, 0.0)), "position must be within +-10 m"),
+        (_request(_pose(0.01, 0.0, 1e308)), "position must be within +-10 m"),
+        (_request(_pose(50.0, 0.0)), "position must be within +-10 m, got [50.0, 0.0, 0.0]"),
+        (_request(_pose(0.01, 0.0, 0.0, (0.0, 0.0, 0.0, 0.0))), "must be a unit quaternion (norm within 0.001 of 1), got norm 0 "),
+        (_request(_pose(0.01, 0.0, 0.0, (0.0, 0.0, 0.0, 3.0))), "got norm 3 "),
+        (_request(_pose(0.01, 0.0, 0.0, (0.0, 0.0, 1e308, 1.0))), "must be a unit quaternion"),
+        (_request(_pose(0.01, 0.0, 0.0, (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)))), "must be a rotation about z"),
         (_request(*[_pose(0.01 * (k % 5), 0.0) for k in range(10_000)]), "10000 poses, more than the limit of 100"),
     ]
     for i, (msg, words) in enumerate(bad):
@@ -81,13 +81,18 @@ def test_malformed_path_requests_are_refused_and_the_trajectory_stays(graph):
         assert words in planner.last_refusal, (words, planner.last_refusal)
         assert planner.result is before
     assert planner.counters["malformed_messages"] == len(bad)
-    assert planner.counters["internal_errors"] == 0
-    # diagnostics keep coming and say so; nothing new went out on the trajectory topic
+    assert planner.guard.count == 0
+    # diagnostics say so (once the burst of statuses has arrived) and keep coming; nothing new
+    # went out on the trajectory topic
+    def latest():
+        status = [s for d in probe.diagnostics for s in d.status if s.name == "planner_node: planner"][-1]
+        return status, {kv.key: kv.value for kv in status.values}
+    assert spin_until(executor, lambda: latest()[1]["malformed_messages"] == str(len(bad)), timeout_sec=5.0)
     seen = len(probe.diagnostics)
     assert spin_until(executor, lambda: len(probe.diagnostics) > seen + 2, timeout_sec=5.0)
-    status = [s for s in probe.diagnostics[-1].status if "planner" in s.name][0]
-    values = {kv.key: kv.value for kv in status.values}
+    status, values = latest()
     assert values["malformed_messages"] == str(len(bad)) and "refused" in status.message
+    assert values["requests_refused"] == str(len(bad)) and values["internal_errors"] == "0"
     assert len(probe.trajectories) == 1
     # and it still plans
     probe.requests.publish(_request(_pose(0.03, 0.0), _pose(0.03, 0.03)))
@@ -139,7 +144,7 @@ def test_every_parameter_refuses_wrong_types_and_ranges_alone_and_in_a_batch(gra
         assert list(np.atleast_1d(after[name])) == list(np.atleast_1d(before[name])), name
     assert planner.model is model and planner.values["blend_radius"] == 0.02
     assert planner.counters["parameter_updates_refused"] == refused
-    assert planner.counters["internal_errors"] == 0
+    assert planner.guard.count == 0
     probe.requests.publish(_request(_pose(0.03, 0.0)))
     assert spin_until(executor, lambda: len(probe.trajectories) == 2, timeout_sec=10.0)
 
@@ -163,7 +168,12 @@ def test_an_unforeseen_exception_is_counted_and_does_not_end_the_node(graph, mon
         raise RuntimeError("simulated defect")
     monkeypatch.setattr(planner_node_module, "plan_continuation", broken)
     probe.requests.publish(_request(_pose(0.03, 0.0)))
-    assert spin_until(executor, lambda: planner.counters["internal_errors"] == 1, timeout_sec=10.0)
+    assert spin_until(executor, lambda: planner.guard.count == 1, timeout_sec=10.0)
+    # counted on /diagnostics too
+    assert spin_until(executor, lambda: any(kv.key == "internal_errors" and kv.value == "1"
+                                            for d in probe.diagnostics[-3:] for s in d.status
+                                            if s.name == "planner_node: planner" for kv in s.values),
+                      timeout_sec=5.0)
     monkeypatch.undo()
     probe.requests.publish(_request(_pose(0.03, 0.0)))
     assert spin_until(executor, lambda: len(probe.trajectories) == 2, timeout_sec=10.0)

@@ -7,6 +7,7 @@
   <maintainer email="maintainers@crosshead.invalid">Crosshead suite maintainers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>crosshead_model</exec_depend>
+  <exec_depend>crosshead_ros</exec_depend>
   <exec_depend>crosshead_sim</exec_depend>
   <exec_depend>crosshead_planner</exec_depend>
   <exec_depend>crosshead_controller</exec_depend>
