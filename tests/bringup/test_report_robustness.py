@@ -12,7 +12,7 @@ with rosbags' CDR serializer. What is checked against what:
   kill leaves) gives the report of a complete bag holding the messages of its complete
   chunks, marked partial, and the bag is not modified;
 - the ROS-free message readers, fed random field contents (hypothesis), return a value or
-  raise MalformedMessage, nothing else.
+  raise crosshead_ros's InputError (whose reason is the skip's key), nothing else.
 """
 
 import hashlib
@@ -33,6 +33,8 @@ if str(PACKAGE_DIR) not in sys.path:
     sys.path.insert(0, str(PACKAGE_DIR))
 
 from crosshead_bringup import bag_data, bag_recover, cli  # noqa: E402
+from crosshead_ros.conversions import MAX_TRAJECTORY_POINTS  # noqa: E402
+from crosshead_ros.errors import InputError  # noqa: E402
 from crosshead_bringup.bag_writer import BagWriter, OfferedQos  # noqa: E402
 from crosshead_bringup.report import write_report  # noqa: E402
 
@@ -184,58 +186,60 @@ def malformed_run(m: Messages):
     bad_stamp_diagnostics.header.stamp.nanosec = 4_000_000_000
     items = {
         'joint_states': [
-            (m.joint_state(t, good, names=['a', 'b', 'c', 'd']), 'joint names'),
+            (m.joint_state(t, good, names=['a', 'b', 'c', 'd']), 'wrong_names'),
             (m.joint_state(t, good, names=['drive_1', 'drive_1', 'drive_3', 'drive_4']),
-             'joint names'),
-            (m.joint_state(t, good, names=DRIVES[:3] + ['drive_5']), 'joint names'),
-            (m.joint_state(t, good[:3]), 'position length'),
-            (m.joint_state(t, [0.1, np.inf, 0.3, 0.4]), 'non-finite position'),
-            (m.joint_state(t, [0.1, -1e308, 0.3, 0.4]), 'position out of range'),
-            (m.joint_state(t, good, velocity=[1.0, 2.0]), 'velocity length'),
-            (m.joint_state(None, good, sec=1, nanosec=2_000_000_000), 'stamp'),
+             'wrong_names'),
+            (m.joint_state(t, good, names=DRIVES[:3] + ['drive_5']), 'wrong_names'),
+            (m.joint_state(t, good[:3]), 'wrong_length'),
+            (m.joint_state(t, [0.1, np.inf, 0.3, 0.4]), 'not_finite'),
+            (m.joint_state(t, [0.1, -1e308, 0.3, 0.4]), 'out_of_range'),
+            (m.joint_state(t, good, velocity=[1.0, 2.0]), 'wrong_length'),
+            (m.joint_state(None, good, sec=1, nanosec=2_000_000_000), 'bad_stamp'),
             (garbage, 'undecodable'),
         ],
         'drive_commands': [
-            (m.joint_state(t, [], effort=[np.nan, 0.0, 0.0, 0.0]), 'non-finite effort'),
-            (m.joint_state(t, [], effort=[1e308, -np.inf, 0.0, 0.0]), 'non-finite effort'),
-            (m.joint_state(t, [], effort=[0.0] * 5), 'effort length'),
+            (m.joint_state(t, [], effort=[np.nan, 0.0, 0.0, 0.0]), 'not_finite'),
+            (m.joint_state(t, [], effort=[1e308, -np.inf, 0.0, 0.0]), 'not_finite'),
+            (m.joint_state(t, [], effort=[1e308, 0.0, 0.0, 0.0]), 'out_of_range'),
+            (m.joint_state(t, [], effort=[0.0] * 5), 'wrong_length'),
             (m.joint_state(t, [], effort=[0.0] * 4, names=['x', 'y', 'psi', 'q']),
-             'joint names'),
+             'wrong_names'),
         ],
         'ground_truth/pose': [
-            (m.pose(t, np.nan, 0.0, 0.0), 'non-finite position'),
-            (m.pose(t, 0.0, np.inf, 0.0), 'non-finite position'),
-            (m.pose(t, 0.0, 0.0, 0.0, quaternion=(0.0, 0.0, 0.0, 0.0)), 'orientation'),
-            (m.pose(t, 0.0, 0.0, 0.0, quaternion=(0.0, 0.0, np.nan, 1.0)),
-             'non-finite orientation'),
-            (m.pose(t, 1e308, 0.0, 0.0), 'position out of range'),
+            (m.pose(t, np.nan, 0.0, 0.0), 'not_finite'),
+            (m.pose(t, 0.0, np.inf, 0.0), 'not_finite'),
+            (m.pose(t, 0.0, 0.0, 0.0, quaternion=(0.0, 0.0, 0.0, 0.0)), 'bad_orientation'),
+            (m.pose(t, 0.0, 0.0, 0.0, quaternion=(0.0, 0.0, 2.0, 2.0)), 'bad_orientation'),
+            (m.pose(t, 0.0, 0.0, 0.0, quaternion=(0.1, 0.0, 0.0, 0.995)), 'bad_orientation'),
+            (m.pose(t, 0.0, 0.0, 0.0, quaternion=(0.0, 0.0, np.nan, 1.0)), 'not_finite'),
+            (m.pose(t, 1e308, 0.0, 0.0), 'out_of_range'),
         ],
         'estimated_pose': [  # recorded as another type by someone else's publisher
-            (m.string('hello'), 'type std_msgs/msg/String'),
-            (m.string('world'), 'type std_msgs/msg/String'),
+            (m.string('hello'), 'wrong_type'),
+            (m.string('world'), 'wrong_type'),
         ],
         'trajectory': [
-            (m.trajectory(t, reference, names=[]), 'axis names'),
-            (m.trajectory(t, reference, names=['x', 'y', 'z']), 'axis names'),
-            (m.trajectory(t, np.zeros((0, 3))), 'no points'),
+            (m.trajectory(t, reference, names=[]), 'wrong_names'),
+            (m.trajectory(t, reference, names=['x', 'y', 'z']), 'wrong_names'),
+            (m.trajectory(t, np.zeros((0, 3))), 'no_points'),
             (m.trajectory(t, reference, times=[0.0, 0.002, 0.004, 0.009, 0.011]),
-             'knot spacing'),
+             'uneven_knots'),
             (m.trajectory(t, reference, times=[0.0, 0.002, 0.002, 0.004, 0.006]),
-             'knot spacing'),
-            (m.trajectory(t, [[0.0, 0.0, np.nan]] * 5), 'non-finite positions'),
-            (m.trajectory(t, [[1e308, 0.0, 0.0]] * 5), 'positions out of range'),
-            (m.trajectory(t, reference, velocities=[[0.0, 0.0]] * 5), 'velocities length'),
-            (bad_stamp_trajectory, 'stamp'),
+             'bad_times'),
+            (m.trajectory(t, [[0.0, 0.0, np.nan]] * 5), 'not_finite'),
+            (m.trajectory(t, [[1e308, 0.0, 0.0]] * 5), 'out_of_range'),
+            (m.trajectory(t, reference, velocities=[[0.0, 0.0]] * 5), 'wrong_length'),
+            (bad_stamp_trajectory, 'bad_stamp'),
             (garbage, 'undecodable'),
         ],
         'calibration/estimate': [
-            (m.float_array(np.zeros(55)), 'data length'),
-            (m.float_array(np.full(56, np.nan)), 'non-finite data'),
-            (m.float_array(np.zeros(5000)), 'too large'),
+            (m.float_array(np.zeros(55)), 'wrong_length'),
+            (m.float_array(np.full(56, np.nan)), 'not_finite'),
+            (m.float_array(np.zeros(5000)), 'too_large'),
         ],
         '/diagnostics': [
             (garbage, 'undecodable'),
-            (bad_stamp_diagnostics, 'stamp'),
+            (bad_stamp_diagnostics, 'bad_stamp'),
         ],
     }
     messages, expected = [], {}
@@ -482,6 +486,10 @@ def float_arrays():
     return st.builds(SimpleNamespace, data=sized(56))
 
 
+#: Every reason a reader may give: crosshead_ros.conversions' codes and the bag reader's own.
+REASONS = {'wrong_names', 'wrong_length', 'not_finite', 'out_of_range', 'bad_stamp', 'bad_orientation',
+           'no_points', 'too_many_points', 'bad_times', 'uneven_knots', 'bad_trajectory', 'bad_field'}
+
 READERS = {
     f'{NS}/joint_states': (bag_data.joint_state_reading, joint_states),
     f'{NS}/drive_commands': (bag_data.drive_command, joint_states),
@@ -521,8 +529,8 @@ def test_readers_return_a_value_or_a_counted_skip(topic, data):
     msg = data.draw(strategy())
     try:
         value = reader(msg)
-    except bag_data.MalformedMessage as exc:
-        assert exc.reason
+    except InputError as exc:
+        assert exc.reason in REASONS, exc.reason
     else:
         check_value(topic, value)
     series = bag_data.SuiteSeriesReader(NS)
@@ -536,8 +544,12 @@ def test_valid_messages_of_every_kind_are_read(messages):
         2.5, [4.0, np.nan, 2.0, 1.0], names=DRIVES[::-1], velocity=[np.nan] * 4))
     assert t == 2.5 and position[0] == 1.0 and np.isnan(position[2])
     assert np.all(np.isnan(velocity)) and np.all(np.isnan(effort))  # empty effort: no reading
-    _, pose = bag_data.pose_reading(m.pose(1.0, 0.1, -0.2, 0.0, quaternion=(0.0, 0.0, 2.0, 2.0)))
-    assert pose == pytest.approx([0.1, -0.2, np.pi / 2])  # a non-normalised quaternion is fine
+    _, pose = bag_data.pose_reading(m.pose(1.0, 0.1, -0.2, np.pi / 2))
+    assert pose == pytest.approx([0.1, -0.2, np.pi / 2])
+    # a quaternion the nodes refuse (not normalised) is refused here too
+    with pytest.raises(InputError, match='must be a unit quaternion') as refused:
+        bag_data.pose_reading(m.pose(1.0, 0.1, -0.2, 0.0, quaternion=(0.0, 0.0, 2.0, 2.0)))
+    assert refused.value.reason == 'bad_orientation'
     trajectory = bag_data.trajectory_from_message(m.trajectory(
         3.0, [[1.0, 2.0, 3.0], [1.5, 2.5, 3.5]], names=['psi', 'x', 'y']))
     assert trajectory.positions[0].tolist() == [2.0, 3.0, 1.0]  # reordered to x, y, psi
@@ -555,5 +567,7 @@ def test_a_huge_trajectory_is_read_or_refused_in_bounded_time():
                                joint_names=['x', 'y', 'psi'], points=points)
 
     assert bag_data.trajectory_from_message(message(100_000)).num_knots == 100_000
-    with pytest.raises(bag_data.MalformedMessage, match='too many points'):
-        bag_data.trajectory_from_message(message(bag_data.MAX_TRAJECTORY_POINTS + 1))
+    with pytest.raises(InputError, match=f'{MAX_TRAJECTORY_POINTS + 1} points, more than the limit of '
+                                         f'{MAX_TRAJECTORY_POINTS}') as refused:
+        bag_data.trajectory_from_message(message(MAX_TRAJECTORY_POINTS + 1))
+    assert refused.value.reason == 'too_many_points'

@@ -5,16 +5,21 @@ time), never by the time the recorder received a message, so a report from a bag
 computed from the run itself. The bag is read with the ``rosbags`` library, which decodes
 with the message definitions stored in the bag.
 
-Whatever else was on the domain was recorded too, so a message the report cannot use is
-skipped and counted per topic and reason (:class:`SkippedMessages`), never fatal: wrong,
-missing or duplicate names, wrong array lengths, infinity (or NaN where a number is needed),
-a malformed stamp, a trajectory without points, with too many or with unequally spaced
-knots, bytes that do not decode as the topic's type, a message of another type, or one
-larger than :data:`MAX_MESSAGE_BYTES`. A NaN position, velocity or effort in joint_states is
-valid: "no reading from that drive" (DESIGN §10); it stays NaN in the series. The readers
+The messages are read with the conversions the nodes use (``crosshead_ros.conversions``), so
+the report takes exactly what the nodes take. Whatever else was on the domain was recorded
+too, so a message the report cannot use is skipped and counted per topic and reason
+(:class:`SkippedMessages`), never fatal. The reasons are the ``reason`` codes of
+``crosshead_ros.errors.InputError``: ``wrong_names``, ``wrong_length``, ``not_finite``,
+``out_of_range``, ``bad_stamp``, ``bad_orientation`` (a quaternion that is not a unit
+rotation about z), ``no_points``, ``too_many_points``, ``bad_times``, ``uneven_knots``,
+``bad_trajectory``; and the bag reader's own: ``undecodable`` (bytes that do not decode as
+the topic's type), ``wrong_type`` (a message of another type), ``too_large`` (above
+:data:`MAX_MESSAGE_BYTES`), ``bad_field`` (a field of the wrong kind, which a decoded message
+never has). A NaN position, velocity or effort in joint_states is valid: "no reading from
+that drive" (DESIGN §10); it stays NaN in the series. The readers
 (:func:`joint_state_reading`, :func:`drive_command`, :func:`pose_reading`,
 :func:`trajectory_from_message`, :func:`calibration_estimate`, :func:`diagnostic_statuses`)
-take any object with the message's field names and raise only :class:`MalformedMessage`.
+take any object with the message's field names and raise only ``InputError``.
 
 An unfinished bag (its recorder was killed) is read from a recovered copy in a temporary
 folder (:mod:`crosshead_bringup.bag_recover`); the bag itself is left as it is, and
@@ -22,25 +27,22 @@ folder (:mod:`crosshead_bringup.bag_recover`); the bag itself is left as it is, 
 """
 from __future__ import annotations
 
-import math
+import functools
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
-from crosshead_controller.messages import KNOT_LIMITS, MAX_DRIVE_ANGLE, MAX_DRIVE_RATE, MAX_EFFORT
-from crosshead_model.geometry import DRIVE_NAMES
-from crosshead_model.trajectory import Trajectory, TrajectoryError
+from crosshead_model.trajectory import Trajectory
+from crosshead_ros import conversions
+from crosshead_ros.conversions import MAX_TRAJECTORY_POINTS, preview
+from crosshead_ros.errors import InputError
 
 NAMESPACE = "/crosshead"
-#: Trajectory axis names (DESIGN §3), any order in a message.
-AXIS_NAMES = ("x", "y", "psi")
 #: A serialized message above this size is skipped undecoded [bytes].
 MAX_MESSAGE_BYTES = 64 << 20
-#: A trajectory with more knots is skipped (400 s at the default 2 ms knots).
-MAX_TRAJECTORY_POINTS = 200_000
 #: Number of values of a calibration estimate: 28 parameters, then their 28 std devs.
 CALIBRATION_VALUES = 56
 
@@ -55,23 +57,9 @@ TOPIC_TYPES = {
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
 
-_MAX_STAMP_SEC = 2**63
-
 
 class BagDataError(ValueError):
     """The bag cannot be read or lacks a topic the report needs."""
-
-
-class MalformedMessage(BagDataError):
-    """One message the report cannot use.
-
-    Attributes:
-        reason: a short label the skip is counted under, e.g. 'joint names'.
-    """
-
-    def __init__(self, reason: str, detail: str = ""):
-        super().__init__(f"{reason}: {detail}" if detail else reason)
-        self.reason = reason
 
 
 @dataclass
@@ -95,214 +83,122 @@ class SkippedMessages:
                              for topic, reasons in sorted(self.by_topic.items())}}
 
 
-# ------------------------------------------------------------------ field checks
-
-def _integer(value, reason: str, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise MalformedMessage(reason, f"{name} must be an integer, got {value!r:.40}")
-    return int(value)
-
-
-def _seconds(time, reason: str) -> float:
-    """A builtin_interfaces Time or Duration -> seconds; sec an integer, nanosec 0 .. 1e9 - 1."""
-    sec = _integer(time.sec, reason, "sec")
-    nanosec = _integer(time.nanosec, reason, "nanosec")
-    if not 0 <= nanosec < 1_000_000_000:
-        raise MalformedMessage(reason, f"nanosec must be in 0 .. 999999999, got {nanosec}")
-    if abs(sec) >= _MAX_STAMP_SEC:
-        raise MalformedMessage(reason, f"sec {sec} is out of range")
-    return sec + 1e-9 * nanosec
-
-
-def stamp_seconds(header) -> float:
-    """A std_msgs/Header's stamp in seconds.
-
-    Raises:
-        MalformedMessage: 'stamp' when sec or nanosec is not an integer or out of range.
-    """
-    return _seconds(header.stamp, "stamp")
-
-
-def _numbers(values, name: str, sizes: tuple[int, ...], *, allow_nan: bool = False,
-             limit: float = math.inf) -> np.ndarray:
-    """A 1-D float array of one of ``sizes`` entries; infinity (and NaN unless allowed) and
-    magnitudes above ``limit`` refused."""
-    try:
-        array = np.asarray(values, dtype=float)
-    except (TypeError, ValueError, OverflowError):
-        raise MalformedMessage(f"{name} not numbers", f"got {values!r:.60}") from None
-    if array.ndim != 1 or array.size not in sizes:
-        raise MalformedMessage(f"{name} length", f"expected {' or '.join(map(str, sizes))} "
-                                                 f"entries, got shape {array.shape}")
-    bad = np.isinf(array) if allow_nan else ~np.isfinite(array)
-    if np.any(bad):
-        raise MalformedMessage(f"non-finite {name}", f"got {array.tolist()!r:.80}")
-    if np.any(np.abs(array[np.isfinite(array)]) > limit):
-        raise MalformedMessage(f"{name} out of range", f"|value| must be at most {limit:g}, "
-                                                       f"got {array.tolist()!r:.80}")
-    return array
-
-
-def _order(names, expected: tuple[str, ...], reason: str) -> np.ndarray:
-    """Indices that put ``names`` into the order of ``expected`` (each name exactly once)."""
-    try:
-        names = list(names)
-    except TypeError:
-        raise MalformedMessage(reason, f"not a list: {names!r:.40}") from None
-    if (len(names) != len(expected) or not all(isinstance(n, str) for n in names)
-            or sorted(names) != sorted(expected)):
-        raise MalformedMessage(reason, f"must be {', '.join(expected)} once each, "
-                                       f"got {names[:8]!r:.80}")
-    return np.array([names.index(n) for n in expected])
-
-
 # ------------------------------------------------------------------ message readers
 
+def _only_input_errors(reader: Callable) -> Callable:
+    """A reader that raises only InputError: a field of the wrong kind (a string for a
+    number, None for a list), which no decoded message has, is ``bad_field``."""
+    @functools.wraps(reader)
+    def read(msg):
+        try:
+            return reader(msg)
+        except InputError:
+            raise
+        except (TypeError, ValueError, AttributeError, OverflowError, IndexError) as exc:
+            raise InputError("bad_field", f"{reader.__name__}: a field of the wrong kind: "
+                                          f"{type(exc).__name__}: {str(exc)[:80]}") from None
+    return read
+
+
+def _stamp_seconds(stamp, what: str) -> float:
+    """A checked builtin_interfaces/Time [s]: integer fields (as every decoded message has),
+    then the nodes' check (``conversions.stamp_seconds``)."""
+    for value in (stamp.sec, stamp.nanosec):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise InputError("bad_stamp", f"{what} must have integer sec and nanosec, "
+                                          f"got sec {stamp.sec!r:.40}, nanosec {stamp.nanosec!r:.40}")
+    return conversions.stamp_seconds(stamp, what)
+
+
+@_only_input_errors
 def joint_state_reading(msg) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-    """A sensor_msgs/JointState of the drives, in drive order.
+    """A sensor_msgs/JointState of the drives, in drive order (``conversions.drive_readings``).
 
     Returns:
         (stamp [s], positions (4,) [rad], velocities (4,) [rad/s], efforts (4,) [N m]);
         NaN where a drive gave no reading; an empty velocity or effort array gives NaN x 4.
 
     Raises:
-        MalformedMessage: stamp, names (drive_1..drive_4 once each, any order), lengths
-            (position 4, velocity and effort 0 or 4), an infinite value.
+        InputError: bad_stamp, wrong_names, wrong_length, not_finite, out_of_range, bad_field.
     """
-    t = stamp_seconds(msg.header)
-    order = _order(msg.name, DRIVE_NAMES, "joint names")
-    position = _numbers(msg.position, "position", (4,), allow_nan=True, limit=MAX_DRIVE_ANGLE)
-    velocity = _numbers(msg.velocity, "velocity", (0, 4), allow_nan=True, limit=MAX_DRIVE_RATE)
-    effort = _numbers(msg.effort, "effort", (0, 4), allow_nan=True, limit=MAX_EFFORT)
-    missing = np.full(4, np.nan)
-    return (t, position[order], velocity[order] if velocity.size else missing,
-            effort[order] if effort.size else missing)
+    t = _stamp_seconds(msg.header.stamp, "joint_states header.stamp")
+    position, velocity, effort = conversions.drive_readings(msg)
+    missing = np.full(position.size, np.nan)
+    return (t, position, missing if velocity is None else velocity,
+            missing if effort is None else effort)
 
 
+@_only_input_errors
 def drive_command(msg) -> tuple[float, np.ndarray]:
-    """A drive_commands JointState: (stamp [s], torques (4,) [N m] in drive order).
+    """A drive_commands JointState: (stamp [s], torques (4,) [N m] in drive order), read by
+    ``conversions.drive_efforts`` (finite, one per drive).
 
     Raises:
-        MalformedMessage: stamp, names, an effort array that is not 4 finite numbers.
+        InputError: bad_stamp, wrong_names, wrong_length, not_finite, out_of_range, bad_field.
     """
-    t = stamp_seconds(msg.header)
-    order = _order(msg.name, DRIVE_NAMES, "joint names")
-    return t, _numbers(msg.effort, "effort", (4,), limit=MAX_EFFORT)[order]
+    t = _stamp_seconds(msg.header.stamp, "drive_commands header.stamp")
+    return t, conversions.drive_efforts(msg)
 
 
+@_only_input_errors
 def pose_reading(msg) -> tuple[float, np.ndarray]:
-    """A geometry_msgs/PoseStamped of the platform: (stamp [s], (x, y, psi) [m, m, rad]).
-
-    psi = 2 atan2(q_z, q_w), which needs no normalised quaternion.
+    """A geometry_msgs/PoseStamped of the platform: (stamp [s], (x, y, psi) [m, m, rad]),
+    read by ``conversions.pose_reading`` (a unit quaternion about z; psi in [-pi, pi]).
 
     Raises:
-        MalformedMessage: stamp, a non-finite position or quaternion, a quaternion with
-            q_z = q_w = 0 (no rotation about z to read).
+        InputError: bad_stamp, not_finite, out_of_range, bad_orientation, bad_field.
     """
-    t = stamp_seconds(msg.header)
-    position, orientation = msg.pose.position, msg.pose.orientation
-    x, y = _numbers([position.x, position.y], "position", (2,), limit=KNOT_LIMITS["positions"])
-    q = _numbers([orientation.x, orientation.y, orientation.z, orientation.w],
-                 "orientation", (4,))
-    if q[2] == 0.0 and q[3] == 0.0:
-        raise MalformedMessage("orientation", f"quaternion {q.tolist()} has no rotation about z")
-    return t, np.array([x, y, float(2.0 * np.arctan2(q[2], q[3]))])
+    t = _stamp_seconds(msg.header.stamp, "pose header.stamp")
+    _, pose = conversions.pose_reading(msg)
+    return t, pose
 
 
-def _knot_array(points, name: str, order: np.ndarray) -> np.ndarray:
-    """(N, 3) values of one field of every trajectory point, in x, y, psi order."""
-    rows: list = []
-    try:
-        rows = [getattr(point, name) for point in points]
-        array = np.asarray(rows, dtype=float)
-    except (TypeError, ValueError, OverflowError):
-        try:
-            lengths = sorted({len(row) for row in rows})
-        except TypeError:
-            lengths = []
-        if len(lengths) > 1 or (lengths and lengths[0] != 3):
-            raise MalformedMessage(f"{name} length", f"points have {lengths} entries, "
-                                                     "expected 3") from None
-        raise MalformedMessage(f"{name} not numbers") from None
-    if array.ndim != 2 or array.shape[1] != 3:
-        raise MalformedMessage(f"{name} length", f"expected 3 per point, got shape {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise MalformedMessage(f"non-finite {name}")
-    if np.any(np.abs(array) > KNOT_LIMITS[name]):
-        raise MalformedMessage(f"{name} out of range", f"|value| must be at most {KNOT_LIMITS[name]:g}")
-    return array[:, order]
-
-
+@_only_input_errors
 def trajectory_from_message(msg) -> Trajectory:
-    """A Trajectory from a trajectory_msgs/JointTrajectory (joint names x, y, psi in any order).
-
-    The start time is header.stamp plus the first point's time_from_start; the knot period
-    is the spacing of time_from_start, which must be equal to 1 us.
+    """A Trajectory from a trajectory_msgs/JointTrajectory, read as the controller reads one
+    (``conversions.trajectory_from_msg``, at most ``MAX_TRAJECTORY_POINTS`` points).
 
     Raises:
-        MalformedMessage: stamp, names, no points or more than MAX_TRAJECTORY_POINTS,
-            positions/velocities/accelerations not 3 finite numbers per point,
-            time_from_start malformed, decreasing or unequally spaced.
+        InputError: wrong_names, bad_stamp, no_points, too_many_points, bad_times,
+            uneven_knots, wrong_length, not_finite, out_of_range, bad_trajectory, bad_field.
     """
-    start_stamp = stamp_seconds(msg.header)
-    order = _order(msg.joint_names, AXIS_NAMES, "axis names")
-    try:
-        points = list(msg.points)
-    except TypeError:
-        raise MalformedMessage("points", "not a list") from None
-    if not points:
-        raise MalformedMessage("no points")
-    if len(points) > MAX_TRAJECTORY_POINTS:
-        raise MalformedMessage("too many points", f"{len(points)} > {MAX_TRAJECTORY_POINTS}")
-    try:
-        times = np.array([_seconds(point.time_from_start, "time_from_start") for point in points])
-        positions, velocities, accelerations = (_knot_array(points, name, order) for name in
-                                                ("positions", "velocities", "accelerations"))
-    except AttributeError:
-        raise MalformedMessage("points", "not trajectory points") from None
-    if len(points) > 1:
-        steps = np.diff(times)
-        period = float(np.median(steps))
-        if np.any(steps <= 0.0) or np.max(np.abs(steps - period)) > 1e-6:
-            raise MalformedMessage("knot spacing", f"time_from_start steps from {steps.min():.9f}"
-                                                   f" to {steps.max():.9f} s")
-    else:
-        period = 0.01
-    try:
-        return Trajectory(start_time=start_stamp + float(times[0]), knot_period=period,
-                          positions=positions, velocities=velocities,
-                          accelerations=accelerations)
-    except TrajectoryError as exc:
-        raise MalformedMessage("trajectory", str(exc)) from None
+    _stamp_seconds(msg.header.stamp, "trajectory header.stamp")
+    return conversions.trajectory_from_msg(msg, max_points=MAX_TRAJECTORY_POINTS,
+                                           limit_name="MAX_TRAJECTORY_POINTS of the report")
 
 
+@_only_input_errors
 def calibration_estimate(msg) -> np.ndarray:
     """A calibration/estimate Float64MultiArray: (56,) 28 parameters, then their std devs.
 
     Raises:
-        MalformedMessage: not 56 finite numbers.
+        InputError: wrong_length (not 56 values), not_finite, bad_field.
     """
-    return _numbers(msg.data, "data", (CALIBRATION_VALUES,))
+    values = np.asarray(msg.data, dtype=float)
+    if values.ndim != 1 or values.size != CALIBRATION_VALUES:
+        raise InputError("wrong_length", f"calibration/estimate must have {CALIBRATION_VALUES} values, "
+                                          f"got shape {values.shape}")
+    if not np.all(np.isfinite(values)):
+        raise InputError("not_finite", f"calibration/estimate must be finite, got {preview(values.tolist())}")
+    return values
 
 
+@_only_input_errors
 def diagnostic_statuses(msg) -> list[tuple[float, str, dict[str, str]]]:
     """The statuses of a diagnostic_msgs/DiagnosticArray: [(stamp [s], name, {key: value})].
 
     Raises:
-        MalformedMessage: stamp, a name, key or value that is not a string.
+        InputError: bad_stamp, bad_field (a name, key or value that is not a string).
     """
-    t = stamp_seconds(msg.header)
+    t = _stamp_seconds(msg.header.stamp, "diagnostics header.stamp")
     out = []
-    try:
-        for status in msg.status:
-            name = status.name
-            values = {kv.key: kv.value for kv in status.values}
-            if not isinstance(name, str) or not all(isinstance(k, str) and isinstance(v, str)
-                                                    for k, v in values.items()):
-                raise MalformedMessage("status", "name, keys and values must be strings")
-            out.append((t, name, values))
-    except (TypeError, AttributeError) as exc:  # not statuses, not key-value pairs
-        raise MalformedMessage("status", str(exc)) from None
+    for status in msg.status:
+        name = status.name
+        values = {kv.key: kv.value for kv in status.values}
+        if not isinstance(name, str) or not all(isinstance(k, str) and isinstance(v, str)
+                                                for k, v in values.items()):
+            raise InputError("bad_field", "diagnostic status name, keys and values must be strings")
+        out.append((t, name, values))
     return out
 
 
@@ -409,7 +305,7 @@ class SuiteSeriesReader:
             return False
         try:
             handler(msg, log_time_ns)
-        except MalformedMessage as exc:
+        except InputError as exc:
             self.skipped.add(topic, exc.reason)
             return False
         return True
@@ -519,10 +415,10 @@ def _read_bag(source: Path, path: Path, namespace: str) -> SuiteBag:
             if expected is None:
                 continue
             if conn.msgtype != expected:
-                series.skip(topic, f"type {conn.msgtype}")
+                series.skip(topic, "wrong_type")
                 continue
             if len(raw) > MAX_MESSAGE_BYTES:
-                series.skip(topic, "too large")
+                series.skip(topic, "too_large")
                 continue
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
