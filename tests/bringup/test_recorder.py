@@ -199,7 +199,7 @@ def recorder_status(diagnostics_messages):
     """The key-value map of the recorder's latest /diagnostics status ({} before the first)."""
     for array_msg in reversed(diagnostics_messages):
         for status in array_msg.status:
-            if status.name.endswith('recorder_node: bag'):
+            if status.name == 'recorder_node: bag':
                 return {kv.key: kv.value for kv in status.values}
     return {}
 
@@ -588,6 +588,71 @@ def test_recorder_process_closes_the_bag_on_a_stop_signal(tmp_path, stop_signal,
     assert summary.chunk_indexes and all(c.compression == 'zstd' for c in summary.chunk_indexes)
 
 
+def test_drain_writes_what_is_queued_before_the_bag_closes(tmp_path, ros_domain_id):
+    """Messages that reached the recorder's queues but were not taken yet when the stop came
+    are written by drain(), before close()."""
+    from rclpy.parameter import Parameter
+    from rclpy.qos import QoSProfile
+    from std_msgs.msg import Float64MultiArray
+
+    from crosshead_bringup.recorder_node import RecorderNode
+
+    count = 300
+    with ros_helpers.ros_context(ros_domain_id) as context:
+        node = RecorderNode(context=context, parameter_overrides=[
+            Parameter('output', value=str(tmp_path / 'bag')), Parameter('discovery_period', value=0.1)])
+        probe = rclpy.create_node('probe', context=context)
+        publisher = probe.create_publisher(Float64MultiArray, '/estimate', QoSProfile(depth=count))
+        try:
+            with ros_helpers.executor_for(context, probe, node) as executor:
+                assert ros_helpers.spin_until(executor, lambda: '/estimate' in node.recorded_topics and
+                                              publisher.get_subscription_count() > 0, timeout_sec=15.0)
+                for k in range(count):            # the recorder does not spin meanwhile
+                    publisher.publish(Float64MultiArray(data=[float(k)]))
+                assert node.writer.message_count == 0
+                node.drain(executor)
+                assert node.writer.topics['/estimate'].message_count == count
+                node.close()
+                node.drain(executor)              # closed: nothing more to take
+        finally:
+            node.close()
+            node.destroy_node()
+    messages, _, _ = read_with_rosbags(tmp_path / 'bag')
+    assert [list(m.data) for _, m in messages['/estimate']] == [[float(k)] for k in range(count)]
+
+
+def test_recorder_process_writes_a_burst_sent_just_before_the_stop_signal(tmp_path, ros_domain_id):
+    """SIGINT right after a burst: the recorder drains what is queued, then closes the bag."""
+    from sensor_msgs.msg import JointState
+
+    count = 600
+    bag_dir = tmp_path / 'burst_bag'
+    process = start_recorder_process(bag_dir, ros_domain_id)
+    try:
+        with ros_helpers.ros_context(ros_domain_id) as context:
+            node = rclpy.create_node('drive_bridge', context=context)
+            publisher = node.create_publisher(JointState, 'joint_states', count)
+            with ros_helpers.executor_for(context, node) as executor:
+                assert ros_helpers.spin_until(
+                    executor, lambda: publisher.get_subscription_count() > 0 or
+                    process.poll() is not None, timeout_sec=30.0)
+                assert process.poll() is None, process.communicate()[0]
+                for k in range(count):
+                    msg = JointState(name=['drive_1'], position=[float(k)])
+                    stamp(msg.header.stamp, 1, k)
+                    publisher.publish(msg)
+                process.send_signal(signal.SIGINT)
+                # the publisher stays until the recorder is done: its history is what drains
+                output, _ = process.communicate(timeout=30.0)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 0, output
+    messages, _, _ = read_with_rosbags(bag_dir)
+    assert [m.header.stamp.nanosec for _, m in messages['/joint_states']] == list(range(count))
+
+
 def test_recorder_process_killed_hard_leaves_a_readable_bag(tmp_path, ros_domain_id):
     from mcap.records import Message, Schema
     from mcap_ros2.decoder import DecoderFactory
@@ -689,7 +754,7 @@ BAD_PARAMETERS = [
     ('chunk_size', 0, 'expected an integer in 1 .. 1073741824, got 0'),
     ('chunk_size', 1 << 31, 'got 2147483648'),
     ('compression', 'gzip', "expected one of zstd, lz4, none, got 'gzip'"),
-    ('compression', 5, "expected one of zstd, lz4, none, got 5"),
+    ('compression', 5, "expected a string, got 5"),
     ('flush_period', -1.0, 'expected a double in 0.0 .. 3600.0, got -1.0'),
     ('flush_period', float('inf'), 'got inf'),
     ('queue_depth', 2.5, 'expected an integer in 1 .. 100000, got 2.5'),

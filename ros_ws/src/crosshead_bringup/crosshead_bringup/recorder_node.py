@@ -26,9 +26,14 @@ MCAP storage, within what the suite needs:
   that has several types, is not recorded and is listed with the reason; a parameter is
   refused at start with a reason naming it, what was expected and what came (exit code 2),
   and every attempt to change one while recording is refused (read-only) and counted.
-- Shutdown: SIGINT and SIGTERM stop spinning, close the MCAP (summary, footer) and write
-  the final metadata.yaml; the process exits 0. Killed hard, the bag keeps every complete
-  chunk and a provisional metadata.yaml (see :mod:`crosshead_bringup.bag_writer`).
+- Shutdown (``crosshead_ros.main.run_node``): SIGINT and SIGTERM stop spinning; the node
+  then drains what is still queued (:meth:`RecorderNode.drain`), closes the MCAP (summary,
+  footer) and writes the final metadata.yaml; the process exits 0. Killed hard, the bag
+  keeps every complete chunk and a provisional metadata.yaml (see
+  :mod:`crosshead_bringup.bag_writer`).
+
+The plumbing is crosshead_ros's: parameters declared from :mod:`.recorder_settings`' table,
+the status ``recorder_node: bag`` on /diagnostics, the QoS of its own publishers.
 """
 
 from __future__ import annotations
@@ -36,7 +41,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import importlib
-import signal
 import struct
 import sys
 import threading
@@ -47,16 +51,18 @@ from typing import Sequence
 
 import rclpy
 import rclpy.exceptions
-from rclpy.exceptions import ParameterException
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                ParameterType)
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
+
+from crosshead_ros import diagnostics, qos
+from crosshead_ros.conversions import set_stamp
+from crosshead_ros.errors import StartupError
+from crosshead_ros.main import run_node
+from crosshead_ros.parameters import NamedRefusals, declare, declare_string_array
 
 from crosshead_bringup import recorder_settings as settings
 from crosshead_bringup.bag_writer import BagWriter, BagWriterError, OfferedQos
@@ -80,8 +86,9 @@ def header_stamp_ns(data: bytes) -> int | None:
     return sec * 1_000_000_000 + nanosec
 
 
-class RecorderConfigError(ValueError):
-    """A recorder parameter is invalid or makes recording impossible (an existing bag)."""
+class RecorderConfigError(StartupError):
+    """A recorder parameter is invalid or makes recording impossible (an existing bag);
+    ``field`` names the parameter."""
 
 
 def message_class(type_name: str):
@@ -151,26 +158,7 @@ def default_bag_name(now: datetime.datetime | None = None) -> str:
     return now.strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
 
 
-def _descriptor(spec) -> ParameterDescriptor:
-    """The ROS descriptor of one entry of recorder_settings.PARAMETERS."""
-    if spec.name in settings.STRING_ARRAYS:
-        kind = ParameterType.PARAMETER_STRING_ARRAY
-    else:
-        kind = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-                float: ParameterType.PARAMETER_DOUBLE,
-                str: ParameterType.PARAMETER_STRING}[type(spec.default)]
-    descriptor = ParameterDescriptor(description=spec.description, type=kind,
-                                     read_only=spec.read_only)
-    if spec.low is not None and kind == ParameterType.PARAMETER_INTEGER:
-        descriptor.integer_range = [IntegerRange(
-            from_value=int(spec.low), to_value=int(spec.high), step=0)]
-    elif spec.low is not None:
-        descriptor.floating_point_range = [FloatingPointRange(
-            from_value=float(spec.low), to_value=float(spec.high), step=0.0)]
-    return descriptor
-
-
-class RecorderNode(Node):
+class RecorderNode(NamedRefusals, Node):
     """The recorder: discovers topics, subscribes raw, writes a bag.
 
     Parameters (all read-only; :mod:`crosshead_bringup.recorder_settings` has the table):
@@ -216,8 +204,7 @@ class RecorderNode(Node):
                                     library='crosshead_bringup recorder_node')
         except (BagWriterError, OSError) as error:
             self.destroy_node()
-            raise RecorderConfigError(f"parameter 'output': cannot write a bag to {output!r}: "
-                                      f'{error}') from None
+            raise RecorderConfigError('output', f'cannot write a bag to {output!r}: {error}') from None
 
         self._subscriptions_by_topic: dict = {}
         self._skipped_topics: dict[str, str] = {}
@@ -234,13 +221,12 @@ class RecorderNode(Node):
 
         from diagnostic_msgs.msg import DiagnosticArray
         self._diagnostics_publisher = self.create_publisher(
-            DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+            DiagnosticArray, DIAGNOSTICS_TOPIC, qos.reliable())
         self._horizon_publisher = None
         if self._lag_ns > 0:
             from std_msgs.msg import Header
-            self._horizon_publisher = self.create_publisher(Header, 'lockstep/horizon', QoSProfile(
-                depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                durability=DurabilityPolicy.TRANSIENT_LOCAL))
+            self._horizon_publisher = self.create_publisher(Header, 'lockstep/horizon',
+                                                            qos.latched())
             self._publish_horizon(self._lag_ns)
         # Timers on the steady clock: with use_sim_time the node clock stands still until the
         # first /clock, and discovery must run before that to catch the run's first messages.
@@ -258,26 +244,20 @@ class RecorderNode(Node):
         self.discover()
 
     def _declare_parameters(self) -> dict:
-        """Declare the table's parameters; return their checked values."""
-        for spec in settings.PARAMETERS:
-            default = (Parameter.Type.STRING_ARRAY if spec.name in settings.STRING_ARRAYS
-                       else spec.default)
-            try:
-                self.declare_parameter(spec.name, default, _descriptor(spec))
-            except ParameterException as error:
-                override = getattr(self, '_parameter_overrides', {}).get(spec.name)
-                got = repr(override.value) if override is not None else str(error)
-                raise RecorderConfigError(
-                    f"parameter '{spec.name}': expected {settings.expected(spec.name)}, "
-                    f'got {got}') from None
-        values = {spec.name: (self._string_array(spec.name)
-                              if spec.name in settings.STRING_ARRAYS
-                              else self.get_parameter(spec.name).value)
-                  for spec in settings.PARAMETERS}
+        """Declare the table's parameters; return their checked values.
+
+        Raises:
+            RecorderConfigError: the first invalid one, named.
+        """
         try:
+            values = declare(self, [spec for spec in settings.PARAMETERS
+                                    if spec.name not in settings.STRING_ARRAYS])
+            for name in settings.STRING_ARRAYS:
+                values[name] = declare_string_array(self, name, settings.SPECS[name].description,
+                                                    expected=settings.expected(name))
             return settings.validate(values)
-        except settings.RecorderSettingsError as error:
-            raise RecorderConfigError(str(error)) from None
+        except StartupError as error:    # one error class for users of record() too
+            raise RecorderConfigError(error.field, error.message) from None
 
     def _topic_names(self, values: dict, name: str) -> set[str]:
         resolved = set()
@@ -288,8 +268,8 @@ class RecorderNode(Node):
                     RCLError) as error:
                 reason = str(error).split(', at ')[0]  # rcl appends its source location
                 raise RecorderConfigError(
-                    f"parameter '{name}': expected {settings.expected(name)}, got the invalid "
-                    f'topic name {topic!r} ({reason})') from None
+                    name, f'expected {settings.expected(name)}, got the invalid topic name '
+                          f'{topic!r} ({reason})') from None
         return resolved
 
     def _count_refused_changes(self, parameters: list) -> list:
@@ -298,14 +278,6 @@ class RecorderNode(Node):
             1 for parameter in parameters
             if parameter.name in descriptors and descriptors[parameter.name].read_only)
         return parameters
-
-    def _string_array(self, name: str) -> list[str]:
-        # Declared by type without a default (an empty list would be typed as bytes):
-        # never set means empty.
-        try:
-            return list(self.get_parameter(name).value or [])
-        except rclpy.exceptions.ParameterUninitializedException:
-            return []
 
     # -------------------------------------------------------------- discovery
 
@@ -419,49 +391,37 @@ class RecorderNode(Node):
 
     def _publish_horizon(self, horizon_ns: int) -> None:
         from std_msgs.msg import Header
-        from builtin_interfaces.msg import Time
         self._horizon_ns = horizon_ns = min(horizon_ns, HORIZON_NEVER_NS)
-        self._horizon_publisher.publish(Header(
-            stamp=Time(sec=horizon_ns // 1_000_000_000, nanosec=horizon_ns % 1_000_000_000),
-            frame_id=self.get_name()))
+        header = Header(frame_id=self.get_name())
+        set_stamp(header.stamp, horizon_ns)
+        self._horizon_publisher.publish(header)
 
     def _on_message_lost(self, topic: str, info) -> None:
         self.writer.count_lost(topic, int(getattr(info, 'total_count_change', 1)))
 
     def publish_diagnostics(self) -> None:
         """Publish the recorder's status and counters on /diagnostics."""
-        from diagnostic_msgs.msg import DiagnosticArray
-
-        array = DiagnosticArray(status=[self.diagnostic_status()])
-        array.header.stamp = self.get_clock().now().to_msg()
-        self._diagnostics_publisher.publish(array)
+        self._diagnostics_publisher.publish(
+            diagnostics.array(self.get_clock().now().to_msg(), [self.diagnostic_status()]))
 
     def diagnostic_status(self):
-        """The recorder's diagnostic_msgs/DiagnosticStatus: level, message and counters."""
-        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
-
+        """The recorder's diagnostic_msgs/DiagnosticStatus "recorder_node: bag": level,
+        message and counters."""
         writer = self.writer
-        status = DiagnosticStatus(name=f'{self.get_fully_qualified_name()}: bag',
-                                  hardware_id=str(writer.bag_dir))
         lost = writer.lost_count
         if writer.last_error:
-            status.level = DiagnosticStatus.ERROR
-            status.message = f'write error: {writer.last_error}'
+            level, message = 'error', f'write error: {writer.last_error}'
         elif lost:
-            status.level = DiagnosticStatus.WARN
-            status.message = f'{lost} message(s) could not be kept'
+            level, message = 'warn', f'{lost} message(s) could not be kept'
         elif self._incompatible_topics:
-            status.level = DiagnosticStatus.WARN
-            status.message = ('publisher(s) with incompatible QoS on '
-                              f'{", ".join(sorted(self._incompatible_topics))}')
+            level, message = 'warn', ('publisher(s) with incompatible QoS on '
+                                      f'{", ".join(sorted(self._incompatible_topics))}')
         elif self._too_large or self._skipped_topics:
-            status.level = DiagnosticStatus.WARN
-            status.message = (f'{sum(self._too_large.values())} message(s) above '
-                              f'max_message_size, {len(self._skipped_topics)} topic(s) not '
-                              'recorded')
+            level, message = 'warn', (f'{sum(self._too_large.values())} message(s) above '
+                                      f'max_message_size, {len(self._skipped_topics)} topic(s) '
+                                      'not recorded')
         else:
-            status.level = DiagnosticStatus.OK
-            status.message = f'recording {len(self._subscriptions_by_topic)} topic(s)'
+            level, message = 'ok', f'recording {len(self._subscriptions_by_topic)} topic(s)'
         values = [
             ('bag', str(writer.bag_dir)),
             ('topics_recorded', str(len(self._subscriptions_by_topic))),
@@ -484,8 +444,8 @@ class RecorderNode(Node):
                    for name, record in sorted(writer.topics.items())]
         values += [(f'lost {name}', str(count))
                    for name, count in sorted(writer.lost_by_topic.items())]
-        status.values = [KeyValue(key=key, value=value) for key, value in values]
-        return status
+        return diagnostics.status(self.get_name(), 'bag', level, message, dict(values),
+                                  hardware_id=str(writer.bag_dir))
 
     # --------------------------------------------------------------- shutdown
 
@@ -493,6 +453,11 @@ class RecorderNode(Node):
     def recorded_topics(self) -> list[str]:
         """Names of the topics subscribed so far."""
         return sorted(self._subscriptions_by_topic)
+
+    def drain(self, executor) -> None:
+        """After a stop request, keep writing what is already queued (see :func:`drain`)."""
+        if not self._closed:
+            drain(executor, self)
 
     def close(self) -> None:
         """Stop recording: drop the subscriptions and timers, finish the bag. Idempotent."""
@@ -623,40 +588,9 @@ def drain(executor, node: 'RecorderNode', *, quiet: float = 0.3, limit: float = 
 
 
 def main(args=None) -> int:
-    """Run the recorder until SIGINT or SIGTERM, then close the bag; returns the exit code."""
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
-
-    def request_stop(signum, _frame):
-        stop.set()
-
-    previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    node = None
-    try:
-        try:
-            node = RecorderNode()
-        except (RecorderConfigError, ParameterException) as error:
-            # ParameterException: one of rclpy's own parameters (use_sim_time) was refused
-            print(f'recorder_node: cannot start: {error}', file=sys.stderr)
-            return 2
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        try:
-            while not stop.is_set() and rclpy.ok():
-                executor.spin_once(timeout_sec=0.1)
-            drain(executor, node)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
-        node.close()
-        executor.remove_node(node)
-        return 0
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    """Run the recorder until SIGINT or SIGTERM, drain its queues, close the bag; returns the
+    exit code (0; 2 when it cannot start, e.g. an existing bag or an invalid parameter)."""
+    return run_node(RecorderNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':

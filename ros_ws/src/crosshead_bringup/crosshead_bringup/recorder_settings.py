@@ -11,6 +11,7 @@ import math
 from typing import Any, Mapping
 
 from crosshead_model.parameter_spec import ParameterSpec
+from crosshead_ros.errors import StartupError
 
 #: Chunk compressions the bag writer offers.
 COMPRESSIONS = ('zstd', 'lz4', 'none')
@@ -48,13 +49,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
 SPECS: dict[str, ParameterSpec] = {spec.name: spec for spec in PARAMETERS}
 
 
-class RecorderSettingsError(ValueError):
-    """A recorder parameter value is invalid; ``field`` names the parameter."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"parameter '{field}': {message}")
-        self.field = field
-        self.message = message
+class RecorderSettingsError(StartupError):
+    """A recorder parameter value is invalid; ``field`` names the parameter (the text is
+    "parameter 'field': message")."""
 
 
 def expected(name: str) -> str:
