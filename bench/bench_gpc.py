@@ -25,7 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import numpy as np  # noqa: E402
 
-from crosshead_controller.gpc import GpcStrategy  # noqa: E402
+from crosshead_controller.settings import make_strategy  # noqa: E402
 from crosshead_model.geometry import load_robot  # noqa: E402
 from gpc_loop import run_closed_loop, stadium_fast_trajectory  # noqa: E402
 
@@ -35,8 +35,10 @@ VARIANTS = {
     "qp_every_step": {"always_solve_qp": True},
     # h = Ts and a 10 N m limit: the limits bind on a sizeable share of the steps
     "binding": {"prediction_multiple": 1, "torque_limit": 10.0},
-    "binding_active_set": {"prediction_multiple": 1, "torque_limit": 10.0, "qp_solver": "active_set"},
+    "binding_active_set": {"prediction_multiple": 1, "torque_limit": 10.0, "qp_active_set": 1},
 }
+#: the strategy alone from a fresh reset at zero torque: no bumpless offset to decay
+BASE = {"bumpless_time": 0.0}
 
 
 def main(horizons=(5, 10, 15, 20), period=0.002, duration=None, *, qp_verbose=False, parts_repeat=400):
@@ -49,9 +51,9 @@ def main(horizons=(5, 10, 15, 20), period=0.002, duration=None, *, qp_verbose=Fa
           f"{'cpu max':>8} {'QP solves':>10} {'QP iter/solve':>13} {'fallbacks':>9} {'e_xy max mm':>11}")
     for n in horizons:
         for name, extra in VARIANTS.items():
-            strat = GpcStrategy(model, {"horizon": n, "qp_verbose": qp_verbose, **extra})
+            strat = make_strategy("gpc", model, {**BASE, "horizon": n, "qp_verbose": qp_verbose, **extra})
             res = run_closed_loop(strat, traj, period=period, duration=duration)
-            d = strat.diagnostics
+            d = res.tally.counts
             us, cpu = res.step_us, res.step_cpu_us
             solves = d["qp_solves"]
             it50 = d["qp_iterations"] / solves if solves else 0.0
@@ -91,7 +93,7 @@ def parts(model, period, n=10, repeat=400, qp_verbose=False):
     """Time the parts of one step at N = 10 on a fixed state."""
     from crosshead_controller.gpc_model import assemble
     from crosshead_controller.gpc_qp import solve_min_norm, solve_qr
-    strat = GpcStrategy(model, {"horizon": n, "always_solve_qp": True, "qp_verbose": qp_verbose})
+    strat = make_strategy("gpc", model, {**BASE, "horizon": n, "always_solve_qp": True, "qp_verbose": qp_verbose})
     inp = far_input(model, period)
     strat.reset(inp, np.zeros(4))
     strat.step(inp)

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from crosshead_controller.strategy import ControlInput
+from crosshead_controller.strategy import ControlInput, StrategyTally
 from crosshead_model.dynamics import inverse_dynamics_batch
 from crosshead_model.geometry import RobotModel, load_robot
 from crosshead_model.kinematics import drive_angles, forward_kinematics, jacobian, velocity_from_drive_rates
@@ -175,7 +175,8 @@ class LoopResult:
 
     ``step_us`` is the wall time of each strategy step, ``step_cpu_us`` its thread CPU time
     (the same without the time the OS gave to other processes: on a shared machine the wall
-    p99 measures the neighbours as much as the code).
+    p99 measures the neighbours as much as the code). ``tally`` holds the strategy's results
+    over the run (its counts summed, its latest figures), as the controller keeps them.
     """
 
     time: np.ndarray
@@ -187,6 +188,7 @@ class LoopResult:
     failed: str = ""
     step_cpu_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
     metrics: dict = field(default_factory=dict)
+    tally: StrategyTally = field(default_factory=StrategyTally)
 
 
 def _metrics(res: LoopResult, model: RobotModel, limit: np.ndarray, period: float) -> dict:
@@ -244,7 +246,7 @@ def run_closed_loop(strategy, traj: Trajectory, *, period: float = 0.002, durati
     """Run ``strategy`` against the simulated plant along ``traj``.
 
     Args:
-        strategy: an object with the Strategy protocol.
+        strategy: an object with the Strategy protocol (its step returns a StrategyResult).
         traj: the reference. duration: simulated time [s] (default: to the trajectory's end).
         plant: the true robot (default: the default plant file). model: the controller's
             model (default: the nominal robot).
@@ -270,6 +272,7 @@ def run_closed_loop(strategy, traj: Trajectory, *, period: float = 0.002, durati
     guess = None
     failed = ""
     first = True
+    tally = StrategyTally()
     k = 0
     for k in range(steps):
         t = sim.time
@@ -290,9 +293,11 @@ def run_closed_loop(strategy, traj: Trajectory, *, period: float = 0.002, durati
             strategy.reset(inp, np.zeros(4))
             first = False
         t0, c0 = time.perf_counter(), time.thread_time()
-        u = strategy.step(inp)
+        result = strategy.step(inp)
         out_us[k] = (time.perf_counter() - t0) * 1e6
         out_cpu[k] = (time.thread_time() - c0) * 1e6
+        tally.add(result)
+        u = result.torques
         out_t[k], out_pose[k], out_ref[k], out_u[k], out_est[k] = t, sim.pose, rq, u, fk.pose
         if not np.all(np.isfinite(u)):
             failed = f"non-finite torque at t = {t:.3f}"
@@ -307,6 +312,6 @@ def run_closed_loop(strategy, traj: Trajectory, *, period: float = 0.002, durati
             break
     n = k + 1
     res = LoopResult(out_t[:n], out_pose[:n], out_ref[:n], out_u[:n], out_est[:n], out_us[:n], failed,
-                     step_cpu_us=out_cpu[:n])
+                     step_cpu_us=out_cpu[:n], tally=tally)
     res.metrics = _metrics(res, model, model.drives.torque_limit, period)
     return res

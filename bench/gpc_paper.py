@@ -65,7 +65,7 @@ def closed_loop(plant, traj, strategy, period, gains=None, torque_limit=None):
         "overshoot_mm": overshoot(res, traj),
         "error": res.error,
     }
-    m["diag"] = dict(getattr(ctrl.strategy, "diagnostics", {}) or {})
+    m["diag"] = ctrl.strategy_diagnostics()
     return res, m
 
 
@@ -187,8 +187,8 @@ def table_fast():
                                     ("gpc clipped, h = Ts", "gpc", {"prediction_multiple": 1.0, "constrained": 0.0})]:
             _, m = closed_loop("default", traj, strat, period, gains, torque_limit=limit)
             d = m["diag"]
-            print(row(label, m, f" {m['extra']['overshoot_mm']:.3f} | {d.get('qp_solves', '-')} | "
-                                f"{d.get('fallbacks', '-')} |"))
+            print(row(label, m, f" {m['extra']['overshoot_mm']:.3f} | {d.get('gpc.qp_solves', '-')} | "
+                                f"{d.get('gpc.fallbacks', '-')} |"))
 
 
 def draw(res, traj, path):

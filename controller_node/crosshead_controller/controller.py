@@ -8,17 +8,22 @@ Per step: validate the sample; apply settings, strategy or geometry changes requ
 the last step (bumpless: the new strategy, or the old one on a new model, is reset from the
 last command; a geometry may wait for its apply time); estimate the state (a NaN reading is a
 missing one: three encoders still give the pose, fewer give zero torque); sample the reference
-(IK set-points for drive-space laws); run the strategy; saturate (the strategies saturate with
-anti-windup; the core clips once more, and a non-finite torque becomes zero torque, counted).
-An emergency stop gives zero torque until ``reset``.
+(IK set-points for drive-space laws); run the strategy, which returns a ``StrategyResult``
+(torques, saturated drives, the redundancy resolution used, its own counts and figures);
+saturate (the strategies saturate with anti-windup; the core clips once more, and a
+non-finite torque becomes zero torque, counted). The result goes out in ``StepOutput`` and
+into a tally per strategy over the run (``Controller.strategy_diagnostics``). An emergency
+stop gives zero torque until ``reset``.
+
+Settings are checked in one place, ``crosshead_controller.settings`` (``ControllerSettings``
+lives there and is re-exported here).
 """
 from __future__ import annotations
 
 import dataclasses
 import time as _time
 from collections import deque
-from dataclasses import dataclass, field
-from typing import Any, Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,14 +31,15 @@ from crosshead_model import kernels
 from crosshead_model.errors import ForwardKinematicsError
 from crosshead_model.geometry import Geometry, RobotModel
 from crosshead_model.kinematics import SINGULAR_COS, packed_geometry
-from crosshead_model.redundancy_resolution import RESOLUTION_METHODS, check_sign_pattern
 from crosshead_model.trajectory import Trajectory
 
 from .errors import InputError, SettingsError
-from .estimator import VELOCITY_SOURCES, Estimate, MissingReadingsError, StateEstimator
-from .reference import DEFAULT_LOWER, DEFAULT_UPPER, Reference, ReferenceFollower
-from .strategies import DEFAULT_SIGN, parse_gain
-from .strategy import ControlInput, Strategy, make_strategy, strategy_class, strategy_gains, strategy_names
+from .estimator import Estimate, MissingReadingsError, StateEstimator
+from .reference import Reference, ReferenceFollower
+from .settings import ControllerSettings
+from .strategy import ControlInput, Figure, Strategy, StrategyResult, StrategyTally
+
+__all__ = ["Controller", "ControllerSettings", "StepOutput"]
 
 #: Step statuses.
 OK, REPEATED, ESTOP, INVALID, STALE, FK_FAILED = "ok", "repeated", "estop", "invalid", "stale", "fk_failed"
@@ -41,120 +47,6 @@ NO_POSE, NONFINITE = "no_pose", "nonfinite_torque"
 #: Stamps are whole nanoseconds, and sec + nanosec * 1e-9 may land just below the decimal
 #: time it stands for: an apply time is reached within half a nanosecond.
 STAMP_TOLERANCE = 0.5e-9
-
-
-@dataclass(frozen=True)
-class ControllerSettings:
-    """Everything the controller can be told (mirrored by the node's parameters).
-
-    Attributes:
-        strategy: a registered strategy name.
-        redundancy: resolution for centralized strategies (min_norm, antibacklash, min_peak,
-            preload).
-        period: control period Ts [s].
-        torque_limit: drive limit [N m]; None uses the robot file's.
-        antibacklash_sign: sign pattern (4,) of +1/-1 for antibacklash (and the orientation of
-            the preload).
-        antibacklash_min: minimum torque magnitude under antibacklash [N m].
-        preload: torque along the null space under ``preload`` [N m].
-        bumpless_time: decay time of the bumpless-transfer offset [s].
-        velocity_source: "rates" (least squares on the drive rates) or "differenced".
-        velocity_filter_time: low-pass time constant for differenced velocity [s].
-        workspace_lower, workspace_upper: soft limits (3,) [m, m, rad].
-        gains: per strategy, gain name -> value (missing ones take the strategy's defaults).
-    """
-
-    strategy: str = "idc"
-    redundancy: str = "min_norm"
-    period: float = 0.002
-    torque_limit: float | None = None
-    antibacklash_sign: tuple[float, ...] = DEFAULT_SIGN
-    antibacklash_min: float = 0.5
-    preload: float = 0.0
-    bumpless_time: float = 0.05
-    velocity_source: str = "rates"
-    velocity_filter_time: float = 0.004
-    workspace_lower: tuple[float, ...] = tuple(DEFAULT_LOWER)
-    workspace_upper: tuple[float, ...] = tuple(DEFAULT_UPPER)
-    gains: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
-
-    def replace(self, **changes) -> "ControllerSettings":
-        return dataclasses.replace(self, **changes)
-
-    def with_gains(self, strategy: str, **gains) -> "ControllerSettings":
-        """A copy with some gains of one strategy changed."""
-        merged = {k: dict(v) for k, v in self.gains.items()}
-        merged.setdefault(strategy, {}).update(gains)
-        return dataclasses.replace(self, gains=merged)
-
-    def strategy_settings(self, model: RobotModel, name: str | None = None) -> dict[str, Any]:
-        """The settings mapping handed to a strategy: common settings plus its gains."""
-        name = self.strategy if name is None else name
-        limit = model.drives.torque_limit if self.torque_limit is None else np.full(4, float(self.torque_limit))
-        common: dict[str, Any] = {
-            "period": self.period, "torque_limit": limit, "redundancy": self.redundancy,
-            "antibacklash_sign": tuple(self.antibacklash_sign), "antibacklash_min": self.antibacklash_min,
-            "preload": self.preload, "bumpless_time": self.bumpless_time,
-        }
-        # a strategy receives the common settings it declares (COMMON_SETTINGS), then its gains
-        try:
-            accepted = tuple(getattr(strategy_class(name), "COMMON_SETTINGS", ()))
-        except (ImportError, AttributeError, ValueError):
-            accepted = ()
-        out = {k: v for k, v in common.items() if k in accepted}
-        out.update(dict(self.gains.get(name, {})))
-        return out
-
-    def validate(self, model: RobotModel) -> Strategy:
-        """Check every field (cross-field rules included); returns the strategy they make.
-
-        Raises:
-            SettingsError: the message names the field, what was expected and what came.
-        """
-        if self.strategy not in strategy_names():
-            raise SettingsError(f"strategy must be one of {', '.join(strategy_names())}, got {self.strategy!r}")
-        if self.redundancy not in RESOLUTION_METHODS:
-            raise SettingsError(f"redundancy must be one of {', '.join(RESOLUTION_METHODS)}, "
-                                f"got {self.redundancy!r}")
-        if not (np.isfinite(self.period) and 0 < self.period <= 1.0):
-            raise SettingsError(f"period must be in (0, 1] s, got {self.period}")
-        if self.torque_limit is not None and not (np.isfinite(self.torque_limit) and self.torque_limit > 0):
-            raise SettingsError(f"torque_limit must be positive [N m], got {self.torque_limit}")
-        try:
-            check_sign_pattern(self.antibacklash_sign)
-        except ValueError as exc:
-            raise SettingsError(f"antibacklash_sign: {exc}") from None
-        if self.velocity_source not in VELOCITY_SOURCES:
-            raise SettingsError(f"velocity_source must be one of {', '.join(VELOCITY_SOURCES)}, "
-                                f"got {self.velocity_source!r}")
-        if not (np.isfinite(self.velocity_filter_time) and self.velocity_filter_time >= 0):
-            raise SettingsError(f"velocity_filter_time must be >= 0 s, got {self.velocity_filter_time}")
-        lo, hi = np.asarray(self.workspace_lower, dtype=float), np.asarray(self.workspace_upper, dtype=float)
-        if lo.shape != (3,) or hi.shape != (3,):
-            raise SettingsError(f"workspace_lower and workspace_upper must have 3 entries (x, y, psi), "
-                                f"got {lo.size} and {hi.size}")
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
-            raise SettingsError(f"workspace_lower must be below workspace_upper on every axis, "
-                                f"got {lo.tolist()} and {hi.tolist()}")
-        if self.redundancy == "antibacklash" and self.antibacklash_min > (
-                np.min(model.drives.torque_limit) if self.torque_limit is None else self.torque_limit):
-            raise SettingsError(f"antibacklash_min ({self.antibacklash_min} N m) exceeds the torque limit")
-        for name, values in self.gains.items():
-            specs = strategy_gains(name)
-            if specs:
-                bad = sorted(set(values) - set(specs))
-                if bad:
-                    raise SettingsError(f"unknown gain gains.{name}.{bad[0]}; valid: {', '.join(specs)}")
-                for gain, value in values.items():
-                    parse_gain(specs[gain], value, f"gains.{name}.{gain}")
-        try:
-            return make_strategy(self.strategy, model, self.strategy_settings(model))
-        except ImportError as exc:
-            raise SettingsError(f"strategy {self.strategy!r} cannot be loaded: {exc}") from None
-        except (TypeError, ValueError) as exc:
-            if isinstance(exc, SettingsError):
-                raise
-            raise SettingsError(f"strategy {self.strategy}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -173,6 +65,9 @@ class StepOutput:
         compute_time: wall time of the step [s] (for the benchmarks and diagnostics only).
         message: what went wrong or what the step noted (clamped reference, antibacklash
             infeasible, ...), empty when nothing.
+        strategy_result: what the strategy's step returned (None when the law did not run:
+            refused input, estop, no pose); its torques are the law's, before the core's
+            last clip.
     """
 
     torques: np.ndarray
@@ -182,6 +77,7 @@ class StepOutput:
     reference: Reference | None
     compute_time: float
     message: str = ""
+    strategy_result: StrategyResult | None = None
 
 
 class Controller:
@@ -222,6 +118,7 @@ class Controller:
                          "saturated_steps": 0, "clamped": 0, "unreachable_reference": 0,
                          "resolution_infeasible": 0, "estop_steps": 0, "missing_readings": 0, "no_pose": 0,
                          "nonfinite_torque": 0, "late_geometry_applies": 0}
+        self.tallies: dict[str, StrategyTally] = {}
         self.last_residual = np.nan
         self._note = ""
 
@@ -292,6 +189,21 @@ class Controller:
     @property
     def estopped(self) -> bool:
         return self._estopped
+
+    def strategy_diagnostics(self) -> dict[str, Figure]:
+        """What the strategies reported over the run, flat, for ``/diagnostics`` as it is.
+
+        Keys ``<strategy>.<name>`` for every strategy that has stepped (a switch keeps the
+        totals of the others): ``steps``; ``resolution``, the redundancy resolution of its
+        last step; ``resolution_fallbacks``, steps whose configured resolution fell back;
+        the strategy's counts summed over the run and its figures of the last step that
+        reported each (see the strategy's ``step``). Values are int, float or str (a
+        ``KeyValue`` takes ``str(value)``).
+        """
+        out: dict[str, Figure] = {}
+        for name, tally in self.tallies.items():
+            out.update(tally.as_dict(f"{name}."))
+        return out
 
     def compute_time_percentiles(self) -> tuple[float, float]:
         """(p50, p99) of the step compute time over the window [s] (NaN before any step)."""
@@ -458,10 +370,14 @@ class Controller:
         if self._needs_reset:
             self.strategy.reset(inp, self.last_command)
             self._needs_reset = False
-        u = np.asarray(self.strategy.step(inp), dtype=float).reshape(4)
+        result = self.strategy.step(inp)
+        tally = self.tallies.get(self.settings.strategy)
+        if tally is None:
+            tally = self.tallies[self.settings.strategy] = StrategyTally()
+        tally.add(result)
+        u = np.asarray(result.torques, dtype=float).reshape(4)
         limit = inp.torque_limit
-        sat = getattr(self.strategy, "saturated", None)
-        sat = np.abs(u) >= limit * (1 - 1e-9) if sat is None else np.asarray(sat, dtype=bool)
+        sat = np.asarray(result.saturated, dtype=bool)
         u = np.minimum(np.maximum(u, -limit), limit)
         if not np.isfinite(u).all():
             self.counters["nonfinite_torque"] += 1
@@ -469,20 +385,19 @@ class Controller:
             self.last_command = np.zeros(4)
             out = StepOutput(np.zeros(4), NONFINITE, np.zeros(4, dtype=bool), est, ref,
                              _time.perf_counter() - start, f"the {self.settings.strategy} law gave torques "
-                             f"{u.tolist()}: zero torque, the strategy restarts")
+                             f"{u.tolist()}: zero torque, the strategy restarts", result)
             self._last_output = out
             return out
-        res = getattr(self.strategy, "resolution", None)
-        if res is not None and not res.feasible and res.message:
+        if result.message:
             self.counters["resolution_infeasible"] += 1
-            messages.append(res.message)
+            messages.append(result.message)
         if sat.any():
             self.counters["saturated_steps"] += 1
         self.counters["steps"] += 1
         self.last_command = u
         elapsed = _time.perf_counter() - start
         self.compute_times.append(elapsed)
-        out = StepOutput(u.copy(), OK, sat, est, ref, elapsed, "; ".join(messages))
+        out = StepOutput(u.copy(), OK, sat, est, ref, elapsed, "; ".join(messages), result)
         self._last_output = out
         return out
 

@@ -2,8 +2,13 @@
 
 Plain Python (no rclpy): the node declares every entry of :func:`parameter_specs` as a ROS
 parameter with its description and range, and turns a full set of values into
-``ControllerSettings`` and a geometry with :func:`settings_from_values` on every change, so
-the rules are the core's (``ControllerSettings.validate``) and testable without ROS.
+``ControllerSettings`` and a geometry with :func:`settings_from_values` on every change.
+The rules are those of ``crosshead_controller.settings``, the one place that owns them: the
+defaults, descriptions and ranges of the settings' parameters come from its tables, a single
+value is checked by its ``check_value`` and a whole change by ``ControllerSettings.validate``,
+so a parameter is refused with the same message as the same value given through the API.
+The only checks of this module's own are the ROS ones: the value's type, and for the
+node-only and ``geometry.*`` parameters their ranges.
 
 Names:
 - ``strategy``, ``redundancy``, ``period``, ``torque_limit`` (0: the robot file's),
@@ -31,11 +36,9 @@ from crosshead_model.geometry import GEOMETRY_FIELDS, Geometry, RobotModel
 from crosshead_model.kinematics import inverse_kinematics
 from crosshead_model.parameter_spec import ParameterSpec
 
-from .controller import ControllerSettings
 from .errors import SettingsError
 from .messages import MAX_TRAJECTORY_POINTS
-from .reference import DEFAULT_LOWER, DEFAULT_UPPER
-from .strategies import DEFAULT_SIGN
+from .settings import FIELD_SPECS, ControllerSettings, check_value
 from .strategy import strategy_gains, strategy_names
 
 
@@ -44,29 +47,24 @@ from .strategy import strategy_gains, strategy_names
 GEOMETRY_LIMIT = 10.0
 
 
+def _field(name: str) -> ParameterSpec:
+    """The parameter of a ``ControllerSettings`` field: default, description and range of
+    ``settings.FIELD_SPECS`` (lists carry no ROS range: ``check_value`` checks their entries)."""
+    spec = FIELD_SPECS[name]
+    if isinstance(spec.default, tuple):
+        return ParameterSpec(name, [float(v) for v in spec.default], spec.description)
+    if isinstance(spec.default, str):
+        return ParameterSpec(name, spec.default, spec.description)
+    return ParameterSpec(name, float(spec.default), spec.description, spec.low, spec.high)
+
+
 def _base_specs() -> list[ParameterSpec]:
-    d = ControllerSettings()
     return [
-        ParameterSpec("strategy", d.strategy, f"control strategy, one of {', '.join(strategy_names())}"),
-        ParameterSpec("redundancy", d.redundancy,
-                      "redundancy resolution of centralized strategies: min_norm, antibacklash, min_peak, preload"),
-        ParameterSpec("period", d.period, "control period Ts [s] (the sim's period)", 1e-4, 1.0),
-        ParameterSpec("torque_limit", 0.0, "drive torque limit [N m]; 0 = the robot file's", 0.0, 1e4),
-        ParameterSpec("antibacklash_sign", [float(v) for v in DEFAULT_SIGN],
-                      "antibacklash sign pattern, 4 entries of +1/-1 (also orients the preload)"),
-        ParameterSpec("antibacklash_min", d.antibacklash_min, "antibacklash minimum |u_i| [N m]", 0.0, 1e4),
-        ParameterSpec("preload", d.preload, "torque along the null space under redundancy=preload [N m]",
-                      -1e4, 1e4),
-        ParameterSpec("bumpless_time", d.bumpless_time,
-                      "decay time of the bumpless-transfer offset after a switch or geometry swap [s]", 0.0, 10.0),
-        ParameterSpec("velocity_source", d.velocity_source,
-                      "rates (least squares on the drive rates) or differenced (filtered FK differences)"),
-        ParameterSpec("velocity_filter_time", d.velocity_filter_time,
-                      "low-pass time constant of differenced velocity [s]", 0.0, 1.0),
-        ParameterSpec("workspace_lower", [float(v) for v in DEFAULT_LOWER],
-                      "soft workspace limits, lower [x m, y m, psi rad]: references beyond are clamped"),
-        ParameterSpec("workspace_upper", [float(v) for v in DEFAULT_UPPER],
-                      "soft workspace limits, upper [x m, y m, psi rad]"),
+        ParameterSpec("strategy", ControllerSettings().strategy,
+                      f"control strategy, one of {', '.join(strategy_names())}"),
+        _field("redundancy"), _field("period"), _field("torque_limit"), _field("antibacklash_sign"),
+        _field("antibacklash_min"), _field("preload"), _field("bumpless_time"), _field("velocity_source"),
+        _field("velocity_filter_time"), _field("workspace_lower"), _field("workspace_upper"),
         ParameterSpec("robot_file", "", "robot YAML the controller believes in; empty = the default robot",
                       read_only=True),
         ParameterSpec("publish_effort_commands", False,
@@ -91,16 +89,19 @@ def _base_specs() -> list[ParameterSpec]:
 
 
 def gain_specs() -> list[ParameterSpec]:
-    """``gains.<strategy>.<gain>`` for every registered strategy that declares GAINS."""
+    """``gains.<strategy>.<gain>`` for every gain a registered strategy declares as a parameter
+    (a double, or a list of doubles; integers and flags are doubles too)."""
     out = []
     for name in strategy_names():
         for gain, spec in strategy_gains(name).items():
+            if not spec.parameter:
+                continue
             default = [float(v) for v in spec.default] if isinstance(spec.default, tuple) else float(spec.default)
             rng = f"; range [{spec.low:g}, {spec.high:g}]"
             size = f" ({spec.size} entries)" if spec.size > 1 else ""
-            # an unbounded gain is capped at 1e12 so that nothing computed from it overflows
-            out.append(ParameterSpec(f"gains.{name}.{gain}", default, spec.description + size + rng,
-                                     spec.low, spec.high if spec.high != float("inf") else 1e12))
+            kind = {"integer": "; an integer", "flag": "; 0 or 1"}.get(spec.kind, "")
+            out.append(ParameterSpec(f"gains.{name}.{gain}", default, spec.description + size + rng + kind,
+                                     spec.low, spec.high))
     return out
 
 
@@ -124,9 +125,39 @@ def parameter_specs(geometry: Geometry) -> list[ParameterSpec]:
     return _base_specs() + gain_specs() + geometry_specs(geometry)
 
 
+def is_setting(name: str) -> bool:
+    """Whether parameter ``name`` is a field of ``ControllerSettings`` (its rules are
+    ``settings.check_value``'s) rather than a node-only or geometry parameter."""
+    return name == "strategy" or name in FIELD_SPECS or name.startswith("gains.")
+
+
+def setting_value(name: str, value: Any) -> Any:
+    """The settings value a parameter value stands for (``torque_limit`` 0: None, the robot
+    file's limit; a list stays a list)."""
+    if name == "torque_limit" and value == 0.0:
+        return None
+    return list(value) if isinstance(value, (list, tuple)) else value
+
+
+def _ros_type_ok(spec: ParameterSpec, value: Any) -> bool:
+    """The value has the ROS type of the spec's default (an int is no double, a bool no int,
+    a list holds doubles); what the numbers may be is for the rules that follow."""
+    d = spec.default
+    if isinstance(d, bool):
+        return isinstance(value, bool)
+    if isinstance(d, (int, float)):
+        return isinstance(value, int if isinstance(d, int) else float) and not isinstance(value, bool)
+    if isinstance(d, str):
+        return isinstance(value, str)
+    return (not isinstance(value, (str, bytes)) and hasattr(value, "__len__")
+            and all(isinstance(v, float) for v in value))
+
+
 def check_changes(specs: Mapping[str, ParameterSpec], changes: Mapping[str, Any], *, running: bool = True) -> None:
     """Check each changed value on its own: a declared name, writable while ``running``, the
-    type, length and range of its spec (``ParameterSpec.check``).
+    ROS type of its spec; then for a settings parameter the field's rule
+    (``settings.check_value``: the API's very message), for any other its spec's range and
+    length (``ParameterSpec.check``).
 
     Raises:
         SettingsError: the first bad one, named.
@@ -137,6 +168,11 @@ def check_changes(specs: Mapping[str, ParameterSpec], changes: Mapping[str, Any]
             raise SettingsError(f"parameter '{name}' is not declared by controller_node")
         if running and spec.read_only:
             raise SettingsError(f"parameter '{name}' is read-only: it is fixed once the node runs")
+        if is_setting(name):
+            if not _ros_type_ok(spec, value):
+                raise SettingsError(spec.check(value) or f"parameter '{name}': expected {spec.expected()}")
+            check_value(name, setting_value(name, value))
+            continue
         reason = spec.check(value)
         if reason is not None:
             raise SettingsError(reason)
@@ -153,11 +189,11 @@ def settings_from_values(values: Mapping[str, Any]) -> ControllerSettings:
         for key, value in values.items():
             if key.startswith("gains."):
                 _, strategy, gain = key.split(".", 2)
-                gains.setdefault(strategy, {})[gain] = list(value) if isinstance(value, (list, tuple)) else value
-        limit = float(values["torque_limit"])
+                gains.setdefault(strategy, {})[gain] = setting_value(key, value)
+        limit = setting_value("torque_limit", float(values["torque_limit"]))
         return ControllerSettings(
             strategy=str(values["strategy"]), redundancy=str(values["redundancy"]), period=float(values["period"]),
-            torque_limit=None if limit == 0.0 else limit,
+            torque_limit=limit,
             antibacklash_sign=tuple(float(v) for v in values["antibacklash_sign"]),
             antibacklash_min=float(values["antibacklash_min"]), preload=float(values["preload"]),
             bumpless_time=float(values["bumpless_time"]), velocity_source=str(values["velocity_source"]),

@@ -12,6 +12,8 @@ Every strategy follows the same step (``StrategyBase.step``):
 3. ``_update``: error states advance, with back-calculation anti-windup (the integrators are
    pulled toward the applied command with time constant ``tt``), so no hidden windup
    survives a saturation.
+4. The ``StrategyResult``: the torques, the saturated drives, the redundancy resolution that
+   chose them, and the law's own counts and figures (``_diagnostics``).
 
 Bumpless switching: ``reset(inp, last_command)`` initialises the integrators so that the
 next command equals ``last_command`` as far as an integrator can hold it; the rest becomes an
@@ -22,111 +24,55 @@ Sign convention: errors are measured minus reference, e = x - x_ref.
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
-
 import numpy as np
 
 from crosshead_model.dynamics import dynamics_terms, friction
 from crosshead_model.geometry import RobotModel
 from crosshead_model.redundancy import projector
-from crosshead_model.redundancy_resolution import (RESOLUTION_METHODS, Resolution, Resolver,
-                                                   check_sign_pattern, min_peak_coordinate,
-                                                   oriented_null_direction)
+from crosshead_model.redundancy_resolution import Resolution, Resolver, min_peak_coordinate, oriented_null_direction
 
-from .errors import SettingsError
-from .strategy import COMMON_SETTINGS, ControlInput, GainSpec
+from .strategy import ControlInput, GainSpec, StrategyResult, StrategySettings
 
-DEFAULT_SIGN = (1.0, -1.0, 1.0, -1.0)
-
-
-def _scalar(value: Any, name: str, *, low: float = 0.0, high: float = np.inf, strict_low: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise SettingsError(f"{name} must be a number, got {value!r}") from None
-    if not np.isfinite(v) or v < low or v > high or (strict_low and v == low):
-        rng = f"{'(' if strict_low else '['}{low:g}, {high:g}]"
-        raise SettingsError(f"{name} must be in {rng}, got {v:g}")
-    return v
-
-
-def parse_gain(spec: GainSpec, value: Any, name: str) -> float | np.ndarray:
-    """A gain value checked against its spec: a float, or an array of the spec's size
-    (a single number is broadcast)."""
-    arr = np.atleast_1d(np.asarray(value, dtype=float)) if _is_numeric(value) else None
-    if arr is None:
-        raise SettingsError(f"{name} must be a number or {spec.size} numbers, got {value!r}")
-    if spec.size == 1:
-        if arr.size != 1:
-            raise SettingsError(f"{name} must be one number, got {arr.size}")
-        return _scalar(arr[0], name, low=spec.low, high=spec.high)
-    if arr.size == 1:
-        arr = np.full(spec.size, arr[0])
-    if arr.size != spec.size:
-        raise SettingsError(f"{name} must have {spec.size} entries, got {arr.size}")
-    for v in arr:
-        _scalar(v, name, low=spec.low, high=spec.high)
-    return arr
-
-
-def _is_numeric(value: Any) -> bool:
-    try:
-        np.asarray(value, dtype=float)
-        return True
-    except (TypeError, ValueError):
-        return False
+#: What the saturation step did: nothing, moved the torques along the null space (the same
+#: platform force, every drive within the limit), scaled the whole vector, clipped per drive.
+NONE, SHIFTED, SCALED, CLIPPED = "", "shifted", "scaled", "clipped"
 
 
 class StrategyBase:
-    """Shared settings, saturation, anti-windup plumbing and bumpless transfer.
+    """Shared settings, saturation, anti-windup plumbing, bumpless transfer and the result.
 
     Args:
         model: the controller's robot model.
-        settings: ``COMMON_SETTINGS`` plus this strategy's ``GAINS`` (defaults fill the rest).
+        settings: validated settings (``crosshead_controller.settings``): trusted as they are.
 
-    Attributes:
-        saturated: (4,) bool, drives whose desired torque exceeded the limit in the last step.
-        resolution: the last redundancy resolution (centralized strategies), else None.
+    Every result carries the figure ``internal_torque_Nm``: n . u, the torques' content along
+    the null space of J^T (n oriented toward ``antibacklash_sign``), the torque the drives
+    spend against each other; and counts of what the saturation step did
+    (``shifted_steps``, ``scaled_steps`` or ``clipped_steps``, as the law saturates).
     """
 
     name = ""
     GAINS: dict[str, GainSpec] = {}
-    COMMON_SETTINGS = COMMON_SETTINGS
     #: centralized laws distribute a platform force; decentralized ones work per drive.
     centralized = True
+    #: what the saturation step of this law can do (the counts it reports)
+    SATURATION = (SHIFTED, SCALED)
 
-    def __init__(self, model: RobotModel, settings: Mapping[str, Any]):
-        s = dict(settings)
-        unknown = sorted(set(s) - set(COMMON_SETTINGS) - set(self.GAINS))
-        if unknown:
-            raise SettingsError(f"unknown setting {unknown[0]!r} for strategy {self.name}; valid: "
-                                f"{', '.join(list(COMMON_SETTINGS) + list(self.GAINS))}")
+    def __init__(self, model: RobotModel, settings: StrategySettings):
         self.model = model
-        self.period = _scalar(s.get("period", 0.002), "period", strict_low=True, high=1.0)
-        limit = np.broadcast_to(np.asarray(s.get("torque_limit", model.drives.torque_limit), dtype=float),
-                                (4,)).copy()
-        if not np.all(np.isfinite(limit)) or np.any(limit <= 0):
-            raise SettingsError(f"torque_limit must be positive [N m], got {limit.tolist()}")
-        self.limit = limit
-        self.redundancy = str(s.get("redundancy", "min_norm"))
-        if self.redundancy not in RESOLUTION_METHODS:
-            raise SettingsError(f"redundancy must be one of {', '.join(RESOLUTION_METHODS)}, "
-                                f"got {self.redundancy!r}")
-        try:
-            self.sign = check_sign_pattern(s.get("antibacklash_sign", DEFAULT_SIGN))
-        except ValueError as exc:
-            raise SettingsError(f"antibacklash_sign: {exc}") from None
-        self.min_magnitude = _scalar(s.get("antibacklash_min", 0.5), "antibacklash_min")
-        self.preload = _scalar(s.get("preload", 0.0), "preload", low=-np.inf)
-        self.bumpless_time = _scalar(s.get("bumpless_time", 0.05), "bumpless_time", high=10.0)
-        self.gains = {k: parse_gain(spec, s.get(k, spec.default), f"gains.{self.name}.{k}")
-                      for k, spec in self.GAINS.items()}
+        self.period = settings.period
+        self.limit = np.array(settings.torque_limit, dtype=float)
+        self.redundancy = settings.redundancy
+        self.sign = np.array(settings.antibacklash_sign, dtype=float)
+        self.min_magnitude = settings.antibacklash_min
+        self.preload = settings.preload
+        self.bumpless_time = settings.bumpless_time
+        self.gains = dict(settings.gains)
         self._resolver = Resolver(self.redundancy, limit=self.limit, sign=self.sign,
                                   min_magnitude=self.min_magnitude, preload=self.preload)
         self._decay = float(np.exp(-self.period / self.bumpless_time)) if self.bumpless_time > 0 else 0.0
         self._offset = np.zeros(4)
-        self.saturated = np.zeros(4, dtype=bool)
-        self.resolution: Resolution | None = None
+        self._resolution: Resolution | None = None
         self._packed = model.packed
         self._init_states()
 
@@ -144,6 +90,10 @@ class StrategyBase:
     def _absorb(self, inp: ControlInput, last_command: np.ndarray) -> None:
         """Set the integrators so that ``_command`` comes as close to last_command as it can."""
 
+    def _diagnostics(self, desired: np.ndarray, applied: np.ndarray) -> tuple[dict[str, int], dict[str, float]]:
+        """The law's own counts and figures of this step (after ``_update``)."""
+        return {}, {}
+
     # -- protocol -------------------------------------------------------------------------------
     def reset(self, inp: ControlInput, last_command: np.ndarray) -> None:
         """Re-initialise the error states so that the next command continues from last_command."""
@@ -153,20 +103,20 @@ class StrategyBase:
         self._offset = np.zeros(4)
         self._offset = last - self._command(inp)
 
-    def step(self, inp: ControlInput) -> np.ndarray:
-        """Torques (4,) [N m] for this step, within the drive limits."""
+    def step(self, inp: ControlInput) -> StrategyResult:
+        """Torques (4,) [N m] for this step, within the drive limits, and what came with them."""
         desired = self._command(inp) + self._offset
-        applied = self._saturate(inp, desired)
+        applied, saturated, how = self._saturate(inp, desired)
         self._update(inp, desired, applied)
         self._offset *= self._decay
-        return applied
+        return self._result(inp, desired, applied, saturated, how)
 
     # -- shared pieces --------------------------------------------------------------------------
-    def _saturate(self, inp: ControlInput, desired: np.ndarray) -> np.ndarray:
+    def _saturate(self, inp: ControlInput, desired: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+        """(applied torques, saturated drives, what was done: one of NONE, SHIFTED, SCALED, CLIPPED)."""
         over = np.abs(desired) > self.limit
-        self.saturated = over
         if not over.any():
-            return desired
+            return desired, over, NONE
         # only on saturation: the rest of this method may allocate
         if self.centralized:
             # first use the redundancy: the same platform force with a smaller peak
@@ -174,17 +124,41 @@ class StrategyBase:
             t = min_peak_coordinate(desired / self.limit, n / self.limit)
             shifted = desired + t * n
             if (np.abs(shifted) <= self.limit).all():
-                self.saturated = np.zeros(4, dtype=bool)
-                return shifted
+                return shifted, np.zeros(4, dtype=bool), SHIFTED
             desired = shifted
         scale = float(np.min(self.limit / np.maximum(np.abs(desired), 1e-300)))
         if self.centralized or getattr(self, "scale_on_saturation", False):
-            return desired * min(scale, 1.0)
-        return np.clip(desired, -self.limit, self.limit)
+            return desired * min(scale, 1.0), over, SCALED
+        return np.clip(desired, -self.limit, self.limit), over, CLIPPED
+
+    def _resolution_used(self, how: str) -> tuple[str, bool, str]:
+        """(resolution name, fell back, message) of this step (centralized laws)."""
+        res = self._resolution
+        infeasible = res is not None and not res.feasible
+        message = res.message if infeasible else ""
+        if how in (SHIFTED, SCALED):
+            return "min_peak", self.redundancy != "min_peak" or infeasible, message
+        return self.redundancy, infeasible, message
+
+    def _result(self, inp: ControlInput, desired: np.ndarray, applied: np.ndarray, saturated: np.ndarray,
+                how: str) -> StrategyResult:
+        if self.centralized:
+            resolution, fell_back, message = self._resolution_used(how)
+        else:
+            resolution, fell_back, message = ("min_norm" if getattr(self, "scale_on_saturation", False)
+                                              else "none"), False, ""
+        res = self._resolution
+        n = res.direction if (self.centralized and res is not None) else oriented_null_direction(
+            inp.jacobian, self.sign)
+        counts, figures = self._diagnostics(desired, applied)
+        for kind in self.SATURATION:
+            counts[f"{kind}_steps"] = int(how == kind)
+        figures["internal_torque_Nm"] = float(n @ applied)
+        return StrategyResult(applied, saturated, resolution, fell_back, message, counts, figures)
 
     def _distribute(self, inp: ControlInput, force: np.ndarray, offset: np.ndarray | None) -> np.ndarray:
         res = self._resolver(inp.jacobian, force, offset)
-        self.resolution = res
+        self._resolution = res
         return res.torques
 
     def _terms(self, inp: ControlInput):
@@ -216,6 +190,7 @@ class PidJointStrategy(StrategyBase):
     name = "pid_joint"
     GAINS = _PID_JOINT_GAINS
     centralized = False
+    SATURATION = (CLIPPED,)
 
     def _init_states(self) -> None:
         self._z = np.zeros(4)
@@ -238,6 +213,12 @@ class PidJointStrategy(StrategyBase):
         if self.gains["ki"] > 0:
             self._z = self._pd(inp) - last_command
 
+    def _diagnostics(self, desired, applied):
+        """``antiwindup_steps``: back-calculation acted (applied != desired);
+        ``integrator_peak_Nm``: max_i |z_i|."""
+        return ({"antiwindup_steps": int(not np.array_equal(applied, desired))},
+                {"integrator_peak_Nm": float(np.max(np.abs(self._z)))})
+
 
 class PidJointProjectedStrategy(PidJointStrategy):
     """The drive PIDs with the null-space transformation of paper 001 §3.2.
@@ -251,6 +232,7 @@ class PidJointProjectedStrategy(PidJointStrategy):
 
     name = "pid_joint_projected"
     scale_on_saturation = True
+    SATURATION = (SCALED,)
 
     def _projector(self, inp: ControlInput) -> np.ndarray:
         return projector(inp.jacobian)
@@ -302,6 +284,13 @@ class PidCartesianStrategy(StrategyBase):
         if np.any(self.gains["ki"] > 0):
             self._z = self._pd(inp) - inp.jacobian.T @ last_command
 
+    def _diagnostics(self, desired, applied):
+        """``antiwindup_steps``: back-calculation acted; the integrator's force
+        ``integrator_force_N`` (|z_x, z_y|) and moment ``integrator_moment_Nm`` (|z_psi|)."""
+        z = self._z
+        return ({"antiwindup_steps": int(not np.array_equal(applied, desired))},
+                {"integrator_force_N": float(np.hypot(z[0], z[1])), "integrator_moment_Nm": float(abs(z[2]))})
+
 
 class _AccelerationLaw(StrategyBase):
     """Base of the laws that command a platform acceleration q and invert the model:
@@ -345,7 +334,15 @@ class PdComputedTorqueStrategy(_AccelerationLaw):
             ref_acc = inp.jacobian @ inp.ref_acceleration
         v = ref_acc - self.gains["kd"] * ed - self.gains["kp"] * e
         j = inp.jacobian
-        return np.linalg.solve(j.T @ j, j.T @ (v - terms.jdot_qdot))
+        wanted = v - terms.jdot_qdot
+        q = np.linalg.solve(j.T @ j, j.T @ wanted)
+        self._inconsistency = float(np.linalg.norm(wanted - j @ q))
+        return q
+
+    def _diagnostics(self, desired, applied):
+        """``inconsistency_rad_s2``: the part of the drive-space command v no platform
+        acceleration makes, |v - J_dot q_dot - J q| (the least-squares residual, dropped)."""
+        return {}, {"inconsistency_rad_s2": self._inconsistency}
 
 
 class IdcStrategy(_AccelerationLaw):
@@ -380,6 +377,15 @@ class IdcStrategy(_AccelerationLaw):
         e = inp.pose - inp.ref_pose
         self._z += self.period * (ki * e - np.where(ki > 0, dq, 0.0) / self.gains["tt"])
 
+    def _diagnostics(self, desired, applied):
+        """With an integral gain: ``antiwindup_steps`` (back-calculation acted) and the
+        integrator ``integrator_xy_m_s2`` (|z_x, z_y|), ``integrator_psi_rad_s2`` (|z_psi|)."""
+        if not self._integrating:
+            return {}, {}
+        z = self._z
+        return ({"antiwindup_steps": int(not np.array_equal(applied, desired))},
+                {"integrator_xy_m_s2": float(np.hypot(z[0], z[1])), "integrator_psi_rad_s2": float(abs(z[2]))})
+
 
 class SmcStrategy(_AccelerationLaw):
     """Sliding mode control with a boundary layer, in platform space.
@@ -401,4 +407,11 @@ class SmcStrategy(_AccelerationLaw):
         e, ed = inp.pose - inp.ref_pose, inp.velocity - inp.ref_velocity
         lam = self.gains["lambda"]
         s = ed + lam * e
-        return inp.ref_acceleration - lam * ed - self.gains["eta"] * np.clip(s / self.gains["boundary"], -1.0, 1.0)
+        self._sliding = s / self.gains["boundary"]
+        return inp.ref_acceleration - lam * ed - self.gains["eta"] * np.clip(self._sliding, -1.0, 1.0)
+
+    def _diagnostics(self, desired, applied):
+        """``sliding_norm``: |s / boundary| (each entry below 1 inside the boundary layer);
+        ``reaching_steps``: some axis outside the layer (the full reaching acceleration acts)."""
+        return ({"reaching_steps": int(np.any(np.abs(self._sliding) > 1.0))},
+                {"sliding_norm": float(np.linalg.norm(self._sliding))})

@@ -1,19 +1,25 @@
-"""The strategy protocol and the registry of control strategies by name.
+"""The strategy protocol, what a strategy is built with and what its step returns, and the
+registry of control strategies by name.
 
 A strategy turns one ``ControlInput`` (the state estimated from the encoders, the reference
-and its preview, all at the stamp of the state being answered) into four drive torques. It
-holds its own error states (integrators, previous command) and offers ``reset`` for bumpless
-switching: after ``reset(inp, last_command)`` the next ``step`` continues from that command.
+and its preview, all at the stamp of the state being answered) into a ``StrategyResult``:
+four drive torques, which drives saturated, the redundancy resolution that chose them and
+the strategy's own diagnostics. It holds its own error states (integrators, previous
+command) and offers ``reset`` for bumpless switching: after ``reset(inp, last_command)`` the
+next ``step`` continues from that command.
+
+A strategy is built as ``cls(model, settings)`` from ``StrategySettings`` that
+``crosshead_controller.settings`` validated against the class's ``GAINS`` (its
+``GainSpec`` table): the constructor trusts them and checks nothing again.
 """
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Protocol
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
-
-from crosshead_model.geometry import RobotModel
 
 
 @dataclass
@@ -57,41 +63,143 @@ class ControlInput:
     torque_limit: np.ndarray | None = None
 
 
+#: Kinds of ``GainSpec``: a real number or vector, an integer (given as a number with an
+#: integral value, as ROS doubles come), a flag (true/false or 0/1), one of named choices.
+SPEC_KINDS = ("real", "integer", "flag", "choice")
+
+
 @dataclass(frozen=True)
 class GainSpec:
-    """One tunable gain of a strategy, mirrored by the ROS parameter ``gains.<strategy>.<name>``.
+    """The rule of one setting: a strategy's gain, or one of the controller's own fields.
+
+    A strategy's gains are mirrored by the ROS parameters ``gains.<strategy>.<name>`` (those
+    with ``parameter`` true). ``crosshead_controller.settings.check_value`` applies the rule.
 
     Attributes:
-        default: the default value; a tuple for per-axis (3) or per-drive (4) gains.
+        default: the default value; a tuple for per-axis (3) or per-drive (4) gains, a
+            string for a choice.
         description: what it is, with its unit.
-        low, high: the admissible range (inclusive) of every entry.
+        low, high: the admissible range (inclusive) of every entry ("real" and "integer").
+            The default upper bound keeps everything computed from a gain finite.
+        kind: one of ``SPEC_KINDS``.
+        choices: the admissible names of a "choice".
+        low_open: ``low`` itself is excluded.
+        parameter: declared as a ROS parameter (flags and integers as doubles); False for
+            settings reachable through a settings mapping only.
     """
 
-    default: float | tuple[float, ...]
+    default: float | tuple[float, ...] | str | bool
     description: str
     low: float = 0.0
-    high: float = float("inf")
+    high: float = 1e12
+    kind: str = "real"
+    choices: tuple[str, ...] = ()
+    low_open: bool = False
+    parameter: bool = True
 
     @property
     def size(self) -> int:
         return len(self.default) if isinstance(self.default, tuple) else 1
 
 
-#: Settings every strategy receives besides its gains (the controller fills them in):
-#: period [s], torque_limit (4,) [N m], redundancy (a name of
-#: crosshead_model.redundancy_resolution.RESOLUTION_METHODS), antibacklash_sign (4,) of +-1,
-#: antibacklash_min [N m], preload [N m], bumpless_time [s].
-COMMON_SETTINGS = ("period", "torque_limit", "redundancy", "antibacklash_sign", "antibacklash_min",
-                   "preload", "bumpless_time")
+@dataclass(frozen=True, eq=False)
+class StrategySettings:
+    """Validated settings of one strategy; made by ``crosshead_controller.settings`` only.
+
+    Attributes:
+        name: the registered strategy name.
+        period: control period Ts [s].
+        torque_limit: drive limit (4,) [N m] (the settings' or the robot file's).
+        redundancy: one of ``crosshead_model.redundancy_resolution.RESOLUTION_METHODS``.
+        antibacklash_sign: (4,) of +1/-1 (antibacklash and the orientation of the preload).
+        antibacklash_min: least torque magnitude under antibacklash [N m], below the limit.
+        preload: null-space torque under ``preload`` [N m].
+        bumpless_time: decay time of the bumpless-transfer offset [s].
+        gains: every gain the strategy declares, in the type of its spec: float, int, bool,
+            str, or an array (size,) for per-axis and per-drive gains.
+    """
+
+    name: str
+    period: float
+    torque_limit: np.ndarray
+    redundancy: str
+    antibacklash_sign: np.ndarray
+    antibacklash_min: float
+    preload: float
+    bumpless_time: float
+    gains: Mapping[str, Any]
+
+
+#: Figure values a strategy may report (each becomes a /diagnostics string with str()).
+Figure = int | float | str
+
+
+@dataclass(frozen=True, eq=False)
+class StrategyResult:
+    """What one strategy step produced.
+
+    Attributes:
+        torques: (4,) [N m], within the drive limits.
+        saturated: (4,) bool, drives whose wanted torque the limit cut back in this step.
+        resolution: the redundancy resolution that chose the torques: a name of
+            ``RESOLUTION_METHODS`` (the configured one, or ``min_peak`` when the saturation
+            step moved the torques along the null space to bring every drive within the
+            limit), ``none`` for laws that set each drive on its own (``pid_joint``).
+        fell_back: the configured resolution did not decide the torques as asked: its
+            constraints cannot hold for this platform force (antibacklash signs, the drive
+            limit: the best effort is applied) or the saturation step overrode it.
+        message: why the configured resolution's constraints cannot hold ("" otherwise);
+            the controller adds it to its step message and counts it.
+        counts: events of this step by name (0 or more each; the controller sums them).
+        figures: named figures of this step (the controller keeps the latest of each).
+    """
+
+    torques: np.ndarray
+    saturated: np.ndarray
+    resolution: str
+    fell_back: bool = False
+    message: str = ""
+    counts: Mapping[str, int] = field(default_factory=dict)
+    figures: Mapping[str, Figure] = field(default_factory=dict)
+
+
+class StrategyTally:
+    """A strategy's diagnostics over a run: its counts summed, its latest figures.
+
+    ``add(result)`` takes each step's ``StrategyResult``; ``as_dict(prefix)`` gives them as one
+    flat mapping ``{prefix + key: value}`` (values int, float or str).
+    """
+
+    def __init__(self) -> None:
+        self.steps = 0
+        self.resolution_fallbacks = 0
+        self.resolution = ""
+        self.counts: dict[str, int] = {}
+        self.figures: dict[str, Figure] = {}
+
+    def add(self, result: StrategyResult) -> None:
+        self.steps += 1
+        self.resolution = result.resolution
+        self.resolution_fallbacks += int(result.fell_back)
+        counts = self.counts
+        for key, value in result.counts.items():
+            counts[key] = counts.get(key, 0) + int(value)
+        self.figures.update(result.figures)
+
+    def as_dict(self, prefix: str = "") -> dict[str, Figure]:
+        out: dict[str, Figure] = {f"{prefix}steps": self.steps, f"{prefix}resolution": self.resolution,
+                                  f"{prefix}resolution_fallbacks": self.resolution_fallbacks}
+        out.update({prefix + k: v for k, v in self.counts.items()})
+        out.update({prefix + k: v for k, v in self.figures.items()})
+        return out
 
 
 class Strategy(Protocol):
-    """A control law. Constructed as ``cls(model, settings)`` with a validated settings mapping.
+    """A control law, built as ``cls(model, settings)`` from validated ``StrategySettings``.
 
-    A strategy class may declare ``GAINS: dict[str, GainSpec]``; the controller node then
-    declares ``gains.<name>.<gain>`` parameters for it. The settings mapping holds the
-    strategy's gains (``ControllerSettings.gains[name]``) plus those of ``COMMON_SETTINGS``
-    that the class lists in its own ``COMMON_SETTINGS`` attribute (none when absent).
+    A strategy class declares ``GAINS: dict[str, GainSpec]`` (its tunable settings, checked by
+    ``crosshead_controller.settings`` before the class sees them); the controller node
+    declares a ``gains.<name>.<gain>`` parameter for each one marked ``parameter``.
     """
 
     name: str
@@ -99,8 +207,8 @@ class Strategy(Protocol):
     def reset(self, inp: ControlInput, last_command: np.ndarray) -> None:
         """Re-initialise error states so that the next command continues from last_command."""
 
-    def step(self, inp: ControlInput) -> np.ndarray:
-        """Torques (4,) [N m] for this step, already within the drive limits."""
+    def step(self, inp: ControlInput) -> StrategyResult:
+        """This step's torques (4,) [N m], already within the drive limits, and what came with them."""
 
 
 #: name -> "module:Class"; modules are imported on first use so a broken optional strategy
@@ -138,16 +246,7 @@ def strategy_gains(name: str) -> dict[str, GainSpec]:
         return {}
 
 
-def make_strategy(name: str, model: RobotModel, settings: Mapping[str, Any] | None = None) -> Strategy:
-    """Instantiate a registered strategy.
-
-    Raises:
-        ValueError: unknown name (the message lists the valid ones).
-    """
-    return strategy_class(name)(model, dict(settings or {}))
-
-
-# The built-in strategies (crosshead_controller.strategies) and the predictive one of issue 5.
+# The built-in strategies (crosshead_controller.strategies) and the predictive one (gpc).
 register("pid_joint", "crosshead_controller.strategies:PidJointStrategy")
 register("pid_joint_projected", "crosshead_controller.strategies:PidJointProjectedStrategy")
 register("pid_cartesian", "crosshead_controller.strategies:PidCartesianStrategy")

@@ -6,7 +6,8 @@ from crosshead_controller.controller import Controller, ControllerSettings
 from crosshead_controller.errors import SettingsError
 from crosshead_controller.estimator import StateEstimator
 from crosshead_controller.reference import ReferenceFollower, sample_one
-from crosshead_controller.strategy import ControlInput, make_strategy, strategy_names
+from crosshead_controller.settings import make_strategy
+from crosshead_controller.strategy import ControlInput, strategy_names
 from crosshead_model.geometry import load_robot
 from crosshead_model.kinematics import drive_angles, jacobian
 from crosshead_model.plant import load_plant
@@ -102,17 +103,17 @@ def test_reference_outside_the_soft_limits_is_clamped_and_counted():
 
 # -- settings -------------------------------------------------------------------------------------
 @pytest.mark.parametrize("changes,match", [
-    (dict(strategy="fastest"), "strategy must be one of"),
+    (dict(strategy="fastest"), "unknown strategy 'fastest': strategy must be one of gpc, idc, "),
     (dict(redundancy="max"), "redundancy must be one of"),
-    (dict(period=0.0), r"period must be in \(0, 1\]"),
-    (dict(torque_limit=-1.0), "torque_limit must be positive"),
-    (dict(antibacklash_sign=(1, 1, 1)), "4 entries"),
+    (dict(period=0.0), r"'period' must be in \[0.0001, 1\], got 0"),
+    (dict(torque_limit=-1.0), r"'torque_limit' must be in \(0, 10000\], got -1"),
+    (dict(antibacklash_sign=(1, 1, 1)), "'antibacklash_sign' must have 4 entries, got 3"),
     (dict(velocity_source="psychic"), "velocity_source must be one of"),
-    (dict(workspace_lower=(0.2, -0.1, -0.5)), "workspace_lower must be below"),
+    (dict(workspace_lower=(0.2, -0.1, -0.5)), "workspace_lower must be below workspace_upper"),
     (dict(redundancy="antibacklash", antibacklash_min=20.0), "exceeds the torque limit"),
     (dict(gains={"idc": {"kq": 1.0}}), "unknown gain gains.idc.kq"),
-    (dict(gains={"idc": {"kp": [1.0, 2.0]}}), "3 entries"),
-    (dict(gains={"pid_joint": {"kp": -5.0}}), r"gains.pid_joint.kp must be in \[0"),
+    (dict(gains={"idc": {"kp": [1.0, 2.0]}}), "'gains.idc.kp' must have 3 entries, got 2"),
+    (dict(gains={"pid_joint": {"kp": -5.0}}), r"'gains.pid_joint.kp' must be in \[0, 1e\+06\], got -5"),
 ])
 def test_invalid_settings_are_refused_with_a_reason(changes, match):
     with pytest.raises(SettingsError, match=match):
@@ -206,20 +207,19 @@ def test_reset_makes_the_next_command_continue_from_the_last(name):
     inp = _input((0.001, -0.002, 0.01), (0.0, 0.0, 0.0))
     last = np.array([1.0, -2.0, 0.5, 3.0])
     strategy.reset(inp, last)
-    np.testing.assert_allclose(strategy.step(inp), last, atol=1e-9)
+    np.testing.assert_allclose(strategy.step(inp).torques, last, atol=1e-9)
     fresh = make_strategy(name, MODEL, ControllerSettings(strategy=name).strategy_settings(MODEL, name))
-    assert np.max(np.abs(fresh.step(inp) - last)) > 0.3        # without reset it would differ
+    assert np.max(np.abs(fresh.step(inp).torques - last)) > 0.3        # without reset it would differ
 
 
 @pytest.mark.parametrize("name", ["pid_joint", "pid_joint_projected", "pid_cartesian", "pd_computed_torque",
                                   "idc", "smc"])
 def test_strategies_respect_the_drive_limit(name):
     strategy = make_strategy(name, MODEL, ControllerSettings(strategy=name, torque_limit=2.0)
-                             .strategy_settings(MODEL.with_geometry(MODEL.geometry), name) | {
-                                 "torque_limit": np.full(4, 2.0)})
+                             .strategy_settings(MODEL.with_geometry(MODEL.geometry), name))
     inp = _input((0.03, -0.02, 0.1), (0.0, 0.0, 0.0), velocity=(1.0, -0.5, 2.0))
-    u = strategy.step(inp)
-    assert np.max(np.abs(u)) <= 2.0 + 1e-12 and strategy.saturated.any()
+    result = strategy.step(inp)
+    assert np.max(np.abs(result.torques)) <= 2.0 + 1e-12 and result.saturated.any()
 
 
 def test_infeasible_antibacklash_and_clamped_references_are_reported():

@@ -1,9 +1,9 @@
 """The controller's ROS-free input validation, property-based (hypothesis) and by example.
 
 Messages are built with the real ROS message classes (plain Python objects). For every
-input the properties are: nothing but the package's ``InputError`` / ``SettingsError`` is
-raised, every well-formed message is accepted as it is, and what is accepted is finite (or
-NaN where NaN means "no reading") and of the right shape.
+input the properties are: nothing but the package's ``InputError`` is raised, every
+well-formed message is accepted as it is, and what is accepted is finite (or NaN where NaN
+means "no reading") and of the right shape. Parameter values: tests/controller/test_parameters.py.
 """
 import math
 
@@ -17,19 +17,16 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from crosshead_controller.controller import Controller, ControllerSettings
-from crosshead_controller.errors import InputError, SettingsError
+from crosshead_controller.errors import InputError
 from crosshead_controller.messages import (KNOT_LIMITS, MAX_DRIVE_ANGLE, MAX_DRIVE_RATE, MAX_KNOT_PERIOD,
                                            MAX_TRAJECTORY_POINTS, MIN_KNOT_PERIOD, check_state_stamp,
                                            check_trajectory_timing, joint_state_arrays, stamp_seconds,
                                            trajectory_from_msg, trajectory_to_msg)
-from crosshead_controller.parameters import check_changes, geometry_from_values, parameter_specs, settings_from_values
 from crosshead_model.geometry import DRIVE_NAMES, load_robot
 from crosshead_model.kinematics import drive_angles
 from crosshead_model.trajectory import Trajectory
 
 MODEL = load_robot()
-SPECS = {s.name: s for s in parameter_specs(MODEL.geometry)}
-DEFAULTS = {name: s.default for name, s in SPECS.items()}
 PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 #: every kind of number the robustness requirement names, and ordinary ones
@@ -278,71 +275,3 @@ def test_a_far_future_trajectory_waits_and_does_not_push_out_the_running_one():
         ctrl.set_trajectory(Trajectory.hold((0.05, 0.0, 0.0), start_time=2e9))
     assert ctrl.follower.active(0.5) is running
     np.testing.assert_allclose(ctrl.follower.sample(0.5).pose, [0.001, 0.0, 0.0])
-
-
-# -- parameters ------------------------------------------------------------------------------------
-ANY_VALUE = st.one_of(
-    NUMBERS, st.integers(-10**12, 10**12), st.booleans(), st.text(max_size=8),
-    st.sampled_from(["idc", "gpc", "min_norm", "antibacklash", "rates", "differenced", ""]),
-    st.lists(NUMBERS, max_size=5), st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=4),
-    st.lists(st.integers(-3, 3), max_size=4))
-
-
-@st.composite
-def changes(draw):
-    names = draw(st.lists(st.sampled_from(sorted(SPECS)), min_size=1, max_size=4, unique=True))
-    out = {}
-    for name in names:
-        default = SPECS[name].default
-        # half the time a value of the right kind, near the default
-        if draw(st.booleans()) and isinstance(default, float) and not isinstance(default, bool):
-            out[name] = draw(st.floats(-2.0 * abs(default) - 1.0, 2.0 * abs(default) + 1.0))
-        elif isinstance(default, list) and draw(st.booleans()):
-            out[name] = [v + draw(st.floats(-1e-3, 1e-3)) for v in default]
-        else:
-            out[name] = draw(ANY_VALUE)
-    return out
-
-
-@given(change=changes())
-@PROPERTY
-def test_parameter_values_are_refused_with_settings_errors_or_make_finite_settings(change):
-    try:
-        check_changes(SPECS, change)
-        values = {**DEFAULTS, **change}
-        settings_ = settings_from_values(values)
-        settings_.validate(MODEL)
-        geometry = geometry_from_values(MODEL, values)
-    except SettingsError:
-        return
-    for name in ("period", "antibacklash_min", "preload", "bumpless_time", "velocity_filter_time"):
-        assert math.isfinite(getattr(settings_, name))
-    assert settings_.torque_limit is None or math.isfinite(settings_.torque_limit)
-    assert np.asarray(settings_.antibacklash_sign).shape == (4,)
-    assert np.asarray(settings_.workspace_lower).shape == (3,) and np.all(np.isfinite(settings_.workspace_upper))
-    assert np.all(np.isfinite(geometry.to_vector())) and geometry.to_vector().shape == (28,)
-
-
-@pytest.mark.parametrize("name", sorted(SPECS))
-def test_every_parameter_refuses_a_wrong_type_and_an_out_of_range_value_by_name(name):
-    spec = SPECS[name]
-    default = spec.default
-    bad = {bool: ["true", 1, [1.0]], int: [1.5, "10", True], float: ["0.1", 1, True, [0.1]],
-           str: [1.0, True, ["idc"]], list: ["1.0", 1.0, [1] * len(default) if isinstance(default, list) else None,
-                                             [True] * len(default) if isinstance(default, list) else None]
-           }[type(default)]
-    if isinstance(default, float):
-        bad += [math.nan, math.inf, -math.inf]
-        if spec.low is not None:
-            bad += [spec.low - 1.0, spec.high * 10.0 + 1.0]
-    if isinstance(default, int) and not isinstance(default, bool) and spec.low is not None:
-        bad += [int(spec.low) - 1, int(spec.high) + 1]
-    if isinstance(default, list):
-        bad += [default[:-1], default + [0.0], [math.nan] + default[1:], [1e308] + default[1:]
-                if spec.high is not None else [math.inf] + default[1:]]
-    for value in bad:
-        with pytest.raises(SettingsError, match=f"parameter '{name}'"):
-            check_changes(SPECS, {name: value}, running=False)
-    if spec.read_only:
-        with pytest.raises(SettingsError, match=f"parameter '{name}' is read-only"):
-            check_changes(SPECS, {name: default})

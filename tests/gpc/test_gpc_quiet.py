@@ -11,7 +11,7 @@ import numpy as np
 
 from crosshead_bringup.harness import run
 from crosshead_controller.controller import ControllerSettings
-from crosshead_controller.gpc import GpcStrategy
+from crosshead_controller.settings import make_strategy
 from crosshead_model.geometry import load_robot
 from crosshead_model.plant import load_plant
 
@@ -23,30 +23,31 @@ MODEL = load_robot()
 
 
 def _qp_every_step(**extra):
-    strategy = GpcStrategy(MODEL, {"horizon": 5, "always_solve_qp": True, **extra})
-    run_closed_loop(strategy, stadium_fast_trajectory(MODEL), period=0.002, duration=0.05)
-    return strategy
+    """The strategy and the QP counts of its steps (summed over the run)."""
+    strategy = make_strategy("gpc", MODEL, {"horizon": 5, "always_solve_qp": True, "bumpless_time": 0.0, **extra})
+    result = run_closed_loop(strategy, stadium_fast_trajectory(MODEL), period=0.002, duration=0.05)
+    return strategy, result.tally.counts
 
 
 def test_a_gpc_run_with_a_qp_every_step_prints_nothing(capfd):
-    strategy = _qp_every_step()
+    _, counts = _qp_every_step()
     out, _ = capfd.readouterr()
-    assert strategy.diagnostics["qp_solves"] == 25 and strategy.diagnostics["qp_failures"] == 0
+    assert counts["qp_solves"] == 25 and counts["qp_failures"] == 0
     assert out == ""
 
 
 def test_asked_to_it_prints(capfd):
-    strategy = _qp_every_step(qp_verbose=True)
+    _, counts = _qp_every_step(qp_verbose=True)
     out, _ = capfd.readouterr()
-    assert strategy.diagnostics["qp_solves"] == 25
+    assert counts["qp_solves"] == 25
     assert "Polishing not needed" in out      # what the silent runs hold back
 
 
 def test_the_silent_and_the_verbose_solves_agree(capfd):
-    quiet = _qp_every_step()
-    loud = _qp_every_step(qp_verbose=True)
+    quiet, _ = _qp_every_step()
+    loud, _ = _qp_every_step(qp_verbose=True)
     capfd.readouterr()
-    np.testing.assert_array_equal(quiet._plan, loud._plan)
+    np.testing.assert_array_equal(quiet.plan, loud.plan)
 
 
 def test_the_controller_prints_nothing_while_the_limits_bind(capfd):
