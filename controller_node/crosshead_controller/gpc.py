@@ -13,7 +13,8 @@ Each step:
    (``gpc_qp``).
 3. If ``constrained`` and that optimum leaves the torque box (or the increment or
    anti-backlash limits), solve the QP with OSQP in the variables z = R u (identity
-   Hessian). On solver failure the saturated unconstrained solution is used and counted.
+   Hessian), or the torque box by the exact active set (``qp_active_set``). On solver
+   failure the saturated unconstrained solution is used and counted.
 4. Apply u_0 (receding horizon).
 
 Penalty units. ``paper_units``: lambda is taken as is, in the paper's units

@@ -64,8 +64,9 @@ class ControlInput:
 
 
 #: Kinds of ``GainSpec``: a real number or vector, an integer (given as a number with an
-#: integral value, as ROS doubles come), a flag (true/false or 0/1), one of named choices.
-SPEC_KINDS = ("real", "integer", "flag", "choice")
+#: integral value, as ROS doubles come), a flag (true/false or 0/1), one of named choices, a
+#: sign pattern (entries of +1/-1).
+SPEC_KINDS = ("real", "integer", "flag", "choice", "sign")
 
 
 @dataclass(frozen=True)
