@@ -12,7 +12,8 @@ atomic calls and changes nothing here: a new geometry is used for the plans made
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 

@@ -22,8 +22,8 @@ Steps of :func:`plan_path`:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable
 
 import numpy as np
 
@@ -32,7 +32,7 @@ from crosshead_model.trajectory import Trajectory
 
 from .errors import LimitsError, PathError, PlanningError
 from .feasibility import MarginReport, MarginSettings, TorqueReport, check_reachable, torque_check
-from .segments import MIN_LENGTH, PathBuilder, Path
+from .segments import MIN_LENGTH, Path, PathBuilder
 from .time_law import BaseTimeLaw, Limits, TimeLaw, TimeLawSettings, build_time_law
 
 #: Knot velocities/accelerations below this are a rest [m/s, m/s^2 and rad equivalents].
@@ -278,8 +278,8 @@ def _scale_for_torque(attempt, allowed: float, settings: PlannerSettings):
     iterations = 1
     if f <= 1.0:
         return 1.0, iterations, found
-    lo, f_lo, best = 0.0, 0.0, None     # feasible bracket end
-    hi, f_hi = 1.0, f                   # infeasible bracket end
+    lo, best = 0.0, None                # feasible bracket end
+    hi = 1.0                            # infeasible bracket end
     scale, exponent = 1.0, 2.0
     while iterations < settings.max_iterations:
         # torque grows about like scale^2 (inertia); aim a little inside the limit
@@ -293,9 +293,9 @@ def _scale_for_torque(attempt, allowed: float, settings: PlannerSettings):
         iterations += 1
         f = trial[3].peak_fraction / allowed
         if f > 1.0:
-            hi, f_hi = scale, f
+            hi = scale
         else:
-            lo, f_lo, best = scale, f, trial
+            lo, best = scale, trial
             if f >= settings.touch:
                 return scale, iterations, trial
         if f > 0 and prev_f > 0 and abs(math.log(scale / prev_scale)) > 1e-9:

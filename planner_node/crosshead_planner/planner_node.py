@@ -64,8 +64,14 @@ from crosshead_ros.throttle import Throttle
 
 from .errors import InputError, PathFileError, PlannerError
 from .messages import waypoints_from_message
-from .parameters import (PARAMETERS, check_changes, geometry_specs, limits_from_values, model_from_values,
-                         settings_from_values)
+from .parameters import (
+    PARAMETERS,
+    check_changes,
+    geometry_specs,
+    limits_from_values,
+    model_from_values,
+    settings_from_values,
+)
 from .path_file import load_path_file
 from .planner import PlanResult, plan_continuation, plan_path, waypoint_path
 from .scenarios import Scenario, get_scenario

@@ -7,8 +7,8 @@ scenario's path.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Callable
 
 import numpy as np
 
@@ -55,7 +55,7 @@ class Scenario:
         return Path(self.start, tuple(self.approach) + tuple(self.segments) * (n if self.segments else 0))
 
     def with_overrides(self, *, laps: int | None = None, hold: float | None = None,
-                       torque_fraction: float | None = None, limits: Limits | None = None) -> "Scenario":
+                       torque_fraction: float | None = None, limits: Limits | None = None) -> Scenario:
         changes = {k: v for k, v in dict(laps=laps, hold=hold, torque_fraction=torque_fraction,
                                          limits=limits).items() if v is not None}
         return replace(self, **changes)

@@ -13,8 +13,9 @@ only possible if the platform stops there, so the path reports those joins as st
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, Sequence, Union
+from typing import Protocol
 
 import numpy as np
 
@@ -93,7 +94,7 @@ class Sine:
     mean: float = 0.0
 
 
-PsiSpec = Union[None, float, Sine]
+PsiSpec = None | float | Sine
 
 
 # -- segments --------------------------------------------------------------------------------
@@ -194,7 +195,7 @@ class ArcSegment:
         return np.full(np.shape(s), self.turn / self.radius)
 
 
-Segment = Union[LineSegment, ArcSegment]
+Segment = LineSegment | ArcSegment
 
 
 def _point(value, name: str) -> np.ndarray:
@@ -384,7 +385,7 @@ class PathBuilder:
     def pose(self) -> np.ndarray:
         return self._pose.copy()
 
-    def mark(self) -> "PathBuilder":
+    def mark(self) -> PathBuilder:
         """Restart the arc length that :class:`Sine` profiles count (e.g. at a lap start)."""
         self._mark_s = self._s
         return self
@@ -409,7 +410,7 @@ class PathBuilder:
             raise PathError(f"segment {index}: psi must be finite, got {psi!r}", segment=index)
         return PsiBlend(float(self._pose[2]), value, length)
 
-    def _append(self, seg: Segment) -> "PathBuilder":
+    def _append(self, seg: Segment) -> PathBuilder:
         self.segments.append(seg)
         self._s += seg.length
         p, _, _ = seg.evaluate(np.array([seg.length]))
@@ -426,7 +427,7 @@ class PathBuilder:
                 raise PathError(f"segment {index}: {exc}", segment=index) from None
             raise
 
-    def line_to(self, x: float, y: float, psi: PsiSpec = None) -> "PathBuilder":
+    def line_to(self, x: float, y: float, psi: PsiSpec = None) -> PathBuilder:
         """A line to (x, y) [m]."""
         def make():
             end = _point((x, y), "line end")
@@ -436,7 +437,7 @@ class PathBuilder:
             return LineSegment(self._pose[:2].copy(), end, self._profile(psi, length))
         return self._append(self._guard(make))
 
-    def arc(self, centre, angle: float, psi: PsiSpec = None) -> "PathBuilder":
+    def arc(self, centre, angle: float, psi: PsiSpec = None) -> PathBuilder:
         """An arc about ``centre`` (2,) [m] through ``angle`` [rad] (positive counter-clockwise)."""
         def make():
             c = _point(centre, "arc centre")
@@ -451,7 +452,7 @@ class PathBuilder:
                               self._profile(psi, length))
         return self._append(self._guard(make))
 
-    def arc_through(self, via, end, psi: PsiSpec = None) -> "PathBuilder":
+    def arc_through(self, via, end, psi: PsiSpec = None) -> PathBuilder:
         """The circular arc from the current point through ``via`` to ``end`` (2,) each [m]."""
         def make():
             p0, p1, p2 = self._pose[:2], _point(via, "arc via"), _point(end, "arc end")
@@ -466,7 +467,7 @@ class PathBuilder:
                               self._profile(psi, radius * abs(sweep)))
         return self._append(self._guard(make))
 
-    def extend(self, segments: Sequence[Segment]) -> "PathBuilder":
+    def extend(self, segments: Sequence[Segment]) -> PathBuilder:
         """Append already built segments (e.g. a lap again); they must join (checked by Path)."""
         for seg in segments:
             self._append(seg)

@@ -72,12 +72,12 @@ class Limits:
                 raise LimitsError(f"limit {f.name} must be positive and finite, got {value}")
             object.__setattr__(self, f.name, value)
 
-    def scaled(self, gamma: float) -> "Limits":
+    def scaled(self, gamma: float) -> Limits:
         """Limits of the same law run 1/gamma times slower."""
         return Limits(self.v_max * gamma, self.a_max * gamma ** 2, self.j_max * gamma ** 3,
                       self.omega_max * gamma, self.alpha_max * gamma ** 2)
 
-    def with_overrides(self, **values) -> "Limits":
+    def with_overrides(self, **values) -> Limits:
         """A copy with some limits replaced; None or 0 keeps the current value."""
         names = {f.name for f in fields(self)}
         unknown = sorted(set(values) - names)

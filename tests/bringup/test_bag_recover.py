@@ -35,7 +35,6 @@ if str(PACKAGE_DIR) not in sys.path:
     sys.path.insert(0, str(PACKAGE_DIR))
 
 import ros_helpers  # noqa: E402
-
 from crosshead_bringup import bag_recover, bag_writer, cli  # noqa: E402
 
 MAGIC = b'\x89MCAP0\r\n'

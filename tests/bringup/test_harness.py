@@ -9,6 +9,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "controller"))
 
 from controller_helpers import circle_trajectory  # noqa: E402
+
 from crosshead_bringup.harness import run, run_many  # noqa: E402
 from crosshead_bringup.metrics import metrics  # noqa: E402
 from crosshead_controller.controller import ControllerSettings  # noqa: E402

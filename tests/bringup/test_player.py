@@ -24,7 +24,6 @@ if str(PACKAGE_DIR) not in sys.path:
     sys.path.insert(0, str(PACKAGE_DIR))
 
 import ros_helpers  # noqa: E402
-
 from crosshead_bringup import bag_writer, player  # noqa: E402
 
 JS = '/crosshead/joint_states'

@@ -26,8 +26,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-import rclpy
 import pytest
+import rclpy
 import yaml
 
 REPO = Path(__file__).resolve().parents[2]
@@ -36,9 +36,7 @@ if str(PACKAGE_DIR) not in sys.path:
     sys.path.insert(0, str(PACKAGE_DIR))
 
 import ros_helpers  # noqa: E402
-
-from crosshead_bringup import (bag_recover, bag_writer, message_definitions,  # noqa: E402
-                               recorder_settings)
+from crosshead_bringup import bag_recover, bag_writer, message_definitions, recorder_settings  # noqa: E402
 
 SUITE_TYPES = [
     'sensor_msgs/msg/JointState',
@@ -102,6 +100,7 @@ def make_suite_messages(count):
     Returns:
         {topic: (msg_type, qos, [messages])}; 'trajectory' has one message (latched).
     """
+    from builtin_interfaces.msg import Duration
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion
     from nav_msgs.msg import Path as PathMsg
@@ -111,7 +110,6 @@ def make_suite_messages(count):
     from std_msgs.msg import ColorRGBA, Float64MultiArray, MultiArrayDimension
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
     from visualization_msgs.msg import Marker, MarkerArray
-    from builtin_interfaces.msg import Duration
 
     reliable = QoSProfile(depth=50)
     best_effort = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -250,8 +248,8 @@ def wait_matched(publishers, timeout_sec=15.0):
 @pytest.mark.parametrize('type_name', SUITE_TYPES)
 def test_schema_text_parses_to_the_installed_type(type_name):
     """The ros2msg text holds the type and every dependency in rosbag2's layout."""
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
     from rosbags.interfaces import Nodetype
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     text = message_definitions.full_message_definition(type_name)
     sections = text.split('\n' + '=' * 80 + '\n')
@@ -403,7 +401,7 @@ def test_record_every_suite_topic_and_read_it_back(tmp_path, ros_domain_id):
     mcap_messages, channels = read_with_mcap_ros2(bag_dir / 'suite_bag_0.mcap')
     assert total == info['message_count'] == sum(len(v) for v in mcap_messages.values())
 
-    for topic, (msg_type, _, sent) in suite.items():
+    for topic, (_, _, sent) in suite.items():
         name = absolute(namespace, topic)
         from_rosbags = [m for _, m in rosbags_messages[name]]
         from_mcap = [m for _, m in mcap_messages[name]]
@@ -455,10 +453,9 @@ def test_recorder_refuses_an_existing_bag(tmp_path, ros_domain_id):
 
     (tmp_path / 'old').mkdir()
     (tmp_path / 'old' / 'metadata.yaml').write_text('rosbag2_bagfile_information: {}\n')
-    with ros_helpers.ros_context(ros_domain_id) as context:
-        with pytest.raises(RecorderConfigError, match='not empty'):
-            RecorderNode(context=context,
-                         parameter_overrides=[Parameter('output', value=str(tmp_path / 'old'))])
+    with ros_helpers.ros_context(ros_domain_id) as context, pytest.raises(RecorderConfigError, match='not empty'):
+        RecorderNode(context=context,
+                     parameter_overrides=[Parameter('output', value=str(tmp_path / 'old'))])
     assert (tmp_path / 'old' / 'metadata.yaml').read_text() == \
         'rosbag2_bagfile_information: {}\n'
 

@@ -33,10 +33,10 @@ if str(PACKAGE_DIR) not in sys.path:
     sys.path.insert(0, str(PACKAGE_DIR))
 
 from crosshead_bringup import bag_data, bag_recover, cli  # noqa: E402
-from crosshead_ros.conversions import MAX_TRAJECTORY_POINTS  # noqa: E402
-from crosshead_ros.errors import InputError  # noqa: E402
 from crosshead_bringup.bag_writer import BagWriter, OfferedQos  # noqa: E402
 from crosshead_bringup.report import write_report  # noqa: E402
+from crosshead_ros.conversions import MAX_TRAJECTORY_POINTS  # noqa: E402
+from crosshead_ros.errors import InputError  # noqa: E402
 
 NS = '/crosshead'
 PERIOD = 0.002

@@ -11,8 +11,7 @@ from crosshead_planner.feasibility import MarginSettings, check_reachable
 from crosshead_planner.path_file import load_path_file, parse_path_text
 from crosshead_planner.planner import PlannerSettings, plan_continuation, plan_path, waypoint_path
 from crosshead_planner.scenarios import get_scenario
-from crosshead_planner.segments import (ArcSegment, LineSegment, Path, PathBuilder, PsiBlend, Sine,
-                                        circumcentre)
+from crosshead_planner.segments import ArcSegment, LineSegment, Path, PathBuilder, PsiBlend, Sine, circumcentre
 from crosshead_planner.time_law import Limits
 
 CONFIG = FilePath(__file__).resolve().parents[2] / "planner_node" / "config"

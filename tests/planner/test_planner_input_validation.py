@@ -9,22 +9,26 @@ import math
 
 import numpy as np
 import pytest
+from geometry_msgs.msg import PoseStamped
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path as PathMsg
 
 from crosshead_model.geometry import load_robot
 from crosshead_planner.errors import InputError, PathError, PlannerError, PlanningError
 from crosshead_planner.messages import MAX_WAYPOINTS, waypoints_from_message
+from crosshead_planner.parameters import (
+    MIN_LIMIT,
+    check_changes,
+    limits_from_values,
+    model_from_values,
+    parameter_specs,
+    settings_from_values,
+)
+from crosshead_planner.planner import MAX_KNOTS, PlannerSettings, plan_continuation, plan_path, waypoint_path
+from crosshead_planner.scenarios import get_scenario
 from crosshead_ros.conversions import MAX_POSITION, QUATERNION_TOLERANCE
 from crosshead_ros.errors import InputError as MessageError
-from crosshead_planner.parameters import (MIN_LIMIT, check_changes, limits_from_values, model_from_values,
-                                          parameter_specs, settings_from_values)
-from crosshead_planner.planner import (MAX_KNOTS, PlannerSettings, plan_continuation, plan_path,
-                                       waypoint_path)
-from crosshead_planner.scenarios import get_scenario
 
 MODEL = load_robot()
 SPECS = {s.name: s for s in parameter_specs(MODEL.geometry)}

@@ -4,9 +4,7 @@ import re
 
 import numpy as np
 import pytest
-
 import rclpy
-
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PoseStamped  # noqa: E402
 from nav_msgs.msg import Path as PathMsg  # noqa: E402
@@ -14,9 +12,8 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
-from ros_helpers import executor_for, next_domain_id, ros_context, spin_until  # noqa: E402
-
 from crosshead_planner.planner_node import PlannerNode  # noqa: E402
+from ros_helpers import executor_for, next_domain_id, ros_context, spin_until  # noqa: E402
 
 # this module's domain ids (the planner's share of the suite's range)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import pytest
-
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
@@ -69,15 +68,17 @@ def test_malformed_path_requests_are_refused_and_the_trajectory_stays(graph):
         (_request(_pose(-1e308, 0.0)), "position must be within +-10 m"),
         (_request(_pose(0.01, 0.0, 1e308)), "position must be within +-10 m"),
         (_request(_pose(50.0, 0.0)), "position must be within +-10 m, got [50.0, 0.0, 0.0]"),
-        (_request(_pose(0.01, 0.0, 0.0, (0.0, 0.0, 0.0, 0.0))), "must be a unit quaternion (norm within 0.001 of 1), got norm 0 "),
+        (_request(_pose(0.01, 0.0, 0.0, (0.0, 0.0, 0.0, 0.0))),
+         "must be a unit quaternion (norm within 0.001 of 1), got norm 0 "),
         (_request(_pose(0.01, 0.0, 0.0, (0.0, 0.0, 0.0, 3.0))), "got norm 3 "),
         (_request(_pose(0.01, 0.0, 0.0, (0.0, 0.0, 1e308, 1.0))), "must be a unit quaternion"),
         (_request(_pose(0.01, 0.0, 0.0, (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)))), "must be a rotation about z"),
         (_request(*[_pose(0.01 * (k % 5), 0.0) for k in range(10_000)]), "10000 poses, more than the limit of 100"),
     ]
-    for i, (msg, words) in enumerate(bad):
+    for refused, (msg, words) in enumerate(bad, start=1):
         probe.requests.publish(msg)
-        assert spin_until(executor, lambda: planner.counters["requests_refused"] == i + 1, timeout_sec=10.0), words
+        assert spin_until(executor, lambda n=refused: planner.counters["requests_refused"] == n,
+                          timeout_sec=10.0), words
         assert words in planner.last_refusal, (words, planner.last_refusal)
         assert planner.result is before
     assert planner.counters["malformed_messages"] == len(bad)

@@ -29,9 +29,10 @@ from __future__ import annotations
 
 import functools
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -212,7 +213,7 @@ class Series:
     values: np.ndarray
 
     @classmethod
-    def from_lists(cls, times: list[float], values: list, *, unique_times: bool = True) -> "Series":
+    def from_lists(cls, times: list[float], values: list, *, unique_times: bool = True) -> Series:
         """A series sorted by time (ties keep the bag's order).
 
         Args:

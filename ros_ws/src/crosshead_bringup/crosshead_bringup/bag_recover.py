@@ -35,15 +35,22 @@ import os
 import shutil
 import struct
 import sys
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Iterator, Mapping, Sequence
 
 import yaml
 
-from crosshead_bringup.bag_writer import (ROS_DISTRO, BagWriterError, StorageFileInfo,
-                                          TopicRecord, build_metadata,
-                                          parse_offered_qos_profiles, read_metadata,
-                                          rosbag2_metadata_record, write_text_atomically)
+from crosshead_bringup.bag_writer import (
+    ROS_DISTRO,
+    BagWriterError,
+    StorageFileInfo,
+    TopicRecord,
+    build_metadata,
+    parse_offered_qos_profiles,
+    read_metadata,
+    rosbag2_metadata_record,
+    write_text_atomically,
+)
 
 #: The eight bytes an MCAP file starts and ends with.
 MCAP_MAGIC = b'\x89MCAP0\r\n'

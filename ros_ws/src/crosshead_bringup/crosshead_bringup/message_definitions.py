@@ -80,8 +80,7 @@ def share_directory(package: str) -> Path:
     """
     if os.environ.get('AMENT_PREFIX_PATH'):
         try:
-            from ament_index_python.packages import (PackageNotFoundError,
-                                                     get_package_share_directory)
+            from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
         except ImportError:
             pass
         else:
@@ -138,7 +137,7 @@ def message_dependencies(definition: str, package: str) -> set[str]:
     return dependencies
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def message_definition_text(type_name: str) -> str:
     """Return the text of one installed .msg file, unchanged.
 
@@ -151,7 +150,7 @@ def message_definition_text(type_name: str) -> str:
     return _interface_file(type_name, '.msg').read_text(encoding='utf-8')
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def full_message_definition(type_name: str) -> str:
     """Build the ros2msg schema text of a type with all its dependencies.
 
@@ -187,7 +186,7 @@ def full_message_definition(type_name: str) -> str:
     return append(type_name, 0)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def type_description_hash(type_name: str) -> str:
     """Return the RIHS01 type description hash rosidl generated for a message type.
 

@@ -22,12 +22,11 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Iterator, Sequence
 
 from crosshead_bringup.bag_recover import BagRecoveryError, RecordScan, inspect_bag, locate_bag
-from crosshead_bringup.bag_writer import (INFINITE_DURATION_NS, BagWriterError, OfferedQos,
-                                          parse_offered_qos_profiles)
+from crosshead_bringup.bag_writer import INFINITE_DURATION_NS, BagWriterError, OfferedQos, parse_offered_qos_profiles
 
 
 class BagPlayError(ValueError):
@@ -182,8 +181,7 @@ def playback_qos(offered: Sequence[OfferedQos], depth: int = 10):
     default: reliable, volatile.
     """
     from rclpy.duration import Duration
-    from rclpy.qos import (DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile,
-                           ReliabilityPolicy)
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
     profile = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth)
     if not offered:

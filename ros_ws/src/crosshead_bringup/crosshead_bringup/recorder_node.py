@@ -45,9 +45,9 @@ import struct
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from functools import partial
 from pathlib import Path
-from typing import Sequence
 
 import rclpy
 import rclpy.exceptions
@@ -58,15 +58,14 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from crosshead_bringup import recorder_settings as settings
+from crosshead_bringup.bag_writer import BagWriter, BagWriterError, OfferedQos
+from crosshead_bringup.message_definitions import MessageDefinitionError
 from crosshead_ros import diagnostics, qos
 from crosshead_ros.conversions import set_stamp
 from crosshead_ros.errors import StartupError
 from crosshead_ros.main import run_node
 from crosshead_ros.parameters import NamedRefusals, declare, declare_string_array
-
-from crosshead_bringup import recorder_settings as settings
-from crosshead_bringup.bag_writer import BagWriter, BagWriterError, OfferedQos
-from crosshead_bringup.message_definitions import MessageDefinitionError
 
 NODE_NAME = 'recorder_node'
 DIAGNOSTICS_TOPIC = '/diagnostics'
@@ -572,7 +571,7 @@ def record(topics: Sequence[str] = (), output='', *, context=None,
             rclpy.try_shutdown(context=context)
 
 
-def drain(executor, node: 'RecorderNode', *, quiet: float = 0.3, limit: float = 30.0) -> None:
+def drain(executor, node: RecorderNode, *, quiet: float = 0.3, limit: float = 30.0) -> None:
     """Keep writing what is already queued after a stop request.
 
     A recorder never holds the loop up, so it may lag the run by many messages when the

@@ -8,7 +8,8 @@ too. Every refusal names the parameter, what was expected and what came.
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from crosshead_model.parameter_spec import ParameterSpec
 from crosshead_ros.errors import StartupError
