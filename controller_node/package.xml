@@ -7,8 +7,10 @@
   <maintainer email="maintainers@crosshead.invalid">Crosshead suite maintainers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>crosshead_model</exec_depend>
+  <exec_depend>crosshead_ros</exec_depend>
 
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>

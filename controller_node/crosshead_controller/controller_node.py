@@ -1,4 +1,4 @@
-"""The controller node: a thin ROS 2 shell around ``controller.Controller``.
+"""The controller node: a managed (lifecycle) ROS 2 shell around ``controller.Controller``.
 
 Topics (relative names; DESIGN §3):
 - subscribes ``joint_states`` (sensor_msgs/JointState) and ``trajectory``
@@ -8,7 +8,17 @@ Topics (relative names; DESIGN §3):
   callback; ``effort_controller/commands`` (std_msgs/Float64MultiArray) when
   ``publish_effort_commands`` is set; ``estimated_pose`` (geometry_msgs/PoseStamped);
   ``/diagnostics``.
-- services ``estop`` and ``reset`` (std_srvs/Trigger).
+- services ``estop`` and ``reset`` (std_srvs/Trigger), and the lifecycle services
+  ``~/change_state``, ``~/get_state``, ``~/get_available_states`` (rclpy.lifecycle).
+
+Lifecycle: configure checks the parameters and warms up (the compiled kernels and a few
+steps of a throwaway controller of the same settings, so the first real step pays no
+compilation); active answers every state with the strategy's torques; in every other state
+(unconfigured, inactive, after error processing) each state is answered with zero torque,
+so that a drive node in lockstep goes on and nothing moves. Activating again after a
+deactivation restarts the strategy from the measured pose (bumpless). An exception while
+stepping answers that state with zero torque and takes the node through error processing.
+``autostart`` (default true) configures and activates at start.
 
 Time is the stamp of the state being answered; the node's clock is used only for the
 wall-time diagnostics and the missing-state watchdog. Parameters are described in
@@ -17,31 +27,24 @@ and applied between two steps, bumpless; the seven ``geometry.*`` set in one ato
 swap the model between two steps, at once or, with ``geometry_apply_time`` in the same
 call, at the first state stamped at or after that time.
 
-Bad input (``messages.py`` holds the rules) is refused with the reason, counted in
-/diagnostics and warned about (throttled); the node keeps everything it held. Every callback
-runs inside a guard: an unexpected exception is logged with its traceback, counted
-(``internal_errors``) and never ends the node.
+Bad input (crosshead_ros.conversions and ``messages.py`` hold the rules) is refused with the
+reason, counted in /diagnostics and warned about (throttled); the node keeps everything it
+held. Every callback runs inside a guard: an unexpected exception is logged with its
+traceback, counted (``internal_errors``) and never ends the node.
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
-import traceback
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
@@ -49,74 +52,68 @@ from trajectory_msgs.msg import JointTrajectory
 
 from crosshead_model.errors import CrossheadError
 from crosshead_model.geometry import DRIVE_NAMES, load_robot
+from crosshead_model.kinematics import drive_angles
+from crosshead_model.parameter_spec import ParameterSpec
+from crosshead_ros import diagnostics as diag
+from crosshead_ros import qos
+from crosshead_ros.conversions import drive_readings, set_planar_pose, stamp_seconds, trajectory_from_msg
+from crosshead_ros.errors import InputError, StartupError
+from crosshead_ros.lifecycle import refuse_impossible_transitions
+from crosshead_ros.guard import CallbackGuard, failed_parameters, failed_service
+from crosshead_ros.main import run_node
+from crosshead_ros.parameters import NamedRefusals, declare
+from crosshead_ros.throttle import Throttle
 
 from .controller import FK_FAILED, INVALID, NO_POSE, NONFINITE, Controller
-from .errors import InputError, SettingsError
-from .messages import (check_state_stamp, check_trajectory_timing, joint_state_arrays, stamp_seconds,
-                       trajectory_from_msg)
-from .parameters import (ParameterSpec, check_changes, geometry_from_values, parameter_specs,
-                         settings_from_values)
+from .errors import SettingsError
+from .messages import check_state_stamp, check_trajectory_timing
+from .parameters import check_changes, geometry_from_values, parameter_specs, settings_from_values
+
+#: Node-only parameters beside the controller's table.
+NODE_PARAMETERS = (
+    ParameterSpec("autostart", True, "configure and activate at start (a managed node: false leaves it "
+                  "unconfigured, answering with zero torque, for a bringup that drives the transitions)",
+                  read_only=True),
+)
+#: States of a warm-up run (a throwaway controller at the home pose).
+WARM_UP_STEPS = 3
 
 
-def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
-    if spec.low is not None and isinstance(spec.default, float):
-        d.floating_point_range = [FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high))]
-    elif spec.low is not None and isinstance(spec.default, int) and not isinstance(spec.default, bool):
-        d.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
-    return d
-
-
-#: Writer history of the per-step streams (4 s at 500 Hz).
-STREAM_DEPTH = 2000
-
-
-class Throttle:
-    """At most one message per key every ``period`` seconds of wall time."""
-
-    def __init__(self, period: float):
-        self.period = period
-        self._last: dict[str, float] = {}
-
-    def ready(self, key: str) -> bool:
-        now = time.monotonic()
-        if now - self._last.get(key, -math.inf) >= self.period:
-            self._last[key] = now
-            return True
-        return False
-
-
-class ControllerNode(Node):
+class ControllerNode(NamedRefusals, LifecycleNode):
     """See the module docstring.
 
     Raises:
-        ValueError: the robot file or an initial parameter is invalid (the message says which).
+        StartupError: the robot file or an initial parameter is invalid (the message says which).
     """
 
     def __init__(self, **node_kwargs: Any):
         super().__init__("controller_node", **node_kwargs)
-        self.declare_parameter("robot_file", "", ParameterDescriptor(
-            description="robot YAML the controller believes in; empty = the default robot", read_only=True))
-        robot_file = self.get_parameter("robot_file").value
-        self.model = load_robot(robot_file or None)
+        self.guard = CallbackGuard(self.get_logger().error)
+        robot_file = declare(self, [ParameterSpec(
+            "robot_file", "", "robot YAML the controller believes in; empty = the default robot",
+            read_only=True)])["robot_file"]
+        try:
+            self.model = load_robot(robot_file or None)
+        except (CrossheadError, OSError, ValueError) as exc:
+            raise StartupError("robot_file", str(exc)) from None
         self.specs = {s.name: s for s in parameter_specs(self.model.geometry)}
-        for spec in self.specs.values():
-            if spec.name != "robot_file":
-                try:
-                    self.declare_parameter(spec.name, spec.default, _descriptor(spec))
-                except ParameterException as exc:
-                    override = getattr(self, "_parameter_overrides", {}).get(spec.name)
-                    got = repr(override.value) if override is not None else str(exc)
-                    raise ValueError(f"parameter {spec.name}: expected {spec.expected()}, got {got}") from None
-        self.values = {name: self.get_parameter(name).value for name in self.specs}
-        check_changes(self.specs, self.values, running=False)
-        settings = settings_from_values(self.values)
-        self.model = self.model.with_geometry(geometry_from_values(self.model, self.values))
-        self.controller = Controller(self.model, settings, window=int(self.values["compute_window"]))
+        self.values = declare(self, [s for s in self.specs.values() if s.name != "robot_file"])
+        self.values["robot_file"] = robot_file
+        node_values = declare(self, NODE_PARAMETERS)
+        try:
+            check_changes(self.specs, self.values, running=False)
+            settings = settings_from_values(self.values)
+            self.model = self.model.with_geometry(geometry_from_values(self.model, self.values))
+            self.controller = Controller(self.model, settings, window=int(self.values["compute_window"]))
+        except (CrossheadError, ValueError) as exc:
+            raise StartupError("", str(exc)) from None
         self.throttle = Throttle(float(self.values["warn_period"]))
         self.refused = {"joint_states": 0, "trajectory": 0, "parameters": 0}
-        self.internal_errors = 0
         self.answered = 0
+        self.zero_answers = 0
+        self.active = False
+        self.was_active = False
+        self.fault_message = ""
         self.last_status = "waiting for joint_states"
         self.last_message = ""
         self.last_missing = ""
@@ -125,33 +122,28 @@ class ControllerNode(Node):
         self.watchdog_events = 0
         self._pending: tuple[dict[str, Any], Any, Any, float] | None = None
         self._refusal: str | None = None
+        self._fault_pending = False
 
-        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        # a deep writer history for the streams a recorder keeps: a reliable reader that lags
-        # (the recorder never holds the loop up) loses nothing until it is this far behind
-        streamed = QoSProfile(depth=STREAM_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
-        # depth 5: replans published in quick succession are all seen (the latest start wins)
-        latched = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.pub_command = self.create_publisher(JointState, "drive_commands", streamed)
-        self.pub_effort = (self.create_publisher(Float64MultiArray, "effort_controller/commands", reliable)
+        self.pub_command = self.create_publisher(JointState, "drive_commands", qos.stream())
+        self.pub_effort = (self.create_publisher(Float64MultiArray, "effort_controller/commands", qos.reliable())
                            if self.values["publish_effort_commands"] else None)
-        self.pub_pose = self.create_publisher(PoseStamped, "estimated_pose", streamed)
-        self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", reliable)
-        guard = self._guarded
-        self.create_subscription(JointState, "joint_states", guard("joint_states", self._on_joint_state), reliable)
-        self.create_subscription(JointTrajectory, "trajectory", guard("trajectory", self._on_trajectory), latched)
-        self.create_service(Trigger, "estop", guard("estop", self._on_estop, self._failed_service))
-        self.create_service(Trigger, "reset", guard("reset", self._on_reset, self._failed_service))
-        self.add_pre_set_parameters_callback(guard("parameters", self._precheck_parameters,
-                                                   lambda exc, params: params))
-        self.add_on_set_parameters_callback(guard("parameters", self._check_parameters, self._failed_parameters))
-        self.add_post_set_parameters_callback(guard("parameters", self._apply_parameters))
+        self.pub_pose = self.create_publisher(PoseStamped, "estimated_pose", qos.stream())
+        self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", qos.reliable())
+        guard = self.guard.wrap
+        self.create_subscription(JointState, "joint_states", guard(self._on_joint_state, self._failed_state),
+                                 qos.reliable())
+        # depth 5: replans published in quick succession are all seen (the latest start wins)
+        self.create_subscription(JointTrajectory, "trajectory", guard(self._on_trajectory), qos.latched(5))
+        self.create_service(Trigger, "estop", guard(self._on_estop, failed_service))
+        self.create_service(Trigger, "reset", guard(self._on_reset, failed_service))
+        self.add_pre_set_parameters_callback(guard(self._precheck_parameters, lambda exc, params: params))
+        self.add_on_set_parameters_callback(guard(self._check_parameters, failed_parameters))
+        self.add_post_set_parameters_callback(guard(self._apply_parameters))
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._diag_timer = self.create_timer(float(self.values["diagnostics_period"]),
-                                             guard("diagnostics", self.publish_diagnostics), clock=steady)
+                                             guard(self.publish_diagnostics), clock=steady)
         self._watchdog_timer = self.create_timer(min(0.02, float(self.values["state_timeout"]) / 2),
-                                                 guard("watchdog", self._on_watchdog), clock=steady)
+                                                 guard(self._on_watchdog), clock=steady)
         self._command = JointState()
         self._command.name = list(DRIVE_NAMES)
         self._pose = PoseStamped()
@@ -159,42 +151,96 @@ class ControllerNode(Node):
         self._effort = Float64MultiArray()
         self.get_logger().info(f"strategy {settings.strategy}, redundancy {settings.redundancy}, "
                                f"Ts = {settings.period} s, robot {robot_file or 'default'}")
+        refuse_impossible_transitions(self)
+        if node_values["autostart"]:
+            if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                raise StartupError("", f"cannot configure: {self.fault_message}")
+            self.trigger_activate()
 
-    # -- warnings and the guard --------------------------------------------------------------------
+    # -- lifecycle --------------------------------------------------------------------------------
+    @property
+    def lifecycle_state(self) -> str:
+        """unconfigured, inactive, active, finalized (or a transition's name)."""
+        return self._state_machine.current_state[1]
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self._warm_up()
+        except Exception as exc:        # a settings or model problem the first steps show
+            self.fault_message = f"warm-up failed: {type(exc).__name__}: {exc}"
+            self.get_logger().error(self.fault_message)
+            return TransitionCallbackReturn.FAILURE
+        self.fault_message = ""
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self.was_active:
+            self.controller.reset()     # from the measured pose, bumpless
+        self.active = self.was_active = True
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        if self._fault_pending:
+            self._fault_pending = False
+            return TransitionCallbackReturn.ERROR
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        self.get_logger().error(f"error processing: every state is answered with zero torque; "
+                                f"{self.fault_message or 'a transition failed'}; the node is unconfigured")
+        self.publish_diagnostics()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _warm_up(self) -> None:
+        """A few steps of a throwaway controller with the same model and settings at the home
+        pose: numba compiles (or loads) its kernels and the solver libraries are loaded before
+        the first real state. The node's own controller is not touched."""
+        readings = drive_angles(self.model.geometry, np.zeros(3)) + np.asarray(self.model.geometry.encoder_offset)
+        warm = Controller(self.model, self.controller.settings)
+        for k in range(WARM_UP_STEPS):
+            warm.step(k * self.controller.settings.period, readings, np.zeros(4))
+
+    def _fault(self, message: str) -> None:
+        """Zero torque goes out first (the caller answered the state so), then error processing."""
+        self.fault_message = self.last_message = message
+        self.get_logger().error(message)
+        if self.lifecycle_state == "active":
+            self._fault_pending = True
+            self.trigger_deactivate()
+
+    # -- warnings ----------------------------------------------------------------------------------
     def _warn(self, key: str, text: str) -> None:
         self.last_message = text
-        if self.throttle.ready(key):
-            self.get_logger().warning(text)
+        self.throttle.warn(self.get_logger(), key, text)
 
-    def _guarded(self, what: str, callback: Callable, on_error: Callable | None = None) -> Callable:
-        """``callback`` inside the last line of defence: an exception that validation did not
-        foresee is logged with its traceback (throttled), counted, and answered by
-        ``on_error(exc, *args)`` (None when not given) instead of ending the node."""
-        def run(*args):
-            try:
-                return callback(*args)
-            except Exception as exc:  # noqa: BLE001 - nothing may end the node
-                self.internal_errors += 1
-                self.last_message = f"internal error in {what}: {type(exc).__name__}: {exc}"
-                if self.throttle.ready(f"internal {what}"):
-                    self.get_logger().error(f"{self.last_message}\n{traceback.format_exc()}")
-                return None if on_error is None else on_error(exc, *args)
-        return run
+    # -- inputs ------------------------------------------------------------------------------------
+    def _answer(self, stamp, torques) -> None:
+        cmd = self._command
+        cmd.header.stamp = stamp
+        cmd.effort = torques.tolist() if isinstance(torques, np.ndarray) else list(torques)
+        self.pub_command.publish(cmd)
+        if self.pub_effort is not None:
+            self._effort.data = cmd.effort
+            self.pub_effort.publish(self._effort)
 
-    @staticmethod
-    def _failed_service(exc: Exception, request, response):
-        response.success = False
-        response.message = f"internal error: {type(exc).__name__}: {exc}"
-        return response
+    def _failed_state(self, exc: Exception, msg: JointState) -> None:
+        """The last resort of the state callback: zero torque for that state, then error processing."""
+        self._answer(msg.header.stamp, [0.0] * 4)
+        self._fault(f"the control step failed: {type(exc).__name__}: {exc}")
 
-    @staticmethod
-    def _failed_parameters(exc: Exception, params) -> SetParametersResult:
-        return SetParametersResult(successful=False, reason=f"internal error: {type(exc).__name__}: {exc}")
-
-    # -- inputs ----------------------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
         try:
-            positions, velocities = joint_state_arrays(msg)
+            positions, velocities, _ = drive_readings(msg)
             stamp_s = stamp_seconds(msg.header.stamp, "joint_states header.stamp")
             check_state_stamp(stamp_s, self.controller.last_stamp, float(self.values["max_state_gap"]))
         except InputError as exc:
@@ -206,6 +252,11 @@ class ControllerNode(Node):
             self._watchdog_active = False
             self.get_logger().info("joint_states are back")
         stamp = msg.header.stamp
+        if not self.active:
+            self.zero_answers += 1
+            self.last_status = self.lifecycle_state
+            self._answer(stamp, [0.0] * 4)
+            return
         out = self.controller.step(stamp_s, positions, velocities)
         self.last_status = out.status
         missing = out.estimate.missing if out.estimate is not None else None
@@ -213,20 +264,12 @@ class ControllerNode(Node):
         if out.message:
             self._warn(out.status if out.status != "ok" else ("missing" if self.last_missing else "note"),
                        out.message)
-        cmd = self._command
-        cmd.header.stamp = stamp
-        cmd.effort = out.torques.tolist()
-        self.pub_command.publish(cmd)
-        if self.pub_effort is not None:
-            self._effort.data = out.torques.tolist()
-            self.pub_effort.publish(self._effort)
+        self._answer(stamp, out.torques)
         self.answered += 1
         if out.estimate is not None:
             p = self._pose
             p.header.stamp = stamp
-            x, y, psi = out.estimate.pose
-            p.pose.position.x, p.pose.position.y = float(x), float(y)
-            p.pose.orientation.z, p.pose.orientation.w = math.sin(psi / 2), math.cos(psi / 2)
+            set_planar_pose(p.pose, *out.estimate.pose)
             self.pub_pose.publish(p)
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
@@ -336,26 +379,29 @@ class ControllerNode(Node):
     def diagnostics_status(self) -> DiagnosticStatus:
         c = self.controller
         p50, p99 = c.compute_time_percentiles()
-        status = DiagnosticStatus(name="crosshead/controller_node", hardware_id="crosshead")
         refused = sum(self.refused.values()) + c.counters["invalid"] + c.counters["stale"]
-        if c.estopped:
-            status.level, status.message = DiagnosticStatus.ERROR, "emergency stop: zero torque"
+        if self.fault_message:
+            level, message = "error", self.fault_message
+        elif not self.active:
+            level, message = "warn", f"{self.lifecycle_state}: every state answered with zero torque"
+        elif c.estopped:
+            level, message = "error", "emergency stop: zero torque"
         elif self.last_status == "stale":
-            status.level, status.message = DiagnosticStatus.WARN, \
-                f"no joint_states for more than {self.values['state_timeout']} s: zero torque"
+            level, message = "warn", f"no joint_states for more than {self.values['state_timeout']} s: zero torque"
         elif self.last_status in (FK_FAILED, INVALID, NO_POSE, NONFINITE):
-            status.level, status.message = DiagnosticStatus.ERROR, self.last_message
+            level, message = "error", self.last_message
         elif self.answered == 0:
-            status.level, status.message = DiagnosticStatus.WARN, "waiting for joint_states"
+            level, message = "warn", "waiting for joint_states"
         elif self.last_missing:
-            status.level, status.message = DiagnosticStatus.WARN, \
-                f"running {c.settings.strategy}; no reading from {self.last_missing}: pose from three encoders"
+            level, message = "warn", (f"running {c.settings.strategy}; no reading from {self.last_missing}: "
+                                      f"pose from three encoders")
         else:
-            status.level, status.message = DiagnosticStatus.OK, f"running {c.settings.strategy}"
+            level, message = "ok", f"running {c.settings.strategy}"
         pending = c.pending_geometry_time
-        kv = {
+        values = {
             "strategy": c.settings.strategy, "redundancy": c.settings.redundancy,
-            "answered_states": self.answered,
+            "lifecycle": self.lifecycle_state, "answered_states": self.answered,
+            "zero_torque_answers": self.zero_answers,
             "compute_us_p50": f"{p50 * 1e6:.1f}", "compute_us_p99": f"{p99 * 1e6:.1f}",
             "saturated_steps": c.counters["saturated_steps"],
             "fk_residual_um": f"{c.last_residual * 1e6:.3f}",
@@ -372,37 +418,20 @@ class ControllerNode(Node):
             "nonfinite_torques": c.counters["nonfinite_torque"],
             "late_geometry_applies": c.counters["late_geometry_applies"],
             "pending_geometry_apply_time": "" if pending is None else f"{pending:.6f}",
-            "internal_errors": self.internal_errors,
+            "internal_errors": self.guard.count,
             "estop": c.estopped, "last_message": self.last_message,
+            # the strategies' own tallies (QP solves, fallbacks, ...), "<strategy>.<name>"
+            **c.strategy_diagnostics(),
         }
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in kv.items()]
-        return status
+        return diag.status(self.get_name(), "control", level, message, values)
 
     def publish_diagnostics(self) -> None:
-        msg = DiagnosticArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status = [self.diagnostics_status()]
-        self.pub_diagnostics.publish(msg)
+        self.pub_diagnostics.publish(diag.array(self.get_clock().now().to_msg(), [self.diagnostics_status()]))
 
 
 def main(args=None) -> int:
-    """Run the controller node until shut down; returns the process exit code."""
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        node = ControllerNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (CrossheadError, ValueError) as exc:
-        print(f"controller_node: {exc}", file=sys.stderr)
-        code = 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    """Console script ``controller_node``; returns the process exit code (crosshead_ros.main)."""
+    return run_node(ControllerNode, "controller_node", args)
 
 
 if __name__ == "__main__":

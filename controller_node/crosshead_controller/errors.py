@@ -6,6 +6,7 @@ Each subclasses a built-in error too, so callers may catch either (``SettingsErr
 from __future__ import annotations
 
 from crosshead_model.errors import CrossheadError
+from crosshead_ros.errors import InputError as MessageError
 
 
 class ControllerError(CrossheadError):
@@ -16,5 +17,9 @@ class SettingsError(ControllerError, ValueError):
     """A controller setting or gain is invalid; the message names it, the expected and the got."""
 
 
-class InputError(ControllerError, ValueError):
-    """A joint state or trajectory handed to the controller is malformed (wrong size, NaN)."""
+class InputError(ControllerError, MessageError):
+    """Input the controller refuses (a state too far ahead, a trajectory that ended, a full
+    queue); a ``crosshead_ros.errors.InputError``, as the shared message checks raise."""
+
+    def __init__(self, message: str, reason: str = "refused"):
+        MessageError.__init__(self, reason, message)

@@ -35,9 +35,9 @@ from crosshead_model.errors import CrossheadError
 from crosshead_model.geometry import GEOMETRY_FIELDS, Geometry, RobotModel
 from crosshead_model.kinematics import inverse_kinematics
 from crosshead_model.parameter_spec import ParameterSpec
+from crosshead_ros.conversions import MAX_TRAJECTORY_POINTS
 
 from .errors import SettingsError
-from .messages import MAX_TRAJECTORY_POINTS
 from .settings import FIELD_SPECS, ControllerSettings, check_value
 from .strategy import strategy_gains, strategy_names
 

@@ -70,3 +70,25 @@ class LifecycleClient:
         request = ChangeState.Request(transition=Transition(id=TRANSITIONS[transition]))
         if not self._call(self._change, request, timeout, transition).success:
             raise LifecycleError(f"{self.target}: {transition} failed (now {self.state()}); see its log")
+
+
+def refuse_impossible_transitions(node) -> None:
+    """Make a managed node refuse a transition its current state does not offer.
+
+    rclpy's ``change_state`` service raises on such a request (activate from unconfigured,
+    say), and an exception escaping a service callback ends the node's spin; wrapped, the
+    request is answered with ``success = False`` and the node goes on.
+    """
+    service = node._service_change_state
+
+    def change_state(request, response, _original=service.callback):
+        try:
+            return _original(request, response)
+        except Exception as exc:    # not a transition of this state (rclpy raises RCLError)
+            node.get_logger().warning(f"refused transition {request.transition.id} "
+                                      f"'{request.transition.label}' from {node._state_machine.current_state[1]}: "
+                                      f"{type(exc).__name__}: {exc}")
+            response.success = False
+            return response
+
+    service.callback = change_state

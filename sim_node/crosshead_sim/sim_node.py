@@ -64,6 +64,7 @@ from crosshead_ros import diagnostics as diag
 from crosshead_ros import qos
 from crosshead_ros.conversions import format_stamp, set_stamp, stamp_to_ns
 from crosshead_ros.errors import StartupError
+from crosshead_ros.lifecycle import refuse_impossible_transitions
 from crosshead_ros.guard import CallbackGuard, failed_parameters
 from crosshead_ros.main import EXIT_FAULT, EXIT_OK, run_node
 from crosshead_ros.parameters import NamedRefusals, declare, declare_string_array
@@ -165,6 +166,7 @@ class SimNode(NamedRefusals, LifecycleNode):
         self._gate_timer = None
         self._wait_timer = None
         self._subscribers_seen_at: float | None = None
+        refuse_impossible_transitions(self)
         if self.values["autostart"]:
             if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
                 raise self._configure_error or StartupError("backend", "the drives could not be configured")

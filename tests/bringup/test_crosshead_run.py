@@ -128,14 +128,16 @@ def test_compare_writes_table_csv_and_plot(tmp_path):
     assert (tmp_path / "comparison.png").stat().st_size > 5_000
 
 
-def test_a_child_that_dies_stops_the_run_and_is_named(tmp_path):
+def test_a_node_that_cannot_start_stops_the_run_and_is_named(tmp_path):
     bad = tmp_path / "plant.yaml"
     bad.write_text("seed: 1\ncolour: red\n")
     proc = _crosshead("run", "--duration", "0.5", "--no-calibration", "--plant", str(bad),
                       "--out", str(tmp_path / "run"))
     assert proc.returncode == 1
-    assert "sim_node stopped (exit code 2)" in proc.stderr
-    assert "unknown key plant.colour" in proc.stderr          # the child's own reason, quoted
+    # the drive node starts unconfigured; configuring it fails, and the run says so with the
+    # node's own reason, quoted from its log
+    assert "/crosshead/sim_node: configure failed" in proc.stderr
+    assert "unknown key plant.colour" in proc.stderr
 
 
 def test_ctrl_c_stops_every_child(tmp_path):

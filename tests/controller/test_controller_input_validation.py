@@ -17,16 +17,22 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from crosshead_controller.controller import Controller, ControllerSettings
-from crosshead_controller.errors import InputError
-from crosshead_controller.messages import (KNOT_LIMITS, MAX_DRIVE_ANGLE, MAX_DRIVE_RATE, MAX_KNOT_PERIOD,
-                                           MAX_TRAJECTORY_POINTS, MIN_KNOT_PERIOD, check_state_stamp,
-                                           check_trajectory_timing, joint_state_arrays, stamp_seconds,
-                                           trajectory_from_msg, trajectory_to_msg)
+from crosshead_controller.messages import check_state_stamp, check_trajectory_timing
+from crosshead_ros.conversions import (KNOT_LIMITS, MAX_DRIVE_ANGLE, MAX_DRIVE_RATE, MAX_KNOT_PERIOD,
+                                       MAX_TRAJECTORY_POINTS, MIN_KNOT_PERIOD, drive_readings, stamp_seconds,
+                                       trajectory_from_msg, trajectory_to_msg)
+from crosshead_ros.errors import InputError
 from crosshead_model.geometry import DRIVE_NAMES, load_robot
 from crosshead_model.kinematics import drive_angles
 from crosshead_model.trajectory import Trajectory
 
 MODEL = load_robot()
+
+
+def joint_state_arrays(msg):
+    """What the controller node takes of a joint state: positions and rates in drive order."""
+    positions, velocities, _ = drive_readings(msg)
+    return positions, velocities
 PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 #: every kind of number the robustness requirement names, and ordinary ones
@@ -196,7 +202,7 @@ def test_every_well_formed_trajectory_is_accepted_as_sent(order, n, period, star
     values = st.lists(st.floats(-1.0, 1.0), min_size=3 * n, max_size=3 * n)
     q, v, a = (np.array(data.draw(values)).reshape(n, 3) for _ in range(3))
     traj = Trajectory(start_ns * 1e-9, period, q, v, a)
-    msg = trajectory_to_msg(traj, JointTrajectory, JointTrajectoryPoint, Duration, Time)
+    msg = trajectory_to_msg(traj)
     # the same message with the joints in another order
     names = [("x", "y", "psi")[i] for i in order]
     msg.joint_names = names
@@ -237,7 +243,7 @@ def test_the_point_limit_is_checked_before_any_point_is_read():
     msg = _msg([0])
     msg.points = [msg.points[0]] * (MAX_TRAJECTORY_POINTS + 1)          # one object, never read
     with pytest.raises(InputError, match=f"{MAX_TRAJECTORY_POINTS + 1} points, more than the limit of "
-                                         f"{MAX_TRAJECTORY_POINTS} .parameter max_trajectory_points"):
+                                         f"{MAX_TRAJECTORY_POINTS} .max_trajectory_points"):
         trajectory_from_msg(msg)
     with pytest.raises(InputError, match="more than the limit of 10 "):
         trajectory_from_msg(_msg([2_000_000 * k for k in range(11)]), max_points=10)
@@ -246,7 +252,7 @@ def test_the_point_limit_is_checked_before_any_point_is_read():
 def test_a_trajectory_of_1e5_points_is_accepted():
     n = 100_000
     traj = Trajectory(0.5, 0.002, np.zeros((n, 3)) + [0.01, 0.0, 0.1], np.zeros((n, 3)), np.zeros((n, 3)))
-    got = trajectory_from_msg(trajectory_to_msg(traj, JointTrajectory, JointTrajectoryPoint, Duration, Time))
+    got = trajectory_from_msg(trajectory_to_msg(traj))
     assert got.num_knots == n and got.knot_period == pytest.approx(0.002)
     assert got.end_time == pytest.approx(0.5 + 0.002 * (n - 1))
 

@@ -17,7 +17,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from crosshead_controller.controller_node import ControllerNode
-from crosshead_controller.messages import trajectory_to_msg
+from crosshead_ros.conversions import trajectory_to_msg
 from crosshead_model.geometry import DRIVE_NAMES, load_robot
 from crosshead_model.kinematics import drive_angles
 from crosshead_model.plant import load_plant
@@ -165,7 +165,7 @@ def test_follows_a_trajectory_through_messages(graph):
     traj = Trajectory(0.02, 0.002, s[:, None] * goal, sd[:, None] * goal, sdd[:, None] * goal)
     pub = probe.create_publisher(JointTrajectory, "trajectory",
                                  rclpy.qos.QoSProfile(depth=1, durability=rclpy.qos.DurabilityPolicy.TRANSIENT_LOCAL))
-    pub.publish(trajectory_to_msg(traj, JointTrajectory, JointTrajectoryPoint, Duration, Time))
+    pub.publish(trajectory_to_msg(traj))
     assert spin_until(executor, lambda: len(node.controller.follower._trajectories) == 1, timeout_sec=5.0)
     for k in range(200):
         r = sim.read()

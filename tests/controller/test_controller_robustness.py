@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import rclpy
+from rclpy.lifecycle import TransitionCallbackReturn
 from builtin_interfaces.msg import Duration, Time
 from rcl_interfaces.srv import SetParameters, SetParametersAtomically
 from rclpy.parameter import Parameter
@@ -20,7 +21,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from crosshead_controller.controller_node import ControllerNode
-from crosshead_controller.messages import trajectory_to_msg
+from crosshead_ros.conversions import trajectory_to_msg
 from crosshead_model.geometry import DRIVE_NAMES
 from crosshead_model.plant import load_plant
 from crosshead_model.trajectory import Trajectory
@@ -71,8 +72,7 @@ class Loop:
                           and self.trajectories.get_subscription_count() > 0
                           and self.probe.count_publishers("drive_commands") > 0, timeout_sec=10.0)
         self.trajectory = _move()
-        self.trajectories.publish(trajectory_to_msg(self.trajectory, JointTrajectory, JointTrajectoryPoint,
-                                                    Duration, Time))
+        self.trajectories.publish(trajectory_to_msg(self.trajectory))
         assert spin_until(executor, lambda: len(self.node.controller.follower._trajectories) == 1, timeout_sec=5.0)
         self.followed = self.node.controller.follower._trajectories[0]
 
@@ -225,7 +225,7 @@ def test_a_trajectory_of_1e5_points_is_taken_over_by_a_running_node(ros_context)
         loop.run(20)
         n = 100_000                    # 200 s of holding GOAL from t = 0.1 s
         big = Trajectory(0.1, 0.002, np.tile(GOAL, (n, 1)), np.zeros((n, 3)), np.zeros((n, 3)))
-        loop.trajectories.publish(trajectory_to_msg(big, JointTrajectory, JointTrajectoryPoint, Duration, Time))
+        loop.trajectories.publish(trajectory_to_msg(big))
         assert spin_until(executor, lambda: len(loop.node.controller.follower._trajectories) == 2, timeout_sec=30.0)
         taken = loop.node.controller.follower._trajectories[1]
         assert taken.num_knots == n and taken.start_time == pytest.approx(0.1)
@@ -329,19 +329,32 @@ def test_the_parameter_services_give_the_reason(loop):
     loop.run(5)
 
 
-def test_an_unforeseen_exception_is_counted_and_does_not_end_the_node(loop, monkeypatch):
+def test_an_unforeseen_exception_answers_zero_torque_and_goes_through_error_processing(loop, monkeypatch):
+    """A defect in the control step: that state is answered with zero torque, the node goes
+    through error processing (unconfigured, every state answered with zero torque) and says
+    why; configured and activated again, it controls again from the measured pose."""
     loop.run(10)
     step = loop.node.controller.step
-    calls = []
 
     def broken(*args):
-        calls.append(args)
         raise RuntimeError("simulated defect")
     monkeypatch.setattr(loop.node.controller, "step", broken)
     loop.states.publish(_state(TS_NS * loop.k, loop.sim.read().positions))
-    assert spin_until(loop.executor, lambda: loop.node.internal_errors == 1, timeout_sec=5.0)
+    assert spin_until(loop.executor, lambda: loop.node.guard.count == 1, timeout_sec=5.0)
+    assert spin_until(loop.executor, lambda: loop.commands and loop.commands[-1].effort.tolist() == [0.0] * 4, 5.0)
+    assert loop.node.lifecycle_state == "unconfigured"
     monkeypatch.setattr(loop.node.controller, "step", step)
-    loop.run(140)
-    assert loop.reaches_the_goal()
     values = loop.counters()
-    assert values["internal_errors"] == "1" and "simulated defect" in values["last_message"]
+    assert values["internal_errors"] == "1" and values["lifecycle"] == "unconfigured"
+    assert "simulated defect" in values["last_message"]
+    loop.run(20)                                          # unconfigured: zero torque, the platform coasts
+    assert all(c.effort.tolist() == [0.0] * 4 for c in loop.commands[-20:])
+    assert loop.node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    assert loop.node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+    loop.run(1)
+    held = loop.sim.pose.copy()
+    loop.run(140)
+    # active again: it holds the pose it measured at the start, bumpless (no torque step)
+    assert np.linalg.norm(loop.sim.pose[:2] - held[:2]) < 1e-4
+    first = np.asarray(loop.commands[-140].effort)
+    assert np.max(np.abs(first)) < 1.0

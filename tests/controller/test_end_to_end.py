@@ -19,7 +19,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from controller_helpers import circle_trajectory
-from crosshead_controller.messages import trajectory_to_msg
+from crosshead_ros.conversions import trajectory_to_msg
 from ros_helpers import executor_for, next_domain_id, ros_context, ros_env, spin_until
 
 #: one domain for this module's two tests, drawn like every other test's
@@ -66,7 +66,7 @@ def test_sim_and_controller_nodes_track_a_trajectory_in_lockstep():
                                   QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE))
         pub = probe.create_publisher(JointTrajectory, "trajectory", QoSProfile(
             depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
-        pub.publish(trajectory_to_msg(traj, JointTrajectory, JointTrajectoryPoint, Duration, Time))
+        pub.publish(trajectory_to_msg(traj))
         try:
             with executor_for(ctx, probe) as executor:
                 procs.append(_start("controller_node", {"strategy": "idc", "use_sim_time": "true"}, env))

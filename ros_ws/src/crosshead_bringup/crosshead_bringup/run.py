@@ -17,8 +17,10 @@ from pathlib import Path
 
 import yaml
 
+from crosshead_ros.lifecycle import LifecycleClient, LifecycleError
+
 from .launcher import Supervisor, describe_exit, find_executable, private_domain_id, ros_environment
-from .suite import NAMESPACE, NODES, SCENARIOS, ScenarioSettings, node_parameters
+from .suite import MANAGED_NODES, NAMESPACE, NODES, SCENARIOS, ScenarioSettings, node_parameters
 
 
 class RunError(RuntimeError):
@@ -247,6 +249,8 @@ def _start_and_watch(sup: Supervisor, nodes, params_file: Path, duration: float,
                      progress: "_Progress", stop: StopSignals) -> None:
     """Start the nodes in order and watch them until the sim has ended the run (and the
     calibration has made its final estimate). Raises ChildDied, RunStopped or RunError."""
+    managed = {name: LifecycleClient(monitor.node, f"{NAMESPACE}/{name}", monitor.spin)
+               for name in MANAGED_NODES if any(spec.name == name for spec in nodes)}
     for spec in nodes:
         stop.check()
         if spec.name == "sim_node":
@@ -256,6 +260,12 @@ def _start_and_watch(sup: Supervisor, nodes, params_file: Path, duration: float,
         argv = find_executable(spec) + ["--ros-args", "-r", f"__ns:={NAMESPACE}", "-r",
                                         f"__node:={spec.name}", "--params-file", str(params_file)]
         sup.start(spec.name, argv)
+        if spec.name in managed:
+            _transition(sup, managed[spec.name], spec.name, "configure")
+    # the managed nodes' order: the controller answers before the drives are enabled
+    for name in ("controller_node", "sim_node"):
+        if name in managed:
+            _transition(sup, managed[name], name, "activate")
     while True:
         monitor.spin(0.1)
         progress.draw()
@@ -268,6 +278,19 @@ def _start_and_watch(sup: Supervisor, nodes, params_file: Path, duration: float,
             raise ChildDied(name, code)
     if any(spec.name == "calibration_node" for spec in nodes):
         _wait_for_final_calibration(sup, monitor)
+    if "controller_node" in managed:
+        _transition(sup, managed["controller_node"], "controller_node", "deactivate")
+
+
+def _transition(sup: Supervisor, client: LifecycleClient, name: str, transition: str) -> None:
+    """One lifecycle transition of a managed child; a child that dies meanwhile is named."""
+    try:
+        client.change(transition)
+    except LifecycleError as exc:
+        for died, code in sup.exited():
+            if died == name:
+                raise ChildDied(name, code) from None
+        raise RunError(f"{exc}; its last output:\n{sup.tail(name)}\n(full log: {sup.get(name).log_path})") from None
 
 
 def _supervise(sup: Supervisor, nodes, params_file: Path, duration: float, domain: int, progress: "_Progress",

@@ -14,7 +14,7 @@ import traceback
 from .launcher import NodeSpec, private_domain_id
 from .run import (EXIT_FAILED, EXIT_SIGINT, EXIT_SIGTERM, RunOutcome, RunStopped, StopSignals, _Progress,
                   is_final_calibration_status)
-from .suite import NAMESPACE
+from .suite import MANAGED_NODES, NAMESPACE
 
 _CLASSES = {
     "recorder_node": "RecorderNode", "calibration_node": "CalibrationNode", "planner_node": "PlannerNode",
@@ -34,6 +34,7 @@ def run_single_process(nodes: list[NodeSpec], params: dict[str, dict], duration:
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
+    from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
 
@@ -58,7 +59,14 @@ def run_single_process(nodes: list[NodeSpec], params: dict[str, dict], duration:
                 while time.monotonic() < end:
                     executor.spin_once(timeout_sec=0.05)
                     stop.check()
-            sim = created[-1]
+            by_name = {spec.name: node for spec, node in zip(nodes, created)}
+            # configure the managed nodes, then activate the controller before the drives
+            for name, transition in [(n, "configure") for n in MANAGED_NODES] + \
+                                    [("controller_node", "activate"), ("sim_node", "activate")]:
+                if name in by_name and getattr(by_name[name], f"trigger_{transition}")() \
+                        != TransitionCallbackReturn.SUCCESS:
+                    raise RuntimeError(f"{name}: {transition} failed; see its log above")
+            sim = by_name["sim_node"]
             watcher = created[0]
             watcher.create_subscription(
                 DiagnosticArray, "/diagnostics",
@@ -85,6 +93,7 @@ def run_single_process(nodes: list[NodeSpec], params: dict[str, dict], duration:
                 while not final_seen and time.monotonic() < deadline:
                     executor.spin_once(timeout_sec=0.05)
                     stop.check()
+            by_name["controller_node"].trigger_deactivate()
         except RunStopped as exc:
             progress.done()
             print(f"\ncrosshead run: {'interrupted' if exc.signum == signal.SIGINT else 'terminated'}",

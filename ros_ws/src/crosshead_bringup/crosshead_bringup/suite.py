@@ -21,6 +21,11 @@ NODES = (
 )
 
 
+#: The managed (lifecycle) nodes: the bringup configures them, activates the controller and
+#: then the drive node, and deactivates them at the end (autostart false).
+MANAGED_NODES = ("controller_node", "sim_node")
+
+
 @dataclass(frozen=True)
 class ScenarioSettings:
     """How a scenario runs: the planner preset, the control period and the default strategy.
@@ -81,9 +86,9 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
     """
     common = {"use_sim_time": True}
     model = {"robot_file": robot_file} if robot_file else {}
-    controller = {**common, **model, "strategy": strategy, "period": settings.period}
+    controller = {**common, **model, "strategy": strategy, "period": settings.period, "autostart": False}
     controller.update(settings.controller if strategy == settings.strategy else {})
-    sim = {**common, "mode": "lockstep", "period": settings.period, "seed": seed,
+    sim = {**common, "autostart": False, "mode": "lockstep", "period": settings.period, "seed": seed,
            "plant_file": plant_file, "duration": duration,
            # the first state waits for the controller, the recorder and the calibration
            "wait_for_subscribers": 3 if calibration else 2}
