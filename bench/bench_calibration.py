@@ -26,14 +26,18 @@ for folder in ("crosshead_model", "calibration_node", "planner_node", "sim_node"
 
 import numpy as np  # noqa: E402
 
-from crosshead_model.geometry import load_robot  # noqa: E402
-from crosshead_model.plant import generate_plant, load_plant  # noqa: E402
 from crosshead_calibration import settings as node_settings  # noqa: E402
 from crosshead_calibration.estimator import CalibrationEstimator, EstimatorSettings  # noqa: E402
-from crosshead_calibration.session import CalibrationSession, InlineRunner  # noqa: E402
-from crosshead_calibration.sampling import (DistinctSampleFilter, encoder_samples, excitation_poses,  # noqa: E402
-                                            poses_from_trajectory)
+from crosshead_calibration.sampling import (  # noqa: E402
+    DistinctSampleFilter,
+    encoder_samples,
+    excitation_poses,
+    poses_from_trajectory,
+)
 from crosshead_calibration.scoring import align, fk_pose_errors, held_out_poses, parameter_report  # noqa: E402
+from crosshead_calibration.session import CalibrationSession, InlineRunner  # noqa: E402
+from crosshead_model.geometry import load_robot  # noqa: E402
+from crosshead_model.plant import generate_plant, load_plant  # noqa: E402
 
 HELD_OUT = held_out_poses()
 MIN_STEP = 5e-4

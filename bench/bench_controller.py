@@ -68,6 +68,7 @@ def plot_fighting(plant, path: str, duration: float = 16.0) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from crosshead_bringup.metrics import fk_poses, internal_torques
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), dpi=110, sharey=True)
     for ax, name in zip(axes, ("pid_joint", "pid_joint_projected")):

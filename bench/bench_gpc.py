@@ -24,10 +24,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import numpy as np  # noqa: E402
+from gpc_loop import run_closed_loop, stadium_fast_trajectory  # noqa: E402
 
 from crosshead_controller.settings import make_strategy  # noqa: E402
 from crosshead_model.geometry import load_robot  # noqa: E402
-from gpc_loop import run_closed_loop, stadium_fast_trajectory  # noqa: E402
 
 VARIANTS = {
     "unconstrained": {"constrained": False},

@@ -151,7 +151,8 @@ def table_horizon():
         for n in (5, 8, 10, 15, 20):
             _, m = closed_loop(plant, traj, "gpc", period, {**PAPER_LAW, "horizon": float(n)})
             lp = m["loop"]
-            print(row(f"{n} ({plant})", m, f" {lp['controller_step_us_p50']:.0f} | {lp['controller_step_us_p99']:.0f} |"))
+            step = f" {lp['controller_step_us_p50']:.0f} | {lp['controller_step_us_p99']:.0f} |"
+            print(row(f"{n} ({plant})", m, step))
 
 
 def table_character():

@@ -13,7 +13,8 @@ PACKAGE = 'crosshead_ros'
 setup(
     name=PACKAGE,
     version='0.1.0',
-    description='Node plumbing shared by the Crosshead nodes: parameters, diagnostics, QoS, message conversions, lifecycle, main',
+    description='Node plumbing shared by the Crosshead nodes: parameters, diagnostics, QoS, '
+                'message conversions, lifecycle, main',
     license='Apache-2.0',
     python_requires='>=3.10',
     packages=find_packages(exclude=['test', 'test.*', 'tests', 'tests.*']),

@@ -15,13 +15,13 @@ import ast
 import configparser
 import importlib.metadata
 import os
-from pathlib import Path
 import re
 import subprocess
 import sys
+from pathlib import Path
 
-from catkin_pkg.package import parse_package
 import pytest
+from catkin_pkg.package import parse_package
 
 import suite_packages
 
@@ -159,7 +159,7 @@ def test_setup_installs_marker_manifest_and_the_design_executables(pkg):
     assert (folder(pkg) / 'resource' / pkg).is_file(), f'resource/{pkg} marker missing'
     assert ('share/ament_index/resource_index/packages', [f'resource/{pkg}']) in data_files
     assert (f'share/{pkg}', ['package.xml']) in data_files
-    for dest, files in data_files:
+    for _dest, files in data_files:
         for name in files:
             assert not os.path.isabs(name), f'{name}: colcon needs relative data_files'
             assert (folder(pkg) / name).is_file(), f'data_files names missing {name}'

@@ -15,10 +15,10 @@ files show at once, and a file added to a new place shows after the next ensure_
 """
 
 import os
-from pathlib import Path
 import runpy
 import shutil
 import sys
+from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 

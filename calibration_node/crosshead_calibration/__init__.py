@@ -7,8 +7,7 @@ on plain values; ``settings``: the parameter table) import without rclpy;
 ``calibration_node`` is the ROS 2 shell.
 """
 
-from .estimator import (CalibrationError, CalibrationEstimator, CalibrationResult, ConvergenceMonitor,
-                        EstimatorSettings)
+from .estimator import CalibrationError, CalibrationEstimator, CalibrationResult, ConvergenceMonitor, EstimatorSettings
 
 __all__ = ["CalibrationError", "CalibrationEstimator", "CalibrationResult", "ConvergenceMonitor",
            "EstimatorSettings"]

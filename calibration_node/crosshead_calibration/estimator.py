@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from crosshead_model.errors import ForwardKinematicsError
-from crosshead_model.geometry import Geometry, NUM_DRIVES, datum_indices
+from crosshead_model.geometry import NUM_DRIVES, Geometry, datum_indices
 from crosshead_model.kinematics import forward_kinematics
 
 from .identification import NUM_PARAMETERS, OFFSET_INDICES, reduced_system
@@ -175,7 +175,7 @@ class _Buffer:
         self.measured = np.concatenate([self.measured, measured])
         self.guess = np.concatenate([self.guess, guess])
 
-    def pop_front(self, n: int) -> "_Buffer":
+    def pop_front(self, n: int) -> _Buffer:
         head = _Buffer(self.angles[:n], self.measured[:n], self.guess[:n])
         self.angles, self.measured, self.guess = self.angles[n:], self.measured[n:], self.guess[n:]
         return head

@@ -27,10 +27,11 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import logging
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -117,7 +118,7 @@ class Actions:
     publish_status: bool = False
     solved: list[SolveOutcome | None] = field(default_factory=list)
 
-    def __iadd__(self, other: "Actions") -> "Actions":
+    def __iadd__(self, other: Actions) -> Actions:
         self.estimates += other.estimates
         self.calls += other.calls
         self.horizons += other.horizons

@@ -8,8 +8,9 @@ a clock of the node.
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from crosshead_model.parameter_spec import ParameterSpec
 from crosshead_ros.errors import StartupError

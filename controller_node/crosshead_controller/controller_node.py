@@ -58,8 +58,8 @@ from crosshead_ros import diagnostics as diag
 from crosshead_ros import qos
 from crosshead_ros.conversions import drive_readings, set_planar_pose, stamp_seconds, trajectory_from_msg
 from crosshead_ros.errors import InputError, StartupError
-from crosshead_ros.lifecycle import refuse_impossible_transitions
 from crosshead_ros.guard import CallbackGuard, failed_parameters, failed_service
+from crosshead_ros.lifecycle import refuse_impossible_transitions
 from crosshead_ros.main import run_node
 from crosshead_ros.parameters import NamedRefusals, declare
 from crosshead_ros.throttle import Throttle
@@ -367,11 +367,10 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         self._pending = None
         self.values = values
         self.throttle.period = float(values["warn_period"])
-        if geometry is not None:
-            if self.controller.set_geometry(geometry, apply_time):
-                self._warn("late geometry", f"geometry arrived after its apply time {apply_time:.6f} s (the last "
-                                            f"answered state is stamped {self.controller.last_stamp:.6f} s): "
-                                            "it is swapped in at the next step, so this run is not reproducible")
+        if geometry is not None and self.controller.set_geometry(geometry, apply_time):
+            self._warn("late geometry", f"geometry arrived after its apply time {apply_time:.6f} s (the last "
+                                        f"answered state is stamped {self.controller.last_stamp:.6f} s): "
+                                        "it is swapped in at the next step, so this run is not reproducible")
         if settings != self.controller.settings:
             self.controller.configure(settings)
 

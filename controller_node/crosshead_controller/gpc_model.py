@@ -152,8 +152,8 @@ def _matmul_into(a, b, out):
     for i in range(n):
         for j in range(p):
             s = 0.0
-            for l in range(m):
-                s += a[i, l] * b[l, j]
+            for q in range(m):
+                s += a[i, q] * b[q, j]
             out[i, j] = s
 
 

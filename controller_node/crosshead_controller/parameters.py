@@ -27,7 +27,8 @@ parameter's name, what was expected and what came.
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -40,7 +41,6 @@ from crosshead_ros.conversions import MAX_TRAJECTORY_POINTS
 from .errors import SettingsError
 from .settings import FIELD_SPECS, ControllerSettings, check_value
 from .strategy import strategy_gains, strategy_names
-
 
 #: Largest |entry| of a geometry.* parameter [m or rad]: far beyond any robot of this kind,
 #: small enough that the kinematics cannot overflow.

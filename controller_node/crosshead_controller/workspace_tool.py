@@ -28,8 +28,12 @@ from crosshead_model import kernels
 from crosshead_model.errors import CrossheadError
 from crosshead_model.geometry import Geometry, load_robot
 from crosshead_model.kinematics import SINGULAR_COS, packed_geometry
-from crosshead_model.redundancy_resolution import (antibacklash_for_all_forces_lp, antibacklash_interval,
-                                                   antibacklash_margin, check_sign_pattern)
+from crosshead_model.redundancy_resolution import (
+    antibacklash_for_all_forces_lp,
+    antibacklash_interval,
+    antibacklash_margin,
+    check_sign_pattern,
+)
 from crosshead_model.workspace import workspace_map
 
 

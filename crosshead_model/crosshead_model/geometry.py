@@ -9,11 +9,12 @@ for calibration, as the 28-vector of those fields in ``GEOMETRY_FIELDS`` order.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import yaml
@@ -122,7 +123,7 @@ class Geometry:
         return np.concatenate([getattr(self, f) for f in GEOMETRY_FIELDS])
 
     @classmethod
-    def from_vector(cls, vector: Any, *, elbow: Any = None) -> "Geometry":
+    def from_vector(cls, vector: Any, *, elbow: Any = None) -> Geometry:
         """Build from the 28-vector (inverse of :meth:`to_vector`)."""
         v = np.asarray(vector, dtype=float)
         if v.shape != (len(GEOMETRY_FIELDS) * NUM_DRIVES,):
@@ -136,7 +137,7 @@ class Geometry:
         """The ``geometry.*`` ROS parameters (DESIGN §3), each a list of 4 doubles."""
         return {f"geometry.{f}": [float(x) for x in getattr(self, f)] for f in GEOMETRY_FIELDS}
 
-    def with_parameters(self, params: Mapping[str, Any]) -> "Geometry":
+    def with_parameters(self, params: Mapping[str, Any]) -> Geometry:
         """A copy with some ``geometry.*`` parameters replaced (validated)."""
         changes = {}
         for key, value in params.items():
@@ -148,7 +149,7 @@ class Geometry:
         return dataclasses.replace(self, **changes)
 
     @classmethod
-    def from_parameters(cls, params: Mapping[str, Any], *, elbow: Any = None) -> "Geometry":
+    def from_parameters(cls, params: Mapping[str, Any], *, elbow: Any = None) -> Geometry:
         """Build from a complete set of ``geometry.*`` parameters."""
         missing = [f for f in GEOMETRY_FIELDS if f"geometry.{f}" not in params]
         if missing:
@@ -164,7 +165,7 @@ class Geometry:
         return d
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "Geometry":
+    def from_dict(cls, data: Mapping[str, Any]) -> Geometry:
         _check_keys(data, GEOMETRY_FIELDS + ("elbow",), "geometry")
         missing = [f for f in GEOMETRY_FIELDS if f not in data]
         if missing:
@@ -254,7 +255,7 @@ class RobotModel:
         if int(self.counts_per_rev) != self.counts_per_rev or self.counts_per_rev <= 0:
             raise GeometryError(f"encoders.counts_per_rev must be a positive integer, got {self.counts_per_rev}")
 
-    def with_geometry(self, geometry: Geometry) -> "RobotModel":
+    def with_geometry(self, geometry: Geometry) -> RobotModel:
         return dataclasses.replace(self, geometry=geometry)
 
     @property
@@ -285,7 +286,7 @@ class RobotModel:
         }
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "RobotModel":
+    def from_dict(cls, data: Mapping[str, Any]) -> RobotModel:
         _check_keys(data, _SECTIONS + ("calibration",), "robot")
         if "geometry" not in data:
             raise GeometryError("missing section geometry")

@@ -445,7 +445,7 @@ def forward_kinematics_lm(p, drive, guess, max_iter, tol, pose, resid):
                     s += jr[i, r] * jr[i, c]
                 a[r, c] = s
         dq = np.empty(3)
-        for attempt in range(30):
+        for _ in range(30):
             am = a.copy()
             for r in range(3):
                 am[r, r] += mu * (a[r, r] + 1e-12)

@@ -11,16 +11,25 @@ The controller never sees a plant; it only knows the nominal or a calibrated rob
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import yaml
 
 from .errors import GeometryError
-from .geometry import (GEOMETRY_FIELDS, NUM_DRIVES, Geometry, RobotModel, _check_keys, datum_indices,
-                       load_robot, read_yaml_mapping)
+from .geometry import (
+    GEOMETRY_FIELDS,
+    NUM_DRIVES,
+    Geometry,
+    RobotModel,
+    _check_keys,
+    datum_indices,
+    load_robot,
+    read_yaml_mapping,
+)
 
 VELOCITY_SOURCES = ("true", "differenced")
 

@@ -21,9 +21,8 @@ the 1-D solvers and tests check that both agree.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -519,7 +518,7 @@ class LPResult:
 
 
 def _linprog(c, a_ub, b_ub, a_eq, b_eq, bounds, size) -> LPResult:
-    from scipy.optimize import linprog   # imported here: only the maps and tests need it
+    from scipy.optimize import linprog  # imported here: only the maps and tests need it
     res = linprog(c, A_ub=a_ub, b_ub=b_ub, A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs")
     if res.status == 0:
         return LPResult(np.asarray(res.x), True, float(res.fun), 0, str(res.message))

@@ -9,9 +9,8 @@ zero velocity and acceleration.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -88,7 +87,7 @@ class Trajectory:
         return self.sample_many(t + step_period * np.arange(1, steps + 1))
 
     @classmethod
-    def hold(cls, pose, start_time: float = 0.0, knot_period: float = 0.01) -> "Trajectory":
+    def hold(cls, pose, start_time: float = 0.0, knot_period: float = 0.01) -> Trajectory:
         """A one-knot trajectory that holds a pose."""
         q = np.asarray(pose, dtype=float).reshape(1, 3)
         return cls(start_time, knot_period, q, np.zeros((1, 3)), np.zeros((1, 3)))

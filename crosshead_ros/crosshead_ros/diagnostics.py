@@ -6,7 +6,8 @@ Naming rule: a node's status is called "<node name>: <what>" ("sim_node: drives"
 """
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 

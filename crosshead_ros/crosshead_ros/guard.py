@@ -11,7 +11,8 @@ import functools
 import math
 import time
 import traceback
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 
 class CallbackGuard:

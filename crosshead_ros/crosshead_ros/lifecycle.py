@@ -11,7 +11,7 @@ drives disabled), then the controller. :class:`LifecycleClient` does one node's 
 from __future__ import annotations
 
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState

@@ -23,7 +23,7 @@ import os
 import signal
 import sys
 import traceback
-from typing import Callable
+from collections.abc import Callable
 
 EXIT_OK, EXIT_FAULT, EXIT_STARTUP = 0, 1, 2
 

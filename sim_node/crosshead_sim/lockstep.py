@@ -16,8 +16,8 @@ integer nanoseconds), so it is deterministic and testable without a clock.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 

@@ -7,7 +7,8 @@ start-up and at run time), so the rules live in one place and are testable witho
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from crosshead_model.parameter_spec import ParameterSpec
 

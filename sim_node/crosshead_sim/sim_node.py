@@ -64,16 +64,24 @@ from crosshead_ros import diagnostics as diag
 from crosshead_ros import qos
 from crosshead_ros.conversions import format_stamp, set_stamp, stamp_to_ns
 from crosshead_ros.errors import StartupError
-from crosshead_ros.lifecycle import refuse_impossible_transitions
 from crosshead_ros.guard import CallbackGuard, failed_parameters
+from crosshead_ros.lifecycle import refuse_impossible_transitions
 from crosshead_ros.main import EXIT_FAULT, EXIT_OK, run_node
 from crosshead_ros.parameters import NamedRefusals, declare, declare_string_array
 from crosshead_ros.throttle import Throttle
 
 from . import settings as cfg
 from .backend import BackendError, BackendSettings, backend_class
-from .lockstep import (DROP_REASONS, CommandError, CommandParser, GateAction, HorizonGate, LockstepGate,
-                       RingStats, Watchdog)
+from .lockstep import (
+    DROP_REASONS,
+    CommandError,
+    CommandParser,
+    GateAction,
+    HorizonGate,
+    LockstepGate,
+    RingStats,
+    Watchdog,
+)
 from .messages import RobotMarkers, StateMessages
 
 #: Free-run: most steps taken in one timer tick to catch up with the wall clock; a longer

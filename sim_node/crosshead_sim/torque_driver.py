@@ -7,7 +7,7 @@ state callback, stamped with the state's stamp and using that stamp as "now".
 from __future__ import annotations
 
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from rclpy.node import Node
@@ -15,7 +15,6 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
 from crosshead_model.geometry import DRIVE_NAMES
-
 from crosshead_ros.conversions import stamp_to_ns
 
 

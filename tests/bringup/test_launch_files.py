@@ -1,9 +1,8 @@
 """The launch file and the parameters YAML name only packages, executables and parameters that
 exist: parsed here, and every parameter checked against the node that declares it."""
-from pathlib import Path
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
-import pytest
 import yaml
 
 import suite_packages

@@ -11,9 +11,8 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from crosshead_model.geometry import DRIVE_NAMES, GEOMETRY_FIELDS, load_robot
-
 import ros_helpers
+from crosshead_model.geometry import DRIVE_NAMES, GEOMETRY_FIELDS, load_robot
 
 TS_NS = 2_000_000
 #: Published but not yet taken by the node, at most (its reader keeps 2000).

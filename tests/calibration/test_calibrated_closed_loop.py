@@ -10,14 +10,13 @@ import pytest
 
 from crosshead_bringup import harness
 from crosshead_bringup.metrics import metrics  # noqa: E402
+from crosshead_calibration.estimator import CalibrationEstimator  # noqa: E402
+from crosshead_calibration.sampling import DistinctSampleFilter  # noqa: E402
+from crosshead_calibration.scoring import parameter_report  # noqa: E402
 from crosshead_controller.controller import ControllerSettings  # noqa: E402
 from crosshead_model.plant import load_plant  # noqa: E402
 from crosshead_planner.planner import plan_path  # noqa: E402
 from crosshead_planner.scenarios import get_scenario  # noqa: E402
-
-from crosshead_calibration.estimator import CalibrationEstimator  # noqa: E402
-from crosshead_calibration.sampling import DistinctSampleFilter  # noqa: E402
-from crosshead_calibration.scoring import parameter_report  # noqa: E402
 
 
 def plan(name, model):

@@ -11,18 +11,16 @@ import time
 
 import numpy as np
 import pytest
+from calibration_ros import TS_NS, FakeTarget, Probe, feed, joint_state, scenario_messages
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.parameter import Parameter
 
-from crosshead_model.plant import load_plant
-from rcl_interfaces.msg import SetParametersResult
-
+import ros_helpers
 from crosshead_calibration.calibration_node import CalibrationNode
-from crosshead_calibration.session import HORIZON_NEVER_NS
 from crosshead_calibration.estimator import CalibrationEstimator
 from crosshead_calibration.sampling import encoder_samples
-
-import ros_helpers
-from calibration_ros import TS_NS, FakeTarget, Probe, feed, joint_state, scenario_messages
+from crosshead_calibration.session import HORIZON_NEVER_NS
+from crosshead_model.plant import load_plant
 
 APPLY_DELAY = 1.0
 

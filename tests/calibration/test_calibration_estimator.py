@@ -9,11 +9,15 @@ the path. Scores after the gauge alignment of DESIGN §4 (crosshead_calibration.
 import numpy as np
 import pytest
 
-from crosshead_model.plant import generate_plant, load_plant
-from crosshead_calibration.estimator import (CalibrationError, CalibrationEstimator, ConvergenceMonitor,
-                                             EstimatorSettings)
+from crosshead_calibration.estimator import (
+    CalibrationError,
+    CalibrationEstimator,
+    ConvergenceMonitor,
+    EstimatorSettings,
+)
 from crosshead_calibration.sampling import DistinctSampleFilter, encoder_samples
 from crosshead_calibration.scoring import fk_pose_errors, held_out_poses, parameter_report
+from crosshead_model.plant import generate_plant, load_plant
 
 MIN_STEP = 5e-4
 HELD_OUT_POSES = held_out_poses()

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from crosshead_model import kinematics
-from crosshead_model.plant import generate_plant
 from crosshead_calibration import identification as ident
 from crosshead_calibration.sampling import encoder_samples, excitation_poses
+from crosshead_model import kinematics
+from crosshead_model.plant import generate_plant
 
 
 @pytest.fixture(scope="module")

@@ -5,17 +5,24 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from crosshead_model.geometry import DRIVE_NAMES, load_robot
-from crosshead_ros.conversions import stamp_ns
-from crosshead_ros.errors import InputError
 from crosshead_calibration import settings as cfg
 from crosshead_calibration.collector import SampleCollector
 from crosshead_calibration.estimator import CalibrationEstimator, ConvergenceMonitor
-from crosshead_calibration.inputs import (MAX_DRIVE_ANGLE, REASONS, StampClock, parse_joint_state, parse_pose,
-                                          tracker_noise)
+from crosshead_calibration.inputs import (
+    MAX_DRIVE_ANGLE,
+    REASONS,
+    StampClock,
+    parse_joint_state,
+    parse_pose,
+    tracker_noise,
+)
 from crosshead_calibration.pipeline import CalibrationPipeline
+from crosshead_model.geometry import DRIVE_NAMES, load_robot
+from crosshead_ros.conversions import stamp_ns
+from crosshead_ros.errors import InputError
 
 MS = 1_000_000
 BAD = [math.inf, -math.inf, 1e308, -1e308]
@@ -238,8 +245,8 @@ def test_an_empty_batch_is_solved_only_when_it_can_matter_and_the_final_one_alwa
 
 
 def test_an_adopted_estimate_becomes_the_model_later_solves_are_compared_with(scenario_poses):
-    from crosshead_model.plant import load_plant
     from crosshead_calibration.sampling import encoder_samples
+    from crosshead_model.plant import load_plant
     readings = encoder_samples(load_plant(), scenario_poses)
     pipeline, c = make_pipeline(), SampleCollector(estimate_period_ns=500 * MS, min_step=5e-4)
     nominal = pipeline.current_parameters.copy()
@@ -262,6 +269,7 @@ def test_an_adopted_estimate_becomes_the_model_later_solves_are_compared_with(sc
 # -- parameters -----------------------------------------------------------------------------------------
 def test_the_defaults_are_valid_and_match_the_config_file():
     from pathlib import Path
+
     import yaml
     cfg.validate(cfg.defaults())
     path = Path(__file__).resolve().parents[2] / "calibration_node" / "config" / "calibration.yaml"

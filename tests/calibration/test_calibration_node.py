@@ -15,19 +15,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from calibration_ros import TS_NS, FakeTarget, Probe, feed, joint_state, scenario_messages
 from geometry_msgs.msg import PoseStamped
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from crosshead_model.geometry import GEOMETRY_FIELDS, load_robot
-from crosshead_model.plant import load_plant
-from crosshead_ros.errors import StartupError
+import ros_helpers
 from crosshead_calibration.calibration_node import CalibrationNode
 from crosshead_calibration.sampling import encoder_samples
 from crosshead_calibration.scoring import parameter_report
-
-import ros_helpers
-from calibration_ros import TS_NS, FakeTarget, Probe, feed, joint_state, scenario_messages
+from crosshead_model.geometry import GEOMETRY_FIELDS, load_robot
+from crosshead_model.plant import load_plant
+from crosshead_ros.errors import StartupError
 
 GEOMETRY_KEYS = {f"geometry.{f}" for f in GEOMETRY_FIELDS}
 
@@ -192,7 +191,8 @@ def calibration_process(domain, *params):
     env["PYTHONPATH"] = os.pathsep.join([str(root / "crosshead_model"), str(root / "calibration_node"),
                                          env.get("PYTHONPATH", "")])
     args = [a for p in params for a in ("-p", p)]
-    return subprocess.Popen([sys.executable, "-c", "from crosshead_calibration.calibration_node import main; raise SystemExit(main())",
+    program = "from crosshead_calibration.calibration_node import main; raise SystemExit(main())"
+    return subprocess.Popen([sys.executable, "-c", program,
                              "--ros-args", *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
 

@@ -5,20 +5,20 @@ import math
 
 import numpy as np
 import pytest
+from calibration_ros import TS_NS, Probe, feed, joint_state, scenario_messages
 from geometry_msgs.msg import PoseStamped
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-from crosshead_model.geometry import DRIVE_NAMES
-from crosshead_model.plant import load_plant
+import ros_helpers
 from crosshead_calibration import settings as cfg
 from crosshead_calibration.calibration_node import CalibrationNode
 from crosshead_calibration.collector import SampleCollector
 from crosshead_calibration.sampling import encoder_samples
-
-import ros_helpers
-from calibration_ros import TS_NS, Probe, feed, joint_state, scenario_messages
+from crosshead_model.geometry import DRIVE_NAMES
+from crosshead_model.plant import load_plant
 
 BAD_NUMBERS = [math.nan, math.inf, -math.inf, 1e308, -1e308]
 

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from crosshead_model.geometry import load_robot
-from crosshead_model.kinematics import drive_angles
-from crosshead_model.plant import generate_plant
 from crosshead_calibration import scoring
 from crosshead_calibration.identification import evaluate_legs, wrap
 from crosshead_calibration.sampling import excitation_poses
+from crosshead_model.geometry import load_robot
+from crosshead_model.kinematics import drive_angles
+from crosshead_model.plant import generate_plant
 
 THETA = np.array([2e-3, -1e-3, 4e-3, 1e-3, 5e-4, -8e-4, -3e-3])
 

@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 import yaml
 
-from crosshead_model.geometry import load_robot
-from crosshead_model.plant import load_plant
-from crosshead_ros.errors import InputError
 from crosshead_calibration import settings as cfg
 from crosshead_calibration.sampling import encoder_samples
 from crosshead_calibration.session import HORIZON_NEVER_NS, CalibrationSession, InlineRunner
+from crosshead_model.geometry import load_robot
+from crosshead_model.plant import load_plant
+from crosshead_ros.errors import InputError
 
 TS_NS = 2_000_000
 S = 1_000_000_000

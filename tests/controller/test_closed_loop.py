@@ -7,8 +7,8 @@ the planner has no scenarios. Runs are shared per module to keep the suite fast.
 """
 import numpy as np
 import pytest
-
 from controller_helpers import circle_trajectory, planned_scenario
+
 from crosshead_bringup.harness import run
 from crosshead_bringup.metrics import fk_poses, internal_torques, metrics, tracking_errors
 from crosshead_controller.controller import ControllerSettings

@@ -1,6 +1,7 @@
 """Controller core without ROS: estimator, reference follower, settings, step rules."""
 import numpy as np
 import pytest
+from controller_helpers import circle_trajectory
 
 from crosshead_controller.controller import Controller, ControllerSettings
 from crosshead_controller.errors import SettingsError
@@ -13,8 +14,6 @@ from crosshead_model.kinematics import drive_angles, jacobian
 from crosshead_model.plant import load_plant
 from crosshead_model.trajectory import Trajectory
 from crosshead_sim.plant_simulator import PlantSimulator
-
-from controller_helpers import circle_trajectory
 
 MODEL = load_robot()
 

@@ -9,22 +9,30 @@ import math
 
 import numpy as np
 import pytest
+from builtin_interfaces.msg import Duration, Time
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from builtin_interfaces.msg import Duration, Time
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from crosshead_controller.controller import Controller, ControllerSettings
 from crosshead_controller.messages import check_state_stamp, check_trajectory_timing
-from crosshead_ros.conversions import (KNOT_LIMITS, MAX_DRIVE_ANGLE, MAX_DRIVE_RATE, MAX_KNOT_PERIOD,
-                                       MAX_TRAJECTORY_POINTS, MIN_KNOT_PERIOD, drive_readings, stamp_seconds,
-                                       trajectory_from_msg, trajectory_to_msg)
-from crosshead_ros.errors import InputError
 from crosshead_model.geometry import DRIVE_NAMES, load_robot
 from crosshead_model.kinematics import drive_angles
 from crosshead_model.trajectory import Trajectory
+from crosshead_ros.conversions import (
+    KNOT_LIMITS,
+    MAX_DRIVE_ANGLE,
+    MAX_DRIVE_RATE,
+    MAX_KNOT_PERIOD,
+    MAX_TRAJECTORY_POINTS,
+    MIN_KNOT_PERIOD,
+    drive_readings,
+    stamp_seconds,
+    trajectory_from_msg,
+    trajectory_to_msg,
+)
+from crosshead_ros.errors import InputError
 
 MODEL = load_robot()
 

@@ -7,24 +7,22 @@ import math
 
 import numpy as np
 import pytest
-
 import rclpy
-from builtin_interfaces.msg import Duration, Time
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from trajectory_msgs.msg import JointTrajectory
 
 from crosshead_controller.controller_node import ControllerNode
-from crosshead_ros.conversions import trajectory_to_msg
 from crosshead_model.geometry import DRIVE_NAMES, load_robot
 from crosshead_model.kinematics import drive_angles
 from crosshead_model.plant import load_plant
 from crosshead_model.trajectory import Trajectory
+from crosshead_ros.conversions import trajectory_to_msg
 from crosshead_sim.plant_simulator import PlantSimulator
 from ros_helpers import executor_for, next_domain_id, ros_context, spin_until
-
 
 
 @pytest.fixture

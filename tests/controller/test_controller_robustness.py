@@ -9,11 +9,10 @@ import math
 
 import numpy as np
 import pytest
-
 import rclpy
-from rclpy.lifecycle import TransitionCallbackReturn
 from builtin_interfaces.msg import Duration, Time
 from rcl_interfaces.srv import SetParameters, SetParametersAtomically
+from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -21,10 +20,10 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from crosshead_controller.controller_node import ControllerNode
-from crosshead_ros.conversions import trajectory_to_msg
 from crosshead_model.geometry import DRIVE_NAMES
 from crosshead_model.plant import load_plant
 from crosshead_model.trajectory import Trajectory
+from crosshead_ros.conversions import trajectory_to_msg
 from crosshead_sim.plant_simulator import PlantSimulator
 from ros_helpers import executor_for, spin_until
 

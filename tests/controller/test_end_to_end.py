@@ -10,15 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 import rclpy
-from builtin_interfaces.msg import Duration, Time
+from controller_helpers import circle_trajectory
 from geometry_msgs.msg import PoseStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from trajectory_msgs.msg import JointTrajectory
 
-from controller_helpers import circle_trajectory
 from crosshead_ros.conversions import trajectory_to_msg
 from ros_helpers import executor_for, next_domain_id, ros_context, ros_env, spin_until
 

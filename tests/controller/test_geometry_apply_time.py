@@ -9,7 +9,6 @@ calibration node's call is made between two states at a chosen step.
 import time
 
 import numpy as np
-
 import rclpy
 from builtin_interfaces.msg import Time
 from rclpy.parameter import Parameter

@@ -18,8 +18,14 @@ from hypothesis import strategies as st
 
 from crosshead_controller.controller import ControllerSettings
 from crosshead_controller.errors import SettingsError
-from crosshead_controller.parameters import (check_changes, geometry_from_values, is_setting, parameter_specs,
-                                             setting_value, settings_from_values)
+from crosshead_controller.parameters import (
+    check_changes,
+    geometry_from_values,
+    is_setting,
+    parameter_specs,
+    setting_value,
+    settings_from_values,
+)
 from crosshead_model.geometry import GEOMETRY_FIELDS, load_robot
 
 CONFIG = Path(__file__).resolve().parents[2] / "controller_node" / "config" / "controller.yaml"

@@ -5,9 +5,16 @@ import pytest
 from crosshead_model.geometry import load_robot
 from crosshead_model.kinematics import jacobian
 from crosshead_model.redundancy import min_norm_torques, null_space_direction
-from crosshead_model.redundancy_resolution import (antibacklash_for_all_forces_lp, antibacklash_interval,
-                                                   antibacklash_lp, antibacklash_margin, check_sign_pattern,
-                                                   min_peak_lp, oriented_null_direction, resolve)
+from crosshead_model.redundancy_resolution import (
+    antibacklash_for_all_forces_lp,
+    antibacklash_interval,
+    antibacklash_lp,
+    antibacklash_margin,
+    check_sign_pattern,
+    min_peak_lp,
+    oriented_null_direction,
+    resolve,
+)
 
 RNG = np.random.default_rng(4)
 GEOMETRY = load_robot().geometry

@@ -10,6 +10,7 @@ the controller passes each result on, and its tallies are the sums of the result
 import numpy as np
 import pytest
 import scipy.linalg
+from controller_helpers import circle_trajectory
 
 from crosshead_controller.controller import Controller, ControllerSettings
 from crosshead_controller.settings import make_strategy
@@ -20,8 +21,6 @@ from crosshead_model.plant import load_plant
 from crosshead_model.redundancy_resolution import RESOLUTION_METHODS
 from crosshead_model.trajectory import Trajectory
 from crosshead_sim.plant_simulator import PlantSimulator
-
-from controller_helpers import circle_trajectory
 
 MODEL = load_robot()
 CLASSICAL = ["pid_joint", "pid_joint_projected", "pid_cartesian", "pd_computed_torque", "idc", "smc"]

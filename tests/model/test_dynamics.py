@@ -5,8 +5,16 @@ import dataclasses
 import numpy as np
 import pytest
 
-from crosshead_model import (dynamics_terms, forward_dynamics, friction, inverse_dynamics, jacobian,
-                             kinetic_energy, load_robot, null_space_direction)
+from crosshead_model import (
+    dynamics_terms,
+    forward_dynamics,
+    friction,
+    inverse_dynamics,
+    jacobian,
+    kinetic_energy,
+    load_robot,
+    null_space_direction,
+)
 from crosshead_model.dae import body_state, constraint_residual, forward_dynamics_dae, mass_diagonal
 from crosshead_model.dynamics import gravity_potential
 from crosshead_model.plant import PlantSpec, perfect_plant

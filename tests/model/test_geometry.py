@@ -3,8 +3,7 @@ import numpy as np
 import pytest
 import yaml
 
-from crosshead_model import (GEOMETRY_FIELDS, Geometry, GeometryError, datum_indices, load_robot,
-                             save_robot)
+from crosshead_model import GEOMETRY_FIELDS, Geometry, GeometryError, datum_indices, load_robot, save_robot
 
 
 def test_default_robot_is_design_section_4():
@@ -62,8 +61,10 @@ def _write(tmp_path, mutate):
 
 @pytest.mark.parametrize("mutate, message", [
     (lambda d: d["geometry"].__setitem__("base_x", [0.1, 0.2, 0.3]), "geometry.base_x must have 4 entries, got 3"),
-    (lambda d: d["geometry"].__setitem__("outer_length", [0.3, 0.0, 0.3, 0.3]), "geometry.outer_length must be positive"),
-    (lambda d: d["geometry"].__setitem__("inner_length", [0.3, -1, 0.3, 0.3]), "geometry.inner_length must be positive"),
+    (lambda d: d["geometry"].__setitem__("outer_length", [0.3, 0.0, 0.3, 0.3]),
+     "geometry.outer_length must be positive"),
+    (lambda d: d["geometry"].__setitem__("inner_length", [0.3, -1, 0.3, 0.3]),
+     "geometry.inner_length must be positive"),
     (lambda d: d["geometry"].__setitem__("colour", "red"), "unknown key geometry.colour"),
     (lambda d: d.__setitem__("extras", 1), "unknown key robot.extras"),
     (lambda d: d["geometry"].__setitem__("elbow", [1, 0, 1, 1]), "geometry.elbow must be \\+1 or -1"),

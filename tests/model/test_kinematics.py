@@ -3,8 +3,16 @@ symmetry of the layout, and the design's conditioning claim."""
 import numpy as np
 import pytest
 
-from crosshead_model import (UnreachablePoseError, drive_angles, forward_kinematics, inverse_kinematics,
-                             jacobian, jacobian_dot, load_robot, velocity_from_drive_rates)
+from crosshead_model import (
+    UnreachablePoseError,
+    drive_angles,
+    forward_kinematics,
+    inverse_kinematics,
+    jacobian,
+    jacobian_dot,
+    load_robot,
+    velocity_from_drive_rates,
+)
 from crosshead_model.plant import generate_plant
 
 GEOM = load_robot().geometry

@@ -2,8 +2,7 @@
 import numpy as np
 import pytest
 
-from crosshead_model import (internal_torque, jacobian, load_robot, min_norm_torques, null_space_direction,
-                             projector)
+from crosshead_model import internal_torque, jacobian, load_robot, min_norm_torques, null_space_direction, projector
 from crosshead_model.workspace import pose_conditioning, workspace_map
 
 GEOM = load_robot().geometry

@@ -7,13 +7,13 @@ import dataclasses
 
 import numpy as np
 import pytest
+from dae_torques import dae_torques
 
 from crosshead_model.dynamics import inverse_dynamics_batch
 from crosshead_model.geometry import load_robot
 from crosshead_planner.errors import PlanningError
 from crosshead_planner.planner import PlannerSettings, plan_path
 from crosshead_planner.scenarios import get_scenario, scenario_names
-from dae_torques import dae_torques
 
 TOL = 1e-6          # relative tolerance on limits at the knots (rounding only)
 TORQUE_RTOL = 1e-9  # planner's torque figures against the DAE's (see _independent_peak)

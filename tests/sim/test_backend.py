@@ -7,8 +7,16 @@ import pytest
 from crosshead_model import kernels
 from crosshead_model.plant import DriveFault, generate_plant, load_plant
 from crosshead_sim import backend as backend_mod
-from crosshead_sim.backend import (BACKENDS, BackendError, BackendSettings, DriveBackend, SimulatedBackend,
-                                   backend_class, make_backend, register_backend)
+from crosshead_sim.backend import (
+    BACKENDS,
+    BackendError,
+    BackendSettings,
+    DriveBackend,
+    SimulatedBackend,
+    backend_class,
+    make_backend,
+    register_backend,
+)
 from crosshead_sim.plant_simulator import PlantError, PlantSimulator
 
 PERIOD = 0.002

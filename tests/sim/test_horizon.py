@@ -11,11 +11,10 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Header
 
-import ros_helpers
-from ros_helpers import executor_for, spin_until
 from crosshead_ros.conversions import stamp_to_ns
 from crosshead_sim.lockstep import HorizonGate
 from crosshead_sim.sim_node import SimNode
+from ros_helpers import executor_for, spin_until
 
 TS_NS = 2_000_000
 NAMES = ["drive_1", "drive_2", "drive_3", "drive_4"]

@@ -4,9 +4,9 @@ import math
 import numpy as np
 import pytest
 
-from crosshead_sim import settings as cfg
 from crosshead_ros.conversions import format_stamp, ns_to_stamp, stamp_to_ns
 from crosshead_ros.throttle import Throttle
+from crosshead_sim import settings as cfg
 from crosshead_sim.lockstep import CommandError, CommandParser, GateAction, LockstepGate, RingStats, Watchdog
 
 NAMES = ["drive_1", "drive_2", "drive_3", "drive_4"]

@@ -4,17 +4,16 @@ and error processing with zero torque first."""
 import time
 
 import numpy as np
-import pytest
-from lifecycle_msgs.msg import State, Transition
+from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetAvailableStates, GetState
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
-from ros_helpers import executor_for, spin_until
 from crosshead_ros.conversions import stamp_to_ns
 from crosshead_sim.sim_node import FAULTED, INACTIVE, RUNNING, SimNode
+from ros_helpers import executor_for, spin_until
 
 NAMES = ["drive_1", "drive_2", "drive_3", "drive_4"]
 

@@ -1,18 +1,18 @@
 """The sim node in-process: topics on sim time, the lockstep protocol, bad input, free-run watchdog,
-parameters, reset and faults. Each test has its own rclpy Context on a domain of its own (ros_helpers.next_domain_id)."""
-from pathlib import Path
+parameters, reset and faults. Each test has its own rclpy Context on a domain of its own
+(ros_helpers.next_domain_id)."""
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
-from rclpy.node import Node
-from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.srv import SetParameters
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -21,12 +21,12 @@ from visualization_msgs.msg import MarkerArray
 
 import crosshead_sim
 import ros_helpers
-from ros_helpers import executor_for, spin_until
 from crosshead_model.plant import load_plant
 from crosshead_ros.conversions import stamp_to_ns
 from crosshead_sim.plant_simulator import PlantSimulator
 from crosshead_sim.sim_node import FAULTED, FINISHED, RUNNING, SimNode, StartupError
 from crosshead_sim.torque_driver import TorqueDriver
+from ros_helpers import executor_for, spin_until
 
 TS_NS = 2_000_000
 NAMES = ["drive_1", "drive_2", "drive_3", "drive_4"]
@@ -378,6 +378,7 @@ def test_invalid_start_up_parameters_name_the_field(ctx, params, field, text):
 
 def test_the_default_parameters_file_matches_the_declared_defaults(ctx, tmp_path):
     import yaml
+
     from crosshead_sim import settings as cfg
     path = Path(crosshead_sim.__file__).parent / "config" / "sim_node.yaml"
     values = yaml.safe_load(path.read_text())["/**/sim_node"]["ros__parameters"]

@@ -10,21 +10,22 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from ros_helpers import executor_for, spin_until
 from crosshead_model.plant import load_plant
-from crosshead_sim import settings as cfg
 from crosshead_ros.conversions import stamp_to_ns
+from crosshead_sim import settings as cfg
 from crosshead_sim.lockstep import DROP_REASONS, MAX_ABS_TORQUE, CommandError, CommandParser
 from crosshead_sim.plant_simulator import PlantSimulator
 from crosshead_sim.sim_node import RUNNING, SimNode, StartupError
 from crosshead_sim.torque_driver import TorqueDriver
+from ros_helpers import executor_for, spin_until
 
 NAMES = ("drive_1", "drive_2", "drive_3", "drive_4")
 TS_NS = 2_000_000
@@ -256,7 +257,7 @@ def test_reset_called_over_and_over_during_motion_leaves_a_consistent_lockstep(r
     # after the last reset the loop is the plant's from rest at the initial pose, driven by
     # exactly the answers the sim took
     states = {}
-    for stamp, pos, vel, eff in driver.states:
+    for stamp, pos, _vel, _eff in driver.states:
         states.setdefault(stamp, pos)
     sent = dict(zip(driver.answered, driver.sent))
     ref = PlantSimulator(load_plant(), period=0.002, initial_pose=pose0)

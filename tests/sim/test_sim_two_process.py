@@ -16,11 +16,11 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_srvs.srv import Trigger
 
 import ros_helpers
-from ros_helpers import executor_for, spin_until
 from crosshead_model.plant import load_plant
 from crosshead_ros.conversions import stamp_to_ns
 from crosshead_sim.plant_simulator import PlantSimulator
 from crosshead_sim.torque_driver import TorqueDriver
+from ros_helpers import executor_for, spin_until
 
 ROOT = Path(__file__).resolve().parents[2]
 TS_NS = 2_000_000

@@ -29,14 +29,12 @@ import fcntl
 import os
 import threading
 import time
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
 
 import yaml
 
-from crosshead_bringup.message_definitions import (full_message_definition,
-                                                    normalise_type_name,
-                                                    type_description_hash)
+from crosshead_bringup.message_definitions import full_message_definition, normalise_type_name, type_description_hash
 
 #: rosbag2 metadata version that ROS 2 Jazzy writes.
 METADATA_VERSION = 9
@@ -130,7 +128,7 @@ class OfferedQos:
         }
 
     @classmethod
-    def from_rosbag2(cls, item: Mapping) -> 'OfferedQos':
+    def from_rosbag2(cls, item: Mapping) -> OfferedQos:
         """Build a profile from a rosbag2 map (v9 names or the integers of v8 and older).
 
         Raises:
@@ -459,7 +457,7 @@ class BagWriter:
             self._file.close()
             self._write_metadata(final=True)
 
-    def __enter__(self) -> 'BagWriter':
+    def __enter__(self) -> BagWriter:
         return self
 
     def __exit__(self, *exc) -> None:

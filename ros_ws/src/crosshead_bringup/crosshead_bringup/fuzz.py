@@ -20,8 +20,8 @@ from __future__ import annotations
 import math
 import random
 from collections import Counter
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Callable, Iterator
 
 from builtin_interfaces.msg import Duration, Time
 from geometry_msgs.msg import PoseStamped
@@ -211,7 +211,8 @@ def _value(kind: int, value) -> ParameterValue:
     return v
 
 
-def bad_parameter_values(descriptor: ParameterDescriptor, current: ParameterValue) -> Iterator[tuple[str, ParameterValue]]:
+def bad_parameter_values(descriptor: ParameterDescriptor,
+                         current: ParameterValue) -> Iterator[tuple[str, ParameterValue]]:
     """Values a parameter must refuse: another type, and values outside its declared range.
 
     Only values that are invalid whatever the node's own rules are made: for a parameter
@@ -292,8 +293,8 @@ class SuiteFuzzer:
 
     def __init__(self, node, *, seed: int = 0, large_points: int = 100_000, large_poses: int = 10_000,
                  namespace: str = NAMESPACE):
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from rcl_interfaces.srv import DescribeParameters, ListParameters, SetParameters, SetParametersAtomically
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from std_srvs.srv import Trigger
 
         self.node = node

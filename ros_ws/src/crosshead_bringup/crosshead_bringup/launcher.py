@@ -19,9 +19,9 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 #: Fast DDS derives its ports from the domain id; keep within the range valid on Linux.
 DOMAIN_ID_RANGE = (0, 101)

@@ -11,7 +11,6 @@ import signal
 import sys
 import time
 import traceback
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -131,7 +130,7 @@ class StopSignals:
         self.signum: int | None = None
         self._previous: dict = {}
 
-    def __enter__(self) -> "StopSignals":
+    def __enter__(self) -> StopSignals:
         self._previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         return self
 
@@ -245,8 +244,8 @@ def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain:
         return _supervise(sup, nodes, params_file, duration, domain, _Progress(duration), stop)
 
 
-def _start_and_watch(sup: Supervisor, nodes, params_file: Path, duration: float, monitor: "_ClockMonitor",
-                     progress: "_Progress", stop: StopSignals) -> None:
+def _start_and_watch(sup: Supervisor, nodes, params_file: Path, duration: float, monitor: _ClockMonitor,
+                     progress: _Progress, stop: StopSignals) -> None:
     """Start the nodes in order and watch them until the sim has ended the run (and the
     calibration has made its final estimate). Raises ChildDied, RunStopped or RunError."""
     managed = {name: LifecycleClient(monitor.node, f"{NAMESPACE}/{name}", monitor.spin)
@@ -293,7 +292,7 @@ def _transition(sup: Supervisor, client: LifecycleClient, name: str, transition:
         raise RunError(f"{exc}; its last output:\n{sup.tail(name)}\n(full log: {sup.get(name).log_path})") from None
 
 
-def _supervise(sup: Supervisor, nodes, params_file: Path, duration: float, domain: int, progress: "_Progress",
+def _supervise(sup: Supervisor, nodes, params_file: Path, duration: float, domain: int, progress: _Progress,
                stop: StopSignals) -> RunOutcome:
     """Run the suite; whatever happens, stop every child and say how the run ended."""
     monitor = None
@@ -353,13 +352,13 @@ def _stop_in_order(sup: Supervisor) -> int | None:
     return code
 
 
-def _wait_for_final_calibration(sup: Supervisor, monitor: "_ClockMonitor", timeout: float = 30.0) -> None:
+def _wait_for_final_calibration(sup: Supervisor, monitor: _ClockMonitor, timeout: float = 30.0) -> None:
     """After the last state: give the calibration node the time to take every sample and
     publish its final estimate (it says so on /diagnostics) before the recorder closes."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and not monitor.calibration_final:
         monitor.spin(0.05)
-        for name, code in sup.exited():
+        for name, _ in sup.exited():
             if name == "calibration_node":
                 return      # gone already: nothing more to wait for (its exit is reported later)
     if not monitor.calibration_final:
@@ -367,7 +366,7 @@ def _wait_for_final_calibration(sup: Supervisor, monitor: "_ClockMonitor", timeo
               file=sys.stderr)
 
 
-def _wait_until_ready(sup: Supervisor, monitor: "_ClockMonitor", subscribers: int, timeout: float = 60.0) -> None:
+def _wait_until_ready(sup: Supervisor, monitor: _ClockMonitor, subscribers: int, timeout: float = 60.0) -> None:
     """Wait until the planner publishes the trajectory and enough nodes subscribe to it."""
     topic = f"{NAMESPACE}/trajectory"
     deadline = time.monotonic() + timeout

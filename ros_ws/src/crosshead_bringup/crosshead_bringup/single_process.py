@@ -12,8 +12,16 @@ import time
 import traceback
 
 from .launcher import NodeSpec, private_domain_id
-from .run import (EXIT_FAILED, EXIT_SIGINT, EXIT_SIGTERM, RunOutcome, RunStopped, StopSignals, _Progress,
-                  is_final_calibration_status)
+from .run import (
+    EXIT_FAILED,
+    EXIT_SIGINT,
+    EXIT_SIGTERM,
+    RunOutcome,
+    RunStopped,
+    StopSignals,
+    _Progress,
+    is_final_calibration_status,
+)
 from .suite import MANAGED_NODES, NAMESPACE
 
 _CLASSES = {
