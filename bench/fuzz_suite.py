@@ -42,7 +42,8 @@ def main() -> int:
         print(f"| service {name} | | {result.counts.service_calls[name]} calls |")
     for name in PARAMETER_NODES:
         print(f"| parameters of {name} | {name} | {result.counts.parameter_sets[name]} sets, "
-              f"{result.counts.parameter_accepted[name]} accepted |")
+              f"{result.counts.parameter_accepted[name]} accepted, "
+              f"{result.counts.parameter_unanswered[name]} unanswered |")
     print("\n| fuzzing step | silent afterwards |")
     print("| --- | --- |")
     for step, silent in result.silent_after.items():

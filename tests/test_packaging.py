@@ -27,9 +27,10 @@ import suite_packages
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# ROS package name -> folder (DESIGN §2).
+# ROS package name -> folder (DESIGN §2, plus crosshead_ros: the node plumbing every node shares).
 FOLDERS = {
     'crosshead_model': 'crosshead_model',
+    'crosshead_ros': 'crosshead_ros',
     'crosshead_sim': 'sim_node',
     'crosshead_planner': 'planner_node',
     'crosshead_controller': 'controller_node',
@@ -39,6 +40,7 @@ FOLDERS = {
 # Executables per package and their entry points (DESIGN §2).
 EXECUTABLES = {
     'crosshead_model': {},
+    'crosshead_ros': {},
     'crosshead_sim': {'sim_node': 'crosshead_sim.sim_node:main'},
     'crosshead_planner': {'planner_node': 'crosshead_planner.planner_node:main'},
     'crosshead_controller': {'controller_node': 'crosshead_controller.controller_node:main'},
@@ -215,10 +217,13 @@ def test_layering_model_is_ros_free_and_nodes_do_not_import_each_other(pkg):
     if pkg == 'crosshead_model':
         assert 'rclpy' not in imports, 'crosshead_model must not import rclpy'
         assert not imports & suite, 'crosshead_model must not import other suite packages'
-    elif pkg in NODE_PACKAGES:
+    elif pkg == 'crosshead_ros':
         assert not imports & (suite - {'crosshead_model'}), (
+            f'crosshead_ros imports {sorted(imports & suite)}; the node plumbing knows no node')
+    elif pkg in NODE_PACKAGES:
+        assert not imports & (suite - {'crosshead_model', 'crosshead_ros'}), (
             f'{pkg} imports {sorted(imports & suite)}; a node package may only use '
-            'crosshead_model (only crosshead_bringup knows them all)')
+            'crosshead_model and crosshead_ros (only crosshead_bringup knows them all)')
 
 
 @pytest.fixture(scope='module')

@@ -20,6 +20,7 @@ def test_every_node_survives_bursts_of_malformed_input(tmp_path):
     for name in PARAMETER_NODES:
         assert result.counts.parameter_sets[name] > 20, name
     assert not result.counts.accepted_details, result.counts.accepted_details
+    assert not +result.counts.parameter_unanswered, result.counts.parameter_unanswered   # each set was refused
     assert len(result.statuses) >= len(PARAMETER_NODES), result.statuses
     assert not result.not_taken, f"the run ended before these steps: {result.not_taken}"
     assert not any(result.silent_after.values()), result.silent_after     # and every node lived on

@@ -260,6 +260,7 @@ class FuzzCounts:
     messages: Counter = field(default_factory=Counter)
     parameter_sets: Counter = field(default_factory=Counter)
     parameter_accepted: Counter = field(default_factory=Counter)
+    parameter_unanswered: Counter = field(default_factory=Counter)
     service_calls: Counter = field(default_factory=Counter)
     accepted_details: list = field(default_factory=list)
 
@@ -359,9 +360,13 @@ class SuiteFuzzer:
             spin(0.01)
         return future.result() if future.done() else None
 
-    def fuzz_parameters(self, node_name: str, spin: Callable[[float], None], *, batches: int = 5) -> None:
+    def fuzz_parameters(self, node_name: str, spin: Callable[[float], None], *, batches: int = 5,
+                        timeout: float = 20.0) -> None:
         """Every declared parameter of one node set to each bad value alone, then random
-        batches of them atomically; anything accepted is recorded in ``counts``."""
+        batches of them atomically; anything accepted is recorded in ``counts``.
+
+        The sets go out at once and their answers are collected together, so that fuzzing a
+        node takes about as long as its slowest answer, not the sum of them all."""
         T = self._types
         listed = self._call(node_name, "list", T["list"].Request(), spin)
         if listed is None:
@@ -370,27 +375,52 @@ class SuiteFuzzer:
         described = self._call(node_name, "describe", T["describe"].Request(names=names), spin)
         if described is None:
             return
-        candidates: list[ParameterMsg] = []
-        for name, descriptor in zip(names, described.descriptors):
-            # one at a time: a parameter declared without a value makes a whole get call fail
-            got = self._call(node_name, "get", T["get"].Request(names=[name]), spin)
-            value = got.values[0] if got is not None and got.values else ParameterValue(type=descriptor.type)
-            for label, bad in bad_parameter_values(descriptor, value):
-                candidates.append(ParameterMsg(name=name, value=bad))
-                answer = self._call(node_name, "set", T["set"].Request(parameters=[candidates[-1]]), spin)
-                self.counts.parameter_sets[node_name] += 1
-                if answer is not None and answer.results and answer.results[0].successful:
-                    self.counts.parameter_accepted[node_name] += 1
-                    self.counts.accepted_details.append(f"{node_name} {name} = {label}")
-        for _ in range(batches):
-            if not candidates:
-                break
-            batch = self.rng.sample(candidates, min(len(candidates), self.rng.randint(2, 6)))
-            answer = self._call(node_name, "atomic", T["atomic"].Request(parameters=batch), spin)
+        # one get per name: a parameter declared without a value makes a whole get call fail
+        gets = self._calls(node_name, "get", [T["get"].Request(names=[name]) for name in names], spin, timeout)
+        candidates: list[tuple[str, ParameterMsg]] = []
+        for name, descriptor, answer in zip(names, described.descriptors, gets):
+            value = answer.values[0] if answer is not None and answer.values else ParameterValue(type=descriptor.type)
+            candidates += [(f"{name} = {label}", ParameterMsg(name=name, value=bad))
+                           for label, bad in bad_parameter_values(descriptor, value)]
+        singles = self._calls(node_name, "set", [T["set"].Request(parameters=[p]) for _, p in candidates],
+                              spin, timeout)
+        batches_sent = [self.rng.sample(candidates, min(len(candidates), self.rng.randint(2, 6)))
+                        for _ in range(batches if candidates else 0)]
+        atomic = self._calls(node_name, "atomic", [T["atomic"].Request(parameters=[p for _, p in batch])
+                                                   for batch in batches_sent], spin, timeout)
+        labels = [label for label, _ in candidates] + [f"batch {[p.name for _, p in b]}" for b in batches_sent]
+        for label, answer in zip(labels, singles + atomic):
             self.counts.parameter_sets[node_name] += 1
-            if answer is not None and answer.result.successful:
+            if answer is None:
+                self.counts.parameter_unanswered[node_name] += 1
+            accepted = answer is not None and (answer.result.successful if hasattr(answer, "result")
+                                               else bool(answer.results) and answer.results[0].successful)
+            if accepted:
                 self.counts.parameter_accepted[node_name] += 1
-                self.counts.accepted_details.append(f"{node_name} batch {[p.name for p in batch]}")
+                self.counts.accepted_details.append(f"{node_name} {label}")
+
+    #: Requests in flight at once: a service's request queue keeps 10 (the default QoS), and
+    #: any beyond that would be lost unanswered.
+    IN_FLIGHT = 8
+
+    def _calls(self, node_name: str, which: str, requests: list, spin, timeout: float) -> list:
+        """Send the requests, at most IN_FLIGHT at a time; their answers (None: none came)."""
+        import time
+        client = self._param_clients[node_name][which]
+        if not client.service_is_ready():
+            return [None] * len(requests)
+        answers: list = [None] * len(requests)
+        pending: dict[int, object] = {}
+        nxt = 0
+        deadline = time.monotonic() + timeout
+        while (nxt < len(requests) or pending) and time.monotonic() < deadline:
+            while nxt < len(requests) and len(pending) < self.IN_FLIGHT:
+                pending[nxt] = client.call_async(requests[nxt])
+                nxt += 1
+            spin(0.005)
+            for k in [k for k, f in pending.items() if f.done()]:
+                answers[k] = pending.pop(k).result()
+        return answers
 
 
 # -- a whole run under fuzzing --------------------------------------------------------------------
