@@ -28,37 +28,56 @@ class LifecycleError(RuntimeError):
     """A transition was refused, failed or timed out; the message names the node and the step."""
 
 
+#: The state each transition leads to.
+GOALS = {"configure": "inactive", "cleanup": "unconfigured", "activate": "active", "deactivate": "inactive",
+         "shutdown": "finalized"}
+
+
 class LifecycleClient:
     """One managed node's lifecycle services, called from a bringup node.
+
+    A service answer can be lost while discovery is still under way (the server does not yet
+    know the client's reader: Fast DDS then drops the response), so a call that goes
+    unanswered for ``retry_after`` seconds is followed by a look at the node's state: if the
+    transition has happened, that is the answer; if not, the request goes out again.
 
     Args:
         node: the bringup's rclpy node.
         target: the managed node's name as a service prefix, e.g. "/crosshead/sim_node".
         spin: spins the bringup's executor for the given seconds (answers arrive through it).
+        retry_after: how long one request waits for its answer [s].
     """
 
-    def __init__(self, node, target: str, spin: Callable[[float], None]):
+    def __init__(self, node, target: str, spin: Callable[[float], None], retry_after: float = 2.0):
         self.target = target.rstrip("/")
         self._spin = spin
+        self._retry_after = retry_after
         self._change = node.create_client(ChangeState, f"{self.target}/change_state")
         self._get = node.create_client(GetState, f"{self.target}/get_state")
 
-    def _call(self, client, request, timeout: float, what: str):
-        deadline = time.monotonic() + timeout
+    def _call_once(self, client, request, deadline: float, what: str):
+        """The answer to one request, or None when none came within retry_after."""
         while not client.service_is_ready():
             if time.monotonic() > deadline:
-                raise LifecycleError(f"{self.target}: no {client.srv_name} service within {timeout:.0f} s ({what})")
+                raise LifecycleError(f"{self.target}: no {client.srv_name} service ({what})")
             self._spin(0.05)
         future = client.call_async(request)
-        while not future.done():
-            if time.monotonic() > deadline:
-                raise LifecycleError(f"{self.target}: {what} did not answer within {timeout:.0f} s")
+        until = min(deadline, time.monotonic() + self._retry_after)
+        while not future.done() and time.monotonic() < until:
             self._spin(0.02)
+        if not future.done():
+            future.cancel()
+            return None
         return future.result()
 
     def state(self, timeout: float = 10.0) -> str:
         """The node's current state label (unconfigured, inactive, active, finalized)."""
-        return self._call(self._get, GetState.Request(), timeout, "get_state").current_state.label
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            answer = self._call_once(self._get, GetState.Request(), deadline, "get_state")
+            if answer is not None:
+                return answer.current_state.label
+        raise LifecycleError(f"{self.target}: get_state did not answer within {timeout:.0f} s")
 
     def change(self, transition: str, timeout: float = 60.0) -> None:
         """Take one transition ("configure", "activate", "deactivate", "cleanup", "shutdown").
@@ -67,9 +86,18 @@ class LifecycleClient:
             LifecycleError: the node refused or failed it (it says why in its log and
                 /diagnostics), or it did not answer in time.
         """
+        deadline = time.monotonic() + timeout
         request = ChangeState.Request(transition=Transition(id=TRANSITIONS[transition]))
-        if not self._call(self._change, request, timeout, transition).success:
-            raise LifecycleError(f"{self.target}: {transition} failed (now {self.state()}); see its log")
+        while time.monotonic() < deadline:
+            answer = self._call_once(self._change, request, deadline, transition)
+            if answer is not None and answer.success:
+                return
+            state = self.state(timeout=max(1.0, deadline - time.monotonic()))
+            if state == GOALS[transition]:
+                return                  # done; only its answer was lost
+            if answer is not None:
+                raise LifecycleError(f"{self.target}: {transition} failed (now {state}); see its log")
+        raise LifecycleError(f"{self.target}: {transition} did not answer within {timeout:.0f} s")
 
 
 def refuse_impossible_transitions(node) -> None:

@@ -50,6 +50,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   read_only=True),
     ParameterSpec("duration", 0.0, "stop after this sim time and exit 0 [s]; 0 = run until stopped",
                   0.0, 1e7),
+    ParameterSpec("clock_period", 0.0, "least sim time between two /clock messages [s]; 0 = every step. "
+                  "Each node on sim time handles every /clock message, so a suite of many nodes runs "
+                  "faster with a coarser clock (crosshead run: 0.02)", 0.0, 1.0, True),
     ParameterSpec("publish_markers", True, "publish robot_markers (arms, joints, platform)"),
     ParameterSpec("marker_rate", 30.0, "robot_markers rate in sim time [Hz]", 0.1, 1000.0),
     ParameterSpec("diagnostics_period", 1.0, "/diagnostics period in wall time [s]", 0.05, 3600.0),

@@ -146,6 +146,8 @@ class SimNode(NamedRefusals, LifecycleNode):
         self._messages = StateMessages(self.parser.names)
         self._markers = RobotMarkers()
         self._next_marker_ns = 0
+        self._next_clock_ns = 0
+        self._clock_period_ns = int(round(self.values["clock_period"] * 1e9))
         self._publish_time = 0.0
         self._diag_wall = time.monotonic()
         self._diag_step = 0
@@ -435,7 +437,11 @@ class SimNode(NamedRefusals, LifecycleNode):
         truth = self.backend.ground_truth()
         msgs = self._messages
         msgs.fill(t_ns, positions, velocities, efforts, None if truth is None else truth[0])
-        self.pub_clock.publish(msgs.clock)
+        if t_ns >= self._next_clock_ns:
+            # every subscriber of /clock (each node on sim time) pays for each one: at most
+            # one every clock_period of sim time
+            self._next_clock_ns = t_ns + self._clock_period_ns
+            self.pub_clock.publish(msgs.clock)
         if truth is not None:
             self.pub_pose.publish(msgs.pose)
         if self.values["publish_markers"] and t_ns >= self._next_marker_ns:

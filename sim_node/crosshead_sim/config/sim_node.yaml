@@ -17,6 +17,7 @@
     initial_pose: [0.0, 0.0, 0.0]   # [x m, y m, psi rad]; also where reset returns to
     backend: simulated         # drive backend (crosshead_sim.backend.BACKENDS)
     duration: 0.0              # stop after this sim time and exit 0 [s]; 0 = run until stopped
+    clock_period: 0.0          # least sim time between /clock messages [s]; 0 = every step
     publish_markers: true      # robot_markers for Foxglove / RViz
     marker_rate: 30.0          # robot_markers rate in sim time [Hz]
     diagnostics_period: 1.0    # /diagnostics period in wall time [s]

@@ -88,7 +88,10 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
     model = {"robot_file": robot_file} if robot_file else {}
     controller = {**common, **model, "strategy": strategy, "period": settings.period, "autostart": False}
     controller.update(settings.controller if strategy == settings.strategy else {})
+    # /clock at 50 Hz of sim time: every node on sim time handles each one (at every step,
+    # they cost the loop a third of its speed)
     sim = {**common, "autostart": False, "mode": "lockstep", "period": settings.period, "seed": seed,
+           "clock_period": 0.02,
            "plant_file": plant_file, "duration": duration,
            # the first state waits for the controller, the recorder and the calibration
            "wait_for_subscribers": 3 if calibration else 2}
