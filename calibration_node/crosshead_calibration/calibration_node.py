@@ -39,7 +39,6 @@ from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -63,8 +62,10 @@ NODE_NAME = "calibration_node"
 ESTIMATE_DEPTH = 100
 #: Longest wait at shutdown for the last estimate and status to be acknowledged [s].
 FLUSH_TIMEOUT = 3.0
-#: How often unreachable targets are retried and finished solves looked for [s wall].
-RETRY_PERIOD = 0.2
+#: How often finished solves are taken up and unreachable targets retried [s wall] (a timer
+#: rather than a guard condition woken by the worker: rclpy's events executor takes no guard
+#: conditions, and a finished solve is also taken up with the next message).
+RETRY_PERIOD = 0.02
 
 
 class CalibrationNode(NamedRefusals, Node):
@@ -95,10 +96,9 @@ class CalibrationNode(NamedRefusals, Node):
         # clients are made at start so that they are discovered before the first estimate is adopted
         self._target_clients: dict[str, rclpy.client.Client] = {}
         self._update_clients()
-        self._results_ready = self.create_guard_condition(self.guard.wrap(self._on_solved))
         self.session = CalibrationSession(
             v, model, runner=concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibration"),
-            is_available=self._target_ready, on_solved=self._wake, log=self.get_logger())
+            is_available=self._target_ready, log=self.get_logger())
 
         self.add_on_set_parameters_callback(self.guard.wrap(self._on_set_parameters, failed_parameters))
         self.add_post_set_parameters_callback(self.guard.wrap(self._after_set_parameters))
@@ -185,13 +185,6 @@ class CalibrationNode(NamedRefusals, Node):
         self.session.lost(int(getattr(info, "total_count_change", 1)))
 
     # -- solves ------------------------------------------------------------------------------------
-    def _wake(self) -> None:
-        """From the worker thread: a solve finished."""
-        try:
-            self._results_ready.trigger()
-        except Exception:               # the node is being destroyed: nothing left to wake
-            pass
-
     def _on_solved(self) -> None:
         self._act(self.session.poll())
 
@@ -282,10 +275,8 @@ def main(args=None) -> int:
     solve if none came yet). Exit code 0, or 2 when it cannot start (the message names the
     parameter).
 
-    The executor is the SingleThreadedExecutor: the events executor of rclpy 7.1 does not
-    take the guard condition that wakes the node when a solve finished.
     """
-    return run_node(CalibrationNode, NODE_NAME, args, executor_factory=SingleThreadedExecutor)
+    return run_node(CalibrationNode, NODE_NAME, args)
 
 
 if __name__ == "__main__":

@@ -79,8 +79,23 @@ class LifecycleClient:
                 return answer.current_state.label
         raise LifecycleError(f"{self.target}: get_state did not answer within {timeout:.0f} s")
 
-    def change(self, transition: str, timeout: float = 60.0) -> None:
+    def ready(self) -> bool:
+        """Are the node's lifecycle services up?"""
+        return self._change.service_is_ready() and self._get.service_is_ready()
+
+    def send(self, transition: str):
+        """Send a transition request without waiting: its future, or None while the service
+        is not up yet (``change`` then waits for it)."""
+        if not self._change.service_is_ready():
+            return None
+        return self._change.call_async(ChangeState.Request(transition=Transition(id=TRANSITIONS[transition])))
+
+    def change(self, transition: str, timeout: float = 60.0, *, sent=None) -> None:
         """Take one transition ("configure", "activate", "deactivate", "cleanup", "shutdown").
+
+        Args:
+            sent: the future of a request already sent with ``send`` (several nodes can then
+                take their transitions at the same time).
 
         Raises:
             LifecycleError: the node refused or failed it (it says why in its log and
@@ -89,7 +104,13 @@ class LifecycleClient:
         deadline = time.monotonic() + timeout
         request = ChangeState.Request(transition=Transition(id=TRANSITIONS[transition]))
         while time.monotonic() < deadline:
-            answer = self._call_once(self._change, request, deadline, transition)
+            if sent is not None:        # a request already out (``send``): its answer first
+                until = time.monotonic() + self._retry_after
+                while not sent.done() and time.monotonic() < until:
+                    self._spin(0.02)
+                answer, sent = (sent.result() if sent.done() else None), None
+            else:
+                answer = self._call_once(self._change, request, deadline, transition)
             if answer is not None and answer.success:
                 return
             state = self.state(timeout=max(1.0, deadline - time.monotonic()))

@@ -571,7 +571,7 @@ def record(topics: Sequence[str] = (), output='', *, context=None,
             rclpy.try_shutdown(context=context)
 
 
-def drain(executor, node: RecorderNode, *, quiet: float = 0.3, limit: float = 30.0) -> None:
+def drain(executor, node: RecorderNode, *, quiet: float = 0.1, limit: float = 30.0) -> None:
     """Keep writing what is already queued after a stop request.
 
     A recorder never holds the loop up, so it may lag the run by many messages when the

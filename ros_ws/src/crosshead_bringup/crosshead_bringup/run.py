@@ -246,21 +246,33 @@ def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain:
 
 def _start_and_watch(sup: Supervisor, nodes, params_file: Path, duration: float, monitor: _ClockMonitor,
                      progress: _Progress, stop: StopSignals) -> None:
-    """Start the nodes in order and watch them until the sim has ended the run (and the
-    calibration has made its final estimate). Raises ChildDied, RunStopped or RunError."""
-    managed = {name: LifecycleClient(monitor.node, f"{NAMESPACE}/{name}", monitor.spin)
+    """Start every node at once, configure the managed ones, wait until everyone is
+    connected, activate the controller and then the drive node, and watch them until the
+    sim has ended the run (and the calibration has made its final estimate).
+
+    Raises:
+        ChildDied, RunStopped or RunError.
+    """
+    managed = {name: LifecycleClient(monitor.node, f"{NAMESPACE}/{name}", monitor.spin, retry_after=0.5)
                for name in MANAGED_NODES if any(spec.name == name for spec in nodes)}
     for spec in nodes:
-        stop.check()
-        if spec.name == "sim_node":
-            # the sim starts the loop: first the controller (and the recorder) must hold
-            # the trajectory, or the controller would join a reference already under way
-            _wait_until_ready(sup, monitor, subscribers=2 if any(n.name == "recorder_node" for n in nodes) else 1)
         argv = find_executable(spec) + ["--ros-args", "-r", f"__ns:={NAMESPACE}", "-r",
                                         f"__node:={spec.name}", "--params-file", str(params_file)]
         sup.start(spec.name, argv)
-        if spec.name in managed:
-            _transition(sup, managed[spec.name], spec.name, "configure")
+    # configured together: the controller's warm-up and the drives' set-up overlap
+    deadline = time.monotonic() + 60.0
+    while not all(client.ready() for client in managed.values()) and time.monotonic() < deadline:
+        monitor.spin(0.05)
+        for name, code in sup.exited():
+            raise ChildDied(name, code)
+    sent = {name: client.send("configure") for name, client in managed.items()}
+    for name, client in managed.items():
+        stop.check()
+        _transition(sup, client, name, "configure", sent=sent[name])
+    # the sim starts the loop: first every node must be connected (the recorder to every
+    # stream, the controller and the recorder holding the latched trajectory), or a node
+    # would miss the start or join a reference already under way
+    _wait_until_connected(sup, monitor, [spec.name for spec in nodes])
     # the managed nodes' order: the controller answers before the drives are enabled
     for name in ("controller_node", "sim_node"):
         if name in managed:
@@ -281,10 +293,10 @@ def _start_and_watch(sup: Supervisor, nodes, params_file: Path, duration: float,
         _transition(sup, managed["controller_node"], "controller_node", "deactivate")
 
 
-def _transition(sup: Supervisor, client: LifecycleClient, name: str, transition: str) -> None:
+def _transition(sup: Supervisor, client: LifecycleClient, name: str, transition: str, sent=None) -> None:
     """One lifecycle transition of a managed child; a child that dies meanwhile is named."""
     try:
-        client.change(transition)
+        client.change(transition, sent=sent)
     except LifecycleError as exc:
         for died, code in sup.exited():
             if died == name:
@@ -366,20 +378,40 @@ def _wait_for_final_calibration(sup: Supervisor, monitor: _ClockMonitor, timeout
               file=sys.stderr)
 
 
-def _wait_until_ready(sup: Supervisor, monitor: _ClockMonitor, subscribers: int, timeout: float = 60.0) -> None:
-    """Wait until the planner publishes the trajectory and enough nodes subscribe to it."""
-    topic = f"{NAMESPACE}/trajectory"
+def _wait_until_connected(sup: Supervisor, monitor: _ClockMonitor, names: list[str], timeout: float = 60.0) -> None:
+    """Wait until every subscription the loop needs is matched: joint_states by the
+    controller, the calibration and the recorder; the recorder on every per-step stream and
+    /clock; the planner's latched trajectory by the controller and the recorder (then a
+    moment for it to arrive)."""
     deadline = time.monotonic() + timeout
+    missing = ["(nothing heard yet)"]
     while time.monotonic() < deadline:
         monitor.spin(0.05)
         for name, code in sup.exited():
             raise ChildDied(name, code)
-        node = monitor.node
-        if node.count_publishers(topic) >= 1 and node.count_subscribers(topic) >= subscribers:
-            monitor.spin(0.3)   # let the latched trajectory arrive
+        missing = unconnected(monitor.node, names)
+        if not missing:
+            monitor.spin(0.2)   # let the latched trajectory arrive
             return
-    raise RunError(f"the planner's {topic} did not reach {subscribers} subscriber(s) within {timeout:.0f} s; "
+    raise RunError(f"not every node connected within {timeout:.0f} s (waiting on {', '.join(missing)}); "
                    f"see the logs in {sup.log_dir}")
+
+
+def unconnected(node, names: list[str]) -> list[str]:
+    """The topics of the loop not yet matched by everyone who must read them, seen from
+    ``node``: joint_states (controller, calibration, recorder), drive_commands (sim,
+    recorder), the latched trajectory (its planner, the controller, the recorder), and for
+    the recorder every per-step stream and /clock."""
+    recorder = "recorder_node" in names
+    wanted = {f"{NAMESPACE}/trajectory": 1 + recorder,
+              f"{NAMESPACE}/joint_states": 1 + recorder + ("calibration_node" in names),
+              f"{NAMESPACE}/drive_commands": 1 + recorder}
+    if recorder:
+        wanted.update({f"{NAMESPACE}/ground_truth/pose": 1, f"{NAMESPACE}/estimated_pose": 1, "/clock": 1})
+    missing = [topic for topic, count in wanted.items() if node.count_subscribers(topic) < count]
+    if node.count_publishers(f"{NAMESPACE}/trajectory") < 1:
+        missing.append(f"{NAMESPACE}/trajectory (no planner yet)")
+    return missing
 
 
 def is_final_calibration_status(status) -> bool:

@@ -11,6 +11,8 @@ import sys
 import time
 import traceback
 
+from crosshead_ros.main import make_executor
+
 from .launcher import NodeSpec, private_domain_id
 from .run import (
     EXIT_FAILED,
@@ -21,6 +23,7 @@ from .run import (
     StopSignals,
     _Progress,
     is_final_calibration_status,
+    unconnected,
 )
 from .suite import MANAGED_NODES, NAMESPACE
 
@@ -41,14 +44,15 @@ def run_single_process(nodes: list[NodeSpec], params: dict[str, dict], duration:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.lifecycle import TransitionCallbackReturn
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
 
     context = Context()
     rclpy.init(context=context, domain_id=private_domain_id(), signal_handler_options=SignalHandlerOptions.NO)
-    executor = SingleThreadedExecutor(context=context)
+    # the events executor dispatches a callback in microseconds where the Python one spends
+    # about 100 us a spin: in one process with five nodes, that is the loop's speed
+    executor = make_executor(context)
     created = []
     outcome = RunOutcome()
     progress = _Progress(duration)
@@ -62,18 +66,26 @@ def run_single_process(nodes: list[NodeSpec], params: dict[str, dict], duration:
                 node = cls(context=context, namespace=NAMESPACE, parameter_overrides=overrides)
                 created.append(node)
                 executor.add_node(node)
-                # let discovery settle so the next node finds this one's latched topics
-                end = time.monotonic() + 0.3
-                while time.monotonic() < end:
-                    executor.spin_once(timeout_sec=0.05)
-                    stop.check()
             by_name = {spec.name: node for spec, node in zip(nodes, created)}
-            # configure the managed nodes, then activate the controller before the drives
-            for name, transition in [(n, "configure") for n in MANAGED_NODES] + \
-                                    [("controller_node", "activate"), ("sim_node", "activate")]:
-                if name in by_name and getattr(by_name[name], f"trigger_{transition}")() \
-                        != TransitionCallbackReturn.SUCCESS:
-                    raise RuntimeError(f"{name}: {transition} failed; see its log above")
+            names = list(by_name)
+
+            def transition(pairs):
+                for name, step in pairs:
+                    if name in by_name and getattr(by_name[name], f"trigger_{step}")() \
+                            != TransitionCallbackReturn.SUCCESS:
+                        raise RuntimeError(f"{name}: {step} failed; see its log above")
+
+            transition([(n, "configure") for n in MANAGED_NODES])
+            # every subscription of the loop matched (and the latched trajectory delivered)
+            deadline = time.monotonic() + 60.0
+            while unconnected(created[0], names) and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+                stop.check()
+            end = time.monotonic() + 0.2
+            while time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.05)
+            # the controller answers before the drives are enabled
+            transition([("controller_node", "activate"), ("sim_node", "activate")])
             sim = by_name["sim_node"]
             watcher = created[0]
             watcher.create_subscription(

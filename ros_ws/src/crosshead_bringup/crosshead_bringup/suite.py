@@ -93,12 +93,13 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
     sim = {**common, "autostart": False, "mode": "lockstep", "period": settings.period, "seed": seed,
            "clock_period": 0.02,
            "plant_file": plant_file, "duration": duration,
-           # the first state waits for the controller, the recorder and the calibration
-           "wait_for_subscribers": 3 if calibration else 2}
+           # crosshead run activates the sim once every node is connected
+           "wait_for_subscribers": 0, "start_delay": 0.0}
     params = {
         # a chunk closed every second at least: a killed recorder loses at most that much
         # and never more than 1 s of sim time behind the loop (the writers keep 4 s)
-        "recorder_node": {**common, "output": bag_dir, "flush_period": 1.0, "lockstep_lag": 1.0},
+        "recorder_node": {**common, "output": bag_dir, "flush_period": 1.0, "lockstep_lag": 1.0,
+                          "discovery_period": 0.1},
         # the final solve, with every sample, once the run's last state has been taken
         "calibration_node": {**common, "apply": settings.calibration_apply, "final_time": duration,
                              **({"output_file": calibration_output} if calibration_output else {})},
