@@ -48,7 +48,7 @@ EXECUTABLES = {
         'calibration_node': 'crosshead_calibration.calibration_node:main'},
     'crosshead_bringup': {
         'recorder_node': 'crosshead_bringup.recorder_node:main',
-        'crosshead': 'crosshead_bringup.cli:main',
+        'crosshead': 'crosshead_bringup.cli:console_main',
     },
 }
 NODE_PACKAGES = {'crosshead_sim', 'crosshead_planner', 'crosshead_controller',

@@ -16,6 +16,10 @@ node shuts down in order from the main thread: ``drain(executor)`` if the node h
 estimates, bags closed), then the node and the context are destroyed. rclpy's own signal
 handlers are not installed: shutting the context down under a spinning events executor
 raised errors from inside rclpy 7.1.
+
+Once the node is shut down the process leaves at once (``leave_process``): the interpreter's
+own teardown of numpy, scipy and numba adds 0.2-0.4 s to every exit, and a run stops its
+nodes one after another.
 """
 from __future__ import annotations
 
@@ -24,6 +28,7 @@ import signal
 import sys
 import traceback
 from collections.abc import Callable
+from typing import NoReturn
 
 EXIT_OK, EXIT_FAULT, EXIT_STARTUP = 0, 1, 2
 
@@ -46,8 +51,22 @@ def make_executor(context=None):
     return SingleThreadedExecutor(context=context)
 
 
+def leave_process(code: int) -> NoReturn:
+    """Exit with ``code`` now, skipping the interpreter's teardown: only for a process whose
+    work is shut down and saved (files closed, ROS context shut down). Python's buffered
+    streams and logging handlers are flushed first."""
+    import logging
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):     # closed or gone: nothing left to lose
+            pass
+    os._exit(code)
+
+
 def run_node(factory: Callable[[], object], name: str, args=None, *,
-             executor_factory: Callable = make_executor) -> int:
+             executor_factory: Callable = make_executor, leave: bool = True) -> int:
     """Create the node, spin it until a stop signal or until it is done, shut it down in order.
 
     Args:
@@ -55,6 +74,8 @@ def run_node(factory: Callable[[], object], name: str, args=None, *,
         name: the executable's name, for messages.
         args: command-line arguments for rclpy.init (None: sys.argv).
         executor_factory: makes the executor.
+        leave: end the process with the exit code once the node is shut down
+            (``leave_process``) instead of returning it.
 
     A node may have ``done`` (an rclpy Future): when it completes, its result (EXIT_OK or
     EXIT_FAULT) is the exit code; ``drain(executor)`` and ``close()`` are called when present.
@@ -118,4 +139,6 @@ def run_node(factory: Callable[[], object], name: str, args=None, *,
             rclpy.try_shutdown()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+    if leave:
+        leave_process(code)
     return code

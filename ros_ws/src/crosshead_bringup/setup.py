@@ -59,7 +59,7 @@ setup(
     entry_points={
         'console_scripts': [
             'recorder_node = crosshead_bringup.recorder_node:main',
-            'crosshead = crosshead_bringup.cli:main',
+            'crosshead = crosshead_bringup.cli:console_main',
         ],
     },
 )

@@ -98,5 +98,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 2
 
 
+def console_main() -> None:
+    """The ``crosshead`` console script: ``main``, then out without the interpreter's
+    teardown (crosshead_ros.main.leave_process), which a report's imports make slow."""
+    from crosshead_ros.main import leave_process
+    leave_process(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console_main()

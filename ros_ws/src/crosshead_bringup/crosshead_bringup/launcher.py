@@ -18,8 +18,10 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -77,6 +79,58 @@ def ros_environment(domain_id: int, base: dict[str, str] | None = None) -> dict[
     if prefix not in paths.split(os.pathsep):
         env["AMENT_PREFIX_PATH"] = prefix + (os.pathsep + paths if paths else "")
     return env
+
+
+#: Fast DDS profile of the processes of one run.
+#: Participants: one announces itself five times in its first 0.5 s, then every 3 s. The
+#: nodes of a run start together but take a second or two to import; one still importing
+#: while another makes its five announcements learns of it only at its next one, up to 3 s
+#: later, and until then neither reaches the other's topics and services. Announcing every
+#: 0.1 s for the first 5 s makes them find each other as soon as they are up.
+#: Writers: a reliable writer asks its readers to acknowledge every 3 s; the drive node
+#: waits for the acknowledgement of its last states before it exits (a recorder must not
+#: lose them), which cost up to 2 s at the end of every run. Every 0.1 s ends that wait at once.
+RUN_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <participant profile_name="crosshead_run" is_default_profile="true">
+    <rtps>
+      <builtin>
+        <discovery_config>
+          <initialAnnouncements>
+            <count>50</count>
+            <period><sec>0</sec><nanosec>100000000</nanosec></period>
+          </initialAnnouncements>
+        </discovery_config>
+      </builtin>
+    </rtps>
+  </participant>
+  <data_writer profile_name="crosshead_run_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
+</profiles>
+"""
+PROFILES_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+
+
+@contextmanager
+def run_profile() -> Iterator[None]:
+    """Inside this block every ROS participant this process creates, and every child it
+    starts with ``ros_environment``, has the Fast DDS settings of RUN_PROFILE (found at
+    once at start-up, acknowledged at once at the end). The environment is as before once
+    the block ends; a Fast DDS profiles file the user chose is left in charge."""
+    if any(os.environ.get(name) for name in PROFILES_VARIABLES):
+        yield
+        return
+    with tempfile.TemporaryDirectory(prefix="crosshead-fastdds-") as folder:
+        profile = Path(folder) / "run_profile.xml"
+        profile.write_text(RUN_PROFILE)
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
+        try:
+            yield
+        finally:
+            del os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"]
 
 
 def describe_exit(code: int | None) -> str:

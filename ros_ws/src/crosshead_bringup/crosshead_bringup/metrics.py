@@ -60,6 +60,14 @@ def internal_torques(nominal: RobotModel, poses: np.ndarray, torques: np.ndarray
     return out
 
 
+def run_kinematics(nominal: RobotModel, positions: np.ndarray, torques: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What the kinematic floor and the internal torque come from: the FK poses of the
+    encoder readings (N, 4) -> (N, 3) [m, m, rad] (``fk_poses``) and the internal torque of
+    the torques (N, 4) at them, (N,) [N m] (``internal_torques``)."""
+    fk = fk_poses(nominal, positions)
+    return fk, internal_torques(nominal, fk, torques)
+
+
 def tracking_errors(result) -> tuple[np.ndarray, np.ndarray]:
     """e_xy [m] and e_psi [rad] per step (N,): ground truth against the planner's reference
     (``result.planned``; the controller's ``reference`` when a series has no plan)."""
@@ -79,7 +87,8 @@ def _rms(x: np.ndarray) -> float:
 
 
 def metrics(result, nominal: RobotModel | None = None, *, start: float | None = None,
-            end: float | None = None, preload: float | None = None) -> dict[str, dict[str, Any]]:
+            end: float | None = None, preload: float | None = None,
+            kinematics: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, dict[str, Any]]:
     """The DESIGN §7 figures of a run (optionally over the window start <= t < end).
 
     Args:
@@ -88,6 +97,9 @@ def metrics(result, nominal: RobotModel | None = None, *, start: float | None = 
             ``result.nominal``.
         preload: the commanded preload to report beside the internal torque [N m]; default
             from the run's settings when its redundancy is ``preload``.
+        kinematics: ``run_kinematics(nominal, result.positions, result.torques)`` when the
+            caller has it already (a report that also plots it); the whole run's, so only
+            without ``start`` and ``end``.
 
     Returns:
         {"tracking": {...}, "torque": {...}, "loop": {...}} with DESIGN §7's keys.
@@ -105,9 +117,16 @@ def metrics(result, nominal: RobotModel | None = None, *, start: float | None = 
     positions = np.asarray(result.positions)[mask]
     pose = np.asarray(result.pose)[mask]
     u = np.asarray(result.torques)[mask]
-    fk = fk_poses(nominal, positions)
+    if kinematics is None:
+        fk, internal = run_kinematics(nominal, positions, u)
+    elif start is not None or end is not None:
+        raise ValueError("kinematics are the whole run's: pass them without start or end")
+    else:
+        fk, internal = (np.asarray(a, dtype=float) for a in kinematics)
+        if fk.shape != (t.size, 3) or internal.shape != (t.size,):
+            raise ValueError(f"kinematics must be FK poses ({t.size}, 3) and internal torques ({t.size},), "
+                             f"got {fk.shape} and {internal.shape}")
     floor = np.hypot(fk[:, 0] - pose[:, 0], fk[:, 1] - pose[:, 1])
-    internal = internal_torques(nominal, fk, u)
     duration = mask.sum() * period
     tv = float(np.abs(np.diff(u, axis=0)).sum() / duration) if u.shape[0] > 1 else 0.0
     sat = np.asarray(result.saturated)[mask]

@@ -20,7 +20,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import pickle
+import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,7 +36,10 @@ from crosshead_model.geometry import RobotModel, load_robot
 from crosshead_model.trajectory import Trajectory
 
 from .bag_data import BagDataError, SuiteBag, read_suite_bag
-from .metrics import fk_poses, internal_torques, metrics
+from .metrics import metrics, run_kinematics
+
+#: Longest wait for the figure helper [s]; past it the report draws the figures itself.
+FIGURE_TIMEOUT = 60.0
 
 
 @dataclass
@@ -243,12 +250,37 @@ def write_report(bag_dir: str | Path, out_dir: str | Path | None = None, *, scen
     bag_dir = Path(bag_dir)
     out_dir = Path(out_dir) if out_dir is not None else bag_dir.parent
     out_dir.mkdir(parents=True, exist_ok=True)
+    helper = _FigureHelper() if figures else None
+    try:
+        report, arrays = _report(bag_dir, out_dir, scenario, strategy, partial_reason, helper)
+        if helper is not None:
+            problem = helper.finish()
+            if problem:
+                report.notes.append(f"the figure helper failed ({problem}); figures drawn in this process")
+                from .report_figures import draw_figures
+                report.figures = draw_figures(arrays, out_dir)
+            else:
+                report.figures = [out_dir / "report.png"] + ([out_dir / "calibration.png"]
+                                                             if len(arrays["calibration_t"]) else [])
+    finally:
+        if helper is not None:
+            helper.close()
+    return report
+
+
+def _report(bag_dir: Path, out_dir: Path, scenario: str | None, strategy: str | None,
+            partial_reason: str | None, helper: _FigureHelper | None) -> tuple[Report, dict[str, np.ndarray]]:
+    """report.json written, and the figures' arrays (handed to the helper as soon as known)."""
     settings = _run_settings(bag_dir)
     nominal = load_robot(settings.get("robot_file") or None)
     bag = read_suite_bag(bag_dir)
     end = settings.get("duration_s")
     run = bag_run(bag, nominal, float(end) if end is not None else None)
-    m = metrics(run, nominal)
+    kinematics = run_kinematics(nominal, run.positions, run.torques)   # for the metrics and the figures
+    arrays = _figure_arrays(bag, run, kinematics)
+    if helper is not None:
+        helper.draw(arrays, out_dir)
+    m = metrics(run, nominal, kinematics=kinematics)
     sim = _latest_diagnostics(bag, "sim")
     rtf = _float(sim, "loop_rtf", "rtf")     # the whole run's, else the last status's
     if rtf is not None:
@@ -273,10 +305,7 @@ def write_report(bag_dir: str | Path, out_dir: str | Path | None = None, *, scen
             "skipped_messages": bag.skipped.as_dict()}
     path = out_dir / "report.json"
     path.write_text(json.dumps(_clean(data), indent=2) + "\n")
-    report = Report(data=data, path=path, notes=_notes(bag))
-    if figures:
-        report.figures = write_figures(bag, run, nominal, out_dir)
-    return report
+    return Report(data=data, path=path, notes=_notes(bag)), arrays
 
 
 def _unfinished_reason(bag: SuiteBag) -> str:
@@ -300,54 +329,90 @@ def _notes(bag: SuiteBag) -> list[str]:
     return notes
 
 
-def write_figures(bag: SuiteBag, run: BagRun, nominal: RobotModel, out_dir: Path) -> list[Path]:
-    """PNG figures: path against reference, tracking errors, torques, internal torque,
-    calibration convergence."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def _figure_arrays(bag: SuiteBag, run: BagRun, kinematics: tuple[np.ndarray, np.ndarray]) -> dict[str, np.ndarray]:
+    """What the figures show, as ``report_figures.FIGURE_ARRAYS``."""
+    fk, internal = kinematics
+    calibration = bag.calibration
+    std = (np.sqrt(np.mean(calibration.values[:, 28:52] ** 2, axis=1)) if len(calibration)
+           else np.zeros(0))
+    return {"t": run.t, "pose": run.pose, "reference": run.reference,
+            "floor": np.hypot(fk[:, 0] - run.pose[:, 0], fk[:, 1] - run.pose[:, 1]),
+            "torques": run.torques, "internal": internal,
+            "calibration_t": calibration.t if len(calibration) else np.zeros(0), "calibration_std": std}
 
-    paths = []
-    fig, axes = plt.subplots(2, 2, figsize=(12, 8))
-    ax = axes[0, 0]
-    ax.plot(run.reference[:, 0] * 1e3, run.reference[:, 1] * 1e3, "k--", lw=1, label="reference")
-    ax.plot(run.pose[:, 0] * 1e3, run.pose[:, 1] * 1e3, lw=1, label="platform (truth)")
-    ax.set(xlabel="x [mm]", ylabel="y [mm]", title="platform path")
-    ax.axis("equal")
-    ax.legend()
-    ax = axes[0, 1]
-    diff = run.pose - run.reference
-    ax.plot(run.t, np.hypot(diff[:, 0], diff[:, 1]) * 1e3, label="e_xy [mm]")
-    ax.plot(run.t, np.abs(diff[:, 2]) * 1e3, label="e_psi [mrad]")
-    fk = fk_poses(nominal, run.positions)
-    ax.plot(run.t, np.hypot(fk[:, 0] - run.pose[:, 0], fk[:, 1] - run.pose[:, 1]) * 1e3, ":",
-            label="kinematic floor [mm]")
-    ax.set(xlabel="t [s]", title="tracking errors")
-    ax.legend()
-    ax = axes[1, 0]
-    for i in range(4):
-        ax.plot(run.t, run.torques[:, i], lw=1, label=f"drive {i + 1}")
-    ax.set(xlabel="t [s]", ylabel="u [N m]", title="drive torques")
-    ax.legend()
-    ax = axes[1, 1]
-    ax.plot(run.t, internal_torques(nominal, fk, run.torques), lw=1)
-    ax.set(xlabel="t [s]", ylabel="|(I - J J+) u| [N m]", title="internal torque")
-    fig.tight_layout()
-    p = out_dir / "report.png"
-    fig.savefig(p, dpi=90)
-    plt.close(fig)
-    paths.append(p)
-    if len(bag.calibration):
-        fig, ax = plt.subplots(figsize=(7, 4))
-        std = bag.calibration.values[:, 28:]
-        ax.semilogy(bag.calibration.t, np.sqrt(np.mean(std[:, :24] ** 2, axis=1)) * 1e6, label="std, lengths [um]")
-        ax.set(xlabel="t [s]", title="calibration convergence")
-        ax.legend()
-        p = out_dir / "calibration.png"
-        fig.savefig(p, dpi=90)
-        plt.close(fig)
-        paths.append(p)
-    return paths
+
+def write_figures(bag: SuiteBag, run: BagRun, nominal: RobotModel, out_dir: Path, *,
+                  kinematics: tuple[np.ndarray, np.ndarray] | None = None) -> list[Path]:
+    """Draw the PNG figures in this process (``report_figures.draw_figures``): report.png
+    (path against reference, tracking errors, torques, internal torque) and, when the bag
+    has calibration estimates, calibration.png (convergence).
+
+    Args:
+        kinematics: ``metrics.run_kinematics`` of the run when the caller has it already.
+    """
+    from .report_figures import draw_figures
+
+    if kinematics is None:
+        kinematics = run_kinematics(nominal, run.positions, run.torques)
+    return draw_figures(_figure_arrays(bag, run, kinematics), out_dir)
+
+
+class _FigureHelper:
+    """The figures drawn by a helper process, ``python -m crosshead_bringup.report_figures``
+    with this process's sys.path, started before the bag is read: matplotlib's import and the
+    drawing, most of a report's time, then run on another core beside the rest of the report.
+    When the helper cannot draw them the report draws them itself (:meth:`finish` says why).
+    """
+
+    def __init__(self):
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(entry for entry in sys.path if entry))
+        self.job: Path | None = None
+        try:
+            self.process = subprocess.Popen([sys.executable, "-m", "crosshead_bringup.report_figures"],
+                                            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                            stderr=subprocess.PIPE, env=env)
+            self.problem = ""
+        except OSError as exc:
+            self.process, self.problem = None, f"it did not start: {exc}"
+
+    def draw(self, arrays: dict[str, np.ndarray], out_dir: Path) -> None:
+        """Hand the arrays over: a pickle file the helper reads, so that nothing here waits."""
+        if self.process is None:
+            return
+        handle, name = tempfile.mkstemp(prefix="crosshead-figures-", suffix=".pickle")
+        self.job = Path(name)
+        with os.fdopen(handle, "wb") as job:
+            pickle.dump({"arrays": arrays, "out_dir": str(out_dir)}, job, protocol=pickle.HIGHEST_PROTOCOL)
+        try:
+            self.process.stdin.write(f"{name}\n".encode())
+            self.process.stdin.flush()      # the helper reads one line; finish() closes the pipe
+        except OSError as exc:          # it died already; finish() reports how
+            self.problem = f"it did not take the figures: {exc}"
+
+    def finish(self, timeout: float = FIGURE_TIMEOUT) -> str:
+        """Wait for the helper: '' when it wrote the figures, else why not."""
+        if self.process is None:
+            return self.problem
+        try:
+            _, err = self.process.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.close()
+            return f"it did not finish within {timeout:g} s"
+        finally:
+            if self.job is not None:
+                self.job.unlink(missing_ok=True)
+        if self.process.returncode != 0:
+            reason = err.decode(errors="replace").strip().splitlines()
+            return self.problem or f"it exited with {self.process.returncode}: {reason[-1] if reason else ''}"
+        return ""
+
+    def close(self) -> None:
+        """Stop the helper if it still runs (the report failed or gave up on it)."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+        if self.job is not None:
+            self.job.unlink(missing_ok=True)
 
 
 def report_command(args) -> int:

@@ -18,7 +18,7 @@ import yaml
 
 from crosshead_ros.lifecycle import LifecycleClient, LifecycleError
 
-from .launcher import Supervisor, describe_exit, find_executable, private_domain_id, ros_environment
+from .launcher import Supervisor, describe_exit, find_executable, private_domain_id, ros_environment, run_profile
 from .suite import MANAGED_NODES, NAMESPACE, NODES, SCENARIOS, ScenarioSettings, node_parameters
 
 
@@ -239,8 +239,8 @@ def _finish_report(bag_dir: Path, out: Path, scenario: str, strategy: str, outco
 def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain: int) -> RunOutcome:
     """Run the nodes as processes until the sim ends the run, a child dies, or the CLI is
     stopped; every child is stopped on every way out."""
-    sup = Supervisor(out / "logs", ros_environment(domain))
-    with StopSignals() as stop:
+    with run_profile(), StopSignals() as stop:
+        sup = Supervisor(out / "logs", ros_environment(domain))
         return _supervise(sup, nodes, params_file, duration, domain, _Progress(duration), stop)
 
 

@@ -1,0 +1,175 @@
+"""The PNG figures of ``crosshead report``, drawn from plain arrays.
+
+``report.png``: the platform path against the reference, the tracking errors with the
+kinematic floor, the drive torques and the internal torque; ``calibration.png``: the
+convergence of the calibration (RMS standard deviation of the lengths), when the bag has
+estimates. :func:`draw_figures` takes the arrays (:data:`FIGURE_ARRAYS`) and needs nothing
+but numpy and matplotlib, so that the report can also have them drawn by a helper process
+that runs this file as a script, beside its own work::
+
+    python report_figures.py      # reads one line from stdin: a pickle file of
+                                  # {"arrays": {...}, "out_dir": "..."}; writes the PNGs
+
+The helper exits 0 when both figures are written, 1 (with the reason on stderr) otherwise.
+"""
+from __future__ import annotations
+
+import pickle
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+#: What draw_figures takes: name -> (shape, meaning).
+FIGURE_ARRAYS = {
+    "t": ("(N,)", "stamps of the run's steps [s]"),
+    "pose": ("(N, 3)", "true platform pose [m, m, rad]"),
+    "reference": ("(N, 3)", "reference pose at the same stamps"),
+    "floor": ("(N,)", "kinematic floor: |FK_nominal(encoders) - truth| in x, y [m]"),
+    "torques": ("(N, 4)", "drive torques [N m]"),
+    "internal": ("(N,)", "internal torque |(I - J J+) u| [N m]"),
+    "calibration_t": ("(M,)", "times of the calibration estimates [s] (M may be 0)"),
+    "calibration_std": ("(M,)", "RMS standard deviation of the 24 lengths [m]"),
+}
+#: Resolution of the PNG figures [dots per inch].
+FIGURE_DPI = 90
+#: zlib level of the PNG files: 1 writes them several times faster than the default 6, for
+#: files about a tenth larger.
+PNG_COMPRESS_LEVEL = 1
+# Margins (fractions of the figure): what tight_layout chooses for these labels, fixed,
+# because computing it costs one more drawing of the figure.
+_REPORT_MARGINS = {"left": 0.06, "right": 0.985, "bottom": 0.07, "top": 0.965, "wspace": 0.17, "hspace": 0.27}
+_CALIBRATION_MARGINS = {"left": 0.1, "right": 0.97, "bottom": 0.13, "top": 0.91}
+#: Most points a line is drawn with. Longer series are thinned for display only (the
+#: report's figures use every sample): a time series keeps the smallest and the largest
+#: sample of each run of consecutive samples, so that no spike is lost; the path keeps
+#: every k-th pose.
+MAX_LINE_POINTS = 4000
+# At most this many intervals between ticks: every tick is several artists to lay out and draw.
+_TICK_BINS = 6
+
+
+def _titled(ax, title: str, **labels: str) -> None:
+    """Title (at a fixed height: placing it automatically costs a layout of the tick labels),
+    axis labels and the tick density of one axes."""
+    ax.set_title(title, y=1.0)
+    ax.set(**labels)
+    ax.locator_params(nbins=_TICK_BINS)
+
+
+def _figure(width: float, height: float, margins: Mapping[str, float]):
+    """A Figure on the Agg canvas (no pyplot: no global figure state to clean up)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height))
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(**margins)
+    return fig
+
+
+def _envelope(values: np.ndarray) -> np.ndarray:
+    """Indices of the samples of a series (N,) to draw, in order (see MAX_LINE_POINTS)."""
+    n = values.size
+    if n <= MAX_LINE_POINTS:
+        return np.arange(n)
+    run = -(-n // (MAX_LINE_POINTS // 2))          # samples per run
+    runs = n // run
+    blocks = values[:runs * run].reshape(runs, run)
+    starts = np.arange(runs) * run
+    # argmin and argmax pick a NaN when a run has one: the line shows the gap
+    return np.unique(np.concatenate([starts + np.argmin(blocks, axis=1), starts + np.argmax(blocks, axis=1),
+                                     np.arange(runs * run, n)]))
+
+
+def _series(ax, t: np.ndarray, values: np.ndarray, *args, **kwargs) -> None:
+    """Plot a time series, thinned to MAX_LINE_POINTS."""
+    keep = _envelope(values)
+    ax.plot(t[keep], values[keep], *args, **kwargs)
+
+
+def _path(ax, xy: np.ndarray, *args, **kwargs) -> None:
+    """Plot a path (N, 2) [m] in mm, every k-th pose (and the last) of a long one."""
+    n = xy.shape[0]
+    keep = np.unique(np.r_[0:n:max(1, -(-n // MAX_LINE_POINTS)), n - 1]) if n else np.arange(0)
+    ax.plot(xy[keep, 0] * 1e3, xy[keep, 1] * 1e3, *args, **kwargs)
+
+
+def _save(fig, path: Path) -> Path:
+    fig.savefig(path, dpi=FIGURE_DPI, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
+    return path
+
+
+def draw_figures(arrays: Mapping[str, np.ndarray], out_dir: str | Path) -> list[Path]:
+    """Write report.png, and calibration.png when there are estimates, to out_dir.
+
+    Args:
+        arrays: the arrays of :data:`FIGURE_ARRAYS`.
+
+    Returns:
+        The paths written.
+    """
+    out_dir = Path(out_dir)
+    t, pose, reference = arrays["t"], arrays["pose"], arrays["reference"]
+    fig = _figure(12, 8, _REPORT_MARGINS)
+    axes = fig.subplots(2, 2)
+    ax = axes[0, 0]
+    _path(ax, reference[:, :2], "k--", lw=1, label="reference")
+    _path(ax, pose[:, :2], lw=1, label="platform (truth)")
+    _titled(ax, "platform path", xlabel="x [mm]", ylabel="y [mm]")
+    ax.axis("equal")
+    ax.legend()
+    ax = axes[0, 1]
+    diff = pose - reference
+    _series(ax, t, np.hypot(diff[:, 0], diff[:, 1]) * 1e3, label="e_xy [mm]")
+    _series(ax, t, np.abs(diff[:, 2]) * 1e3, label="e_psi [mrad]")
+    _series(ax, t, arrays["floor"] * 1e3, ":", label="kinematic floor [mm]")
+    _titled(ax, "tracking errors", xlabel="t [s]")
+    ax.legend()
+    ax = axes[1, 0]
+    for i in range(arrays["torques"].shape[1]):
+        _series(ax, t, arrays["torques"][:, i], lw=1, label=f"drive {i + 1}")
+    _titled(ax, "drive torques", xlabel="t [s]", ylabel="u [N m]")
+    ax.legend()
+    ax = axes[1, 1]
+    _series(ax, t, arrays["internal"], lw=1)
+    _titled(ax, "internal torque", xlabel="t [s]", ylabel="|(I - J J+) u| [N m]")
+    paths = [_save(fig, out_dir / "report.png")]
+    if len(arrays["calibration_t"]):
+        from matplotlib.ticker import LogFormatter
+
+        fig = _figure(7, 4, _CALIBRATION_MARGINS)
+        ax = fig.subplots()
+        ax.semilogy(arrays["calibration_t"], arrays["calibration_std"] * 1e6, label="std, lengths [um]")
+        # plain tick labels (30, 100): the default 10^x ones need matplotlib's mathtext parser
+        ax.yaxis.set_major_formatter(LogFormatter())
+        ax.yaxis.set_minor_formatter(LogFormatter(labelOnlyBase=False))
+        ax.set_title("calibration convergence", y=1.0)
+        ax.set(xlabel="t [s]")
+        ax.xaxis.get_major_locator().set_params(nbins=_TICK_BINS)
+        ax.legend()
+        paths.append(_save(fig, out_dir / "calibration.png"))
+    return paths
+
+
+def main() -> int:
+    """The helper process: import matplotlib at once, then draw what stdin names."""
+    import matplotlib.backends.backend_agg  # noqa: F401 - the slow part, done while the report works
+    import matplotlib.figure  # noqa: F401
+
+    line = sys.stdin.readline().strip()
+    if not line:
+        return 1                          # the report went on without figures
+    try:
+        with open(line, "rb") as handle:
+            job = pickle.load(handle)
+        draw_figures(job["arrays"], job["out_dir"])
+    except Exception as exc:  # noqa: BLE001 - reported to the report, which draws them itself
+        print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
