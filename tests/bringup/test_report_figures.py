@@ -10,11 +10,10 @@ import sys
 
 import numpy as np
 import pytest
+from test_report_robustness import messages, store, valid_run, write_bag  # noqa: F401 - fixtures
 
 from crosshead_bringup import report as report_module
 from crosshead_bringup.report_figures import MAX_LINE_POINTS, _envelope, draw_figures
-
-from test_report_robustness import messages, store, valid_run, write_bag  # noqa: F401 - fixtures
 
 
 def arrays(n: int, calibration: int = 0) -> dict[str, np.ndarray]:
