@@ -102,6 +102,23 @@ def _assert_nothing_left(out: Path, timeout: float = 15.0) -> None:
     assert not left, f"processes of the run still running: {left}"
 
 
+def _assert_pinned_as_planned(out: Path) -> None:
+    """Every thread of every node runs on the CPUs run.yaml gives it."""
+    import yaml
+    plan = yaml.safe_load((out / "run.yaml").read_text())["cpus"]
+    if len(os.sched_getaffinity(0)) < 2:
+        assert plan == {}
+        return
+    for name in ("sim_node", "controller_node", "planner_node", "recorder_node"):
+        pid = _pid_of(out, name)
+        threads = [int(tid) for tid in os.listdir(f"/proc/{pid}/task")]
+        assert len(threads) > 1                 # DDS threads started after the pinning
+        for tid in threads:
+            assert os.sched_getaffinity(tid) == set(plan[name]), name
+    assert set(plan["sim_node"]) == set(plan["controller_node"])
+    assert not set(plan["sim_node"]) & set(plan["recorder_node"])
+
+
 @pytest.mark.slow
 def test_a_child_killed_during_the_run_is_named_and_every_other_child_stops(tmp_path):
     out = tmp_path / "run"
@@ -122,6 +139,7 @@ def test_sigterm_to_the_cli_stops_every_child_and_exits_143(tmp_path):
     run = _start_run(out, "--no-calibration")
     try:
         _wait_until_looping(run)
+        _assert_pinned_as_planned(out)
         run.proc.send_signal(signal.SIGTERM)
     finally:
         err = run.finish()

@@ -33,6 +33,9 @@ def _add_run(sub) -> None:
     p.add_argument("--robot", default="", help="robot YAML the controller and planner use (default nominal)")
     p.add_argument("--no-calibration", action="store_true", help="do not start the calibration node")
     p.add_argument("--single-process", action="store_true", help="run every node in this process")
+    p.add_argument("--no-pinning", action="store_true",
+                   help="let every node run on any CPU (default: the drive node and the controller get one of "
+                        "their own, the other nodes the rest)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS domain id (default: a random private one)")
     p.add_argument("--no-report", action="store_true", help="skip report.json and figures")
 

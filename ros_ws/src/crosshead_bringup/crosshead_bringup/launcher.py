@@ -133,6 +133,29 @@ def run_profile() -> Iterator[None]:
             del os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"]
 
 
+def cpu_plan(names: Sequence[str], loop: Sequence[str], cpus: Sequence[int] | None = None) -> dict[str, set[int]]:
+    """Which CPUs each child may run on: the loop's nodes on one CPU of their own, every
+    other node (and the supervisor) on the rest, so that recording and estimation never
+    preempt a step of the loop. In lockstep the loop's nodes take turns, so one CPU serves
+    them all. Empty (no pinning) with fewer than two CPUs.
+
+    Args:
+        names: the children's names.
+        loop: the names of the loop's nodes (the drive node and the controller).
+        cpus: the CPUs to share out (default: those this process may run on).
+
+    Returns:
+        {name: CPUs}, and the supervisor's under "" (nothing when nothing is pinned).
+    """
+    available = sorted(os.sched_getaffinity(0) if cpus is None else cpus)
+    if len(available) < 2:
+        return {}
+    loop_cpus, other_cpus = {available[-1]}, set(available[:-1])
+    plan = {name: (loop_cpus if name in loop else other_cpus) for name in names}
+    plan[""] = other_cpus
+    return plan
+
+
 def describe_exit(code: int | None) -> str:
     """How a child ended, for a user: "exit code 2" or "killed by signal SIGKILL"."""
     if code is None:
@@ -196,7 +219,9 @@ class Supervisor:
         self.env = env
         self.children: list[Child] = []
 
-    def start(self, name: str, argv: Sequence[str]) -> Child:
+    def start(self, name: str, argv: Sequence[str], cpus: set[int] | None = None) -> Child:
+        """Start one child, with its output to ``<log_dir>/<name>.log``; ``cpus``: the CPUs
+        it may run on (the threads it starts later inherit them)."""
         log_path = self.log_dir / f"{name}.log"
         log_file = open(log_path, "w")
         log_file.write("$ " + " ".join(argv) + "\n")
@@ -205,6 +230,11 @@ class Supervisor:
         # stops the children in order; the parent-death signal covers a CLI that is killed
         proc = subprocess.Popen(list(argv), stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 env=self.env, start_new_session=True, preexec_fn=_PREEXEC)
+        if cpus:
+            try:
+                os.sched_setaffinity(proc.pid, cpus)
+            except OSError:          # gone already (its exit is reported), or CPUs not allowed
+                pass
         child = Child(name, proc, log_path, log_file)
         self.children.append(child)
         return child

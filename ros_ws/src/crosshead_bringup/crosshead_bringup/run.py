@@ -7,6 +7,7 @@ before the report is computed from it.
 from __future__ import annotations
 
 import datetime
+import os
 import signal
 import sys
 import time
@@ -18,8 +19,16 @@ import yaml
 
 from crosshead_ros.lifecycle import LifecycleClient, LifecycleError
 
-from .launcher import Supervisor, describe_exit, find_executable, private_domain_id, ros_environment, run_profile
-from .suite import MANAGED_NODES, NAMESPACE, NODES, SCENARIOS, ScenarioSettings, node_parameters
+from .launcher import (
+    Supervisor,
+    cpu_plan,
+    describe_exit,
+    find_executable,
+    private_domain_id,
+    ros_environment,
+    run_profile,
+)
+from .suite import LOOP_NODES, MANAGED_NODES, NAMESPACE, NODES, SCENARIOS, ScenarioSettings, node_parameters
 
 
 class RunError(RuntimeError):
@@ -191,17 +200,19 @@ def run_suite(args) -> int:
     nodes = [n for n in NODES if n.name in params]
     params_file = out / "params.yaml"
     write_params_file(params_file, params)
+    plan = {} if args.single_process or args.no_pinning else cpu_plan([spec.name for spec in nodes], LOOP_NODES)
     (out / "run.yaml").write_text(yaml.safe_dump({
         "scenario": args.scenario, "strategy": strategy, "seed": args.seed, "duration_s": duration,
         "period": settings.period, "plant_file": args.plant, "robot_file": args.robot,
-        "mode": "single_process" if args.single_process else "processes"}))
+        "mode": "single_process" if args.single_process else "processes",
+        "cpus": {name or "crosshead": sorted(cpus) for name, cpus in plan.items()}}))
     print(f"crosshead run: scenario {args.scenario}, strategy {strategy}, {duration:.2f} s sim, output {out}")
     if args.single_process:
         from .single_process import run_single_process
         outcome = run_single_process(nodes, params, duration)
     else:
         domain = args.domain_id if args.domain_id is not None else private_domain_id()
-        outcome = _run_processes(nodes, params_file, out, duration, domain)
+        outcome = _run_processes(nodes, params_file, out, duration, domain, plan)
     if args.no_report:
         return outcome.status
     return _finish_report(bag_dir, out, args.scenario, strategy, outcome)
@@ -236,16 +247,24 @@ def _finish_report(bag_dir: Path, out: Path, scenario: str, strategy: str, outco
     return outcome.status
 
 
-def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain: int) -> RunOutcome:
+def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain: int,
+                   plan: dict[str, set[int]]) -> RunOutcome:
     """Run the nodes as processes until the sim ends the run, a child dies, or the CLI is
-    stopped; every child is stopped on every way out."""
-    with run_profile(), StopSignals() as stop:
-        sup = Supervisor(out / "logs", ros_environment(domain))
-        return _supervise(sup, nodes, params_file, duration, domain, _Progress(duration), stop)
+    stopped; every child is stopped on every way out. ``plan``: the CPUs of each child and
+    of this process ("") while the nodes run (``launcher.cpu_plan``; empty: any CPU)."""
+    own_cpus = os.sched_getaffinity(0)
+    if plan:
+        os.sched_setaffinity(0, plan[""])
+    try:
+        with run_profile(), StopSignals() as stop:
+            sup = Supervisor(out / "logs", ros_environment(domain))
+            return _supervise(sup, nodes, params_file, duration, domain, _Progress(duration), stop, plan)
+    finally:
+        os.sched_setaffinity(0, own_cpus)      # the report may use every CPU
 
 
 def _start_and_watch(sup: Supervisor, nodes, params_file: Path, duration: float, monitor: _ClockMonitor,
-                     progress: _Progress, stop: StopSignals) -> None:
+                     progress: _Progress, stop: StopSignals, plan: dict[str, set[int]]) -> None:
     """Start every node at once, configure the managed ones, wait until everyone is
     connected, activate the controller and then the drive node, and watch them until the
     sim has ended the run (and the calibration has made its final estimate).
@@ -258,7 +277,7 @@ def _start_and_watch(sup: Supervisor, nodes, params_file: Path, duration: float,
     for spec in nodes:
         argv = find_executable(spec) + ["--ros-args", "-r", f"__ns:={NAMESPACE}", "-r",
                                         f"__node:={spec.name}", "--params-file", str(params_file)]
-        sup.start(spec.name, argv)
+        sup.start(spec.name, argv, cpus=plan.get(spec.name))
     # configured together: the controller's warm-up and the drives' set-up overlap
     deadline = time.monotonic() + 60.0
     while not all(client.ready() for client in managed.values()) and time.monotonic() < deadline:
@@ -305,13 +324,13 @@ def _transition(sup: Supervisor, client: LifecycleClient, name: str, transition:
 
 
 def _supervise(sup: Supervisor, nodes, params_file: Path, duration: float, domain: int, progress: _Progress,
-               stop: StopSignals) -> RunOutcome:
+               stop: StopSignals, plan: dict[str, set[int]]) -> RunOutcome:
     """Run the suite; whatever happens, stop every child and say how the run ended."""
     monitor = None
     outcome = RunOutcome()
     try:
         monitor = _ClockMonitor(domain, progress, stop)
-        _start_and_watch(sup, nodes, params_file, duration, monitor, progress, stop)
+        _start_and_watch(sup, nodes, params_file, duration, monitor, progress, stop, plan)
     except ChildDied as exc:
         progress.done()
         print(f"crosshead run: {sup.death_notice(exc.name)}", file=sys.stderr)

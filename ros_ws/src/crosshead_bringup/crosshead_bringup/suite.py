@@ -24,6 +24,8 @@ NODES = (
 #: The managed (lifecycle) nodes: the bringup configures them, activates the controller and
 #: then the drive node, and deactivates them at the end (autostart false).
 MANAGED_NODES = ("controller_node", "sim_node")
+#: The nodes a lockstep step passes through; a run gives them a CPU of their own.
+LOOP_NODES = ("sim_node", "controller_node")
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,10 @@
-"""The Fast DDS profile of a run's processes and the quick way out of a finished process.
+"""How a run sets up its processes: the Fast DDS profile, the CPUs, the quick way out.
 
 ``launcher.run_profile`` hands every participant of a run (the CLI's and, through
 ``ros_environment``, its children's) a profile with frequent start-up announcements and
 frequent heartbeats, and leaves the environment as it found it; ``leave_process`` ends a
-process with its exit code and loses nothing it printed.
+process with its exit code and loses nothing it printed; ``launcher.cpu_plan`` gives the
+loop's nodes a CPU of their own.
 """
 import os
 import subprocess
@@ -11,7 +12,7 @@ import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from crosshead_bringup.launcher import PROFILES_VARIABLES, RUN_PROFILE, ros_environment, run_profile
+from crosshead_bringup.launcher import PROFILES_VARIABLES, RUN_PROFILE, cpu_plan, ros_environment, run_profile
 
 NS = {"p": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
 
@@ -84,3 +85,31 @@ def test_leave_process_flushes_a_redirected_stdout(tmp_path):
         done = subprocess.run([sys.executable, "-c", program], stdout=out, env=env, timeout=60)
     assert done.returncode == 0
     assert log.read_text() == "last words\n"
+
+
+NAMES = ["recorder_node", "calibration_node", "planner_node", "controller_node", "sim_node"]
+LOOP = ("sim_node", "controller_node")
+
+
+def test_the_loop_gets_a_cpu_of_its_own_and_everything_else_the_rest():
+    plan = cpu_plan(NAMES, LOOP, cpus=[0, 1])
+    assert plan["sim_node"] == plan["controller_node"] == {1}
+    assert plan["recorder_node"] == plan["calibration_node"] == plan["planner_node"] == plan[""] == {0}
+    wide = cpu_plan(NAMES, LOOP, cpus=[2, 5, 7, 3])
+    assert wide["sim_node"] == {7}
+    assert wide["recorder_node"] == wide[""] == {2, 3, 5}
+    for cpus in wide.values():
+        assert cpus and cpus <= {2, 3, 5, 7}
+
+
+def test_one_cpu_pins_nothing():
+    assert cpu_plan(NAMES, LOOP, cpus=[3]) == {}
+
+
+def test_by_default_the_plan_uses_the_cpus_this_process_may_use():
+    plan = cpu_plan(NAMES, LOOP)
+    allowed = os.sched_getaffinity(0)
+    if len(allowed) < 2:
+        assert plan == {}
+    else:
+        assert plan["sim_node"] | plan[""] == allowed and not plan["sim_node"] & plan[""]
