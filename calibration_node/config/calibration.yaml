@@ -32,3 +32,4 @@ calibration_node:
     apply_min_improvement: 0.05  # held-out error at least 5 % below the current model's
     output_file: ""              # calibrated robot YAML ('' = none)
     diagnostics_period: 1.0      # [s wall]
+    solver_process: false        # solves in a child process (crosshead run --single-process sets it); read-only

@@ -6,7 +6,8 @@ held-out samples, update the convergence monitor and decide whether the estimate
 adopted (converged, and its held-out error at least ``apply_min_improvement`` below the
 current model's; the adopted estimate becomes the current model of later comparisons). It
 depends only on the batches processed before, in order, so the node may run it in a worker
-thread: the results are the same however long a solve takes.
+thread or a child process (``solver_process``): the results are the same however long a
+solve takes.
 
 A batch without new samples is solved only while that can still change the outcome: a
 few times (``monitor.required`` + 1 in a row) to let the convergence check settle, and
@@ -23,6 +24,9 @@ from .collector import Batch
 from .estimator import CalibrationEstimator, CalibrationResult, ConvergenceMonitor
 
 INSUFFICIENT, ESTIMATING, CONVERGED = "insufficient excitation", "estimating", "converged"
+#: The settings ``configure`` changes, with their types.
+TUNABLE = {"apply_min_improvement": float, "min_samples": int, "change_threshold": float,
+           "holdout_tolerance": float, "required": int}
 
 
 @dataclass(frozen=True)
@@ -38,6 +42,8 @@ class SolveOutcome:
         adopted: the estimate became the current model.
         added: samples of the batch the estimator accepted.
         solve_s: wall time the solve took [s] (reporting only).
+        rejected: input samples the estimator has rejected so far.
+        last_change: the monitor's RMS parameter change of this solve [stds].
     """
 
     batch: Batch
@@ -48,6 +54,8 @@ class SolveOutcome:
     adopted: bool
     added: int
     solve_s: float
+    rejected: int = 0
+    last_change: float = float("nan")
 
 
 class CalibrationPipeline:
@@ -72,9 +80,31 @@ class CalibrationPipeline:
         self.apply_min_improvement = float(apply_min_improvement)
         self.converged = False
         self._idle_solves = 0
+        self._pending: dict[str, float] = {}
+
+    def configure(self, **settings: float) -> None:
+        """Change ``apply_min_improvement`` or the monitor's ``min_samples``,
+        ``change_threshold``, ``holdout_tolerance``, ``required``; taken up at the start of
+        the next solve, so that a solve under way runs with one set of settings."""
+        unknown = set(settings) - set(TUNABLE)
+        if unknown:
+            raise ValueError(f"not a pipeline setting: {', '.join(sorted(unknown))}")
+        self._pending.update(settings)
+
+    def settings(self) -> dict[str, float]:
+        """The settings of ``configure`` the next solve runs with."""
+        now = {name: getattr(self if name == "apply_min_improvement" else self.monitor, name) for name in TUNABLE}
+        return {**now, **{name: TUNABLE[name](value) for name, value in self._pending.items()}}
+
+    def _take_settings(self) -> None:
+        for name, value in self._pending.items():
+            target = self if name == "apply_min_improvement" else self.monitor
+            setattr(target, name, TUNABLE[name](value))
+        self._pending.clear()
 
     def process(self, batch: Batch) -> SolveOutcome | None:
         """Solve with the batch added; None when an empty batch is not worth a solve."""
+        self._take_settings()
         if len(batch.angles) == 0 and not batch.final:
             if self.estimator.fit_count == 0 or self.converged or self._idle_solves > self.monitor.required:
                 return None
@@ -97,4 +127,5 @@ class CalibrationPipeline:
         if adopted:
             self.current_parameters = result.parameters.copy()
         return SolveOutcome(batch=batch, result=result, holdout=holdout, converged=self.converged, state=state,
-                            adopted=bool(adopted), added=int(added), solve_s=time.perf_counter() - start)
+                            adopted=bool(adopted), added=int(added), solve_s=time.perf_counter() - start,
+                            rejected=int(self.estimator.rejected_input), last_change=float(self.monitor.last_change))

@@ -7,7 +7,8 @@ send, lockstep horizons to publish, whether to publish the status now). It owns:
 
 - the stamp matching and batching (``collector.SampleCollector``);
 - the solves, one job per batch in the order the batches closed, run by a ``SolveRunner``
-  (one worker thread in the node, :class:`InlineRunner` for tests and benchmarks); their
+  (one worker thread in the node, :class:`InlineRunner` for tests and benchmarks), in this
+  process or, with ``solver_process``, in a child (``solver_process.PipelineProcess``); their
   results are handled strictly in submission order, so what is estimated, adopted and
   applied depends on the stamped input alone (``pipeline.CalibrationPipeline``);
 - the apply queues: per target, every adopted estimate in order, one call at a time, with
@@ -45,6 +46,7 @@ from .estimator import CalibrationEstimator, CalibrationResult, ConvergenceMonit
 from .identification import parameter_names
 from .inputs import tracker_noise
 from .pipeline import CalibrationPipeline, SolveOutcome
+from .solver_process import PipelineProcess
 
 #: The horizon of a node that will not act on the loop any more (as the sim's HORIZON_NEVER_NS):
 #: the largest builtin_interfaces/Time [ns].
@@ -186,8 +188,14 @@ class CalibrationSession:
             final_time_ns=seconds_to_ns(v["final_time"]))
         self.pipeline = CalibrationPipeline(self.estimator, self.monitor, model.geometry.to_vector(),
                                             apply_min_improvement=v["apply_min_improvement"])
+        if v.get("solver_process"):
+            # the thread below only waits for the child, without the interpreter lock
+            self.pipeline = PipelineProcess(self.pipeline)
         self.runner = runner if runner is not None else concurrent.futures.ThreadPoolExecutor(
             max_workers=1, thread_name_prefix="calibration")
+        # as of the last solve (the estimator and monitor may live in the solver's process)
+        self._rejected = 0
+        self._last_change = float("nan")
 
         self._counts = dict.fromkeys(COUNTERS, 0)
         self.last_malformed = ""
@@ -293,6 +301,8 @@ class CalibrationSession:
     def shutdown(self) -> None:
         """Stop the solves (queued ones are dropped)."""
         self.runner.shutdown(wait=True, cancel_futures=True)
+        if isinstance(self.pipeline, PipelineProcess):
+            self.pipeline.close()
 
     # -- targets ---------------------------------------------------------------------------------
     def answered(self, target: str, close_ns: int, successful: bool, reason: str = "") -> Actions:
@@ -332,11 +342,9 @@ class CalibrationSession:
         self.values = dict(values)
         v = self.values
         self.collector.filter.min_step = float(v["sample.min_step"])
-        self.monitor.min_samples = int(v["min_samples"])
-        self.monitor.change_threshold = float(v["convergence.change_threshold"])
-        self.monitor.holdout_tolerance = float(v["convergence.holdout_tolerance"])
-        self.monitor.required = int(v["convergence.required"])
-        self.pipeline.apply_min_improvement = float(v["apply_min_improvement"])
+        self.pipeline.configure(min_samples=v["min_samples"], change_threshold=v["convergence.change_threshold"],
+                                holdout_tolerance=v["convergence.holdout_tolerance"],
+                                required=v["convergence.required"], apply_min_improvement=v["apply_min_improvement"])
         self._set_targets(v["target_nodes"])
         return Actions(horizons=self._update_horizon())
 
@@ -346,7 +354,7 @@ class CalibrationSession:
         errors (a non-zero count makes it a warning)."""
         r = self.result
         counters = self.counters
-        fit = self.estimator.fit_count if r is None else r.fit_samples
+        fit = 0 if r is None else r.fit_samples
         level = "ok"
         if r is None:
             message = f"collecting: {counters['kept']} samples kept"
@@ -371,7 +379,7 @@ class CalibrationSession:
             "state": self.state, "status": message, "final": self.final_done,
             "sim_time": "" if last is None else f"{last * 1e-9:.6f}",
             "samples_fit": fit,
-            "samples_held_out": self.estimator.holdout_count if r is None else r.holdout_samples,
+            "samples_held_out": 0 if r is None else r.holdout_samples,
             "samples_kept": counters["kept"], "duplicates_skipped": counters["duplicates_skipped"],
             "missing_readings": counters["missing_readings"], "repeated_stamps": counters["repeated_stamps"],
             "joint_states_received": counters["joint_states"],
@@ -380,7 +388,7 @@ class CalibrationSession:
             "lost_joint_states": counters["lost_joint_states"],
             "unmatched_dropped": counters["unmatched_dropped"],
             "ignored_after_final": counters["ignored_after_final"],
-            "rejected_samples": self.estimator.rejected_input,
+            "rejected_samples": self._rejected,
             "rank": "" if r is None else f"{r.rank}/{r.free_count}",
             "condition_number": "" if r is None else f"{r.condition_number:.4g}",
             "observability_O1": "" if r is None else f"{r.observability:.4g}",
@@ -389,7 +397,7 @@ class CalibrationSession:
             "outliers": "" if r is None else r.outliers,
             "held_out_error_urad": f"{self.holdout[0] * 1e6:.3f}",
             "held_out_error_current_model_urad": f"{self.holdout[1] * 1e6:.3f}",
-            "last_change_std": f"{self.monitor.last_change:.3f}",
+            "last_change_std": f"{self._last_change:.3f}",
             "converged": self.converged, "solves": counters["solves"], "solves_queued": len(self._jobs),
             "estimates_published": counters["estimates_published"], "adopted": counters["adopted"],
             "applied": counters["applied"], "apply_refused": counters["apply_refused"],
@@ -474,8 +482,8 @@ class CalibrationSession:
             if batch.final:
                 self.final_done = True
                 self.final_time_s = batch.close_ns * 1e-9
-                self.log.info(f"final solve at t = {self.final_time_s:.3f} s with "
-                              f"{self.estimator.fit_count} fit samples: {self.state}")
+                fit = self.result.fit_samples if self.result is not None else 0
+                self.log.info(f"final solve at t = {self.final_time_s:.3f} s with {fit} fit samples: {self.state}")
         return actions
 
     def _accept(self, outcome: SolveOutcome, actions: Actions) -> set[str]:
@@ -484,6 +492,7 @@ class CalibrationSession:
         result = outcome.result
         self.result, self.holdout, self.last_solve_s = result, outcome.holdout, outcome.solve_s
         self.converged, self.state = outcome.converged, outcome.state
+        self._rejected, self._last_change = outcome.rejected, outcome.last_change
         self._counts["solves"] += 1
         actions.estimates.append(np.concatenate([result.parameters, result.std]).astype(float))
         self._counts["estimates_published"] += 1

@@ -72,6 +72,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("output_file", "", "calibrated robot YAML written when a converged, better estimate is adopted "
                   "('' = none)"),
     ParameterSpec("diagnostics_period", 1.0, "period of the /diagnostics status [s wall]", 0.05, 60.0, True),
+    ParameterSpec("solver_process", False, "run the solves in a child process instead of a worker thread (for a "
+                  "process that runs other nodes too: the solves then do not hold up their callbacks)",
+                  read_only=True),
 )
 
 SPECS: dict[str, ParameterSpec] = {spec.name: spec for spec in PARAMETERS}

@@ -133,8 +133,9 @@ def calibration_node(ros_context):
 
 def settings_of(node):
     session = node.session
-    return (session.collector.filter.min_step, session.monitor.min_samples, session.monitor.change_threshold,
-            session.monitor.holdout_tolerance, session.monitor.required, session.pipeline.apply_min_improvement,
+    pipeline = session.pipeline.settings()       # what the next solve runs with
+    return (session.collector.filter.min_step, pipeline["min_samples"], pipeline["change_threshold"],
+            pipeline["holdout_tolerance"], pipeline["required"], pipeline["apply_min_improvement"],
             sorted(session.targets))
 
 
@@ -191,7 +192,8 @@ def test_a_bug_in_a_callback_is_counted_reported_and_the_samples_survive(ros_con
         result = node.set_parameters([Parameter("min_samples", value=600)])[0]
         status = node.status()
     # a bug in the parameter check refuses the change with a reason, and is counted
-    assert not result.successful and "internal error" in result.reason and node.session.monitor.min_samples == 1000
+    assert not result.successful and "internal error" in result.reason
+    assert node.session.pipeline.settings()["min_samples"] == 1000
     assert node.guard.count == 2 and "ZeroDivisionError" in node.guard.last
     assert node.session.counters["samples"] == len(readings) - 1          # only the one sample the bug hit
     values = {kv.key: kv.value for kv in status.values}

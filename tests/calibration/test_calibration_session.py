@@ -8,6 +8,7 @@ answer their calls later, in order.
 """
 import collections
 import concurrent.futures
+import os
 import random
 import time
 
@@ -18,6 +19,7 @@ import yaml
 from crosshead_calibration import settings as cfg
 from crosshead_calibration.sampling import encoder_samples
 from crosshead_calibration.session import HORIZON_NEVER_NS, CalibrationSession, InlineRunner
+from crosshead_calibration.solver_process import PipelineProcess, SolverProcessError
 from crosshead_model.geometry import load_robot
 from crosshead_model.plant import load_plant
 from crosshead_ros.errors import InputError
@@ -324,3 +326,73 @@ def test_a_solver_failure_is_counted_and_the_next_batch_is_solved(readings, monk
         solved += session.joint_state(k * TS_NS, readings[k]).solved
     assert solved[0] is None and all(o is not None for o in solved[1:]) and len(solved) == 3
     assert session.counters["solve_errors"] == 1 and session.counters["solves"] == 2
+
+
+# -- solves in a child process -----------------------------------------------------------------------
+def test_solves_in_a_child_process_give_the_same_run_bit_for_bit(readings):
+    in_place = Lockstep(make_session(readings)).run(readings)
+    runner = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+    session = make_session(readings, runner=runner, solver_process=True)
+    try:
+        assert isinstance(session.pipeline, PipelineProcess)
+        child = session.pipeline._process
+        assert child.poll() is None and child.pid != os.getpid()
+        remote = Lockstep(session, answer_rng=random.Random(5)).run(readings)
+    finally:
+        session.shutdown()
+    assert child.poll() == 0                    # shutdown ends the child
+    assert len(in_place.estimates) >= 20 and remote.estimates == in_place.estimates
+    assert remote.horizons == in_place.horizons and remote.calls == in_place.calls
+    assert remote.session.counters == in_place.session.counters
+    timing = {"solve_s"}                        # wall time of the last solve
+    assert ({k: v for k, v in remote.session.status().values.items() if k not in timing}
+            == {k: v for k, v in in_place.session.status().values.items() if k not in timing})
+
+
+def test_a_change_of_apply_min_improvement_reaches_the_child_before_its_next_solve(readings):
+    def run(**changes):
+        session = make_session(readings, solver_process=changes.pop("solver_process"))
+        try:
+            outcomes = []
+            for k in range(len(readings)):
+                if k == 1500:
+                    session.configure({**session.values, "apply_min_improvement": 0.99})
+                outcomes += session.joint_state(k * TS_NS, readings[k]).solved
+            return [(o.adopted, o.holdout) for o in outcomes if o is not None]
+        finally:
+            session.shutdown()
+    in_place, remote = run(solver_process=False), run(solver_process=True)
+    assert remote == in_place
+    assert not any(adopted for adopted, _ in in_place[-5:])    # nothing is 99 % better
+
+
+def test_a_failing_or_dead_child_is_a_counted_solve_error_and_the_node_goes_on(readings):
+    session = make_session(apply=False, solver_process=True)
+    try:
+        solved = []
+        for k in range(300):
+            solved += session.joint_state(k * TS_NS, readings[k]).solved
+        assert solved and all(o is not None for o in solved)
+        session.pipeline._process.kill()
+        session.pipeline._process.wait()
+        for k in range(300, 600):
+            solved += session.joint_state(k * TS_NS, readings[k]).solved
+    finally:
+        session.shutdown()
+    assert solved[-1] is None
+    assert session.counters["solve_errors"] >= 1
+
+
+def test_the_child_reports_a_solver_exception_as_the_solve_failing_and_takes_the_next_batch(readings):
+    session = make_session(apply=False)
+    child = PipelineProcess(session.pipeline)
+    try:
+        with pytest.raises(SolverProcessError, match="AttributeError"):
+            child.process(None)                     # not a batch: the pipeline raises in the child
+        solved = []
+        for k in range(300):
+            solved += session.joint_state(k * TS_NS, readings[k]).solved
+        assert solved and child.process(solved[0].batch).result.parameters.shape == (28,)
+    finally:
+        child.close()
+    assert child._process.returncode == 0

@@ -197,6 +197,9 @@ def run_suite(args) -> int:
                              bag_dir=str(bag_dir), plant_file=args.plant, robot_file=args.robot,
                              calibration_output=str(out / "calibrated_robot.yaml"),
                              calibration=not args.no_calibration)
+    if args.single_process and "calibration_node" in params:
+        # one interpreter for every node: the solves in a child, off the loop's interpreter lock
+        params["calibration_node"]["solver_process"] = True
     nodes = [n for n in NODES if n.name in params]
     params_file = out / "params.yaml"
     write_params_file(params_file, params)
