@@ -15,8 +15,8 @@ messages and the session's plain values:
   (std_msgs/Header, latched);
 - sends the session's apply calls: one ``set_parameters_atomically`` per target with the 7
   ``geometry.*`` arrays and ``geometry_apply_time``, and hands the answers back;
-- runs the solves in one worker thread (no callback waits for a solve, except at the final
-  one); a guard condition wakes the executor when one finished;
+- runs the solves in one worker thread, or in a child process with ``solver_process`` (no
+  callback waits for a solve, except at the final one); a 20 ms timer takes up finished ones;
 - ``close()`` at shutdown: the final solve unless it came, its estimate and status
   published, and a bounded wait until they are acknowledged, so a recorder still running
   gets them.
