@@ -34,6 +34,7 @@ traceback, counted (``internal_errors``) and never ends the node.
 """
 from __future__ import annotations
 
+import collections
 import sys
 import time
 from typing import Any
@@ -120,6 +121,10 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         self._last_state_wall: float | None = None
         self._watchdog_active = False
         self.watchdog_events = 0
+        # state received -> command published, over the last compute_window states [s]
+        self.answer_times: collections.deque[float] = collections.deque(maxlen=int(self.values["compute_window"]))
+        self.answer_max = 0.0
+        self.answers_over_period = 0
         self._pending: tuple[dict[str, Any], Any, Any, float] | None = None
         self._refusal: str | None = None
         self._fault_pending = False
@@ -131,7 +136,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", qos.reliable())
         guard = self.guard.wrap
         self.create_subscription(JointState, "joint_states", guard(self._on_joint_state, self._failed_state),
-                                 qos.reliable())
+                                 qos.latest())
         # depth 5: replans published in quick succession are all seen (the latest start wins)
         self.create_subscription(JointTrajectory, "trajectory", guard(self._on_trajectory), qos.latched(5))
         self.create_service(Trigger, "estop", guard(self._on_estop, failed_service))
@@ -233,12 +238,27 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             self._effort.data = cmd.effort
             self.pub_effort.publish(self._effort)
 
+    def _answer_figures(self) -> dict[str, str | int]:
+        times = np.fromiter(self.answer_times, float)
+        p50, p99 = np.percentile(times, [50, 99]) if times.size else (np.nan, np.nan)
+        return {"answer_us_p50": f"{p50 * 1e6:.1f}", "answer_us_p99": f"{p99 * 1e6:.1f}",
+                "answer_us_max": f"{self.answer_max * 1e6:.1f}", "answers_over_period": self.answers_over_period}
+
+    def _answer_time(self, seconds: float) -> None:
+        """State received -> command published: kept for the percentiles, its maximum, and
+        counted when it took longer than the control period (a deadline miss in free-run)."""
+        self.answer_times.append(seconds)
+        self.answer_max = max(self.answer_max, seconds)
+        if seconds > self.controller.settings.period:
+            self.answers_over_period += 1
+
     def _failed_state(self, exc: Exception, msg: JointState) -> None:
         """The last resort of the state callback: zero torque for that state, then error processing."""
         self._answer(msg.header.stamp, [0.0] * 4)
         self._fault(f"the control step failed: {type(exc).__name__}: {exc}")
 
     def _on_joint_state(self, msg: JointState) -> None:
+        received = time.perf_counter()
         try:
             positions, velocities, _ = drive_readings(msg)
             stamp_s = stamp_seconds(msg.header.stamp, "joint_states header.stamp")
@@ -265,6 +285,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             self._warn(out.status if out.status != "ok" else ("missing" if self.last_missing else "note"),
                        out.message)
         self._answer(stamp, out.torques)
+        self._answer_time(time.perf_counter() - received)
         self.answered += 1
         if out.estimate is not None:
             p = self._pose
@@ -402,6 +423,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             "lifecycle": self.lifecycle_state, "answered_states": self.answered,
             "zero_torque_answers": self.zero_answers,
             "compute_us_p50": f"{p50 * 1e6:.1f}", "compute_us_p99": f"{p99 * 1e6:.1f}",
+            **self._answer_figures(),
             "saturated_steps": c.counters["saturated_steps"],
             "fk_residual_um": f"{c.last_residual * 1e6:.3f}",
             "refused_inputs": refused,

@@ -18,6 +18,13 @@ def reliable(depth: int = 10) -> QoSProfile:
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
 
 
+def latest(depth: int = 2) -> QoSProfile:
+    """A loop's input (the controller's joint_states, the drive node's commands): reliable,
+    and only the newest few, so that a reader that lags never works through a queue of old
+    states or commands."""
+    return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+
+
 def latched(depth: int = 1) -> QoSProfile:
     """What a late subscriber must still get (trajectory, planned path, lockstep horizon)."""
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE,

@@ -246,6 +246,67 @@ class RingStats:
         return [float(v) for v in np.percentile(self._data[:n], qs)]
 
 
+class CommandLatency:
+    """Free-run: how long each state took to be answered by its command, and whether the
+    answer came in time.
+
+    A state published at step k (stamp k Ts) is answered in time when its command arrives
+    before the sim integrates step k -> k + 1, that is while state k is still the current
+    one; a later answer (the sim had to use an older command for that step) is a deadline
+    miss, and a state never answered is counted once it is ``keep`` states old.
+
+    Args:
+        keep: publish times remembered (states older than this are counted as unanswered).
+    """
+
+    #: Width of the histogram's bins [s] and their count (the last one also takes longer ones).
+    BIN = 250e-6
+    BINS = 24
+
+    def __init__(self, keep: int = 256):
+        self.latency = RingStats(100_000)
+        self.histogram = np.zeros(self.BINS, dtype=int)
+        self.max = 0.0
+        self.on_time = 0
+        self.late = 0
+        self.unanswered = 0
+        self._keep = keep
+        self._published: dict[int, float] = {}
+
+    def published(self, stamp_ns: int, wall: float) -> None:
+        """State ``stamp_ns`` went out at ``wall`` [s, perf_counter]."""
+        self._published[stamp_ns] = wall
+        if len(self._published) > self._keep:
+            oldest = next(iter(self._published))
+            del self._published[oldest]
+            self.unanswered += 1
+
+    def answered(self, stamp_ns: int, wall: float, current_ns: int) -> None:
+        """The command for state ``stamp_ns`` arrived at ``wall`` while ``current_ns`` was the
+        current state. A second command for one state, or one for a state not remembered, is
+        not counted."""
+        sent = self._published.pop(stamp_ns, None)
+        if sent is None:
+            return
+        delay = wall - sent
+        self.latency.add(delay)
+        self.max = max(self.max, delay)
+        self.histogram[min(int(delay / self.BIN), self.BINS - 1)] += 1
+        if current_ns == stamp_ns:
+            self.on_time += 1
+        else:
+            self.late += 1
+
+    def figures(self) -> dict[str, float | int | str]:
+        """For /diagnostics: latency p50/p99/max [us], commands on time, deadline misses, and
+        ``latency_histogram``: the counts of the BIN-wide bins from 0, space-separated."""
+        p50, p99 = self.latency.percentiles(50, 99)
+        return {"latency_us_p50": p50 * 1e6, "latency_us_p99": p99 * 1e6, "latency_us_max": self.max * 1e6,
+                "answered_on_time": self.on_time, "deadline_misses": self.late + self.unanswered,
+                "answered_late": self.late, "unanswered": self.unanswered,
+                "latency_histogram": " ".join(str(int(n)) for n in self.histogram)}
+
+
 #: A horizon that never holds the loop (a node that will not act on it any more).
 HORIZON_NEVER_NS = (2**31 - 1) * 1_000_000_000 + 999_999_999
 

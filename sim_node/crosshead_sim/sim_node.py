@@ -75,6 +75,7 @@ from .backend import BackendError, BackendSettings, backend_class
 from .lockstep import (
     DROP_REASONS,
     CommandError,
+    CommandLatency,
     CommandParser,
     GateAction,
     HorizonGate,
@@ -140,6 +141,7 @@ class SimNode(NamedRefusals, LifecycleNode):
         self.throttle = Throttle(1.0)
         self.round_trip = RingStats()
         self.tick_interval = RingStats()
+        self.command_latency = CommandLatency()
         self.gate = LockstepGate(self.values["command_timeout"], self.values["stop_timeout"],
                                  self.values["start_timeout"])
         self.watchdog = Watchdog(int(round(self.values["watchdog_timeout"] * 1e9)))
@@ -159,7 +161,7 @@ class SimNode(NamedRefusals, LifecycleNode):
         self.pub_pose = self.create_publisher(PoseStamped, "ground_truth/pose", qos.stream())
         self.pub_markers = self.create_publisher(MarkerArray, "robot_markers", qos.reliable())
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", qos.reliable())
-        self.create_subscription(JointState, "drive_commands", self._on_drive_command, qos.reliable())
+        self.create_subscription(JointState, "drive_commands", self._on_drive_command, qos.latest())
         if self.mode == "free_run":
             self.create_subscription(Float64MultiArray, "effort_controller/commands",
                                      self._on_forward_command, qos.reliable())
@@ -448,6 +450,8 @@ class SimNode(NamedRefusals, LifecycleNode):
             self._publish_markers(t_ns)
         self._publish_time = time.perf_counter()
         self.pub_joint_states.publish(msgs.joint_state)   # last: the controller answers at once
+        if self.mode == "free_run" and self.state == RUNNING:
+            self.command_latency.published(t_ns, self._publish_time)
 
     def _publish_markers(self, t_ns: int) -> None:
         step_ns = int(round(1e9 / self.values["marker_rate"]))
@@ -551,6 +555,7 @@ class SimNode(NamedRefusals, LifecycleNode):
                 self._drop("wrong_stamp", f"stamped {format_stamp(stamp_ns)}, after the current state "
                            f"{format_stamp(self._stamp())} or before 0")
                 return
+            self.command_latency.answered(stamp_ns, time.perf_counter(), self._stamp())
             self.watchdog.hold(torques, self._stamp())
 
     def _on_forward_command(self, msg: Float64MultiArray) -> None:
@@ -712,7 +717,7 @@ class SimNode(NamedRefusals, LifecycleNode):
             p50, p99 = self.tick_interval.percentiles(50, 99)
             values.update({"watchdog_trips": self.watchdog.trips, "watchdog_active": self.watchdog.tripped,
                            "overrun_steps": self.overrun_steps, "tick_interval_us_p50": p50 * 1e6,
-                           "tick_interval_us_p99": p99 * 1e6})
+                           "tick_interval_us_p99": p99 * 1e6, **self.command_latency.figures()})
         values["internal_errors"] = self.guard.count
         if self.guard.last:
             values["last_internal_error"] = self.guard.last

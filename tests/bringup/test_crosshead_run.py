@@ -166,3 +166,33 @@ def test_ctrl_c_stops_every_child(tmp_path):
     ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
     assert str(out / "params.yaml") not in ps
     assert (out / "bag" / "metadata.yaml").exists()       # the recorder closed its bag
+
+
+@pytest.mark.slow
+def test_free_run_at_real_time_tracks_from_the_first_step_and_reports_its_loop(tmp_path):
+    """`--mode free_run`: sim time follows the wall clock; the drives are enabled with the
+    controller holding the pose before the reference moves, so the platform tracks within
+    the kinematic floor + 0.05 mm over the whole run without saturating; the loop's latency,
+    deadline misses and watchdog trips reach report.json."""
+    import yaml
+    out = tmp_path / "free"
+    proc = _crosshead("run", "--mode", "free_run", "--no-calibration", "--out", str(out))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads((out / "report.json").read_text())
+    tracking, loop = report["tracking"], report["loop"]
+    assert tracking["e_xy_max_mm"] < tracking["kinematic_floor_mm"] + 0.05
+    assert report["torque"]["saturated_fraction"] == 0.0
+    assert loop["rtf"] == pytest.approx(1.0, abs=0.05)
+    for key in ("latency_us_p50", "latency_us_p99", "latency_us_max", "deadline_misses", "watchdog_trips",
+                "overrun_steps", "controller_answer_us_p99", "controller_answers_over_period"):
+        assert key in loop, key
+    assert loop["latency_us_p50"] <= loop["latency_us_p99"] <= loop["latency_us_max"]
+    answered = loop["answered_on_time"] + loop["answered_late"]
+    assert answered > 0.9 * (report["duration_s"] - 2.0) / 0.002   # every state of the active loop, about
+    assert loop["missed_steps"] == loop["deadline_misses"]
+    params = yaml.safe_load((out / "params.yaml").read_text())
+    assert params["/crosshead/sim_node"]["ros__parameters"]["mode"] == "free_run"
+    assert "horizon_nodes" not in params["/crosshead/sim_node"]["ros__parameters"]          # nothing holds a free run
+    assert params["/crosshead/planner_node"]["ros__parameters"]["start_time"] == 2.0
+    assert "free run  state -> command" in proc.stdout
+    assert (out / "report.png").stat().st_size > 10_000

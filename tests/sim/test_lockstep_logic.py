@@ -7,7 +7,15 @@ import pytest
 from crosshead_ros.conversions import format_stamp, ns_to_stamp, stamp_to_ns
 from crosshead_ros.throttle import Throttle
 from crosshead_sim import settings as cfg
-from crosshead_sim.lockstep import CommandError, CommandParser, GateAction, LockstepGate, RingStats, Watchdog
+from crosshead_sim.lockstep import (
+    CommandError,
+    CommandLatency,
+    CommandParser,
+    GateAction,
+    LockstepGate,
+    RingStats,
+    Watchdog,
+)
 
 NAMES = ["drive_1", "drive_2", "drive_3", "drive_4"]
 
@@ -143,3 +151,35 @@ def test_invalid_settings_name_the_field(field, value, text):
     with pytest.raises(cfg.SettingsError, match=text) as info:
         cfg.validate(values)
     assert info.value.field == field
+
+
+# -- free-run latency ----------------------------------------------------------------------------------
+TS = 2_000_000
+
+
+def test_latency_counts_on_time_late_and_never_answered_states():
+    lat = CommandLatency(keep=4)
+    lat.published(0, 10.000)
+    lat.answered(0, 10.0005, current_ns=0)           # 0.5 ms, before the next step: on time
+    lat.published(TS, 10.002)
+    lat.published(2 * TS, 10.004)                    # state 1 not answered before state 2 came
+    lat.answered(TS, 10.0046, current_ns=2 * TS)     # 2.6 ms: late, the sim used an older command
+    lat.answered(TS, 10.0047, current_ns=2 * TS)     # a second answer to one state is not counted
+    lat.answered(7 * TS, 10.005, current_ns=2 * TS)  # a state never published is not counted
+    f = lat.figures()
+    assert (f["answered_on_time"], f["answered_late"], f["unanswered"], f["deadline_misses"]) == (1, 1, 0, 1)
+    assert f["latency_us_max"] == pytest.approx(2600.0)
+    assert f["latency_us_p50"] == pytest.approx(1550.0)
+    counts = [int(n) for n in f["latency_histogram"].split()]
+    assert len(counts) == CommandLatency.BINS and sum(counts) == 2
+    assert counts[2] == 1 and counts[10] == 1        # 0.5 ms and 2.6 ms in 0.25 ms bins
+    for k in range(3, 8):                            # states 2..7 go unanswered; the oldest age out
+        lat.published(k * TS, 10.0 + 0.002 * k)
+    assert lat.figures()["unanswered"] == 2 and lat.figures()["deadline_misses"] == 3
+
+
+def test_latency_beyond_the_last_bin_lands_in_it():
+    lat = CommandLatency()
+    lat.published(0, 0.0)
+    lat.answered(0, 0.5, current_ns=0)
+    assert lat.figures()["latency_histogram"].split()[-1] == "1"

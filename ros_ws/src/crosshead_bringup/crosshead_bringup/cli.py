@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 
 def _add_run(sub) -> None:
-    from .suite import SCENARIOS
+    from .suite import MODES, SCENARIOS
     p = sub.add_parser("run", help="run the whole suite on a scenario and record it",
                        description="Start sim, planner, controller, calibration and recorder on a private "
                                    "ROS domain, in lockstep; write the bag, report.json and figures.")
@@ -33,6 +33,9 @@ def _add_run(sub) -> None:
     p.add_argument("--robot", default="", help="robot YAML the controller and planner use (default nominal)")
     p.add_argument("--no-calibration", action="store_true", help="do not start the calibration node")
     p.add_argument("--single-process", action="store_true", help="run every node in this process")
+    p.add_argument("--mode", default="lockstep", choices=MODES,
+                   help="lockstep on sim time (default; deterministic) or free_run: the drive node follows the "
+                        "wall clock at real time, as real drives do")
     p.add_argument("--no-pinning", action="store_true",
                    help="let every node run on any CPU (default: the drive node and the controller get one of "
                         "their own, the other nodes the rest)")

@@ -38,6 +38,14 @@ from crosshead_model.trajectory import Trajectory
 from .bag_data import BagDataError, SuiteBag, read_suite_bag
 from .metrics import metrics, run_kinematics
 
+#: What a free-run drive node measures of its loop (its /diagnostics keys), for report.json's
+#: ``loop``: state-to-command latency [us], commands on time and deadline misses (late or
+#: never), watchdog trips, steps skipped to catch up, the timer's tick interval [us].
+FREE_RUN_LOOP_KEYS = ("latency_us_p50", "latency_us_p99", "latency_us_max", "answered_on_time", "deadline_misses",
+                      "answered_late", "unanswered", "watchdog_trips", "overrun_steps", "tick_interval_us_p50",
+                      "tick_interval_us_p99")
+COUNT_KEYS = {"answered_on_time", "deadline_misses", "answered_late", "unanswered", "watchdog_trips",
+              "overrun_steps", "controller_answers_over_period", "controller_watchdog_events"}
 #: Longest wait for the figure helper [s]; past it the report draws the figures itself.
 FIGURE_TIMEOUT = 60.0
 
@@ -166,6 +174,11 @@ class Report:
             f"  loop      rtf {lp['rtf']:.2f}, controller step p50 {lp['controller_step_us_p50']:.0f} us / "
             f"p99 {lp['controller_step_us_p99']:.0f} us, missed steps {lp['missed_steps']}",
         ]
+        if "latency_us_p50" in lp:
+            lines.append(f"  free run  state -> command p50 {lp['latency_us_p50']:.0f} us / p99 "
+                         f"{lp['latency_us_p99']:.0f} us / max {lp['latency_us_max']:.0f} us, deadline misses "
+                         f"{lp.get('deadline_misses', 0)}, watchdog trips {lp.get('watchdog_trips', 0)}, "
+                         f"overrun steps {lp.get('overrun_steps', 0)}")
         if d.get("partial"):
             lines.append(f"  partial   {d.get('partial_reason')}")
         skipped = d.get("skipped_messages", {}).get("total", 0)
@@ -258,7 +271,10 @@ def write_report(bag_dir: str | Path, out_dir: str | Path | None = None, *, scen
             if problem:
                 report.notes.append(f"the figure helper failed ({problem}); figures drawn in this process")
                 from .report_figures import draw_figures
-                report.figures = draw_figures(arrays, out_dir)
+                try:
+                    report.figures = draw_figures(arrays, out_dir)
+                except Exception as exc:  # noqa: BLE001 - report.json stands without its figures
+                    report.notes.append(f"no figures: {type(exc).__name__}: {exc}")
             else:
                 report.figures = [out_dir / "report.png"] + ([out_dir / "calibration.png"]
                                                              if len(arrays["calibration_t"]) else [])
@@ -277,7 +293,7 @@ def _report(bag_dir: Path, out_dir: Path, scenario: str | None, strategy: str | 
     end = settings.get("duration_s")
     run = bag_run(bag, nominal, float(end) if end is not None else None)
     kinematics = run_kinematics(nominal, run.positions, run.torques)   # for the metrics and the figures
-    arrays = _figure_arrays(bag, run, kinematics)
+    arrays = _figure_arrays(bag, run, kinematics, _latency_histogram(_latest_diagnostics(bag, "sim")))
     if helper is not None:
         helper.draw(arrays, out_dir)
     m = metrics(run, nominal, kinematics=kinematics)
@@ -288,12 +304,23 @@ def _report(bag_dir: Path, out_dir: Path, scenario: str | None, strategy: str | 
     missed = _float(sim, "republishes")   # states whose command did not come in time
     if missed is not None:
         m["loop"]["missed_steps"] = int(missed)
+    if sim is not None and sim.get("mode") == "free_run":
+        # state published -> its command back at the drive node, and what came too late
+        for key in FREE_RUN_LOOP_KEYS:
+            v = _float(sim, key)
+            if v is not None:
+                m["loop"][key] = int(v) if key in COUNT_KEYS else v
+        if "deadline_misses" in m["loop"]:
+            m["loop"]["missed_steps"] = m["loop"]["deadline_misses"]
     ctrl = _latest_diagnostics(bag, "controller")
-    for key, names in (("controller_step_us_p50", ("compute_us_p50",)),
-                       ("controller_step_us_p99", ("compute_us_p99",))):
-        v = _float(ctrl, *names)
+    for key, name in (("controller_step_us_p50", "compute_us_p50"), ("controller_step_us_p99", "compute_us_p99"),
+                      ("controller_answer_us_p50", "answer_us_p50"), ("controller_answer_us_p99", "answer_us_p99"),
+                      ("controller_answer_us_max", "answer_us_max"),
+                      ("controller_answers_over_period", "answers_over_period"),
+                      ("controller_watchdog_events", "watchdog_events")):
+        v = _float(ctrl, name)
         if v is not None:
-            m["loop"][key] = v
+            m["loop"][key] = int(v) if key in COUNT_KEYS else v
     reasons = [reason for reason in (partial_reason, _unfinished_reason(bag)) if reason]
     data = {"scenario": scenario or settings.get("scenario", "unknown"),
             "strategy": strategy or settings.get("strategy", "unknown"),
@@ -329,7 +356,18 @@ def _notes(bag: SuiteBag) -> list[str]:
     return notes
 
 
-def _figure_arrays(bag: SuiteBag, run: BagRun, kinematics: tuple[np.ndarray, np.ndarray]) -> dict[str, np.ndarray]:
+def _latency_histogram(sim: dict[str, str]) -> np.ndarray:
+    """A free-run drive node's state-to-command latency histogram (counts of 250 us bins
+    from 0), or an empty array."""
+    try:
+        counts = np.array([int(n) for n in sim.get("latency_histogram", "").split()], dtype=int)
+    except ValueError:
+        return np.zeros(0, dtype=int)
+    return counts if counts.size and (counts >= 0).all() else np.zeros(0, dtype=int)
+
+
+def _figure_arrays(bag: SuiteBag, run: BagRun, kinematics: tuple[np.ndarray, np.ndarray],
+                   latency_counts: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """What the figures show, as ``report_figures.FIGURE_ARRAYS``."""
     fk, internal = kinematics
     calibration = bag.calibration
@@ -338,7 +376,8 @@ def _figure_arrays(bag: SuiteBag, run: BagRun, kinematics: tuple[np.ndarray, np.
     return {"t": run.t, "pose": run.pose, "reference": run.reference,
             "floor": np.hypot(fk[:, 0] - run.pose[:, 0], fk[:, 1] - run.pose[:, 1]),
             "torques": run.torques, "internal": internal,
-            "calibration_t": calibration.t if len(calibration) else np.zeros(0), "calibration_std": std}
+            "calibration_t": calibration.t if len(calibration) else np.zeros(0), "calibration_std": std,
+            "latency_counts": np.zeros(0, dtype=int) if latency_counts is None else latency_counts}
 
 
 def write_figures(bag: SuiteBag, run: BagRun, nominal: RobotModel, out_dir: Path, *,

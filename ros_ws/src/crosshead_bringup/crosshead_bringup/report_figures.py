@@ -31,7 +31,11 @@ FIGURE_ARRAYS = {
     "internal": ("(N,)", "internal torque |(I - J J+) u| [N m]"),
     "calibration_t": ("(M,)", "times of the calibration estimates [s] (M may be 0)"),
     "calibration_std": ("(M,)", "RMS standard deviation of the 24 lengths [m]"),
+    "latency_counts": ("(B,)", "free-run: state-to-command latencies in LATENCY_BIN-wide bins from 0, the last "
+                               "one open-ended (B may be 0)"),
 }
+#: Width of a bin of the latency histogram [s] (as the drive node counts them).
+LATENCY_BIN = 250e-6
 #: Resolution of the PNG figures [dots per inch].
 FIGURE_DPI = 90
 #: zlib level of the PNG files: 1 writes them several times faster than the default 6, for
@@ -101,6 +105,17 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
+def _latency(ax, counts: np.ndarray) -> None:
+    """Histogram of the state-to-command latency, with the control period's multiples."""
+    edges = np.arange(counts.size) * LATENCY_BIN * 1e3
+    ax.bar(edges, counts, width=LATENCY_BIN * 1e3, align="edge", color="tab:blue")
+    _titled(ax, "state -> command latency (drive node)", xlabel=f"latency [ms] (last bin: >= {edges[-1]:.2f})",
+            ylabel="steps")
+    from matplotlib.ticker import LogFormatter
+    ax.set_yscale("log")        # after _titled: a log axis takes no tick count
+    ax.yaxis.set_major_formatter(LogFormatter())
+
+
 def draw_figures(arrays: Mapping[str, np.ndarray], out_dir: str | Path) -> list[Path]:
     """Write report.png, and calibration.png when there are estimates, to out_dir.
 
@@ -112,8 +127,16 @@ def draw_figures(arrays: Mapping[str, np.ndarray], out_dir: str | Path) -> list[
     """
     out_dir = Path(out_dir)
     t, pose, reference = arrays["t"], arrays["pose"], arrays["reference"]
-    fig = _figure(12, 8, _REPORT_MARGINS)
-    axes = fig.subplots(2, 2)
+    latency = np.asarray(arrays.get("latency_counts", np.zeros(0)))
+    if latency.size:            # free-run: a third column for the loop's latency
+        fig = _figure(18, 8, {**_REPORT_MARGINS, "left": 0.04, "wspace": 0.2})
+        grid = fig.subplots(2, 3)
+        axes, extra = grid[:, :2], grid[:, 2]
+        _latency(extra[0], latency)
+        extra[1].set_axis_off()
+    else:
+        fig = _figure(12, 8, _REPORT_MARGINS)
+        axes = fig.subplots(2, 2)
     ax = axes[0, 0]
     _path(ax, reference[:, :2], "k--", lw=1, label="reference")
     _path(ax, pose[:, :2], lw=1, label="platform (truth)")

@@ -28,17 +28,20 @@ from .launcher import (
     ros_environment,
     run_profile,
 )
-from .suite import LOOP_NODES, MANAGED_NODES, NAMESPACE, NODES, SCENARIOS, ScenarioSettings, node_parameters
+from .suite import LOOP_NODES, MANAGED_NODES, NAMESPACE, NODES, SCENARIOS, ScenarioSettings, node_parameters, start_time
+
+#: Free-run: least sim time between enabling the drives and the trajectory's start [s].
+FREE_RUN_MARGIN = 0.3
 
 
 class RunError(RuntimeError):
     """A run could not start or a node died; the message names the node and why."""
 
 
-def planned_duration(settings: ScenarioSettings) -> float:
+def planned_duration(settings: ScenarioSettings, mode: str = "lockstep") -> float:
     """Sim time a run of the scenario needs: trajectory start, its duration, and a margin."""
     from crosshead_planner.scenarios import plan_scenario
-    plan = plan_scenario(settings.planner_scenario, period=settings.period, start_time=settings.start_time,
+    plan = plan_scenario(settings.planner_scenario, period=settings.period, start_time=start_time(settings, mode),
                          **settings.planner)
     return round(plan.trajectory.end_time + 0.1, 6)
 
@@ -182,7 +185,7 @@ def run_suite(args) -> int:
     except RunError as exc:
         print(f"crosshead run: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    duration = args.duration if args.duration is not None else planned_duration(settings)
+    duration = args.duration if args.duration is not None else planned_duration(settings, args.mode)
     if duration <= 0:
         print("crosshead run: --duration must be positive", file=sys.stderr)
         return EXIT_USAGE
@@ -196,7 +199,7 @@ def run_suite(args) -> int:
     params = node_parameters(settings, strategy=strategy, seed=args.seed, duration=duration,
                              bag_dir=str(bag_dir), plant_file=args.plant, robot_file=args.robot,
                              calibration_output=str(out / "calibrated_robot.yaml"),
-                             calibration=not args.no_calibration)
+                             calibration=not args.no_calibration, mode=args.mode)
     if args.single_process and "calibration_node" in params:
         # one interpreter for every node: the solves in a child, off the loop's interpreter lock
         params["calibration_node"]["solver_process"] = True
@@ -207,7 +210,7 @@ def run_suite(args) -> int:
     (out / "run.yaml").write_text(yaml.safe_dump({
         "scenario": args.scenario, "strategy": strategy, "seed": args.seed, "duration_s": duration,
         "period": settings.period, "plant_file": args.plant, "robot_file": args.robot,
-        "mode": "single_process" if args.single_process else "processes",
+        "mode": "single_process" if args.single_process else "processes", "loop": args.mode,
         "cpus": {name or "crosshead": sorted(cpus) for name, cpus in plan.items()}}))
     print(f"crosshead run: scenario {args.scenario}, strategy {strategy}, {duration:.2f} s sim, output {out}")
     if args.single_process:
@@ -215,7 +218,8 @@ def run_suite(args) -> int:
         outcome = run_single_process(nodes, params, duration)
     else:
         domain = args.domain_id if args.domain_id is not None else private_domain_id()
-        outcome = _run_processes(nodes, params_file, out, duration, domain, plan)
+        outcome = _run_processes(nodes, params_file, out, duration, domain, plan,
+                                 free_run_start=start_time(settings, args.mode) if args.mode == "free_run" else None)
     if args.no_report:
         return outcome.status
     return _finish_report(bag_dir, out, args.scenario, strategy, outcome)
@@ -251,23 +255,27 @@ def _finish_report(bag_dir: Path, out: Path, scenario: str, strategy: str, outco
 
 
 def _run_processes(nodes, params_file: Path, out: Path, duration: float, domain: int,
-                   plan: dict[str, set[int]]) -> RunOutcome:
+                   plan: dict[str, set[int]], free_run_start: float | None = None) -> RunOutcome:
     """Run the nodes as processes until the sim ends the run, a child dies, or the CLI is
     stopped; every child is stopped on every way out. ``plan``: the CPUs of each child and
-    of this process ("") while the nodes run (``launcher.cpu_plan``; empty: any CPU)."""
+    of this process ("") while the nodes run (``launcher.cpu_plan``; empty: any CPU).
+    ``free_run_start``: in free-run, the sim time the trajectory starts at (the loop must be
+    active before it)."""
     own_cpus = os.sched_getaffinity(0)
     if plan:
         os.sched_setaffinity(0, plan[""])
     try:
         with run_profile(), StopSignals() as stop:
             sup = Supervisor(out / "logs", ros_environment(domain))
-            return _supervise(sup, nodes, params_file, duration, domain, _Progress(duration), stop, plan)
+            return _supervise(sup, nodes, params_file, duration, domain, _Progress(duration), stop, plan,
+                              free_run_start)
     finally:
         os.sched_setaffinity(0, own_cpus)      # the report may use every CPU
 
 
 def _start_and_watch(sup: Supervisor, nodes, params_file: Path, duration: float, monitor: _ClockMonitor,
-                     progress: _Progress, stop: StopSignals, plan: dict[str, set[int]]) -> None:
+                     progress: _Progress, stop: StopSignals, plan: dict[str, set[int]],
+                     free_run_start: float | None = None) -> None:
     """Start every node at once, configure the managed ones, wait until everyone is
     connected, activate the controller and then the drive node, and watch them until the
     sim has ended the run (and the calibration has made its final estimate).
@@ -299,6 +307,14 @@ def _start_and_watch(sup: Supervisor, nodes, params_file: Path, duration: float,
     for name in ("controller_node", "sim_node"):
         if name in managed:
             _transition(sup, managed[name], name, "activate")
+    if free_run_start is not None:
+        # free-run: sim time has run since the drive node's configure; the drives must be
+        # enabled, and the controller holding the pose, before the reference moves
+        monitor.spin(0.05)
+        if progress.sim_time > free_run_start - FREE_RUN_MARGIN:
+            raise RunError(f"free run: the drives were enabled only at t = {progress.sim_time:.2f} s of sim "
+                           f"time, too close to the trajectory's start at {free_run_start:.2f} s (the nodes "
+                           f"took too long to come up); not running into a start transient")
     while True:
         monitor.spin(0.1)
         progress.draw()
@@ -327,13 +343,13 @@ def _transition(sup: Supervisor, client: LifecycleClient, name: str, transition:
 
 
 def _supervise(sup: Supervisor, nodes, params_file: Path, duration: float, domain: int, progress: _Progress,
-               stop: StopSignals, plan: dict[str, set[int]]) -> RunOutcome:
+               stop: StopSignals, plan: dict[str, set[int]], free_run_start: float | None = None) -> RunOutcome:
     """Run the suite; whatever happens, stop every child and say how the run ended."""
     monitor = None
     outcome = RunOutcome()
     try:
         monitor = _ClockMonitor(domain, progress, stop)
-        _start_and_watch(sup, nodes, params_file, duration, monitor, progress, stop, plan)
+        _start_and_watch(sup, nodes, params_file, duration, monitor, progress, stop, plan, free_run_start)
     except ChildDied as exc:
         progress.done()
         print(f"crosshead run: {sup.death_notice(exc.name)}", file=sys.stderr)

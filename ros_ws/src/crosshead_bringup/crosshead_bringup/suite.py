@@ -26,6 +26,12 @@ NODES = (
 MANAGED_NODES = ("controller_node", "sim_node")
 #: The nodes a lockstep step passes through; a run gives them a CPU of their own.
 LOOP_NODES = ("sim_node", "controller_node")
+#: Loop modes of a run: lockstep on sim time, or free-run at real time.
+MODES = ("lockstep", "free_run")
+#: Free-run: sim time at which the trajectory starts [s]. Sim time runs from the drive
+#: node's configure on; the loop must be active before the reference moves, and the nodes
+#: take a second or so from configure to active.
+FREE_RUN_START_TIME = 2.0
 
 
 @dataclass(frozen=True)
@@ -73,13 +79,22 @@ SCENARIOS: dict[str, ScenarioSettings] = {s.name: s for s in (
 )}
 
 
+def start_time(settings: ScenarioSettings, mode: str = "lockstep") -> float:
+    """Sim time at which the scenario's trajectory starts in a run of this mode [s]."""
+    return FREE_RUN_START_TIME if mode == "free_run" else settings.start_time
+
+
 def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, duration: float,
                     bag_dir: str, plant_file: str = "", robot_file: str = "",
-                    calibration_output: str = "", calibration: bool = True) -> dict[str, dict[str, Any]]:
+                    calibration_output: str = "", calibration: bool = True,
+                    mode: str = "lockstep") -> dict[str, dict[str, Any]]:
     """Parameters per node name for one run (``use_sim_time`` everywhere).
 
     Args:
         calibration: start the calibration node.
+        mode: "lockstep", or "free_run": the drive node follows the wall clock, nothing
+            holds the loop (no lockstep horizons), the trajectory starts at
+            FREE_RUN_START_TIME.
 
     The sim waits for the lockstep horizons of the recorder (so that it never runs so far
     ahead that a writer history overflows before the bag has the message) and, when it
@@ -92,7 +107,9 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
     controller.update(settings.controller if strategy == settings.strategy else {})
     # /clock at 50 Hz of sim time: every node on sim time handles each one (at every step,
     # they cost the loop a third of its speed)
-    sim = {**common, "autostart": False, "mode": "lockstep", "period": settings.period, "seed": seed,
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    sim = {**common, "autostart": False, "mode": mode, "period": settings.period, "seed": seed,
            "clock_period": 0.02,
            "plant_file": plant_file, "duration": duration,
            # crosshead run activates the sim once every node is connected
@@ -106,10 +123,15 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
         "calibration_node": {**common, "apply": settings.calibration_apply, "final_time": duration,
                              **({"output_file": calibration_output} if calibration_output else {})},
         "planner_node": {**common, **model, "scenario": settings.planner_scenario,
-                         "start_time": settings.start_time, "period": settings.period, **settings.planner},
+                         "start_time": start_time(settings, mode), "period": settings.period, **settings.planner},
         "controller_node": controller,
         "sim_node": sim,
     }
+    if mode == "free_run":
+        sim["real_time_factor"] = 1.0
+        if not calibration:
+            del params["calibration_node"]
+        return params
     sim["horizon_nodes"] = ["recorder_node"]
     if not calibration:
         del params["calibration_node"]
