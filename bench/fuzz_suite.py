@@ -1,6 +1,6 @@
 """Fuzz the running suite and print what was sent per input and that nothing died.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/fuzz_suite.py [--bursts 3] [--duration 15]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/fuzz_suite.py [--bursts 3] [--duration 80]
 
 Runs `crosshead run` (stadium, idc, five processes) and, while its loop runs, sends bursts
 of every malformed message of crosshead_bringup.fuzz to every input topic, calls the
@@ -25,7 +25,7 @@ REFUSED_KEYS = ("refused", "dropped", "malformed", "rejected", "internal_errors"
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--bursts", type=int, default=3)
-    parser.add_argument("--duration", type=float, default=40.0, help="sim time of the run [s]")
+    parser.add_argument("--duration", type=float, default=80.0, help="sim time of the run [s]")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="run folder (default: a temporary one)")
     args = parser.parse_args()

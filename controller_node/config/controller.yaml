@@ -34,6 +34,8 @@
     publish_effort_commands: false
     # wall time without joint_states after which the node says so and sends zero torque on effort_controller/commands [s]
     state_timeout: 0.1
+    # joint_states kept until taken (free-run: 2, the newest only); read-only
+    state_queue_depth: 10
     # /diagnostics period, wall time [s]
     diagnostics_period: 1.0
     # steps the compute-time percentiles cover

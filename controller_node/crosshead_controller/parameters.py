@@ -73,6 +73,9 @@ def _base_specs() -> list[ParameterSpec]:
         ParameterSpec("state_timeout", 0.1,
                       "wall time without joint_states after which the node says so and sends zero torque on "
                       "effort_controller/commands [s]", 1e-3, 3600.0),
+        ParameterSpec("state_queue_depth", 10,
+                      "joint_states kept until the controller takes them; a free-run loop keeps 2, the newest, so "
+                      "that a lag never turns into a queue of old states", 1, 10000, read_only=True),
         ParameterSpec("diagnostics_period", 1.0, "/diagnostics period, wall time [s]", 0.05, 3600.0),
         ParameterSpec("compute_window", 1000, "steps the compute-time percentiles cover", 10, 1000000,
                       read_only=True),

@@ -19,9 +19,9 @@ def reliable(depth: int = 10) -> QoSProfile:
 
 
 def latest(depth: int = 2) -> QoSProfile:
-    """A loop's input (the controller's joint_states, the drive node's commands): reliable,
-    and only the newest few, so that a reader that lags never works through a queue of old
-    states or commands."""
+    """A free-run loop's input (the controller's joint_states, the drive node's commands):
+    reliable, and only the newest few, so that a reader that lags never works through a
+    queue of old states or commands."""
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
 
 

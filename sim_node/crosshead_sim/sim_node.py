@@ -161,7 +161,9 @@ class SimNode(NamedRefusals, LifecycleNode):
         self.pub_pose = self.create_publisher(PoseStamped, "ground_truth/pose", qos.stream())
         self.pub_markers = self.create_publisher(MarkerArray, "robot_markers", qos.reliable())
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", qos.reliable())
-        self.create_subscription(JointState, "drive_commands", self._on_drive_command, qos.latest())
+        # free-run holds the newest command only: an older one is never applied after it
+        self.create_subscription(JointState, "drive_commands", self._on_drive_command,
+                                 qos.latest() if self.mode == "free_run" else qos.reliable())
         if self.mode == "free_run":
             self.create_subscription(Float64MultiArray, "effort_controller/commands",
                                      self._on_forward_command, qos.reliable())

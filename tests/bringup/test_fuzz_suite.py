@@ -12,7 +12,7 @@ from crosshead_bringup.fuzz import PARAMETER_NODES, TOPIC_INPUTS, run_fuzzed_sui
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_every_node_survives_bursts_of_malformed_input(tmp_path):
-    result = run_fuzzed_suite(tmp_path / "run", duration=40.0, bursts=2, seed=3,
+    result = run_fuzzed_suite(tmp_path / "run", duration=80.0, bursts=2, seed=3,
                               large_points=100_000, large_poses=10_000)
     assert result.exit_code == 0, result.stderr[-3000:]
     for topic, *_ in TOPIC_INPUTS:

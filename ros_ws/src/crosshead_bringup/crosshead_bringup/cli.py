@@ -27,6 +27,8 @@ def _add_run(sub) -> None:
                    help="control strategy (default: the scenario's, idc; gpc for paper)")
     p.add_argument("--duration", type=float, default=None,
                    help="sim time to run [s] (default: the planned trajectory plus its hold)")
+    p.add_argument("--laps", type=int, default=None,
+                   help="laps of the scenario's path (default: the scenario's; --duration follows)")
     p.add_argument("--seed", type=int, default=1, help="seed of the plant's deviations (default 1)")
     p.add_argument("--out", default=None, help="output directory (default runs/<time>-<scenario>-<strategy>)")
     p.add_argument("--plant", default="", help="plant YAML file (default: the default plant)")

@@ -452,7 +452,7 @@ class FuzzedRun:
     out: object
 
 
-def run_fuzzed_suite(out, *, duration: float = 40.0, bursts: int = 3, seed: int = 0,
+def run_fuzzed_suite(out, *, duration: float = 80.0, bursts: int = 3, seed: int = 0,
                      large_points: int = 100_000, large_poses: int = 10_000, extra_args=(),
                      timeout: float = 600.0, alive_within: float = 5.0) -> FuzzedRun:
     """Start ``crosshead run`` as processes, and while its loop runs fuzz every input: a burst
@@ -463,8 +463,9 @@ def run_fuzzed_suite(out, *, duration: float = 40.0, bursts: int = 3, seed: int 
     Args:
         out: the run's output folder (must not hold a bag).
         duration: sim time of the run [s]: long enough for the fuzzing (about 20-30 s of
-            wall time with the default sizes) to end before the run does; steps the run
-            ended before are listed in ``not_taken``.
+            wall time with the default sizes, while the loop runs at about 2x real time) to
+            end before the run does; steps the run ended before or during are listed in
+            ``not_taken``.
     """
     import os
     import subprocess
@@ -524,6 +525,9 @@ def run_fuzzed_suite(out, *, duration: float = 40.0, bursts: int = 3, seed: int 
         silent = [name for name, (t, _) in seen.items() if t <= since]
         if last_state["t"] <= since:
             silent.append("joint_states")
+        if silent and proc.poll() is not None:
+            skipped.append(step)        # the run reached its end meanwhile: not a silent node
+            return
         silent_after[step] = silent
 
     fuzzer = SuiteFuzzer(node, seed=seed, large_points=large_points, large_poses=large_poses)

@@ -6,6 +6,7 @@ before the report is computed from it.
 """
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import os
 import signal
@@ -179,6 +180,11 @@ class RunOutcome:
 
 def run_suite(args) -> int:
     settings = SCENARIOS[args.scenario]
+    if args.laps is not None:
+        if args.laps < 1:
+            print("crosshead run: --laps must be at least 1", file=sys.stderr)
+            return EXIT_USAGE
+        settings = dataclasses.replace(settings, planner={**settings.planner, "laps": args.laps})
     strategy = args.strategy or settings.strategy
     try:
         _check_strategy(strategy)

@@ -129,6 +129,7 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
     }
     if mode == "free_run":
         sim["real_time_factor"] = 1.0
+        controller["state_queue_depth"] = 2
         if not calibration:
             del params["calibration_node"]
         return params
