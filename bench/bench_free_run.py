@@ -23,12 +23,12 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-#: One lap of stadium takes about 1.9 s of sim time.
-LAP_SECONDS = 1.9
+#: One more lap of stadium takes about 1.36 s of sim time (two laps with the ramps: 3.78 s).
+LAP_SECONDS = 1.36
 
 
 def _run(out: Path, strategy: str, duration: float) -> dict:
-    laps = max(2, int(duration / LAP_SECONDS))
+    laps = max(2, round(duration / LAP_SECONDS))
     cmd = [str(Path(sys.executable).with_name("crosshead")), "run", "--mode", "free_run", "--strategy", strategy,
            "--no-calibration", "--laps", str(laps), "--out", str(out)]
     env = dict(os.environ, AMENT_PREFIX_PATH=str(ROOT / ".venv"))
