@@ -24,6 +24,8 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-can</exec_depend>
+  <exec_depend>python3-canopen</exec_depend>
   <!-- Python packages without a rosdep key (osqp, numba, mcap, rosbags) come from
        the repository requirements.txt through pip. -->
 

@@ -42,7 +42,7 @@ setup(
     python_requires='>=3.10',
     packages=find_packages(exclude=['test', 'test.*', 'tests', 'tests.*']),
     # YAML and JSON inside the import package travel with the Python code (pip and colcon).
-    package_data={PACKAGE: ['config/*.yaml', 'config/*.json']},
+    package_data={PACKAGE: ['config/*.yaml', 'config/*.json', 'data/*.eds']},
     data_files=[
         ('share/ament_index/resource_index/packages', [f'resource/{PACKAGE}']),
         (f'share/{PACKAGE}', ['package.xml']),

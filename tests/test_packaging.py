@@ -58,7 +58,8 @@ ROS_RUNTIME = {'rclpy', 'launch', 'launch_ros', 'launch_xml', 'ament_index_pytho
                'rosidl_runtime_py', 'rosbag2_py', 'tf2_ros', 'message_filters',
                'diagnostic_updater', 'ros2cli'}
 # Python imports with a rosdep key (package.xml) besides their pin in requirements.txt.
-ROSDEP_KEYS = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'yaml': 'python3-yaml'}
+ROSDEP_KEYS = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'yaml': 'python3-yaml', 'can': 'python3-can',
+               'canopen': 'python3-canopen'}
 
 PACKAGES = sorted(FOLDERS)
 

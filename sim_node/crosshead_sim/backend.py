@@ -148,6 +148,10 @@ class DriveBackend(abc.ABC):
         """Per-drive torque limit (4,) [N m]."""
 
     # -- optional capabilities -------------------------------------------------------------
+    def close(self) -> None:
+        """Release the devices (after ``deactivate``); the backend is not used again."""
+        return None
+
     def ground_truth(self) -> tuple[np.ndarray, np.ndarray] | None:
         """True platform pose and velocity (3,) each, if the backend knows them (simulation)."""
         return None
@@ -273,7 +277,8 @@ class SimulatedBackend(DriveBackend):
 
 
 #: Backends by name: a class or "module:Class" (imported when chosen).
-BACKENDS: dict[str, type[DriveBackend] | str] = {"simulated": SimulatedBackend}
+BACKENDS: dict[str, type[DriveBackend] | str] = {"simulated": SimulatedBackend,
+                                                  "cia402": "crosshead_sim.cia402_backend:Cia402Backend"}
 
 
 def register_backend(name: str, target: type[DriveBackend] | str) -> None:

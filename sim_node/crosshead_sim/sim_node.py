@@ -245,7 +245,7 @@ class SimNode(NamedRefusals, LifecycleNode):
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._disable_drives()
         self._stop_free_run()
-        self.backend = None
+        self._release_backend()
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -256,7 +256,7 @@ class SimNode(NamedRefusals, LifecycleNode):
     def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._disable_drives()          # zero torque first, whatever went wrong
         self._stop_free_run()
-        self.backend = None
+        self._release_backend()
         self.get_logger().error(f"error processing: drives at zero torque and disabled; "
                                 f"{self.fault_message or 'a transition failed'}; the node is unconfigured")
         self.publish_diagnostics()
@@ -747,10 +747,19 @@ class SimNode(NamedRefusals, LifecycleNode):
 
     def close(self) -> None:
         """On the way out: let readers acknowledge a finished run's last states, then zero
-        torque and drives disabled."""
+        torque and drives disabled, and the devices released."""
         if self.state == FINISHED:
             self.flush_streams()
         self._disable_drives()
+        self._release_backend()
+
+    def _release_backend(self) -> None:
+        backend, self.backend = self.backend, None
+        if backend is not None:
+            try:
+                backend.close()
+            except Exception as exc:  # noqa: BLE001 - released as far as it goes; say what failed
+                self.get_logger().error(f"releasing the backend: {type(exc).__name__}: {exc}")
 
 
 def main(args=None) -> int:

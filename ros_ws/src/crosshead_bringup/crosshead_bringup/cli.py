@@ -38,6 +38,9 @@ def _add_run(sub) -> None:
     p.add_argument("--mode", default="lockstep", choices=MODES,
                    help="lockstep on sim time (default; deterministic) or free_run: the drive node follows the "
                         "wall clock at real time, as real drives do")
+    p.add_argument("--backend", default="simulated",
+                   help="the drive node's backend: simulated (default) or cia402 (CiA 402 drives over CANopen; "
+                        "on the default virtual bus, emulated drives with the plant behind them)")
     p.add_argument("--no-pinning", action="store_true",
                    help="let every node run on any CPU (default: the drive node and the controller get one of "
                         "their own, the other nodes the rest)")

@@ -205,7 +205,7 @@ def run_suite(args) -> int:
     params = node_parameters(settings, strategy=strategy, seed=args.seed, duration=duration,
                              bag_dir=str(bag_dir), plant_file=args.plant, robot_file=args.robot,
                              calibration_output=str(out / "calibrated_robot.yaml"),
-                             calibration=not args.no_calibration, mode=args.mode)
+                             calibration=not args.no_calibration, mode=args.mode, backend=args.backend)
     if args.single_process and "calibration_node" in params:
         # one interpreter for every node: the solves in a child, off the loop's interpreter lock
         params["calibration_node"]["solver_process"] = True

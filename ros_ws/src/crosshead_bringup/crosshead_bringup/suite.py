@@ -87,11 +87,12 @@ def start_time(settings: ScenarioSettings, mode: str = "lockstep") -> float:
 def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, duration: float,
                     bag_dir: str, plant_file: str = "", robot_file: str = "",
                     calibration_output: str = "", calibration: bool = True,
-                    mode: str = "lockstep") -> dict[str, dict[str, Any]]:
+                    mode: str = "lockstep", backend: str = "simulated") -> dict[str, dict[str, Any]]:
     """Parameters per node name for one run (``use_sim_time`` everywhere).
 
     Args:
         calibration: start the calibration node.
+        backend: the drive node's backend by registry name.
         mode: "lockstep", or "free_run": the drive node follows the wall clock, nothing
             holds the loop (no lockstep horizons), the trajectory starts at
             FREE_RUN_START_TIME.
@@ -109,7 +110,7 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
     # they cost the loop a third of its speed)
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-    sim = {**common, "autostart": False, "mode": mode, "period": settings.period, "seed": seed,
+    sim = {**common, "autostart": False, "mode": mode, "backend": backend, "period": settings.period, "seed": seed,
            "clock_period": 0.02,
            "plant_file": plant_file, "duration": duration,
            # crosshead run activates the sim once every node is connected
