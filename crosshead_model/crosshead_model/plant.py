@@ -57,6 +57,9 @@ class PlantSpec:
             successive quantized readings, as a drive without a tachometer).
         faults: drives that fail during the run.
         seed: the seed the deviations (and the noise stream) come from.
+        torque_resolution: the drives deliver their command rounded to this step [N m] (0:
+            exactly), as a drive whose torque set-point is an integer on its bus (CiA 402:
+            thousandths of the rated torque).
     """
 
     model: RobotModel
@@ -68,10 +71,13 @@ class PlantSpec:
     velocity_source: str = "true"
     faults: tuple[DriveFault, ...] = ()
     seed: int = 0
+    torque_resolution: float = 0.0
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.noise_sigma) or self.noise_sigma < 0:
             raise GeometryError(f"encoders.noise_sigma must be >= 0 [rad], got {self.noise_sigma}")
+        if not (np.isfinite(self.torque_resolution) and self.torque_resolution >= 0):
+            raise GeometryError(f"torque_resolution must be >= 0 [N m], got {self.torque_resolution}")
         if self.velocity_source not in VELOCITY_SOURCES:
             raise GeometryError(f"velocity_source must be one of {', '.join(VELOCITY_SOURCES)}, "
                                 f"got {self.velocity_source!r}")
@@ -117,7 +123,7 @@ def draw_geometry(nominal: Geometry, rng: np.random.Generator, *, geometry_sigma
 def generate_plant(nominal: RobotModel | None = None, *, seed: int = 0, geometry_sigma: float = 3e-4,
                    offset_sigma: float = 1e-3, friction_sigma: float = 0.0, noise_sigma: float = 0.0,
                    quantize: bool = True, eccentricity: float = 0.0, velocity_source: str = "true",
-                   faults: tuple[DriveFault, ...] = ()) -> PlantSpec:
+                   faults: tuple[DriveFault, ...] = (), torque_resolution: float = 0.0) -> PlantSpec:
     """Draw a plant from the nominal robot (default robot if None), reproducibly by ``seed``.
 
     Args:
@@ -140,7 +146,8 @@ def generate_plant(nominal: RobotModel | None = None, *, seed: int = 0, geometry
     phase = rng.uniform(-np.pi, np.pi, NUM_DRIVES)
     return PlantSpec(model=dataclasses.replace(nominal, geometry=geometry, drives=drives), nominal=nominal,
                      noise_sigma=noise_sigma, quantize=quantize, eccentricity=np.full(NUM_DRIVES, eccentricity),
-                     eccentricity_phase=phase, velocity_source=velocity_source, faults=tuple(faults), seed=seed)
+                     eccentricity_phase=phase, velocity_source=velocity_source, faults=tuple(faults), seed=seed,
+                     torque_resolution=float(torque_resolution))
 
 
 def perfect_plant(nominal: RobotModel | None = None) -> PlantSpec:
@@ -149,7 +156,7 @@ def perfect_plant(nominal: RobotModel | None = None) -> PlantSpec:
     return PlantSpec(model=nominal, nominal=nominal, quantize=False)
 
 
-_PLANT_KEYS = ("nominal", "seed", "deviations", "encoders", "velocity_source", "faults")
+_PLANT_KEYS = ("nominal", "seed", "deviations", "encoders", "velocity_source", "faults", "torque_resolution")
 
 
 def plant_from_dict(data: Mapping[str, Any], *, base_dir: Path | None = None) -> PlantSpec:
@@ -183,7 +190,8 @@ def plant_from_dict(data: Mapping[str, Any], *, base_dir: Path | None = None) ->
             friction_sigma=float(dev.get("friction_sigma", 0.0)),
             noise_sigma=float(enc.get("noise_sigma", 0.0)), quantize=bool(enc.get("quantize", True)),
             eccentricity=float(enc.get("eccentricity", 0.0)),
-            velocity_source=str(data.get("velocity_source", "true")), faults=tuple(faults))
+            velocity_source=str(data.get("velocity_source", "true")), faults=tuple(faults),
+            torque_resolution=float(data.get("torque_resolution", 0.0)))
     except (TypeError, ValueError) as exc:
         if isinstance(exc, GeometryError):
             raise

@@ -251,6 +251,9 @@ class SimulatedBackend(DriveBackend):
             torques = np.zeros(4)     # a disabled drive delivers nothing
         if abs(dt - sim.period) > 1e-12:
             raise BackendError(f"the simulated plant steps by its period {sim.period} s, asked for {dt} s")
+        step = sim.plant.torque_resolution
+        if step > 0:
+            torques = np.round(np.asarray(torques, dtype=float) / step) * step
         try:
             clipped = sim.step(torques)
         except PlantError as exc:

@@ -196,3 +196,41 @@ def test_free_run_at_real_time_tracks_from_the_first_step_and_reports_its_loop(t
     assert params["/crosshead/planner_node"]["ros__parameters"]["start_time"] == 2.0
     assert "free run  state -> command" in proc.stdout
     assert (out / "report.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_the_suite_over_emulated_cia402_drives_tracks_as_the_simulated_backend(process_run, tmp_path):
+    """`--backend cia402`: the drive node talks CANopen (virtual bus) to four emulated CiA 402
+    drives with the plant behind them; in lockstep the tracking is the simulated backend's
+    to the bus's resolution (1 mN m torque steps, whole encoder counts)."""
+    out = tmp_path / "cia402"
+    proc = _crosshead("run", "--scenario", "stadium", "--duration", str(DURATION), "--seed", "1",
+                      "--backend", "cia402", "--no-calibration", "--out", str(out))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    simulated = json.loads((process_run[0] / "report.json").read_text())["tracking"]
+    bus = json.loads((out / "report.json").read_text())["tracking"]
+    assert abs(bus["e_xy_max_mm"] - simulated["e_xy_max_mm"]) < 1e-3          # within 1 um
+    assert abs(bus["e_xy_rms_mm"] - simulated["e_xy_rms_mm"]) < 1e-3
+    log = (out / "logs" / "sim_node.log").read_text()
+    assert "backend cia402" in log
+
+
+@pytest.mark.slow
+def test_over_cia402_with_the_bus_torque_step_in_the_plant_the_run_is_the_simulated_one(tmp_path):
+    """With the plant's torque_resolution at the bus's 1 mN m and rates differenced from whole
+    counts, the emulated drives change nothing: the platform moves as with the simulated
+    backend to 1e-9 m, step for step."""
+    import yaml
+    plant = tmp_path / "plant.yaml"
+    plant.write_text(yaml.safe_dump({"seed": 1, "velocity_source": "differenced", "torque_resolution": 1e-3}))
+    bags = {}
+    for backend in ("simulated", "cia402"):
+        out = tmp_path / backend
+        proc = _crosshead("run", "--scenario", "stadium", "--duration", str(DURATION), "--plant", str(plant),
+                          "--backend", backend, "--no-calibration", "--no-report", "--out", str(out))
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        bags[backend] = _bag_truth(out / "bag").ground_truth
+    a, b = bags["simulated"], bags["cia402"]
+    assert len(a) == len(b) > 0.9 * DURATION / 0.002
+    np.testing.assert_array_equal(a.t, b.t)
+    assert np.abs(a.values - b.values).max() < 1e-9

@@ -143,3 +143,38 @@ def test_the_plant_moves_as_with_the_simulated_backend_to_the_bus_resolution(bus
         assert np.abs(p_bus - p_sim).max() <= np.pi / cpr + 1e-12        # half a count
         np.testing.assert_allclose(e_bus, e_sim, atol=0.5e-3 + 1e-12)
     np.testing.assert_allclose(bus.ground_truth()[0], sim.ground_truth()[0], atol=1e-12)
+
+
+def test_with_the_torque_step_as_a_plant_option_the_bus_changes_nothing(tmp_path):
+    """The simulated backend with the plant's torque_resolution = the bus's torque step and
+    differenced rates (whole counts per period) gives the emulated drives' readings exactly."""
+    import yaml
+    plant = tmp_path / "plant.yaml"
+    plant.write_text(yaml.safe_dump({"seed": 1, "velocity_source": "differenced", "torque_resolution": 1e-3}))
+    settings = BackendSettings(period=TS, plant_file=str(plant))
+    sim = SimulatedBackend()
+    sim.configure(settings)
+    sim.activate()
+    bus = Cia402Backend()
+    bus.configure(BackendSettings(period=TS, plant_file=str(plant), options={"channel": f"test-{next(_channels)}"}))
+    try:
+        bus.activate()
+        rng = np.random.default_rng(9)
+        for k in range(300):
+            u = rng.normal(0.0, 0.5, 4)                 # anywhere: both deliver it on the 1 mN m grid
+            sim.write(k * TS, TS, u)
+            bus.write(k * TS, TS, u)
+            for a, b in zip(bus.read((k + 1) * TS, TS), sim.read((k + 1) * TS, TS)):
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(bus.ground_truth()[0], sim.ground_truth()[0], rtol=0, atol=1e-15)
+    finally:
+        bus.close()
+
+
+def test_the_torque_step_is_a_checked_plant_option():
+    from crosshead_model.errors import GeometryError
+    from crosshead_model.plant import load_plant
+    assert load_plant().torque_resolution == 0.0
+    assert load_plant(torque_resolution=0.002).torque_resolution == 0.002
+    with pytest.raises(GeometryError, match="torque_resolution"):
+        load_plant(torque_resolution=-1.0)

@@ -12,3 +12,4 @@ encoders:
   eccentricity: 0.0           # unmodelled once-per-revolution reading error [rad]
 velocity_source: "true"       # "true" or "differenced" (from successive readings)
 faults: []                    # e.g. [{drive: 2, time: 1.5}]: that drive delivers no torque from then
+torque_resolution: 0.0        # [N m] the drives deliver their command rounded to this step (0: exactly)
