@@ -152,6 +152,11 @@ class DriveBackend(abc.ABC):
         """Release the devices (after ``deactivate``); the backend is not used again."""
         return None
 
+    def status(self) -> dict[str, str]:
+        """What the backend knows of its drives, for /diagnostics (``backend.<key>``), e.g.
+        each drive's state and last error code; empty by default."""
+        return {}
+
     def ground_truth(self) -> tuple[np.ndarray, np.ndarray] | None:
         """True platform pose and velocity (3,) each, if the backend knows them (simulation)."""
         return None

@@ -293,6 +293,21 @@ class Cia402Backend(DriveBackend):
                 raise BackendError(f"drive_{i + 1} (node {node.id}) lost: no heartbeat for "
                                    f"{now - self._heard[i]:.2f} s (state '{state.value}')")
 
+    def status(self) -> dict[str, str]:
+        """Per drive: its CiA 402 state, the last EMCY error code, the age of its heartbeat."""
+        now = time.monotonic()
+        values = {}
+        for i, node in enumerate(self.nodes):
+            values[f"drive_{i + 1}.state"] = self._states[i].value
+            values[f"drive_{i + 1}.node_id"] = str(node.id)
+            code = self._emcy.get(i)
+            values[f"drive_{i + 1}.error_code"] = "" if code is None else f"0x{code:04X}"
+            if i in self._heard:
+                values[f"drive_{i + 1}.heartbeat_age_ms"] = f"{(now - self._heard[i]) * 1e3:.0f}"
+        if self.network is not None:
+            values["bus_load"] = self.load.describe()
+        return values
+
     # -- a simulation knows more -------------------------------------------------------------
     def ground_truth(self):
         return self.emulation.plant.ground_truth() if self.emulation is not None else None

@@ -720,6 +720,8 @@ class SimNode(NamedRefusals, LifecycleNode):
             values.update({"watchdog_trips": self.watchdog.trips, "watchdog_active": self.watchdog.tripped,
                            "overrun_steps": self.overrun_steps, "tick_interval_us_p50": p50 * 1e6,
                            "tick_interval_us_p99": p99 * 1e6, **self.command_latency.figures()})
+        if self.backend is not None:
+            values.update({f"backend.{key}": value for key, value in self.backend.status().items()})
         values["internal_errors"] = self.guard.count
         if self.guard.last:
             values["last_internal_error"] = self.guard.last

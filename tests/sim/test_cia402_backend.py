@@ -97,11 +97,15 @@ def test_a_faulted_drive_is_reported_with_its_state_and_error_code(bus):
     bus.activate()
     bus.write(0.0, TS, np.zeros(4))
     bus.read(TS, TS)
+    assert bus.status()["drive_3.state"] == "operation enabled" and bus.status()["drive_3.error_code"] == ""
     bus.emulation.fault(2, error_code=0x7305)
     with pytest.raises(BackendError, match=r"drive_3 \(node 3\) fault: state 'fault', error code 0x7305"):
         bus.write(TS, TS, np.zeros(4))
         bus.read(2 * TS, TS)
     assert bus.emulation.drives[2].state is State.FAULT
+    status = bus.status()                               # what /diagnostics carries (backend.*)
+    assert status["drive_3.state"] == "fault" and status["drive_3.error_code"] == "0x7305"
+    assert status["drive_1.state"] == "operation enabled" and "of a 1 Mbit/s bus" in status["bus_load"]
 
 
 def test_a_drive_whose_heartbeat_stops_is_lost():
