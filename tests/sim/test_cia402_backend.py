@@ -182,3 +182,19 @@ def test_the_torque_step_is_a_checked_plant_option():
     assert load_plant(torque_resolution=0.002).torque_resolution == 0.002
     with pytest.raises(GeometryError, match="torque_resolution"):
         load_plant(torque_resolution=-1.0)
+
+
+def test_a_faulted_drive_is_reset_and_enabled_again_by_the_next_activate(bus):
+    bus.activate()
+    bus.emulation.fault(0)
+    assert drive_states(bus)[0] is State.FAULT
+    try:
+        bus.deactivate()                     # quick stop and disable voltage: a drive in fault takes neither
+    except BackendError:
+        pass
+    assert drive_states(bus) == [State.FAULT] + [State.SWITCH_ON_DISABLED] * 3
+    bus.activate()                           # fault reset first, then the usual sequence
+    assert drive_states(bus) == [State.OPERATION_ENABLED] * 4
+    bus.write(0.0, TS, np.full(4, 0.5))
+    _, _, efforts = bus.read(TS, TS)
+    np.testing.assert_allclose(efforts, 0.5)
