@@ -121,6 +121,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         self._last_state_wall: float | None = None
         self._watchdog_active = False
         self.watchdog_events = 0
+        self.trajectories_taken = 0
         # state received -> command published, over the last compute_window states [s]
         self.answer_times: collections.deque[float] = collections.deque(maxlen=int(self.values["compute_window"]))
         self.answer_max = 0.0
@@ -302,8 +303,10 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             self.refused["trajectory"] += 1
             self._warn("trajectory", f"dropped trajectory (the running one stays): {exc}")
             return
+        self.trajectories_taken += 1
         self.get_logger().info(f"trajectory of {traj.num_knots} knots from t = {traj.start_time:.3f} s "
                                f"to {traj.end_time:.3f} s")
+        self.publish_diagnostics()      # a bringup waiting for the reference to be in place learns it now
 
     def _on_watchdog(self) -> None:
         last = self._last_state_wall
@@ -428,7 +431,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             "fk_residual_um": f"{c.last_residual * 1e6:.3f}",
             "refused_inputs": refused,
             "refused_joint_states": self.refused["joint_states"] + c.counters["invalid"],
-            "refused_trajectories": self.refused["trajectory"],
+            "refused_trajectories": self.refused["trajectory"], "trajectories_taken": self.trajectories_taken,
             "refused_parameters": self.refused["parameters"],
             "stale_states": c.counters["stale"], "repeated_states": c.counters["repeated"],
             "fk_failures": c.counters["fk_failed"], "watchdog_events": self.watchdog_events,

@@ -188,7 +188,7 @@ def test_reset_puts_the_plant_at_rest_at_the_pose_and_time():
 
 
 def test_unknown_backend_name_lists_the_valid_ones():
-    with pytest.raises(BackendError, match=r"unknown backend 'ethercat'; valid backends: simulated") as info:
+    with pytest.raises(BackendError, match=r"unknown backend 'ethercat'; valid backends: cia402, simulated") as info:
         make_backend("ethercat")
     assert info.value.field == "backend"
 

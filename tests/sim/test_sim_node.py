@@ -365,7 +365,7 @@ def test_invalid_parameters_at_run_time_are_refused_with_a_reason(ctx):
     ({"period": 0.0}, "period", "0.0001 .. 1.0, got 0.0"),
     ({"period": 1}, "period", "a double"),
     ({"mode": "fast"}, "mode", "lockstep, free_run"),
-    ({"backend": "ethercat"}, "backend", "valid backends: simulated"),
+    ({"backend": "ethercat"}, "backend", "valid backends: cia402, simulated"),
     ({"plant_file": "/no/such/plant.yaml"}, "plant_file", "cannot read"),
     ({"initial_pose": [0.6, 0.0, 0.0]}, "initial_pose", "unreachable"),
     ({"stop_timeout": 0.01}, "stop_timeout", "command_timeout"),

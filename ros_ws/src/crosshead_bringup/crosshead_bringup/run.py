@@ -425,8 +425,8 @@ def _wait_for_final_calibration(sup: Supervisor, monitor: _ClockMonitor, timeout
 def _wait_until_connected(sup: Supervisor, monitor: _ClockMonitor, names: list[str], timeout: float = 60.0) -> None:
     """Wait until every subscription the loop needs is matched: joint_states by the
     controller, the calibration and the recorder; the recorder on every per-step stream and
-    /clock; the planner's latched trajectory by the controller and the recorder (then a
-    moment for it to arrive)."""
+    /clock; the planner's latched trajectory by the controller and the recorder, and the
+    controller has said (on /diagnostics) that it took it."""
     deadline = time.monotonic() + timeout
     missing = ["(nothing heard yet)"]
     while time.monotonic() < deadline:
@@ -434,8 +434,12 @@ def _wait_until_connected(sup: Supervisor, monitor: _ClockMonitor, names: list[s
         for name, code in sup.exited():
             raise ChildDied(name, code)
         missing = unconnected(monitor.node, names)
+        if "controller_node" in names and "planner_node" in names and not monitor.controller_has_trajectory:
+            # the planner's publisher exists before its plan is made: wait for the controller
+            # to say it has the trajectory, or the loop could start without a reference
+            missing.append("the controller's trajectory")
         if not missing:
-            monitor.spin(0.2)   # let the latched trajectory arrive
+            monitor.spin(0.05)  # the recorder takes the latched trajectory on the same match
             return
     raise RunError(f"not every node connected within {timeout:.0f} s (waiting on {', '.join(missing)}); "
                    f"see the logs in {sup.log_dir}")
@@ -456,6 +460,19 @@ def unconnected(node, names: list[str]) -> list[str]:
     if node.count_publishers(f"{NAMESPACE}/trajectory") < 1:
         missing.append(f"{NAMESPACE}/trajectory (no planner yet)")
     return missing
+
+
+def holds_trajectory(status) -> bool:
+    """True for the controller's /diagnostics status once it has taken a trajectory."""
+    if "controller" not in status.name:
+        return False
+    for kv in status.values:
+        if kv.key == "trajectories_taken":
+            try:
+                return int(kv.value) > 0
+            except ValueError:
+                return False
+    return False
 
 
 def is_final_calibration_status(status) -> bool:
@@ -486,6 +503,8 @@ class _ClockMonitor:
         self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(self._node)
         self.calibration_final = False
+        #: the controller said it took a trajectory (its /diagnostics)
+        self.controller_has_trajectory = False
         self._stop = stop
 
         def on_clock(msg):
@@ -494,6 +513,8 @@ class _ClockMonitor:
         def on_diagnostics(msg):
             if any(is_final_calibration_status(s) for s in msg.status):
                 self.calibration_final = True
+            if any(holds_trajectory(s) for s in msg.status):
+                self.controller_has_trajectory = True
 
         self._node.create_subscription(Clock, "/clock", on_clock, qos_profile_sensor_data)
         self._node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 50)
