@@ -58,7 +58,8 @@ class Cia402Backend(DriveBackend):
         "bitrate": ("1000000", "bus bit rate [bit/s]"),
         "node_ids": ("1,2,3,4", "CANopen node ids of drive_1..drive_4"),
         "eds_file": ("", "EDS file of the drives ('' = the emulated drive's, data/cia402_drive.eds)"),
-        "counts_per_revolution": ("", "encoder counts per revolution ('' = the plant's encoder resolution)"),
+        "counts_per_revolution": ("", "encoder counts per revolution, one for all drives or four "
+                                      "(drive_1..drive_4); '' = the plant's encoder resolution"),
         "torque_limit": ("15.0", "torque limit of every drive [N m]"),
         "heartbeat_ms": ("100", "heartbeat producer time set on the drives [ms]"),
         "heartbeat_timeout": ("0.3", "a drive whose heartbeat is this old is lost [s]"),
@@ -89,7 +90,8 @@ class Cia402Backend(DriveBackend):
             values = {
                 "interface": _option(o, "can_interface", "virtual"), "channel": _option(o, "channel", "crosshead"),
                 "bitrate": int(_option(o, "bitrate", "1000000")), "node_ids": node_ids,
-                "eds_file": _option(o, "eds_file", ""), "cpr": _option(o, "counts_per_revolution", ""),
+                "eds_file": _option(o, "eds_file", ""),
+                "cpr": _option(o, "counts_per_revolution", "").replace(" ", ""),
                 "torque_limit": float(_option(o, "torque_limit", "15.0")),
                 "heartbeat_ms": int(_option(o, "heartbeat_ms", "100")),
                 "heartbeat_timeout": float(_option(o, "heartbeat_timeout", "0.3")),
@@ -123,18 +125,23 @@ class Cia402Backend(DriveBackend):
         self._v = v
         self._limit = np.full(4, v["torque_limit"])
         if v["cpr"]:
-            cpr = int(v["cpr"])
+            counts = [int(c) for c in v["cpr"].split(",")]
+            if len(counts) == 1:
+                counts *= 4
+            if len(counts) != 4 or min(counts) <= 0:
+                raise BackendError(f"backend_options.counts_per_revolution must be one positive count or four, "
+                                   f"got {v['cpr']!r}", "backend_options.counts_per_revolution")
         else:
             from crosshead_model.plant import load_plant
-            cpr = round(2 * np.pi / load_plant(settings.plant_file or None).model.encoder_resolution)
+            counts = [round(2 * np.pi / load_plant(settings.plant_file or None).model.encoder_resolution)] * 4
         try:
             self.network = canopen.Network()
             self.network.connect(interface=v["interface"], channel=v["channel"], bitrate=v["bitrate"])
             if v["interface"] == "virtual":
                 drives_side = canopen.Network()
                 drives_side.connect(interface="virtual", channel=v["channel"], bitrate=v["bitrate"])
-                self.emulation = EmulatedDriveSet(drives_side, v["node_ids"], settings, counts_per_revolution=cpr,
-                                                  heartbeat_ms=0)
+                self.emulation = EmulatedDriveSet(drives_side, v["node_ids"], settings,
+                                                  counts_per_revolution=counts, heartbeat_ms=0)
             eds = v["eds_file"] or str(EDS_FILE)
             self.nodes = [self.network.add_node(node_id, eds) for node_id in v["node_ids"]]
             for i, node in enumerate(self.nodes):
@@ -144,7 +151,7 @@ class Cia402Backend(DriveBackend):
                 self.network.subscribe(0x180 + node.id, lambda can_id, data, ts, i=i: self._on_tpdo(i, 0, data))
                 self.network.subscribe(0x280 + node.id, lambda can_id, data, ts, i=i: self._on_tpdo(i, 1, data))
             self.network.nmt.send_command(0x80)            # all: pre-operational
-            self.scalings = [self._set_up(node, cpr, v["heartbeat_ms"]) for node in self.nodes]
+            self.scalings = [self._set_up(node, cpr, v["heartbeat_ms"]) for node, cpr in zip(self.nodes, counts)]
             self.network.nmt.send_command(0x01)            # all: operational
             self._sample = self._read_by_sdo()
         except (can.CanError, canopen.SdoError, OSError, ValueError) as exc:

@@ -58,11 +58,11 @@ class EmulatedDriveSet:
         network: a connected canopen Network on the bus the drives are on.
         node_ids: one per drive, in drive order.
         settings: the drive node's backend settings (plant file, seed, period, initial pose).
-        counts_per_revolution: encoder counts per revolution the drives report.
+        counts_per_revolution: encoder counts per revolution the drives report, one per drive.
         heartbeat_ms: heartbeat producer time of every drive [ms] (0: none).
     """
 
-    def __init__(self, network, node_ids, settings: BackendSettings, *, counts_per_revolution: int,
+    def __init__(self, network, node_ids, settings: BackendSettings, *, counts_per_revolution,
                  heartbeat_ms: int = 100):
         import canopen
 
@@ -74,11 +74,11 @@ class EmulatedDriveSet:
         self._network = network
         self.time = 0.0
         self.drives: list[_Drive] = []
-        for node_id in node_ids:
+        for node_id, counts in zip(node_ids, counts_per_revolution, strict=True):
             node = canopen.LocalNode(node_id, canopen.import_od(str(EDS_FILE), node_id))
             network.add_node(node)
             rated_mnm = node.object_dictionary[cia402.RATED_TORQUE].default
-            drive = _Drive(node, DriveScaling(counts_per_revolution, rated_mnm / 1000.0))
+            drive = _Drive(node, DriveScaling(int(counts), rated_mnm / 1000.0))
             node.add_read_callback(lambda drive=drive, **kw: self._on_read(drive, **kw))
             node.add_write_callback(lambda drive=drive, **kw: self._on_write(drive, **kw))
             network.subscribe(0x200 + node_id, lambda can_id, data, ts, drive=drive: self._on_rpdo(drive, data))

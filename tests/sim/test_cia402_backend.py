@@ -59,7 +59,9 @@ def test_the_bus_budget_is_checked_before_the_bus_is_opened():
 
 
 @pytest.mark.parametrize("options, field", [({"node_ids": "1,2,3"}, "node_ids"), ({"node_ids": "1,1,2,3"}, "node_ids"),
-                                            ({"bitrate": "fast"}, "backend_options")])
+                                            ({"bitrate": "fast"}, "backend_options"),
+                                            ({"counts_per_revolution": "4096,4096"}, "counts_per_revolution"),
+                                            ({"counts_per_revolution": "0"}, "counts_per_revolution")])
 def test_bad_options_are_refused_with_the_option_named(options, field):
     with pytest.raises(BackendError) as err:
         make(**options)
@@ -198,3 +200,17 @@ def test_a_faulted_drive_is_reset_and_enabled_again_by_the_next_activate(bus):
     bus.write(0.0, TS, np.full(4, 0.5))
     _, _, efforts = bus.read(TS, TS)
     np.testing.assert_allclose(efforts, 0.5)
+
+
+def test_each_drive_has_its_own_encoder_counts():
+    bus = make(counts_per_revolution="4096, 8192, 16384, 32768")
+    try:
+        assert [s.counts_per_revolution for s in bus.scalings] == [4096, 8192, 16384, 32768]
+        bus.activate()
+        bus.write(0.0, TS, np.zeros(4))
+        positions, _, _ = bus.read(TS, TS)
+        truth = bus.emulation.plant.read(TS, TS)[0]
+        for angle, true, counts in zip(positions, truth, (4096, 8192, 16384, 32768)):
+            assert abs(angle - true) <= np.pi / counts + 1e-12         # half a count of its own encoder
+    finally:
+        bus.close()
