@@ -93,13 +93,15 @@ class CalibrationPipeline:
 
     def settings(self) -> dict[str, float]:
         """The settings of ``configure`` the next solve runs with."""
-        now = {name: getattr(self if name == "apply_min_improvement" else self.monitor, name) for name in TUNABLE}
+        now = {name: getattr(self._owner(name), name) for name in TUNABLE}
         return {**now, **{name: TUNABLE[name](value) for name, value in self._pending.items()}}
+
+    def _owner(self, setting: str):
+        return self if setting == "apply_min_improvement" else self.monitor
 
     def _take_settings(self) -> None:
         for name, value in self._pending.items():
-            target = self if name == "apply_min_improvement" else self.monitor
-            setattr(target, name, TUNABLE[name](value))
+            setattr(self._owner(name), name, TUNABLE[name](value))
         self._pending.clear()
 
     def process(self, batch: Batch) -> SolveOutcome | None:

@@ -18,7 +18,6 @@ so, or when its parent dies (Linux parent-death signal).
 """
 from __future__ import annotations
 
-import os
 import pickle
 import signal
 import struct
@@ -26,6 +25,8 @@ import subprocess
 import sys
 import threading
 from typing import Any, BinaryIO
+
+from crosshead_ros.processes import module_command, parent_death_signal
 
 #: Longest wait for the child to leave after close() before it is killed [s].
 CLOSE_TIMEOUT = 5.0
@@ -62,10 +63,9 @@ class PipelineProcess:
     """
 
     def __init__(self, pipeline):
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(entry for entry in sys.path if entry))
+        argv, env = module_command("crosshead_calibration.solver_process")
         try:
-            self._process = subprocess.Popen([sys.executable, "-m", "crosshead_calibration.solver_process"],
-                                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+            self._process = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
         except OSError as exc:
             raise SolverProcessError(f"the solver process did not start: {exc}") from None
         self._lock = threading.Lock()
@@ -125,20 +125,11 @@ class PipelineProcess:
         self._process.stdout.close()
 
 
-def _die_with_parent() -> None:
-    if sys.platform.startswith("linux"):
-        import ctypes
-        import ctypes.util
-        try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-            libc.prctl(1, signal.SIGTERM)       # PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
-
-
 def main() -> int:
     """The child: the pipeline first, then each (batch, settings) solved and answered."""
-    _die_with_parent()
+    die_with_parent = parent_death_signal()
+    if die_with_parent is not None:
+        die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)    # a Ctrl-C is for the parent, which ends the child
     jobs, answers = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr                          # nothing else may write to the answer stream

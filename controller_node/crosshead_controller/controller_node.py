@@ -137,7 +137,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", qos.reliable())
         guard = self.guard.wrap
         self.create_subscription(JointState, "joint_states", guard(self._on_joint_state, self._failed_state),
-                                 qos.latest(int(self.values["state_queue_depth"])))
+                                 qos.reliable(int(self.values["state_queue_depth"])))
         # depth 5: replans published in quick succession are all seen (the latest start wins)
         self.create_subscription(JointTrajectory, "trajectory", guard(self._on_trajectory), qos.latched(5))
         self.create_service(Trigger, "estop", guard(self._on_estop, failed_service))

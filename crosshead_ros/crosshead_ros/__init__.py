@@ -7,7 +7,8 @@
 - :mod:`.diagnostics`: DiagnosticStatus with one naming rule and one value format;
 - :mod:`.throttle`, :mod:`.guard`: throttled warnings; the last resort around callbacks;
 - :mod:`.qos`: the suite's QoS profiles;
-- :mod:`.main`: one ``main`` for every node, with one set of exit codes.
+- :mod:`.main`: one ``main`` for every node, with one set of exit codes;
+- :mod:`.processes`: child processes that end with their parent and run a suite module.
 
 Nothing here is a node; the algorithms stay in their ROS-free packages.
 """

@@ -13,15 +13,15 @@ def stream() -> QoSProfile:
     return QoSProfile(depth=STREAM_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
 
 
+#: History depth of a free-run loop's inputs (the controller's joint_states, the drive
+#: node's commands): only the newest, so that a reader that lags never works through a
+#: queue of old states or commands.
+FREE_RUN_DEPTH = 2
+
+
 def reliable(depth: int = 10) -> QoSProfile:
-    """Commands, requests, diagnostics, markers."""
-    return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
-
-
-def latest(depth: int = 2) -> QoSProfile:
-    """A free-run loop's input (the controller's joint_states, the drive node's commands):
-    reliable, and only the newest few, so that a reader that lags never works through a
-    queue of old states or commands."""
+    """Commands, requests, diagnostics, markers; the loop's inputs (depth FREE_RUN_DEPTH in
+    free-run)."""
     return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
 
 

@@ -163,7 +163,7 @@ class SimNode(NamedRefusals, LifecycleNode):
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", qos.reliable())
         # free-run holds the newest command only: an older one is never applied after it
         self.create_subscription(JointState, "drive_commands", self._on_drive_command,
-                                 qos.latest() if self.mode == "free_run" else qos.reliable())
+                                 qos.reliable(qos.FREE_RUN_DEPTH if self.mode == "free_run" else 10))
         if self.mode == "free_run":
             self.create_subscription(Float64MultiArray, "effort_controller/commands",
                                      self._on_forward_command, qos.reliable())

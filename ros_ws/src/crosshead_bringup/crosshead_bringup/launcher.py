@@ -10,8 +10,6 @@ when the supervising process dies, however it dies, so no node outlives its run.
 """
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import os
 import random
 import shutil
@@ -24,6 +22,8 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from crosshead_ros.processes import parent_death_signal
 
 #: Fast DDS derives its ports from the domain id; keep within the range valid on Linux.
 DOMAIN_ID_RANGE = (0, 101)
@@ -168,27 +168,8 @@ def describe_exit(code: int | None) -> str:
     return f"exit code {code}"
 
 
-def _parent_death_signal():
-    """A preexec function that asks the kernel to send SIGTERM to the child when this
-    process dies (Linux prctl PR_SET_PDEATHSIG); None where that is not available.
-
-    libc is loaded here, in the parent, so that the forked child only makes one call.
-    """
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        prctl = libc.prctl
-    except (OSError, AttributeError):
-        return None
-    pr_set_pdeathsig = 1
-
-    def preexec() -> None:
-        prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
-    return preexec
-
-
-_PREEXEC = _parent_death_signal()
+#: Every child gets SIGTERM from the kernel when this process dies.
+_PREEXEC = parent_death_signal()
 
 
 @dataclass

@@ -34,9 +34,11 @@ import yaml
 
 from crosshead_model.geometry import RobotModel, load_robot
 from crosshead_model.trajectory import Trajectory
+from crosshead_ros.processes import module_command
 
 from .bag_data import BagDataError, SuiteBag, read_suite_bag
 from .metrics import metrics, run_kinematics
+from .report_figures import figure_paths
 
 #: What a free-run drive node measures of its loop (its /diagnostics keys), for report.json's
 #: ``loop``: state-to-command latency [us], commands on time and deadline misses (late or
@@ -276,8 +278,7 @@ def write_report(bag_dir: str | Path, out_dir: str | Path | None = None, *, scen
                 except Exception as exc:  # noqa: BLE001 - report.json stands without its figures
                     report.notes.append(f"no figures: {type(exc).__name__}: {exc}")
             else:
-                report.figures = [out_dir / "report.png"] + ([out_dir / "calibration.png"]
-                                                             if len(arrays["calibration_t"]) else [])
+                report.figures = figure_paths(arrays, out_dir)
     finally:
         if helper is not None:
             helper.close()
@@ -293,18 +294,18 @@ def _report(bag_dir: Path, out_dir: Path, scenario: str | None, strategy: str | 
     end = settings.get("duration_s")
     run = bag_run(bag, nominal, float(end) if end is not None else None)
     kinematics = run_kinematics(nominal, run.positions, run.torques)   # for the metrics and the figures
-    arrays = _figure_arrays(bag, run, kinematics, _latency_histogram(_latest_diagnostics(bag, "sim")))
+    sim = _latest_diagnostics(bag, "sim")
+    arrays = _figure_arrays(bag, run, kinematics, sim)
     if helper is not None:
         helper.draw(arrays, out_dir)
     m = metrics(run, nominal, kinematics=kinematics)
-    sim = _latest_diagnostics(bag, "sim")
     rtf = _float(sim, "loop_rtf", "rtf")     # the whole run's, else the last status's
     if rtf is not None:
         m["loop"]["rtf"] = rtf
     missed = _float(sim, "republishes")   # states whose command did not come in time
     if missed is not None:
         m["loop"]["missed_steps"] = int(missed)
-    if sim is not None and sim.get("mode") == "free_run":
+    if sim.get("mode") == "free_run":
         # state published -> its command back at the drive node, and what came too late
         for key in FREE_RUN_LOOP_KEYS:
             v = _float(sim, key)
@@ -367,8 +368,9 @@ def _latency_histogram(sim: dict[str, str]) -> np.ndarray:
 
 
 def _figure_arrays(bag: SuiteBag, run: BagRun, kinematics: tuple[np.ndarray, np.ndarray],
-                   latency_counts: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """What the figures show, as ``report_figures.FIGURE_ARRAYS``."""
+                   sim: dict[str, str]) -> dict[str, np.ndarray]:
+    """What the figures show, as ``report_figures.FIGURE_ARRAYS`` (``sim``: the drive node's
+    last /diagnostics values, for a free run's latency histogram)."""
     fk, internal = kinematics
     calibration = bag.calibration
     std = (np.sqrt(np.mean(calibration.values[:, 28:52] ** 2, axis=1)) if len(calibration)
@@ -377,7 +379,7 @@ def _figure_arrays(bag: SuiteBag, run: BagRun, kinematics: tuple[np.ndarray, np.
             "floor": np.hypot(fk[:, 0] - run.pose[:, 0], fk[:, 1] - run.pose[:, 1]),
             "torques": run.torques, "internal": internal,
             "calibration_t": calibration.t if len(calibration) else np.zeros(0), "calibration_std": std,
-            "latency_counts": np.zeros(0, dtype=int) if latency_counts is None else latency_counts}
+            "latency_counts": _latency_histogram(sim)}
 
 
 def write_figures(bag: SuiteBag, run: BagRun, nominal: RobotModel, out_dir: Path, *,
@@ -393,7 +395,7 @@ def write_figures(bag: SuiteBag, run: BagRun, nominal: RobotModel, out_dir: Path
 
     if kinematics is None:
         kinematics = run_kinematics(nominal, run.positions, run.torques)
-    return draw_figures(_figure_arrays(bag, run, kinematics), out_dir)
+    return draw_figures(_figure_arrays(bag, run, kinematics, _latest_diagnostics(bag, "sim")), out_dir)
 
 
 class _FigureHelper:
@@ -404,11 +406,10 @@ class _FigureHelper:
     """
 
     def __init__(self):
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join(entry for entry in sys.path if entry))
+        argv, env = module_command("crosshead_bringup.report_figures")
         self.job: Path | None = None
         try:
-            self.process = subprocess.Popen([sys.executable, "-m", "crosshead_bringup.report_figures"],
-                                            stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+            self.process = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                             stderr=subprocess.PIPE, env=env)
             self.problem = ""
         except OSError as exc:

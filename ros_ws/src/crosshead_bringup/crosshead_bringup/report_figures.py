@@ -116,6 +116,12 @@ def _latency(ax, counts: np.ndarray) -> None:
     ax.yaxis.set_major_formatter(LogFormatter())
 
 
+def figure_paths(arrays: Mapping[str, np.ndarray], out_dir: str | Path) -> list[Path]:
+    """The files :func:`draw_figures` writes for these arrays."""
+    out_dir = Path(out_dir)
+    return [out_dir / "report.png"] + ([out_dir / "calibration.png"] if len(arrays["calibration_t"]) else [])
+
+
 def draw_figures(arrays: Mapping[str, np.ndarray], out_dir: str | Path) -> list[Path]:
     """Write report.png, and calibration.png when there are estimates, to out_dir.
 
@@ -158,8 +164,9 @@ def draw_figures(arrays: Mapping[str, np.ndarray], out_dir: str | Path) -> list[
     ax = axes[1, 1]
     _series(ax, t, arrays["internal"], lw=1)
     _titled(ax, "internal torque", xlabel="t [s]", ylabel="|(I - J J+) u| [N m]")
-    paths = [_save(fig, out_dir / "report.png")]
-    if len(arrays["calibration_t"]):
+    paths = figure_paths(arrays, out_dir)
+    _save(fig, paths[0])
+    if len(paths) > 1:
         from matplotlib.ticker import LogFormatter
 
         fig = _figure(7, 4, _CALIBRATION_MARGINS)
@@ -172,7 +179,7 @@ def draw_figures(arrays: Mapping[str, np.ndarray], out_dir: str | Path) -> list[
         ax.set(xlabel="t [s]")
         ax.xaxis.get_major_locator().set_params(nbins=_TICK_BINS)
         ax.legend()
-        paths.append(_save(fig, out_dir / "calibration.png"))
+        _save(fig, paths[1])
     return paths
 
 

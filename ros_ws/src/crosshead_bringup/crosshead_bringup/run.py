@@ -466,13 +466,8 @@ def holds_trajectory(status) -> bool:
     """True for the controller's /diagnostics status once it has taken a trajectory."""
     if "controller" not in status.name:
         return False
-    for kv in status.values:
-        if kv.key == "trajectories_taken":
-            try:
-                return int(kv.value) > 0
-            except ValueError:
-                return False
-    return False
+    values = {kv.key: kv.value for kv in status.values}
+    return values.get("trajectories_taken", "0") != "0"
 
 
 def is_final_calibration_status(status) -> bool:

@@ -6,6 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from crosshead_ros import qos
+
 from .launcher import NodeSpec
 
 NAMESPACE = "/crosshead"
@@ -128,15 +130,13 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
         "controller_node": controller,
         "sim_node": sim,
     }
-    if mode == "free_run":
-        sim["real_time_factor"] = 1.0
-        controller["state_queue_depth"] = 2
-        if not calibration:
-            del params["calibration_node"]
-        return params
-    sim["horizon_nodes"] = ["recorder_node"]
     if not calibration:
         del params["calibration_node"]
-    elif settings.calibration_apply:
+    if mode == "free_run":          # nothing holds a free-running loop
+        sim["real_time_factor"] = 1.0
+        controller["state_queue_depth"] = qos.FREE_RUN_DEPTH
+        return params
+    sim["horizon_nodes"] = ["recorder_node"]
+    if calibration and settings.calibration_apply:
         sim["horizon_nodes"].append("calibration_node")
     return params
