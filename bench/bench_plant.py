@@ -50,7 +50,7 @@ def _percentiles(samples_ns: np.ndarray) -> tuple[float, float, float]:
 def bench_plant(steps: int) -> None:
     from crosshead_model import kernels
     from crosshead_model.plant import load_plant
-    from crosshead_sim.plant_simulator import PlantSimulator
+    from crosshead_model.plant_simulator import PlantSimulator
 
     plant = load_plant()
     sim = PlantSimulator(plant, period=PERIOD)
@@ -95,7 +95,7 @@ def bench_forward_dynamics(calls: int) -> None:
     from crosshead_model import kernels
     from crosshead_model.dynamics import forward_dynamics
     from crosshead_model.plant import load_plant
-    from crosshead_sim import plant_simulator as ps
+    from crosshead_model import plant_simulator as ps
 
     model = load_plant().model
     packed = kernels.pack_model(model)

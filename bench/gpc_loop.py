@@ -29,7 +29,7 @@ from crosshead_model.kinematics import drive_angles, forward_kinematics, jacobia
 from crosshead_model.plant import PlantSpec, load_plant
 from crosshead_model.redundancy import projector
 from crosshead_model.trajectory import Trajectory
-from crosshead_sim.plant_simulator import PlantError, PlantSimulator
+from crosshead_model.plant_simulator import PlantError, PlantSimulator
 
 
 # -- the stadium stand-in --------------------------------------------------------------------

@@ -12,32 +12,13 @@ I_drive / (c_v + c_C / w), which the simulator's substep count respects (see
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from . import kernels as k
 from .errors import UnreachablePoseError
 from .geometry import RobotModel
 from .kinematics import inverse_kinematics
-
-
-@dataclass(frozen=True)
-class DynamicsTerms:
-    """The terms of the equations of motion at one state.
-
-    Attributes:
-        mass: M (3, 3). bias: c (3,). gravity: g (3,) (includes a platform spring if set).
-        jacobian: J (4, 3). drive_rates: phi_dot = J q_dot (4,).
-        jdot_qdot: J_dot q_dot (4,), so phi_ddot = J q_ddot + jdot_qdot.
-    """
-
-    mass: np.ndarray
-    bias: np.ndarray
-    gravity: np.ndarray
-    jacobian: np.ndarray
-    drive_rates: np.ndarray
-    jdot_qdot: np.ndarray
+from .mechanism import DynamicsTerms
 
 
 def _packed(model: RobotModel, packed: np.ndarray | None) -> np.ndarray:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import yaml
@@ -245,6 +245,8 @@ class RobotModel:
     drives: Drives
     counts_per_rev: int = 2 ** 18
     gravity: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    #: the registered mechanism this model belongs to (``crosshead_model.mechanism``)
+    mechanism: ClassVar[str] = "crosshead"
 
     def __post_init__(self) -> None:
         g = np.asarray(self.gravity, dtype=float)
@@ -273,6 +275,7 @@ class RobotModel:
     def to_dict(self) -> dict[str, Any]:
         i, d = self.inertia, self.drives
         return {
+            "mechanism": self.mechanism,
             "geometry": self.geometry.to_dict(),
             "inertia": {
                 "outer_arm_mass": i.outer_arm_mass.tolist(), "inner_arm_mass": i.inner_arm_mass.tolist(),
@@ -287,7 +290,9 @@ class RobotModel:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> RobotModel:
-        _check_keys(data, _SECTIONS + ("calibration",), "robot")
+        _check_keys(data, _SECTIONS + ("calibration", "mechanism"), "robot")
+        if data.get("mechanism", cls.mechanism) != cls.mechanism:
+            raise GeometryError(f"robot.mechanism must be {cls.mechanism!r} here, got {data['mechanism']!r}")
         if "geometry" not in data:
             raise GeometryError("missing section geometry")
         inertia = dict(data.get("inertia", {}))

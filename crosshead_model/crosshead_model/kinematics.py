@@ -18,6 +18,7 @@ import numpy as np
 from . import kernels as k
 from .errors import ForwardKinematicsError, UnreachablePoseError
 from .geometry import Geometry
+from .mechanism import FKResult
 
 #: A leg closer than this to stretched/folded (|cos| of the triangle angle) is unreachable:
 #: the Jacobian row blows up there, so the pose is refused rather than solved.
@@ -162,28 +163,6 @@ def velocity_from_drive_rates(jac: np.ndarray, drive_rates) -> np.ndarray:
     """Platform velocity (3,) from the 4 drive rates by least squares on phi_dot = J q_dot."""
     sol, *_ = np.linalg.lstsq(jac, np.asarray(drive_rates, dtype=float), rcond=None)
     return sol
-
-
-@dataclass(frozen=True)
-class FKResult:
-    """Forward kinematics result.
-
-    Attributes:
-        pose: (3,) [m, m, rad].
-        residual: per-leg inner-arm length error at the solution, (4,) [m]; with four
-            consistent readings it is ~0, its norm measures their inconsistency.
-        iterations: Levenberg-Marquardt iterations used.
-        converged: the step fell below the tolerance and the assembly mode is the robot's.
-    """
-
-    pose: np.ndarray
-    residual: np.ndarray
-    iterations: int
-    converged: bool
-
-    @property
-    def residual_norm(self) -> float:
-        return float(np.linalg.norm(self.residual))
 
 
 def _assembly_mode_matches(geometry: Geometry, encoder_angles: np.ndarray, pose: np.ndarray) -> bool:

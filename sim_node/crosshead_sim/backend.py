@@ -18,7 +18,7 @@ Per control period the node calls ``write(t_k, Ts, u_k)`` then ``read(t_k + Ts, 
 publishes the reading stamped t_{k+1}. Times are sim times [s] chosen by the node (its own
 step counter), never the wall clock.
 
-The ``simulated`` backend (default) wraps :class:`~crosshead_sim.plant_simulator.PlantSimulator`:
+The ``simulated`` backend (default) wraps :class:`~crosshead_model.plant_simulator.PlantSimulator`:
 ``write`` integrates the plant over one period with the torques held (zero-order hold),
 ``read`` returns the encoders, rates and applied torques of the current state.
 
@@ -70,7 +70,7 @@ from crosshead_model.geometry import DRIVE_NAMES
 from crosshead_model.kinematics import inverse_kinematics
 from crosshead_model.plant import VELOCITY_SOURCES, load_plant
 
-from .plant_simulator import PlantError, PlantSimulator
+from crosshead_model.plant_simulator import PlantError, PlantSimulator
 
 
 class BackendError(CrossheadError, RuntimeError):

@@ -17,7 +17,7 @@ from sensor_msgs.msg import JointState
 from crosshead_controller.controller_node import ControllerNode
 from crosshead_model.geometry import DRIVE_NAMES, load_robot
 from crosshead_model.plant import load_plant
-from crosshead_sim.plant_simulator import PlantSimulator
+from crosshead_model.plant_simulator import PlantSimulator
 from ros_helpers import executor_for, next_domain_id, ros_context, spin_until
 
 PLANT = load_plant()

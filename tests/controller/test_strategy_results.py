@@ -20,7 +20,7 @@ from crosshead_model.kinematics import drive_angles, jacobian
 from crosshead_model.plant import load_plant
 from crosshead_model.redundancy_resolution import RESOLUTION_METHODS
 from crosshead_model.trajectory import Trajectory
-from crosshead_sim.plant_simulator import PlantSimulator
+from crosshead_model.plant_simulator import PlantSimulator
 
 MODEL = load_robot()
 CLASSICAL = ["pid_joint", "pid_joint_projected", "pid_cartesian", "pd_computed_torque", "idc", "smc"]

@@ -18,7 +18,7 @@ from crosshead_model import (
 from crosshead_model.dae import body_state, constraint_residual, forward_dynamics_dae, mass_diagonal
 from crosshead_model.dynamics import gravity_potential
 from crosshead_model.plant import PlantSpec, perfect_plant
-from crosshead_sim.plant_simulator import PlantSimulator
+from crosshead_model.plant_simulator import PlantSimulator
 
 MODEL = load_robot()
 GRAVITY_MODEL = dataclasses.replace(MODEL, gravity=np.array([1.5, -9.81]))

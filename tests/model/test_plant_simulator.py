@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from crosshead_model.plant import DriveFault, generate_plant, perfect_plant
-from crosshead_sim.plant_simulator import PlantError, PlantSimulator
+from crosshead_model.plant_simulator import PlantError, PlantSimulator
 
 
 def test_torques_are_saturated_and_flagged():

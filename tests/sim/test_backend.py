@@ -17,7 +17,7 @@ from crosshead_sim.backend import (
     make_backend,
     register_backend,
 )
-from crosshead_sim.plant_simulator import PlantError, PlantSimulator
+from crosshead_model.plant_simulator import PlantError, PlantSimulator
 
 PERIOD = 0.002
 

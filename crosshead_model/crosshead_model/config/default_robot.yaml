@@ -1,5 +1,6 @@
 # The default Crosshead (DESIGN.md §4): a representative laboratory-scale model.
 # SI units and radians; arrays in drive order 1..4.
+mechanism: crosshead
 geometry:
   base_x: [-0.35, 0.35, 0.35, -0.35]        # drive pivots A_i [m]
   base_y: [-0.35, -0.35, 0.35, 0.35]

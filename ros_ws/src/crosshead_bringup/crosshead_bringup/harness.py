@@ -26,7 +26,7 @@ from crosshead_controller.reference import ReferenceFollower
 from crosshead_model.geometry import RobotModel
 from crosshead_model.plant import PlantSpec
 from crosshead_model.trajectory import Trajectory
-from crosshead_sim.plant_simulator import PlantError, PlantSimulator
+from crosshead_model.plant_simulator import PlantError, PlantSimulator
 
 #: (time [s], action(controller)) applied before the step stamped at or after ``time``.
 Event = tuple[float, Callable[[Controller], Any]]

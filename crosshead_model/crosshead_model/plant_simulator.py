@@ -23,11 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from crosshead_model import kernels
-from crosshead_model.dynamics import kinetic_energy, stable_substeps
-from crosshead_model.errors import CrossheadError
-from crosshead_model.kinematics import inverse_kinematics
-from crosshead_model.plant import PlantSpec
+from . import kernels
+from .dynamics import kinetic_energy, stable_substeps
+from .errors import CrossheadError
+from .kinematics import inverse_kinematics
+from .plant import PlantSpec
 
 
 class PlantError(CrossheadError, RuntimeError):

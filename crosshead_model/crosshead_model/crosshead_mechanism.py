@@ -1,0 +1,143 @@
+"""The Crosshead as a :class:`~crosshead_model.mechanism.Mechanism`.
+
+Four rotary drives move a planar platform (x, y, psi): one degree of redundancy. The
+algorithms are those of ``geometry``, ``kinematics``, ``dynamics``, ``workspace``, ``plant``
+and ``plant_simulator``; this module gives them the suite's common interface, with the
+compiled kernels filling the data buffers in place.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import kernels as k
+from .dynamics import friction, gravity_potential, inverse_dynamics_batch, kinetic_energy
+from .geometry import DATUM, GEOMETRY_FIELDS, Geometry, RobotModel, load_robot
+from .kinematics import SINGULAR_COS, drive_angles_batch, forward_kinematics, inverse_kinematics
+from .mechanism import Coordinate, FKResult, Mechanism, MechanismData
+from .workspace import pose_conditioning
+
+
+class CrossheadData(MechanismData):
+    """Buffers of one Crosshead model: the leg table and the kernels' outputs."""
+
+    def __init__(self, model: RobotModel):
+        super().__init__(4, 3)
+        self.packed = model.packed
+        self.table = np.empty((4, k.L_SIZE))
+
+
+class CrossheadMechanism(Mechanism):
+    name = "crosshead"
+    drives = tuple(Coordinate(f"drive_{i}", "rad") for i in range(1, 5))
+    drive_kind = "rotary"
+    task = (Coordinate("x", "m"), Coordinate("y", "m"), Coordinate("psi", "rad"))
+    geometry_fields = GEOMETRY_FIELDS
+    datum = DATUM
+
+    # -- files ------------------------------------------------------------------------------
+    def robot_from_dict(self, data: Mapping[str, Any]) -> RobotModel:
+        return RobotModel.from_dict(data)
+
+    def default_robot(self) -> RobotModel:
+        return load_robot()
+
+    def load_plant(self, path: str | Path | None = None, **overrides: Any):
+        from .plant import load_plant
+        return load_plant(path, **overrides)
+
+    def generate_plant(self, nominal: Any = None, *, seed: int = 0, **deviations: Any):
+        from .plant import generate_plant
+        return generate_plant(nominal, seed=seed, **deviations)
+
+    def create_plant_simulator(self, plant: Any, *, period: float = 0.002, substeps: int | None = None,
+                               initial_pose=None, initial_velocity=None):
+        from .plant_simulator import PlantSimulator
+        return PlantSimulator(plant, period=period, substeps=substeps,
+                              initial_pose=self.home_pose(plant.model) if initial_pose is None else initial_pose,
+                              initial_velocity=np.zeros(3) if initial_velocity is None else initial_velocity)
+
+    def home_pose(self, model: RobotModel) -> np.ndarray:
+        return np.zeros(3)
+
+    # -- geometry vector -------------------------------------------------------------------
+    def geometry_vector(self, model: RobotModel) -> np.ndarray:
+        return model.geometry.to_vector()
+
+    def with_geometry_vector(self, model: RobotModel, vector: np.ndarray) -> RobotModel:
+        return model.with_geometry(Geometry.from_vector(vector, elbow=model.geometry.elbow))
+
+    # -- kinematics and dynamics -------------------------------------------------------------
+    def inverse_kinematics(self, model: RobotModel, pose) -> np.ndarray:
+        return inverse_kinematics(model.geometry, pose).drive_angles
+
+    def forward_kinematics(self, model: RobotModel, readings, guess=None) -> FKResult:
+        return forward_kinematics(model.geometry, readings, guess)
+
+    def create_data(self, model: RobotModel) -> CrossheadData:
+        return CrossheadData(model)
+
+    def kinematics_into(self, model: RobotModel, data: MechanismData, pose, velocity) -> bool:
+        assert isinstance(data, CrossheadData)
+        q = np.asarray(pose, dtype=float)
+        qd = np.asarray(velocity, dtype=float)
+        t = data.table
+        if k.leg_table(data.packed, q, t) or np.any(np.abs(t[:, k.L_COSG]) >= SINGULAR_COS):
+            return False
+        k.jacobian_from_table(t, data.jacobian)
+        data.drive_positions[:] = t[:, k.L_DRIVE]
+        k.jdot_qdot_from_table(data.packed, t, data.jacobian, qd, data.drive_rates, data.jdot_qdot)
+        return True
+
+    def dynamics_into(self, model: RobotModel, data: MechanismData, pose, velocity) -> bool:
+        assert isinstance(data, CrossheadData)
+        q = np.asarray(pose, dtype=float)
+        qd = np.asarray(velocity, dtype=float)
+        bad = k.dynamics_terms(data.packed, q, qd, data.table, data.jacobian, data.drive_rates, data.jdot_qdot,
+                               data.mass, data.bias, data.gravity)
+        if bad or np.any(np.abs(data.table[:, k.L_COSG]) >= SINGULAR_COS):
+            return False
+        data.drive_positions[:] = data.table[:, k.L_DRIVE]
+        return True
+
+    def friction(self, model: RobotModel, drive_rates) -> np.ndarray:
+        return friction(model, drive_rates)
+
+    def effort_limit(self, model: RobotModel) -> np.ndarray:
+        return model.drives.torque_limit.copy()
+
+    def encoder_resolution(self, model: RobotModel) -> float:
+        return float(model.encoder_resolution)
+
+    def energy(self, model: RobotModel, pose, velocity) -> float:
+        return kinetic_energy(model, pose, velocity) + gravity_potential(model, pose)
+
+    def workspace_margin(self, model: RobotModel, pose) -> tuple[float, str]:
+        c = pose_conditioning(model.geometry, pose)
+        leg = int(np.argmin(c.leg_distance))
+        return float(c.leg_distance[leg]), f"leg {leg + 1} stretched or folded"
+
+    def frame_pose(self, pose) -> tuple[np.ndarray, float]:
+        q = np.asarray(pose, dtype=float)
+        return np.array([q[0], q[1], 0.0]), float(q[2])
+
+    def inverse_kinematics_batch(self, model: RobotModel, poses) -> tuple[np.ndarray, np.ndarray]:
+        return drive_angles_batch(model.geometry, poses)
+
+    def inverse_dynamics_batch(self, model: RobotModel, poses, velocities, accelerations) -> np.ndarray:
+        return inverse_dynamics_batch(model, poses, velocities, accelerations)
+
+    def markers(self, model: RobotModel, pose) -> list[np.ndarray]:
+        """Each leg A-C-B, and the platform cross B1-B3, B2-B4."""
+        ik = inverse_kinematics(model.geometry, pose)
+        base = model.geometry.base
+        lines = [np.column_stack([np.array([base[i], ik.elbows[i], ik.platform_points[i]]), np.zeros(3)])
+                 for i in range(4)]
+        b = np.column_stack([ik.platform_points, np.zeros(4)])
+        return lines + [b[[0, 2]], b[[1, 3]]]
+
+
+CROSSHEAD = CrossheadMechanism()
