@@ -17,7 +17,7 @@ from . import kernels as k
 from .dynamics import friction, gravity_potential, inverse_dynamics_batch, kinetic_energy
 from .geometry import DATUM, GEOMETRY_FIELDS, Geometry, RobotModel, load_robot
 from .kinematics import SINGULAR_COS, drive_angles_batch, forward_kinematics, inverse_kinematics
-from .mechanism import Coordinate, FKResult, Mechanism, MechanismData
+from .mechanism import Coordinate, FKResult, MarginFigure, Mechanism, MechanismData
 from .workspace import pose_conditioning
 
 
@@ -37,6 +37,7 @@ class CrossheadMechanism(Mechanism):
     task = (Coordinate("x", "m"), Coordinate("y", "m"), Coordinate("psi", "rad"))
     geometry_fields = GEOMETRY_FIELDS
     datum = DATUM
+    margin_thresholds = {"leg_margin": 0.2, "platform_margin": 0.15, "inverse_condition": 0.15}
 
     # -- files ------------------------------------------------------------------------------
     def robot_from_dict(self, data: Mapping[str, Any]) -> RobotModel:
@@ -129,6 +130,21 @@ class CrossheadMechanism(Mechanism):
 
     def inverse_dynamics_batch(self, model: RobotModel, poses, velocities, accelerations) -> np.ndarray:
         return inverse_dynamics_batch(model, poses, velocities, accelerations)
+
+    def margin_figures(self, model: RobotModel, pose) -> dict[str, MarginFigure]:
+        """Leg margin (|sin| between outer and inner arm, the worst leg), platform margin
+        (inverse condition of the constraint matrix) and the inverse condition of
+        J diag(1, 1, 1/r) (``workspace.pose_conditioning``)."""
+        c = pose_conditioning(model.geometry, pose)
+        leg = int(np.argmin(c.leg_margin))
+        return {
+            "leg_margin": MarginFigure(float(c.leg_margin[leg]), "margin",
+                                       f"leg {leg + 1} is near stretched or folded"),
+            "platform_margin": MarginFigure(c.platform_margin, "platform margin",
+                                            "the platform is near a singularity"),
+            "inverse_condition": MarginFigure(c.inverse_condition, "inverse condition",
+                                              "the Jacobian is ill-conditioned"),
+        }
 
     def markers(self, model: RobotModel, pose) -> list[np.ndarray]:
         """Each leg A-C-B, and the platform cross B1-B3, B2-B4."""

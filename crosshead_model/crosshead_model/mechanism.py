@@ -82,6 +82,21 @@ class FKResult:
 
 
 @dataclass(frozen=True)
+class MarginFigure:
+    """One workspace figure at a pose, 0..1 with 1 far from trouble (see
+    :meth:`Mechanism.margin_figures`).
+
+    Attributes:
+        value: the figure. label: what it is, in words ("leg margin").
+        problem: what a too-small value means at this pose ("leg 2 is near stretched or folded").
+    """
+
+    value: float
+    label: str
+    problem: str
+
+
+@dataclass(frozen=True)
 class DynamicsTerms:
     """The terms of the equations of motion at one state (see the module docstring).
 
@@ -128,6 +143,8 @@ class Mechanism(ABC):
         geometry_fields: the per-drive geometry fields in the order of the calibration
             vector (field-major: all drives of the first field, then the next field).
         datum: the (field, drive index) pairs taken as measured by calibration.
+        margin_thresholds: the figures of :meth:`margin_figures` with their default
+            planner thresholds (planner parameters ``margins.<name>``).
         holds_with_brakes: True when zero drive effort lets the robot move (a vertical axis
             under gravity): its drives hold the pose with brakes when disabled.
     """
@@ -139,6 +156,8 @@ class Mechanism(ABC):
     geometry_fields: tuple[str, ...] = ()
     datum: tuple[tuple[str, int], ...] = ()
     holds_with_brakes: bool = False
+    #: the names of ``margin_figures`` and the planner's default threshold of each
+    margin_thresholds: Mapping[str, float] = {}
 
     # -- sizes and names -----------------------------------------------------------------
     @property
@@ -271,6 +290,11 @@ class Mechanism(ABC):
     def workspace_margin(self, model: Any, pose) -> tuple[float, str]:
         """(margin, what limits it) at a pose: > 0 inside the workspace, <= 0 outside;
         the margin is a distance [m] to the nearest limit (stroke, singularity, box)."""
+
+    @abstractmethod
+    def margin_figures(self, model: Any, pose) -> dict[str, MarginFigure]:
+        """The figures named in ``margin_thresholds`` at a reachable pose (the planner refuses
+        a path where one falls below its threshold; the controller may report them)."""
 
     @abstractmethod
     def energy(self, model: Any, pose, velocity) -> float:
