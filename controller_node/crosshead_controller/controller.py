@@ -27,10 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crosshead_model import kernels
 from crosshead_model.errors import ForwardKinematicsError
-from crosshead_model.geometry import Geometry, RobotModel
-from crosshead_model.kinematics import SINGULAR_COS, packed_geometry
+from crosshead_model.mechanism import mechanism_of
 from crosshead_model.trajectory import Trajectory
 
 from .errors import InputError, SettingsError
@@ -54,12 +52,12 @@ class StepOutput:
     """What one controller step produced.
 
     Attributes:
-        torques: (4,) [N m], within the limit (zero on estop, invalid or stale input).
+        torques: (n,) drive efforts [N m or N], within the limit (zero on estop, invalid or stale input).
         status: one of ok, repeated (same stamp as the last step: the last command again),
             estop, invalid, stale (stamp older than the last), fk_failed, no_pose (fewer
             than three encoders report), nonfinite_torque (the law gave NaN or inf: zero
             torque instead).
-        saturated: (4,) bool, drives at the limit in this step.
+        saturated: (n,) bool, drives at the limit in this step.
         estimate: the state estimate (None when the input was refused).
         reference: the reference used (None when the step did not run the law).
         compute_time: wall time of the step [s] (for the benchmarks and diagnostics only).
@@ -81,10 +79,11 @@ class StepOutput:
 
 
 class Controller:
-    """One Crosshead controller.
+    """One robot's controller.
 
     Args:
-        model: the robot the controller believes in (nominal or calibrated file).
+        model: the robot the controller believes in (nominal or calibrated file), of any
+            registered mechanism; sizes and names come from its mechanism.
         settings: validated on construction.
         window: number of steps the compute-time statistics cover.
 
@@ -92,15 +91,17 @@ class Controller:
         SettingsError: invalid settings.
     """
 
-    def __init__(self, model: RobotModel, settings: ControllerSettings | None = None, *, window: int = 1000):
-        self.settings = ControllerSettings() if settings is None else settings
+    def __init__(self, model, settings: ControllerSettings | None = None, *, window: int = 1000):
+        self.mechanism = mech = mechanism_of(model)
+        self.settings = ControllerSettings.for_mechanism(mech) if settings is None else settings
         self.model = model
+        self._n = mech.num_drives
         self.strategy = self.settings.validate(model)
         self.estimator = StateEstimator(model, velocity_source=self.settings.velocity_source,
                                         filter_time_constant=self.settings.velocity_filter_time)
         self.follower = ReferenceFollower(self.settings.workspace_lower, self.settings.workspace_upper)
         self._pending_settings: tuple[ControllerSettings, Strategy] | None = None
-        self._pending_model: RobotModel | None = None
+        self._pending_model = None
         self._pending_apply_time = 0.0
         self._needs_reset = False
         self._estopped = False
@@ -108,11 +109,9 @@ class Controller:
         self._last_stamp: float | None = None
         self._last_answered: float | None = None
         self._last_output: StepOutput | None = None
-        self.last_command = np.zeros(4)
+        self.last_command = np.zeros(self._n)
         self._last_ref_drive = None
-        self._table = np.empty((4, kernels.L_SIZE))
-        self._jac_ref = np.empty((4, 3))
-        self._jdot_ref = np.empty((4, 3))
+        self._ref_data = mech.create_data(model)
         self.compute_times: deque[float] = deque(maxlen=int(window))
         self.counters = {"steps": 0, "invalid": 0, "stale": 0, "repeated": 0, "fk_failed": 0,
                          "saturated_steps": 0, "clamped": 0, "unreachable_reference": 0,
@@ -132,11 +131,15 @@ class Controller:
         strategy = settings.validate(self.model)
         self._pending_settings = (settings, strategy)
 
-    def set_geometry(self, geometry: Geometry, apply_time: float = 0.0) -> bool:
-        """Swap the model's geometry between two steps; error states are re-initialised.
+    def set_geometry(self, geometry, apply_time: float = 0.0) -> bool:
+        """:meth:`set_model` with the model's geometry replaced (a model with a ``geometry``)."""
+        return self.set_model(self.model.with_geometry(geometry), apply_time)
+
+    def set_model(self, model, apply_time: float = 0.0) -> bool:
+        """Swap the model (a new geometry) between two steps; error states are re-initialised.
 
         Args:
-            geometry: the new geometry (validated by its constructor).
+            model: the new model, of the same mechanism (validated by its constructor).
             apply_time: sim time [s]: the swap happens before the first step whose stamp is
                 at or after it. 0 (or a time the last answered state already reached): before
                 the next step. A newer request replaces a pending one.
@@ -146,7 +149,8 @@ class Controller:
             and counted in ``counters["late_geometry_applies"]``: such a run is not
             reproducible).
         """
-        model = self.model.with_geometry(geometry)
+        if mechanism_of(model) is not self.mechanism:
+            raise SettingsError(f"the controller runs a {self.mechanism.name} model, got a {mechanism_of(model).name}")
         late = (apply_time > 0 and self._last_answered is not None
                 and self._last_answered >= apply_time - STAMP_TOLERANCE)
         if late:
@@ -215,7 +219,7 @@ class Controller:
     # -- the step -------------------------------------------------------------------------------------
     def _refuse(self, status: str, message: str, start: float, estimate: Estimate | None = None) -> StepOutput:
         self.counters[status] = self.counters.get(status, 0) + 1
-        out = StepOutput(np.zeros(4), status, np.zeros(4, dtype=bool), estimate, None,
+        out = StepOutput(np.zeros(self._n), status, np.zeros(self._n, dtype=bool), estimate, None,
                          _time.perf_counter() - start, message)
         return out
 
@@ -232,6 +236,7 @@ class Controller:
             else:
                 self.model = model
                 self.estimator.set_model(model)
+                self._ref_data = self.mechanism.create_data(model)
         if self._pending_settings is not None:
             settings, strategy = self._pending_settings
             self._pending_settings = None
@@ -246,36 +251,34 @@ class Controller:
 
     def _reference_drive_space(self, ref: Reference) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
         """IK set-point, its rates and accelerations, and J at the reference; None if unreachable."""
-        p = packed_geometry(self.model.geometry)
-        bad = kernels.leg_table(p, ref.pose, self._table)
-        if bad or (np.abs(self._table[:, kernels.L_COSG]) >= SINGULAR_COS).any():
+        data = self._ref_data
+        if not self.mechanism.kinematics_into(self.model, data, ref.pose, ref.velocity):
             return None
-        kernels.jacobian_from_table(self._table, self._jac_ref)
-        kernels.jacobian_dot_from_table(p, self._table, self._jac_ref, ref.velocity, self._jdot_ref)
-        angles = self._table[:, kernels.L_DRIVE].copy()
-        rates = self._jac_ref @ ref.velocity
-        accel = self._jac_ref @ ref.acceleration + self._jdot_ref @ ref.velocity
-        return angles, rates, accel, self._jac_ref.copy()
+        jac = data.jacobian.copy()
+        rates = jac @ ref.velocity
+        accel = jac @ ref.acceleration + data.jdot_qdot
+        return data.drive_positions.copy(), rates, accel, jac
 
     def step(self, stamp: float, positions, velocities=None) -> StepOutput:
         """Answer one joint state.
 
         Args:
             stamp: the state's stamp [s] (sim time): the controller's "now".
-            positions: encoder readings (4,) [rad]; a NaN entry is a missing reading (three
-                encoders still give the pose, fewer give status ``no_pose``).
-            velocities: drive rates (4,) [rad/s]; None or NaN entries when not reported.
+            positions: encoder readings (n,); a NaN entry is a missing reading (as many
+                encoders as degrees of freedom still give the pose, fewer give ``no_pose``).
+            velocities: drive rates (n,); None or NaN entries when not reported.
 
         Returns:
             A :class:`StepOutput`; never raises for bad input (it is refused with zero torque).
         """
         start = _time.perf_counter()
+        n = self._n
         try:
             phi = np.asarray(positions, dtype=float).reshape(-1)
         except (TypeError, ValueError):
-            return self._refuse(INVALID, f"positions must be 4 numbers, got {positions!r}", start)
-        if phi.shape != (4,) or np.isinf(phi).any():
-            return self._refuse(INVALID, f"positions must be 4 numbers, finite or NaN (no reading), "
+            return self._refuse(INVALID, f"positions must be {n} numbers, got {positions!r}", start)
+        if phi.shape != (n,) or np.isinf(phi).any():
+            return self._refuse(INVALID, f"positions must be {n} numbers, finite or NaN (no reading), "
                                          f"got {phi.tolist()}", start)
         rates = None
         if velocities is not None:
@@ -283,8 +286,8 @@ class Controller:
                 rates = np.asarray(velocities, dtype=float).reshape(-1)
             except (TypeError, ValueError):
                 rates = None
-            if rates is not None and (rates.shape != (4,) or np.isinf(rates).any()):
-                return self._refuse(INVALID, f"velocities must be 4 numbers, finite or NaN (no reading), "
+            if rates is not None and (rates.shape != (n,) or np.isinf(rates).any()):
+                return self._refuse(INVALID, f"velocities must be {n} numbers, finite or NaN (no reading), "
                                              f"got {rates.tolist()}", start)
         stamp = float(stamp)
         if not np.isfinite(stamp):
@@ -308,7 +311,7 @@ class Controller:
         except MissingReadingsError as exc:
             # the warm start stays: the pose is found again when the readings return
             self._needs_reset = True
-            self.last_command = np.zeros(4)
+            self.last_command = np.zeros(n)
             return self._refuse(NO_POSE, f"{exc}: zero torque until they return", start)
         except ForwardKinematicsError as exc:
             self.estimator.reset()
@@ -323,18 +326,20 @@ class Controller:
         ref = self.follower.sample(stamp)
         messages = [self._note] if self._note else []
         if est.missing is not None:
-            messages.append(f"no reading from {', '.join(f'drive_{i + 1}' for i in np.flatnonzero(est.missing))}: "
-                            "pose from the other three encoders")
+            names = self.mechanism.drive_names
+            messages.append(f"no reading from {', '.join(names[i] for i in np.flatnonzero(est.missing))}: "
+                            "pose from the other encoders")
         if ref.was_clamped:
             self.counters["clamped"] += 1
             messages.append(f"reference clamped to the soft workspace limits on axes "
-                            f"{[a for a, c in zip(('x', 'y', 'psi'), ref.clamped) if c]}")
+                            f"{[a for a, c in zip(self.mechanism.task_names, ref.clamped) if c]}")
         drive_ref = self._reference_drive_space(ref)
         if drive_ref is None:
             self.counters["unreachable_reference"] += 1
             messages.append(f"reference {np.round(ref.pose, 5).tolist()} is unreachable: holding the last one")
             if self._last_ref_drive is None:
-                ref = Reference(est.pose, np.zeros(3), np.zeros(3), np.zeros(3, dtype=bool))
+                m = self.mechanism.num_task
+                ref = Reference(est.pose, np.zeros(m), np.zeros(m), np.zeros(m, dtype=bool))
                 drive_ref = self._reference_drive_space(ref)
             else:
                 ref, drive_ref = self._last_ref_drive
@@ -362,8 +367,8 @@ class Controller:
             self.counters["estop_steps"] += 1
             # keep the strategy ready to start from zero torque when reset
             self._needs_reset = True
-            self.last_command = np.zeros(4)
-            out = StepOutput(np.zeros(4), ESTOP, np.zeros(4, dtype=bool), est, ref,
+            self.last_command = np.zeros(n)
+            out = StepOutput(np.zeros(n), ESTOP, np.zeros(n, dtype=bool), est, ref,
                              _time.perf_counter() - start, "emergency stop: zero torque until reset")
             self._last_output = out
             return out
@@ -375,15 +380,15 @@ class Controller:
         if tally is None:
             tally = self.tallies[self.settings.strategy] = StrategyTally()
         tally.add(result)
-        u = np.asarray(result.torques, dtype=float).reshape(4)
+        u = np.asarray(result.torques, dtype=float).reshape(n)
         limit = inp.torque_limit
         sat = np.asarray(result.saturated, dtype=bool)
         u = np.minimum(np.maximum(u, -limit), limit)
         if not np.isfinite(u).all():
             self.counters["nonfinite_torque"] += 1
             self._needs_reset = True
-            self.last_command = np.zeros(4)
-            out = StepOutput(np.zeros(4), NONFINITE, np.zeros(4, dtype=bool), est, ref,
+            self.last_command = np.zeros(n)
+            out = StepOutput(np.zeros(n), NONFINITE, np.zeros(n, dtype=bool), est, ref,
                              _time.perf_counter() - start, f"the {self.settings.strategy} law gave torques "
                              f"{u.tolist()}: zero torque, the strategy restarts", result)
             self._last_output = out
@@ -402,11 +407,11 @@ class Controller:
         return out
 
     def strategy_limit(self) -> np.ndarray:
-        """The drive limit in force (4,) [N m]: the settings' or the robot file's."""
+        """The drive limit in force (n,): the settings' or the robot file's."""
         s = self.settings
         key = (s.torque_limit, id(self.model))
         if getattr(self, "_limit_key", None) != key:
             self._limit_key = key
-            self._limit = (self.model.drives.torque_limit if s.torque_limit is None
-                           else np.full(4, float(s.torque_limit)))
+            self._limit = (self.mechanism.effort_limit(self.model) if s.torque_limit is None
+                           else np.full(self._n, float(s.torque_limit)))
         return self._limit

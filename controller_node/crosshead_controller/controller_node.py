@@ -52,12 +52,11 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from crosshead_model.errors import CrossheadError
-from crosshead_model.geometry import DRIVE_NAMES, load_robot
-from crosshead_model.kinematics import drive_angles
+from crosshead_model.mechanism import load_robot_file, mechanism_of
 from crosshead_model.parameter_spec import ParameterSpec
 from crosshead_ros import diagnostics as diag
 from crosshead_ros import qos
-from crosshead_ros.conversions import drive_readings, set_planar_pose, stamp_seconds, trajectory_from_msg
+from crosshead_ros.conversions import drive_readings, set_task_pose, stamp_seconds, trajectory_from_msg
 from crosshead_ros.errors import InputError, StartupError
 from crosshead_ros.guard import CallbackGuard, failed_parameters, failed_service
 from crosshead_ros.lifecycle import refuse_impossible_transitions
@@ -68,7 +67,14 @@ from crosshead_ros.throttle import Throttle
 from .controller import FK_FAILED, INVALID, NO_POSE, NONFINITE, Controller
 from .errors import SettingsError
 from .messages import check_state_stamp, check_trajectory_timing
-from .parameters import check_changes, geometry_from_values, parameter_specs, settings_from_values
+from .parameters import (
+    MECHANISM,
+    ROBOT_FILE,
+    check_changes,
+    model_from_values,
+    parameter_specs,
+    settings_from_values,
+)
 
 #: Node-only parameters beside the controller's table.
 NODE_PARAMETERS = (
@@ -90,21 +96,21 @@ class ControllerNode(NamedRefusals, LifecycleNode):
     def __init__(self, **node_kwargs: Any):
         super().__init__("controller_node", **node_kwargs)
         self.guard = CallbackGuard(self.get_logger().error)
-        robot_file = declare(self, [ParameterSpec(
-            "robot_file", "", "robot YAML the controller believes in; empty = the default robot",
-            read_only=True)])["robot_file"]
+        robot = declare(self, [ROBOT_FILE, MECHANISM])
+        robot_file = robot["robot_file"]
         try:
-            self.model = load_robot(robot_file or None)
+            self.model = load_robot_file(robot_file or None, mechanism=robot["mechanism"] or None)
         except (CrossheadError, OSError, ValueError) as exc:
             raise StartupError("robot_file", str(exc)) from None
-        self.specs = {s.name: s for s in parameter_specs(self.model.geometry)}
-        self.values = declare(self, [s for s in self.specs.values() if s.name != "robot_file"])
-        self.values["robot_file"] = robot_file
+        self.mechanism = mech = mechanism_of(self.model)
+        self.specs = {s.name: s for s in parameter_specs(self.model)}
+        self.values = declare(self, [s for s in self.specs.values() if s.name not in robot])
+        self.values.update(robot)
         node_values = declare(self, NODE_PARAMETERS)
         try:
-            check_changes(self.specs, self.values, running=False)
+            check_changes(self.specs, self.values, running=False, mechanism=mech)
             settings = settings_from_values(self.values)
-            self.model = self.model.with_geometry(geometry_from_values(self.model, self.values))
+            self.model = model_from_values(self.model, self.values)
             self.controller = Controller(self.model, settings, window=int(self.values["compute_window"]))
         except (CrossheadError, ValueError) as exc:
             raise StartupError("", str(exc)) from None
@@ -151,12 +157,15 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         self._watchdog_timer = self.create_timer(min(0.02, float(self.values["state_timeout"]) / 2),
                                                  guard(self._on_watchdog), clock=steady)
         self._command = JointState()
-        self._command.name = list(DRIVE_NAMES)
+        self._command.name = list(mech.drive_names)
         self._pose = PoseStamped()
         self._pose.header.frame_id = "world"
         self._effort = Float64MultiArray()
         self.get_logger().info(f"strategy {settings.strategy}, redundancy {settings.redundancy}, "
-                               f"Ts = {settings.period} s, robot {robot_file or 'default'}")
+                               f"Ts = {settings.period} s, robot {robot_file or 'default'} ({mech.name})")
+        if mech.redundancy == 0:
+            self.get_logger().info(f"the {mech.name} has as many drives as degrees of freedom: the redundancy "
+                                   "resolution is the identity (u = J^-T F) and 'redundancy' has no effect")
         refuse_impossible_transitions(self)
         if node_values["autostart"]:
             if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
@@ -211,10 +220,11 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         """A few steps of a throwaway controller with the same model and settings at the home
         pose: numba compiles (or loads) its kernels and the solver libraries are loaded before
         the first real state. The node's own controller is not touched."""
-        readings = drive_angles(self.model.geometry, np.zeros(3)) + np.asarray(self.model.geometry.encoder_offset)
+        mech = self.mechanism
+        readings = mech.inverse_kinematics(self.model, mech.home_pose(self.model))
         warm = Controller(self.model, self.controller.settings)
         for k in range(WARM_UP_STEPS):
-            warm.step(k * self.controller.settings.period, readings, np.zeros(4))
+            warm.step(k * self.controller.settings.period, readings, np.zeros(mech.num_drives))
 
     def _fault(self, message: str) -> None:
         """Zero torque goes out first (the caller answered the state so), then error processing."""
@@ -255,13 +265,13 @@ class ControllerNode(NamedRefusals, LifecycleNode):
 
     def _failed_state(self, exc: Exception, msg: JointState) -> None:
         """The last resort of the state callback: zero torque for that state, then error processing."""
-        self._answer(msg.header.stamp, [0.0] * 4)
+        self._answer(msg.header.stamp, [0.0] * self.mechanism.num_drives)
         self._fault(f"the control step failed: {type(exc).__name__}: {exc}")
 
     def _on_joint_state(self, msg: JointState) -> None:
         received = time.perf_counter()
         try:
-            positions, velocities, _ = drive_readings(msg)
+            positions, velocities, _ = drive_readings(msg, self.mechanism.drive_names)
             stamp_s = stamp_seconds(msg.header.stamp, "joint_states header.stamp")
             check_state_stamp(stamp_s, self.controller.last_stamp, float(self.values["max_state_gap"]))
         except InputError as exc:
@@ -276,12 +286,13 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         if not self.active:
             self.zero_answers += 1
             self.last_status = self.lifecycle_state
-            self._answer(stamp, [0.0] * 4)
+            self._answer(stamp, [0.0] * self.mechanism.num_drives)
             return
         out = self.controller.step(stamp_s, positions, velocities)
         self.last_status = out.status
         missing = out.estimate.missing if out.estimate is not None else None
-        self.last_missing = "" if missing is None else ", ".join(f"drive_{i + 1}" for i in np.flatnonzero(missing))
+        names = self.mechanism.drive_names
+        self.last_missing = "" if missing is None else ", ".join(names[i] for i in np.flatnonzero(missing))
         if out.message:
             self._warn(out.status if out.status != "ok" else ("missing" if self.last_missing else "note"),
                        out.message)
@@ -291,12 +302,13 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         if out.estimate is not None:
             p = self._pose
             p.header.stamp = stamp
-            set_planar_pose(p.pose, *out.estimate.pose)
+            set_task_pose(p.pose, self.mechanism, out.estimate.pose)
             self.pub_pose.publish(p)
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
         try:
-            traj = trajectory_from_msg(msg, max_points=int(self.values["max_trajectory_points"]))
+            traj = trajectory_from_msg(msg, max_points=int(self.values["max_trajectory_points"]),
+                                       axes=self.mechanism.task_names)
             check_trajectory_timing(traj, self.controller.last_stamp)
             self.controller.set_trajectory(traj)
         except InputError as exc:
@@ -349,7 +361,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         """
         changes = {p.name: p.value for p in params if p.name in self.specs or not self.has_parameter(p.name)}
         try:
-            check_changes(self.specs, changes)
+            check_changes(self.specs, changes, mechanism=self.mechanism)
         except SettingsError as exc:
             self._refusal = str(exc)
             self.refused["parameters"] += 1
@@ -371,8 +383,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             geometry = None
             model = self.controller.model
             if any(k.startswith("geometry.") for k in changes):
-                geometry = geometry_from_values(model, values)
-                model = model.with_geometry(geometry)
+                geometry = model = model_from_values(model, values)
             settings.validate(model)
         except (CrossheadError, ValueError, TypeError) as exc:
             self.refused["parameters"] += 1
@@ -391,7 +402,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         self._pending = None
         self.values = values
         self.throttle.period = float(values["warn_period"])
-        if geometry is not None and self.controller.set_geometry(geometry, apply_time):
+        if geometry is not None and self.controller.set_model(geometry, apply_time):
             self._warn("late geometry", f"geometry arrived after its apply time {apply_time:.6f} s (the last "
                                         f"answered state is stamped {self.controller.last_stamp:.6f} s): "
                                         "it is swapped in at the next step, so this run is not reproducible")

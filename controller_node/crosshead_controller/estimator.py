@@ -1,20 +1,21 @@
-"""State estimation from the four encoders: pose, velocity and a health signal.
+"""State estimation from the drive encoders: pose, velocity and a health signal.
 
 The pose is the forward kinematics of the encoder readings with the controller's model,
 warm-started from the previous pose (a cold start searches the workspace at power-up, after
-a reset or when the warm start fails). Four readings over-determine three DOF; the FK
-residual (inner-arm length errors at the least-squares pose) measures their inconsistency:
-a few micrometres from geometric errors of the model, much more for a failing encoder.
+a reset or when the warm start fails). On a redundant robot (the Crosshead: four readings,
+three DOF) the FK residual per leg (the mechanism's ``leg_residuals``) measures the
+readings' inconsistency: a few micrometres from geometric errors of the model, much more for
+a failing encoder. Without redundancy it is zero.
 
 Velocity: least squares on phi_dot = J q_dot from the drives' reported rates, or (rates
-absent, fewer than three of them, or ``velocity_source="differenced"``) a first-order
-low-pass filter of the differenced FK poses.
+absent, fewer than the task's degrees of freedom of them, or ``velocity_source="differenced"``)
+a first-order low-pass filter of the differenced FK poses.
 
 Missing readings: a NaN position or rate is "no reading from that drive" (an encoder
-dropout). Three encoders still fix the three DOF: the pose is then the Gauss-Newton solution
-of the three drive-angle equations phi_i = IK_i(q) (exact, no redundancy left), warm-started
-like the four-encoder solve, and the velocity comes from the remaining rates. With fewer
-than three encoders there is no pose (``MissingReadingsError``).
+dropout). As long as as many encoders as degrees of freedom report, they fix the pose: the
+Gauss-Newton solution of the drive equations phi_i = IK_i(q) of the reporting drives,
+warm-started like the full solve, and the velocity comes from the remaining rates. With
+fewer there is no pose (``MissingReadingsError``).
 """
 from __future__ import annotations
 
@@ -24,21 +25,27 @@ import numpy as np
 
 from crosshead_model import kernels
 from crosshead_model.errors import ForwardKinematicsError
-from crosshead_model.geometry import RobotModel
-from crosshead_model.kinematics import SINGULAR_COS, forward_kinematics, packed_geometry
+from crosshead_model.mechanism import mechanism_of
 
 VELOCITY_SOURCES = ("rates", "differenced")
 
-#: A warm start that moved less than this from the previous pose [m, m, rad] cannot have
-#: switched assembly mode (that needs a leg through a singularity), so the compiled solver's
-#: answer is taken without the slower mode check of ``forward_kinematics``.
-_SMALL_STEP = np.array([2e-3, 2e-3, 2e-2])
+#: A warm start that moved less than this [m, scaled by the mechanism's task_scale] from the
+#: previous pose cannot have switched assembly mode (that needs a leg through a singularity),
+#: so the fast solver's answer is taken without the slower mode check of the full FK.
+_SMALL_STEP = 2e-3
+#: A warm start whose position jumped more than this in one sample found another solution
+#: branch [m, over the task coordinates that are lengths].
+_BRANCH_JUMP = 0.05
 _FK_TOLERANCE = 1e-12
 _FK_ITERATIONS = 30
-#: Starting poses of a three-encoder solve without a previous pose: home first, then a
-#: coarse grid of the workspace (the solution nearest home is taken).
-_THREE_ENCODER_STARTS = [np.zeros(3)] + [np.array([x, y, r]) for r in (0.0, -0.4, 0.4)
-                                         for x in (-0.1, 0.0, 0.1) for y in (-0.1, 0.0, 0.1)]
+
+
+def _solve_spd(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """out = a^-1 b for a small symmetric positive definite a (compiled for 3x3)."""
+    if a.shape == (3, 3):
+        kernels.solve3_spd(a, b, out)
+    else:
+        out[:] = np.linalg.solve(a, b)
 
 
 class MissingReadingsError(ForwardKinematicsError):
@@ -50,14 +57,14 @@ class Estimate:
     """The platform state estimated at one sample.
 
     Attributes:
-        pose: (3,) [m, m, rad]. velocity: (3,) [m/s, m/s, rad/s].
-        jacobian: J (4, 3) of the model at ``pose``.
-        residual: FK residual per leg (4,) [m]; ``residual_norm`` its norm.
+        pose: (m,) task coordinates. velocity: (m,) their rates.
+        jacobian: J (n, m) of the model at ``pose``.
+        residual: FK residual per leg (n,) [m]; ``residual_norm`` its norm.
         cold_start: this sample needed a cold start.
         velocity_from_rates: the velocity came from the drive rates (else from differences).
-        drive_angles: the encoder readings (4,) [rad] with a missing one replaced by the
-            model's drive angle at ``pose``; None when all four reported.
-        missing: (4,) bool, the drives whose position reading was missing (None: none was).
+        drive_angles: the encoder readings (n,) with a missing one replaced by the model's
+            drive position at ``pose``; None when all reported.
+        missing: (n,) bool, the drives whose position reading was missing (None: none was).
     """
 
     pose: np.ndarray
@@ -79,41 +86,46 @@ class StateEstimator:
     """Pose and velocity of the platform from encoder readings.
 
     Args:
-        model: the controller's robot model (nominal or calibrated).
+        model: the controller's robot model (nominal or calibrated), of any mechanism.
         velocity_source: "rates" (least squares on the drive rates, falling back to
             differences when a rate is NaN) or "differenced".
         filter_time_constant: of the low-pass filter on differenced poses [s] (0: none).
     """
 
-    def __init__(self, model: RobotModel, *, velocity_source: str = "rates",
+    def __init__(self, model, *, velocity_source: str = "rates",
                  filter_time_constant: float = 0.004):
         if velocity_source not in VELOCITY_SOURCES:
             raise ValueError(f"velocity_source must be one of {', '.join(VELOCITY_SOURCES)}, "
                              f"got {velocity_source!r}")
         if not np.isfinite(filter_time_constant) or filter_time_constant < 0:
             raise ValueError(f"filter_time_constant must be >= 0 [s], got {filter_time_constant}")
-        self.model = model
         self.velocity_source = velocity_source
         self.filter_time_constant = float(filter_time_constant)
         self.cold_starts = 0
-        self._fk_pose = np.empty(3)
-        self._fk_resid = np.empty(4)
-        self._table = np.empty((4, kernels.L_SIZE))
+        self.set_model(model)
+        mech = self.mechanism
+        self._small_step = _SMALL_STEP / np.asarray(mech.task_scale)
+        self._lengths = np.array([c.unit == "m" for c in mech.task])
+        self._rotary = mech.drive_kind == "rotary"
+        self._fk_pose = np.empty(mech.num_task)
+        self._fk_resid = np.empty(mech.num_drives)
         self.reset()
 
     def reset(self) -> None:
         """Forget the state: the next update cold-starts the forward kinematics."""
         self._pose: np.ndarray | None = None
         self._time: float | None = None
-        self._velocity = np.zeros(3)
+        self._velocity = np.zeros(self.mechanism.num_task)
 
-    def set_model(self, model: RobotModel) -> None:
+    def set_model(self, model) -> None:
         """Use another geometry from the next update on (the warm start stays valid)."""
         self.model = model
+        self.mechanism = mechanism_of(model)
+        self._data = self.mechanism.create_data(model)
 
     @property
     def pose(self) -> np.ndarray | None:
-        """The last estimated pose (3,), None before the first update."""
+        """The last estimated pose (m,), None before the first update."""
         return None if self._pose is None else self._pose.copy()
 
     def update(self, time: float, positions: np.ndarray, velocities: np.ndarray | None = None) -> Estimate:
@@ -121,44 +133,44 @@ class StateEstimator:
 
         Args:
             time: the sample's stamp [s].
-            positions: encoder readings (4,) [rad]; NaN = no reading from that drive.
-            velocities: drive rates (4,) [rad/s], or None / NaN entries when absent.
+            positions: encoder readings (n,); NaN = no reading from that drive.
+            velocities: drive rates (n,), or None / NaN entries when absent.
 
         Raises:
-            MissingReadingsError: fewer than three encoders report.
+            MissingReadingsError: fewer encoders report than the task has degrees of freedom.
             ForwardKinematicsError: no pose in the robot's assembly mode matches the readings.
         """
+        mech = self.mechanism
+        dof = mech.num_task
         phi = np.asarray(positions, dtype=float)
         present = np.isfinite(phi)
         if present.all():
-            pose, resid, cold = self._four_encoder_pose(phi)
-        elif present.sum() >= 3:
-            pose, resid, cold = self._three_encoder_pose(phi, present)
+            pose, resid, cold = self._full_pose(phi)
+        elif present.sum() >= dof:
+            pose, resid, cold = self._partial_pose(phi, present)
         else:
-            missing = ", ".join(f"drive_{i + 1}" for i in np.flatnonzero(~present))
-            raise MissingReadingsError(f"only {int(present.sum())} of 4 encoders report ({missing} missing): "
-                                       "the pose cannot be estimated")
+            missing = ", ".join(mech.drive_names[i] for i in np.flatnonzero(~present))
+            raise MissingReadingsError(f"only {int(present.sum())} of {mech.num_drives} encoders report "
+                                       f"({missing} missing): the pose cannot be estimated")
         if cold:
             self.cold_starts += 1
-        packed = packed_geometry(self.model.geometry)
-        bad = kernels.leg_table(packed, pose, self._table)
-        if bad or (np.abs(self._table[:, kernels.L_COSG]) >= SINGULAR_COS).any():
+        data = self._data
+        if not mech.kinematics_into(self.model, data, pose):
             raise ForwardKinematicsError(f"forward kinematics gave an unreachable pose {pose.tolist()}")
-        jac = np.empty((4, 3))
-        kernels.jacobian_from_table(self._table, jac)
+        jac = data.jacobian.copy()
         rate_ok = None if velocities is None else np.isfinite(velocities)
-        use_rates = self.velocity_source == "rates" and rate_ok is not None and rate_ok.sum() >= 3
+        use_rates = self.velocity_source == "rates" and rate_ok is not None and rate_ok.sum() >= dof
         if use_rates and rate_ok.all():
             rates = np.asarray(velocities, dtype=float)
-            vel = np.empty(3)
-            kernels.solve3_spd(jac.T @ jac, jac.T @ rates, vel)
+            vel = np.empty(dof)
+            _solve_spd(jac.T @ jac, jac.T @ rates, vel)
         elif use_rates:
-            # three rates: the least squares of the remaining rows (exact for three)
+            # some rates missing: the least squares of the remaining rows (exact for dof rows)
             rows = jac[rate_ok]
-            vel = np.empty(3)
-            kernels.solve3_spd(rows.T @ rows, rows.T @ np.asarray(velocities, dtype=float)[rate_ok], vel)
+            vel = np.empty(dof)
+            _solve_spd(rows.T @ rows, rows.T @ np.asarray(velocities, dtype=float)[rate_ok], vel)
         elif self._pose is None or self._time is None or time <= self._time:
-            vel = np.zeros(3) if cold else self._velocity
+            vel = np.zeros(dof) if cold else self._velocity
         else:
             dt = time - self._time
             raw = (pose - self._pose) / dt
@@ -169,76 +181,71 @@ class StateEstimator:
         self._velocity = vel
         if present.all():
             return Estimate(pose.copy(), vel.copy(), jac, resid, cold, bool(use_rates))
-        filled = np.where(present, phi, self._table[:, kernels.L_DRIVE])
+        filled = np.where(present, phi, data.drive_positions)
         return Estimate(pose.copy(), vel.copy(), jac, resid, cold, bool(use_rates), filled, ~present)
 
-    def _four_encoder_pose(self, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Least-squares FK of all four readings: (pose, residual per leg, cold start)."""
-        geometry = self.model.geometry
-        packed = packed_geometry(geometry)
+    def _jumped(self, pose: np.ndarray) -> bool:
+        """The position moved more than a sample can move it: another solution branch."""
+        assert self._pose is not None
+        return bool(np.linalg.norm((pose - self._pose)[self._lengths]) > _BRANCH_JUMP)
+
+    def _full_pose(self, phi: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """FK of all readings (least squares when redundant): (pose, residual per leg, cold start)."""
+        mech, model = self.mechanism, self.model
         cold = self._pose is None
         if not cold:
-            it = kernels.forward_kinematics_lm(packed, phi, self._pose, _FK_ITERATIONS, _FK_TOLERANCE,
-                                               self._fk_pose, self._fk_resid)
-            if it > 0 and (np.abs(self._fk_pose - self._pose) < _SMALL_STEP).all():
+            ok = mech.forward_kinematics_warm(model, phi, self._pose, self._fk_pose, self._fk_resid)
+            if ok and (np.abs(self._fk_pose - self._pose) < self._small_step).all():
                 return self._fk_pose.copy(), self._fk_resid.copy(), False
-        fk = forward_kinematics(geometry, phi, guess=self._pose)
-        if not cold and np.linalg.norm(fk.pose[:2] - self._pose[:2]) > 0.05:
-            # a warm start that jumped 5 cm in one sample found another solution branch
-            fk = forward_kinematics(geometry, phi)
+        fk = mech.forward_kinematics(model, phi, guess=self._pose)
+        if not cold and self._jumped(fk.pose):
+            fk = mech.forward_kinematics(model, phi)
             cold = True
         return fk.pose, fk.residual, cold
 
-    def _three_encoder_pose(self, phi: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
-        """The pose that the three reporting encoders fix: (pose, residual per leg, cold start).
+    def _partial_pose(self, phi: np.ndarray, present: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The pose the reporting encoders fix: (pose, residual per leg, cold start).
 
-        The residual is the inner-arm length error of each reporting leg at the solution
-        (zero up to the tolerance: three equations, three unknowns), 0 for the missing one.
+        The residual is each reporting leg's loop-closure error at the solution (zero up to
+        the tolerance when exactly dof encoders report), 0 for the missing ones.
         """
-        packed = packed_geometry(self.model.geometry)
         cold = self._pose is None
-        pose = None if cold else self._solve_three(packed, phi, present, self._pose)
-        if pose is not None and not (np.abs(pose - self._pose) < _SMALL_STEP).all() \
-                and np.linalg.norm(pose[:2] - self._pose[:2]) > 0.05:
+        pose = None if cold else self._solve_reporting(phi, present, self._pose)
+        if pose is not None and not (np.abs(pose - self._pose) < self._small_step).all() and self._jumped(pose):
             pose = None         # another solution branch: search like a cold start
         if pose is None:
             cold = True
-            found = [q for q in (self._solve_three(packed, phi, present, start)
-                                 for start in _THREE_ENCODER_STARTS) if q is not None]
+            found = [q for q in (self._solve_reporting(phi, present, start)
+                                 for start in self.mechanism.cold_start_poses(self.model)) if q is not None]
             if not found:
                 raise ForwardKinematicsError(
-                    f"no pose in the robot's assembly mode matches the drive angles {np.round(phi, 6).tolist()} "
-                    "of the three reporting encoders")
-            ref = np.zeros(3) if self._pose is None else self._pose
-            pose = min(found, key=lambda q: float(np.linalg.norm(q[:2] - ref[:2])))
-        kernels.leg_table(packed, pose, self._table)
-        geometry = self.model.geometry
-        arm = np.where(present, phi, 0.0) - geometry.encoder_offset
-        elbow_x = geometry.base_x + geometry.outer_length * np.cos(arm)
-        elbow_y = geometry.base_y + geometry.outer_length * np.sin(arm)
-        length = np.hypot(self._table[:, kernels.L_BX] - elbow_x, self._table[:, kernels.L_BY] - elbow_y)
-        resid = np.where(present, length - geometry.inner_length, 0.0)
+                    f"no pose in the robot's assembly mode matches the drive positions {np.round(phi, 6).tolist()} "
+                    f"of the {int(present.sum())} reporting encoders")
+            ref = self.mechanism.home_pose(self.model) if self._pose is None else self._pose
+            pose = min(found, key=lambda q: float(np.linalg.norm((q - ref)[self._lengths])))
+        resid = self.mechanism.leg_residuals(self.model, np.where(present, phi, np.nan), pose)
         return pose, resid, cold
 
-    def _solve_three(self, packed: np.ndarray, phi: np.ndarray, present: np.ndarray,
-                     start: np.ndarray) -> np.ndarray | None:
+    def _solve_reporting(self, phi: np.ndarray, present: np.ndarray, start: np.ndarray) -> np.ndarray | None:
         """Gauss-Newton on phi_i = IK_i(q) over the reporting drives; None if it does not converge."""
+        mech, data = self.mechanism, self._data
+        scale = np.asarray(mech.task_scale)
         q = np.array(start, dtype=float)
-        jac = np.empty((4, 3))
         for _ in range(_FK_ITERATIONS):
-            bad = kernels.leg_table(packed, q, self._table)
-            if bad or (np.abs(self._table[:, kernels.L_COSG]) >= SINGULAR_COS).any():
+            if not mech.kinematics_into(self.model, data, q):
                 return None
-            kernels.jacobian_from_table(self._table, jac)
-            diff = phi[present] - self._table[present, kernels.L_DRIVE]
-            diff = (diff + np.pi) % (2.0 * np.pi) - np.pi      # readings are continuous, IK may wrap
+            diff = phi[present] - data.drive_positions[present]
+            if self._rotary:
+                diff = (diff + np.pi) % (2.0 * np.pi) - np.pi      # readings are continuous, IK may wrap
+            rows = data.jacobian[present]
             try:
-                dq = np.linalg.solve(jac[present], diff)
+                dq = (np.linalg.solve(rows, diff) if rows.shape[0] == rows.shape[1]
+                      else np.linalg.lstsq(rows, diff, rcond=None)[0])
             except np.linalg.LinAlgError:
                 return None
             if not np.all(np.isfinite(dq)):
                 return None
             q += dq
-            if np.sqrt(dq[0] ** 2 + dq[1] ** 2 + (0.1 * dq[2]) ** 2) < _FK_TOLERANCE:
+            if np.linalg.norm(dq * scale) < _FK_TOLERANCE:
                 return q
         return None

@@ -16,9 +16,9 @@ Names:
   ``velocity_source``, ``velocity_filter_time``, ``workspace_lower``, ``workspace_upper``;
 - ``gains.<strategy>.<gain>`` for every strategy that declares ``GAINS`` (e.g.
   ``gains.idc.kp`` = [kx, ky, kpsi]);
-- ``geometry.<field>`` (DESIGN §3), initialised from ``robot_file``, every entry within
-  +-``GEOMETRY_LIMIT``;
-- node-only: ``robot_file``, ``publish_effort_commands``, ``state_timeout``,
+- ``geometry.<field>`` (DESIGN §3), the fields of the robot's mechanism, initialised from
+  ``robot_file``, every entry within +-``GEOMETRY_LIMIT``;
+- node-only: ``robot_file``, ``mechanism``, ``publish_effort_commands``, ``state_timeout``,
   ``diagnostics_period``, ``compute_window``, ``warn_period``, ``max_trajectory_points``,
   ``max_state_gap``, ``geometry_apply_time``.
 
@@ -33,13 +33,12 @@ from typing import Any
 import numpy as np
 
 from crosshead_model.errors import CrossheadError
-from crosshead_model.geometry import GEOMETRY_FIELDS, Geometry, RobotModel
-from crosshead_model.kinematics import inverse_kinematics
+from crosshead_model.mechanism import Mechanism, mechanism_of
 from crosshead_model.parameter_spec import ParameterSpec
 from crosshead_ros.conversions import MAX_TRAJECTORY_POINTS
 
 from .errors import SettingsError
-from .settings import FIELD_SPECS, ControllerSettings, check_value
+from .settings import FIELD_SPECS, ControllerSettings, check_value, field_spec, gain_defaults
 from .strategy import strategy_gains, strategy_names
 
 #: Largest |entry| of a geometry.* parameter [m or rad]: far beyond any robot of this kind,
@@ -47,10 +46,10 @@ from .strategy import strategy_gains, strategy_names
 GEOMETRY_LIMIT = 10.0
 
 
-def _field(name: str) -> ParameterSpec:
+def _field(name: str, mechanism: Mechanism) -> ParameterSpec:
     """The parameter of a ``ControllerSettings`` field: default, description and range of
-    ``settings.FIELD_SPECS`` (lists carry no ROS range: ``check_value`` checks their entries)."""
-    spec = FIELD_SPECS[name]
+    ``settings.field_spec`` (lists carry no ROS range: ``check_value`` checks their entries)."""
+    spec = field_spec(name, mechanism)
     if isinstance(spec.default, tuple):
         return ParameterSpec(name, [float(v) for v in spec.default], spec.description)
     if isinstance(spec.default, str):
@@ -58,15 +57,15 @@ def _field(name: str) -> ParameterSpec:
     return ParameterSpec(name, float(spec.default), spec.description, spec.low, spec.high)
 
 
-def _base_specs() -> list[ParameterSpec]:
+def _base_specs(mechanism: Mechanism) -> list[ParameterSpec]:
+    fields = [_field(name, mechanism) for name in (
+        "redundancy", "period", "torque_limit", "antibacklash_sign", "antibacklash_min", "preload",
+        "bumpless_time", "velocity_source", "velocity_filter_time", "workspace_lower", "workspace_upper")]
     return [
         ParameterSpec("strategy", ControllerSettings().strategy,
                       f"control strategy, one of {', '.join(strategy_names())}"),
-        _field("redundancy"), _field("period"), _field("torque_limit"), _field("antibacklash_sign"),
-        _field("antibacklash_min"), _field("preload"), _field("bumpless_time"), _field("velocity_source"),
-        _field("velocity_filter_time"), _field("workspace_lower"), _field("workspace_upper"),
-        ParameterSpec("robot_file", "", "robot YAML the controller believes in; empty = the default robot",
-                      read_only=True),
+        *fields,
+        ROBOT_FILE, MECHANISM,
         ParameterSpec("publish_effort_commands", False,
                       "also publish effort_controller/commands (Float64MultiArray; free-run with ros2_control)",
                       read_only=True),
@@ -91,15 +90,18 @@ def _base_specs() -> list[ParameterSpec]:
     ]
 
 
-def gain_specs() -> list[ParameterSpec]:
+def gain_specs(mechanism: Mechanism | None = None) -> list[ParameterSpec]:
     """``gains.<strategy>.<gain>`` for every gain a registered strategy declares as a parameter
-    (a double, or a list of doubles; integers and flags are doubles too)."""
+    (a double, or a list of doubles; integers and flags are doubles too), with the defaults
+    for a robot of ``mechanism``."""
     out = []
     for name in strategy_names():
+        defaults = gain_defaults(name, mechanism)
         for gain, spec in strategy_gains(name).items():
             if not spec.parameter:
                 continue
-            default = [float(v) for v in spec.default] if isinstance(spec.default, tuple) else float(spec.default)
+            value = defaults[gain]
+            default = [float(v) for v in value] if isinstance(value, (tuple, list)) else float(value)
             rng = f"; range [{spec.low:g}, {spec.high:g}]"
             size = f" ({spec.size} entries)" if spec.size > 1 else ""
             kind = {"integer": "; an integer", "flag": "; 0 or 1"}.get(spec.kind, "")
@@ -108,24 +110,25 @@ def gain_specs() -> list[ParameterSpec]:
     return out
 
 
-def geometry_specs(geometry: Geometry) -> list[ParameterSpec]:
-    """The seven ``geometry.*`` double arrays (DESIGN §3), defaults from ``geometry``."""
-    doc = {
-        "base_x": "drive pivots A_i, x [m]", "base_y": "drive pivots A_i, y [m]",
-        "outer_length": "drive (outer) arm lengths [m]", "inner_length": "passive (inner) arm lengths [m]",
-        "platform_x": "attachment points B_i in the platform frame, x [m]",
-        "platform_y": "attachment points B_i in the platform frame, y [m]",
-        "encoder_offset": "encoder reading minus true arm angle [rad]",
-    }
-    params = geometry.to_parameters()
-    return [ParameterSpec(f"geometry.{f}", params[f"geometry.{f}"], doc[f] + ", drives 1..4",
+def geometry_specs(model) -> list[ParameterSpec]:
+    """The ``geometry.*`` double arrays of the model's mechanism (DESIGN §3), defaults from ``model``."""
+    mech = mechanism_of(model)
+    drives = f", drives 1..{mech.num_drives}"
+    return [ParameterSpec(name, value, mech.geometry_docs.get(name.removeprefix("geometry."), name) + drives,
                           -GEOMETRY_LIMIT, GEOMETRY_LIMIT)
-            for f in GEOMETRY_FIELDS]
+            for name, value in mech.geometry_parameters(model).items()]
 
 
-def parameter_specs(geometry: Geometry) -> list[ParameterSpec]:
-    """All parameters of the controller node."""
-    return _base_specs() + gain_specs() + geometry_specs(geometry)
+def parameter_specs(model) -> list[ParameterSpec]:
+    """All parameters of the controller node for a robot ``model``."""
+    mech = mechanism_of(model)
+    return _base_specs(mech) + gain_specs(mech) + geometry_specs(model)
+
+
+ROBOT_FILE = ParameterSpec("robot_file", "", "robot YAML the controller believes in (it names its mechanism); "
+                           "empty = the default robot of ``mechanism``", read_only=True)
+MECHANISM = ParameterSpec("mechanism", "", "the robot's mechanism (crosshead, delta_3prs); empty = the robot "
+                          "file's, or the Crosshead", read_only=True)
 
 
 def is_setting(name: str) -> bool:
@@ -156,7 +159,8 @@ def _ros_type_ok(spec: ParameterSpec, value: Any) -> bool:
             and all(isinstance(v, float) for v in value))
 
 
-def check_changes(specs: Mapping[str, ParameterSpec], changes: Mapping[str, Any], *, running: bool = True) -> None:
+def check_changes(specs: Mapping[str, ParameterSpec], changes: Mapping[str, Any], *, running: bool = True,
+                  mechanism: Mechanism | None = None) -> None:
     """Check each changed value on its own: a declared name, writable while ``running``, the
     ROS type of its spec; then for a settings parameter the field's rule
     (``settings.check_value``: the API's very message), for any other its spec's range and
@@ -174,7 +178,7 @@ def check_changes(specs: Mapping[str, ParameterSpec], changes: Mapping[str, Any]
         if is_setting(name):
             if not _ros_type_ok(spec, value):
                 raise SettingsError(spec.check(value) or f"parameter '{name}': expected {spec.expected()}")
-            check_value(name, setting_value(name, value))
+            check_value(name, setting_value(name, value), mechanism)
             continue
         reason = spec.check(value)
         if reason is not None:
@@ -211,22 +215,22 @@ def settings_from_values(values: Mapping[str, Any]) -> ControllerSettings:
         raise SettingsError(f"parameters cannot make controller settings: {exc}") from None
 
 
-def geometry_from_values(model: RobotModel, values: Mapping[str, Any]) -> Geometry:
-    """The geometry the ``geometry.*`` values describe, checked: 4 finite entries per field,
-    positive arm lengths (the geometry's own rules) and the home pose reachable and away from
-    a leg singularity, so that forward kinematics can work with it.
+def model_from_values(model, values: Mapping[str, Any]):
+    """The model with the geometry the ``geometry.*`` values describe, checked: finite
+    entries, one per drive, in every field (and the geometry's own rules) and the home pose
+    reachable, so that forward kinematics can work with it.
 
     Raises:
         SettingsError: the message names the field or the leg.
     """
+    mech = mechanism_of(model)
     try:
-        geometry = model.geometry.with_parameters(
-            {k: list(v) for k, v in values.items() if k.startswith("geometry.")})
+        new = mech.with_geometry_parameters(model, {k: list(v) for k, v in values.items() if k.startswith("geometry.")})
     except (CrossheadError, TypeError, ValueError) as exc:
         raise SettingsError(str(exc)) from None
     try:
         with np.errstate(all="ignore"):
-            inverse_kinematics(geometry, np.zeros(3))
+            mech.inverse_kinematics(new, mech.home_pose(new))
     except (CrossheadError, ValueError) as exc:
         raise SettingsError(f"with this geometry the home pose is unreachable: {exc}") from None
-    return geometry
+    return new

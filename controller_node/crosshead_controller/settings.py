@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from crosshead_model.geometry import RobotModel
+from crosshead_model.mechanism import Mechanism, mechanism_of
 from crosshead_model.redundancy_resolution import RESOLUTION_METHODS
 
 from .errors import SettingsError
@@ -38,7 +38,7 @@ FIELD_SPECS: dict[str, GainSpec] = {
                            + ", ".join(RESOLUTION_METHODS), kind="choice", choices=RESOLUTION_METHODS),
     "period": GainSpec(0.002, "control period Ts [s] (the sim's period)", 1e-4, 1.0),
     "torque_limit": GainSpec(0.0, "drive torque limit [N m]; 0 = the robot file's", 0.0, 1e4, low_open=True),
-    "antibacklash_sign": GainSpec(DEFAULT_SIGN, "antibacklash sign pattern, 4 entries of +1/-1 "
+    "antibacklash_sign": GainSpec(DEFAULT_SIGN, "antibacklash sign pattern, one +1/-1 per drive "
                                   "(also orients the preload)", kind="sign"),
     "antibacklash_min": GainSpec(0.5, "antibacklash minimum |u_i| [N m]", 0.0, 1e4),
     "preload": GainSpec(0.0, "torque along the null space under redundancy=preload [N m]", -1e4, 1e4),
@@ -100,6 +100,16 @@ class ControllerSettings:
     workspace_upper: tuple[float, ...] = _default("workspace_upper")
     gains: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
+    @classmethod
+    def for_mechanism(cls, mechanism: Mechanism, **fields) -> ControllerSettings:
+        """The defaults for a robot of ``mechanism``: its soft workspace box and an
+        alternating sign pattern of its drive count (the Crosshead's are the class defaults)."""
+        lower, upper = mechanism.soft_limits
+        defaults: dict[str, Any] = dict(
+            antibacklash_sign=tuple(float((-1) ** i) for i in range(mechanism.num_drives)),
+            workspace_lower=tuple(float(v) for v in lower), workspace_upper=tuple(float(v) for v in upper))
+        return cls(**{**defaults, **fields})
+
     def replace(self, **changes) -> ControllerSettings:
         return dataclasses.replace(self, **changes)
 
@@ -109,7 +119,7 @@ class ControllerSettings:
         merged.setdefault(strategy, {}).update(gains)
         return dataclasses.replace(self, gains=merged)
 
-    def strategy_settings(self, model: RobotModel, name: str | None = None) -> StrategySettings:
+    def strategy_settings(self, model, name: str | None = None) -> StrategySettings:
         """The validated settings of strategy ``name`` (default: the selected one).
 
         Raises:
@@ -117,7 +127,7 @@ class ControllerSettings:
         """
         return validate_settings(self if name is None else self.replace(strategy=name), model)
 
-    def validate(self, model: RobotModel) -> Strategy:
+    def validate(self, model) -> Strategy:
         """Check every field (cross-field rules included); returns the strategy they make.
 
         Raises:
@@ -156,7 +166,8 @@ def check_spec(name: str, spec: GainSpec, value: Any) -> Any:
 
     Returns:
         a float, or an array (size,) for a vector (a single number is broadcast); an int for
-        "integer"; a bool for "flag"; the name for "choice"; an array (4,) for "sign".
+        "integer"; a bool for "flag"; the name for "choice"; an array (one entry per drive)
+        for "sign".
 
     Raises:
         SettingsError: the message names ``name``, what was expected and what came.
@@ -200,8 +211,9 @@ def check_spec(name: str, spec: GainSpec, value: Any) -> Any:
     return float(arr[0]) if spec.size == 1 else arr
 
 
-def check_gains(strategy: str, values: Mapping[str, Any]) -> dict[str, Any]:
-    """Every gain of ``strategy`` checked (``values`` first, the defaults for the rest).
+def check_gains(strategy: str, values: Mapping[str, Any], mechanism: Mechanism | None = None) -> dict[str, Any]:
+    """Every gain of ``strategy`` checked (``values`` first, then the mechanism's defaults
+    for this strategy, the strategy's own for the rest).
 
     Raises:
         SettingsError: an unknown gain (the message lists the valid ones) or a bad value.
@@ -210,11 +222,32 @@ def check_gains(strategy: str, values: Mapping[str, Any]) -> dict[str, Any]:
     unknown = sorted(set(values) - set(specs))
     if unknown:
         raise SettingsError(f"unknown gain gains.{strategy}.{unknown[0]}; valid: {', '.join(specs) or 'none'}")
-    return {gain: check_spec(f"gains.{strategy}.{gain}", spec, values.get(gain, spec.default))
+    defaults = gain_defaults(strategy, mechanism)
+    return {gain: check_spec(f"gains.{strategy}.{gain}", spec, values.get(gain, defaults[gain]))
             for gain, spec in specs.items()}
 
 
-def check_value(name: str, value: Any) -> Any:
+def gain_defaults(strategy: str, mechanism: Mechanism | None = None) -> dict[str, Any]:
+    """The default gains of ``strategy`` on a robot of ``mechanism`` (None: the strategy's own)."""
+    specs = strategy_gains(strategy)
+    own = {} if mechanism is None else dict(mechanism.gain_defaults.get(strategy, {}))
+    return {gain: own.get(gain, spec.default) for gain, spec in specs.items()}
+
+
+def field_spec(name: str, mechanism: Mechanism | None = None) -> GainSpec:
+    """The rule of one controller field on a robot of ``mechanism`` (None: the Crosshead's
+    table ``FIELD_SPECS``): the sign pattern has one entry per drive, the soft workspace
+    limits are the mechanism's."""
+    spec = FIELD_SPECS[name]
+    if mechanism is None:
+        return spec
+    defaults = ControllerSettings.for_mechanism(mechanism)
+    if name in ("antibacklash_sign", "workspace_lower", "workspace_upper"):
+        return dataclasses.replace(spec, default=getattr(defaults, name))
+    return spec
+
+
+def check_value(name: str, value: Any, mechanism: Mechanism | None = None) -> Any:
     """One field by its parameter name (``strategy``, a key of ``FIELD_SPECS``,
     ``gains.<strategy>.<gain>``), checked on its own; returns it as ``check_spec`` does.
     ``torque_limit`` None means the robot file's limit.
@@ -230,7 +263,7 @@ def check_value(name: str, value: Any) -> Any:
     if name == "torque_limit" and value is None:
         return None
     if name in FIELD_SPECS:
-        return check_spec(name, FIELD_SPECS[name], value)
+        return check_spec(name, field_spec(name, mechanism), value)
     parts = name.split(".")
     if len(parts) == 3 and parts[0] == "gains":
         _, strategy, gain = parts
@@ -240,7 +273,7 @@ def check_value(name: str, value: Any) -> Any:
     raise SettingsError(f"no controller setting {name!r}")
 
 
-def validate_settings(settings: ControllerSettings, model: RobotModel) -> StrategySettings:
+def validate_settings(settings: ControllerSettings, model) -> StrategySettings:
     """Check every field of ``settings`` (the gains of every strategy they name and the rules
     across fields) and return the settings of the selected strategy.
 
@@ -252,6 +285,7 @@ def validate_settings(settings: ControllerSettings, model: RobotModel) -> Strate
         SettingsError: the first rule broken, with the fields it names.
     """
     s = settings
+    mech = mechanism_of(model)
     name = check_value("strategy", s.strategy)
     try:
         strategy_class(name)
@@ -260,18 +294,18 @@ def validate_settings(settings: ControllerSettings, model: RobotModel) -> Strate
     redundancy = check_value("redundancy", s.redundancy)
     period = check_value("period", s.period)
     limit = check_value("torque_limit", s.torque_limit)
-    sign = check_value("antibacklash_sign", s.antibacklash_sign)
+    sign = check_value("antibacklash_sign", s.antibacklash_sign, mech)
     minimum = check_value("antibacklash_min", s.antibacklash_min)
     preload = check_value("preload", s.preload)
     bumpless = check_value("bumpless_time", s.bumpless_time)
     check_value("velocity_source", s.velocity_source)
     check_value("velocity_filter_time", s.velocity_filter_time)
-    lower = check_value("workspace_lower", s.workspace_lower)
-    upper = check_value("workspace_upper", s.workspace_upper)
+    lower = check_value("workspace_lower", s.workspace_lower, mech)
+    upper = check_value("workspace_upper", s.workspace_upper, mech)
     if not np.all(lower < upper):
         raise SettingsError(f"workspace_lower must be below workspace_upper on every axis, "
                             f"got {lower.tolist()} and {upper.tolist()}")
-    limits = model.drives.torque_limit.astype(float) if limit is None else np.full(4, limit)
+    limits = mech.effort_limit(model).astype(float) if limit is None else np.full(mech.num_drives, limit)
     smallest = float(np.min(limits))
     if redundancy == "antibacklash" and minimum >= smallest:
         source = "the robot file's" if limit is None else "torque_limit"
@@ -282,17 +316,17 @@ def validate_settings(settings: ControllerSettings, model: RobotModel) -> Strate
     for strategy, values in s.gains.items():
         if strategy not in strategy_names():
             raise SettingsError(f"gains for an unknown strategy {strategy!r}; valid: {', '.join(strategy_names())}")
-        checked = check_gains(strategy, values)
+        checked = check_gains(strategy, values, mech)
         if strategy == name:
             gains = checked
     if name not in s.gains:
-        gains = check_gains(name, {})
+        gains = check_gains(name, {}, mech)
     return StrategySettings(name=name, period=period, torque_limit=limits, redundancy=redundancy,
                             antibacklash_sign=sign, antibacklash_min=minimum, preload=preload,
                             bumpless_time=bumpless, gains=gains)
 
 
-def strategy_settings(name: str, model: RobotModel, settings: Mapping[str, Any] | None = None) -> StrategySettings:
+def strategy_settings(name: str, model, settings: Mapping[str, Any] | None = None) -> StrategySettings:
     """Validated settings of strategy ``name`` from one flat mapping: ``COMMON_FIELDS`` and
     the strategy's gains side by side (the controller's defaults for what is missing).
 
@@ -301,10 +335,11 @@ def strategy_settings(name: str, model: RobotModel, settings: Mapping[str, Any] 
     """
     data = dict(settings or {})
     common = {k: data.pop(k) for k in COMMON_FIELDS if k in data}
-    return validate_settings(ControllerSettings(strategy=name, gains={name: data}, **common), model)
+    return validate_settings(ControllerSettings.for_mechanism(mechanism_of(model), strategy=name,
+                                                              gains={name: data}, **common), model)
 
 
-def make_strategy(name: str, model: RobotModel,
+def make_strategy(name: str, model,
                   settings: StrategySettings | Mapping[str, Any] | None = None) -> Strategy:
     """Build a registered strategy from validated settings, or from a flat mapping that is
     validated first (``strategy_settings``).

@@ -2,9 +2,11 @@
 
 Every strategy follows the same step (``StrategyBase.step``):
 
-1. ``_command``: the law's desired torques u_des (4,) from the state and the reference;
+1. ``_command``: the law's desired efforts u_des (n,) from the state and the reference;
    centralized laws compute a platform force F and distribute it with the redundancy
-   resolution of ``crosshead_model.redundancy_resolution`` (setting ``redundancy``).
+   resolution of ``crosshead_model.redundancy_resolution`` (setting ``redundancy``); on a
+   robot with as many drives as degrees of freedom (the Delta 3-PRS) the resolution is the
+   identity, u = J^-T F, and the setting has no effect.
 2. The bumpless-transfer offset is added (see below) and the command is saturated at the
    drive limit: decentralized laws clip per drive; the projected PID scales the whole vector
    (clipping would put torque into the null space, i.e. make the drives fight); centralized
@@ -26,8 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from crosshead_model.dynamics import dynamics_terms, friction
-from crosshead_model.geometry import RobotModel
+from crosshead_model.mechanism import DynamicsTerms, mechanism_of
 from crosshead_model.redundancy import projector
 from crosshead_model.redundancy_resolution import Resolution, Resolver, min_peak_coordinate, oriented_null_direction
 
@@ -58,8 +59,12 @@ class StrategyBase:
     #: what the saturation step of this law can do (the counts it reports)
     SATURATION = (SHIFTED, SCALED)
 
-    def __init__(self, model: RobotModel, settings: StrategySettings):
+    def __init__(self, model, settings: StrategySettings):
         self.model = model
+        self.mechanism = mech = mechanism_of(model)
+        #: drives beyond the task's degrees of freedom: 0 makes the resolution the identity
+        self.redundant = mech.redundancy > 0
+        self._data = mech.create_data(model)
         self.period = settings.period
         self.limit = np.array(settings.torque_limit, dtype=float)
         self.redundancy = settings.redundancy
@@ -68,12 +73,13 @@ class StrategyBase:
         self.preload = settings.preload
         self.bumpless_time = settings.bumpless_time
         self.gains = dict(settings.gains)
-        self._resolver = Resolver(self.redundancy, limit=self.limit, sign=self.sign,
-                                  min_magnitude=self.min_magnitude, preload=self.preload)
+        self._resolver = (Resolver(self.redundancy, limit=self.limit, sign=self.sign,
+                                   min_magnitude=self.min_magnitude, preload=self.preload)
+                          if self.redundant else None)
         self._decay = float(np.exp(-self.period / self.bumpless_time)) if self.bumpless_time > 0 else 0.0
-        self._offset = np.zeros(4)
+        self._n = mech.num_drives
+        self._offset = np.zeros(self._n)
         self._resolution: Resolution | None = None
-        self._packed = model.packed
         self._init_states()
 
     # -- hooks for subclasses -------------------------------------------------------------------
@@ -81,7 +87,7 @@ class StrategyBase:
         """Zero the error states."""
 
     def _command(self, inp: ControlInput) -> np.ndarray:
-        """Desired torques (4,) before saturation; must not change the error states."""
+        """Desired efforts (n,) before saturation; must not change the error states."""
         raise NotImplementedError
 
     def _update(self, inp: ControlInput, desired: np.ndarray, applied: np.ndarray) -> None:
@@ -97,14 +103,14 @@ class StrategyBase:
     # -- protocol -------------------------------------------------------------------------------
     def reset(self, inp: ControlInput, last_command: np.ndarray) -> None:
         """Re-initialise the error states so that the next command continues from last_command."""
-        last = np.asarray(last_command, dtype=float).reshape(4)
+        last = np.asarray(last_command, dtype=float).reshape(self._n)
         self._init_states()
         self._absorb(inp, last)
-        self._offset = np.zeros(4)
+        self._offset = np.zeros(self._n)
         self._offset = last - self._command(inp)
 
     def step(self, inp: ControlInput) -> StrategyResult:
-        """Torques (4,) [N m] for this step, within the drive limits, and what came with them."""
+        """Efforts (n,) for this step, within the drive limits, and what came with them."""
         desired = self._command(inp) + self._offset
         applied, saturated, how = self._saturate(inp, desired)
         self._update(inp, desired, applied)
@@ -118,13 +124,13 @@ class StrategyBase:
         if not over.any():
             return desired, over, NONE
         # only on saturation: the rest of this method may allocate
-        if self.centralized:
+        if self.centralized and self.redundant:
             # first use the redundancy: the same platform force with a smaller peak
             n = oriented_null_direction(inp.jacobian, self.sign)
             t = min_peak_coordinate(desired / self.limit, n / self.limit)
             shifted = desired + t * n
             if (np.abs(shifted) <= self.limit).all():
-                return shifted, np.zeros(4, dtype=bool), SHIFTED
+                return shifted, np.zeros(self._n, dtype=bool), SHIFTED
             desired = shifted
         scale = float(np.min(self.limit / np.maximum(np.abs(desired), 1e-300)))
         if self.centralized or getattr(self, "scale_on_saturation", False):
@@ -133,6 +139,8 @@ class StrategyBase:
 
     def _resolution_used(self, how: str) -> tuple[str, bool, str]:
         """(resolution name, fell back, message) of this step (centralized laws)."""
+        if not self.redundant:
+            return "identity", False, ""
         res = self._resolution
         infeasible = res is not None and not res.feasible
         message = res.message if infeasible else ""
@@ -147,25 +155,36 @@ class StrategyBase:
         else:
             resolution, fell_back, message = ("min_norm" if getattr(self, "scale_on_saturation", False)
                                               else "none"), False, ""
-        res = self._resolution
-        n = res.direction if (self.centralized and res is not None) else oriented_null_direction(
-            inp.jacobian, self.sign)
         counts, figures = self._diagnostics(desired, applied)
         for kind in self.SATURATION:
             counts[f"{kind}_steps"] = int(how == kind)
-        figures["internal_torque_Nm"] = float(n @ applied)
+        if self.redundant:
+            res = self._resolution
+            n = res.direction if (self.centralized and res is not None) else oriented_null_direction(
+                inp.jacobian, self.sign)
+            figures["internal_torque_Nm"] = float(n @ applied)
+        else:
+            figures["internal_torque_Nm"] = 0.0     # no null space: the drives cannot fight
         return StrategyResult(applied, saturated, resolution, fell_back, message, counts, figures)
 
     def _distribute(self, inp: ControlInput, force: np.ndarray, offset: np.ndarray | None) -> np.ndarray:
+        if self._resolver is None:
+            # as many drives as degrees of freedom: J^T u = F has the one solution
+            u = np.linalg.solve(inp.jacobian.T, force)
+            return u if offset is None else u + offset
         res = self._resolver(inp.jacobian, force, offset)
         self._resolution = res
         return res.torques
 
-    def _terms(self, inp: ControlInput):
-        return dynamics_terms(self.model, inp.pose, inp.velocity, packed=self._packed)
+    def _terms(self, inp: ControlInput) -> DynamicsTerms:
+        """M, c, g, J at the estimated state, in this strategy's buffers (valid until the next call)."""
+        d = self._data
+        if not self.mechanism.dynamics_into(self.model, d, inp.pose, inp.velocity):
+            self.mechanism.raise_unreachable(self.model, inp.pose)
+        return DynamicsTerms(d.mass, d.bias, d.gravity, d.jacobian, d.drive_rates, d.jdot_qdot)
 
     def _friction(self, inp: ControlInput) -> np.ndarray:
-        return friction(self.model, inp.drive_rates)
+        return self.mechanism.friction(self.model, inp.drive_rates)
 
 
 # -- decentralized ---------------------------------------------------------------------------------
@@ -193,7 +212,7 @@ class PidJointStrategy(StrategyBase):
     SATURATION = (CLIPPED,)
 
     def _init_states(self) -> None:
-        self._z = np.zeros(4)
+        self._z = np.zeros(self._n)
 
     def _errors(self, inp: ControlInput) -> tuple[np.ndarray, np.ndarray]:
         return inp.drive_angles - inp.ref_drive_angles, inp.drive_rates - inp.ref_drive_rates
@@ -309,12 +328,13 @@ class _AccelerationLaw(StrategyBase):
 
 
 class PdComputedTorqueStrategy(_AccelerationLaw):
-    """Paper 002's PD with model compensation, adapted to the redundant Crosshead.
+    """Paper 002's PD with model compensation (eqs. 8-14), and its redundant form.
 
     Paper 002 controls a non-redundant Delta 3-PRS: three drives, three DOF, so its
-    drive-space law v = phi_ddot_ref - K_D e_dot - K_P e can be fed straight through the
-    drive-space inverse dynamics. Here four drives move three DOF, so the drive-space command
-    v (4,) is first mapped to a platform acceleration by least squares,
+    drive-space law v = phi_ddot_ref - K_D e_dot - K_P e goes straight through the
+    inverse dynamics: q = J^-1 (v - J_dot q_dot), and with an exact model every drive error
+    obeys e'' + k_D e' + k_P e = 0. On the Crosshead four drives move three DOF, so the
+    drive-space command v (4,) is mapped to a platform acceleration by least squares,
     q = J^+ (v - J_dot q_dot) (this also drops the unreachable, inconsistent part of the drive
     errors that would otherwise make the drives fight), and the torques come from the
     minimum-norm inverse dynamics and the redundancy resolution. e = phi - phi_ref.

@@ -16,9 +16,21 @@ import numpy as np
 from . import kernels as k
 from .dynamics import friction, gravity_potential, inverse_dynamics_batch, kinetic_energy
 from .geometry import DATUM, GEOMETRY_FIELDS, Geometry, RobotModel, load_robot
-from .kinematics import SINGULAR_COS, drive_angles_batch, forward_kinematics, inverse_kinematics
+from .kinematics import (
+    COLD_STARTS,
+    SINGULAR_COS,
+    drive_angles_batch,
+    forward_kinematics,
+    inverse_kinematics,
+    packed_geometry,
+)
 from .mechanism import Coordinate, FKResult, MarginFigure, Mechanism, MechanismData
 from .workspace import pose_conditioning
+
+#: the forward kinematics solver's tolerance on the step [m, psi counted times 0.1 m] and
+#: iteration cap (those of ``kinematics.forward_kinematics``)
+_FK_TOLERANCE = 1e-12
+_FK_ITERATIONS = 30
 
 
 class CrossheadData(MechanismData):
@@ -37,6 +49,16 @@ class CrossheadMechanism(Mechanism):
     task = (Coordinate("x", "m"), Coordinate("y", "m"), Coordinate("psi", "rad"))
     geometry_fields = GEOMETRY_FIELDS
     datum = DATUM
+    geometry_docs = {
+        "base_x": "drive pivots A_i, x [m]", "base_y": "drive pivots A_i, y [m]",
+        "outer_length": "drive (outer) arm lengths [m]", "inner_length": "passive (inner) arm lengths [m]",
+        "platform_x": "attachment points B_i in the platform frame, x [m]",
+        "platform_y": "attachment points B_i in the platform frame, y [m]",
+        "encoder_offset": "encoder reading minus true arm angle [rad]",
+    }
+    task_scale = (1.0, 1.0, 0.1)
+    #: the well-conditioned workspace of DESIGN §4 plus a margin [m, m, rad]
+    soft_limits = ((-0.12, -0.12, -0.6), (0.12, 0.12, 0.6))
     margin_thresholds = {"leg_margin": 0.2, "platform_margin": 0.15, "inverse_condition": 0.15}
 
     # -- files ------------------------------------------------------------------------------
@@ -81,17 +103,38 @@ class CrossheadMechanism(Mechanism):
     def create_data(self, model: RobotModel) -> CrossheadData:
         return CrossheadData(model)
 
-    def kinematics_into(self, model: RobotModel, data: MechanismData, pose, velocity) -> bool:
+    def kinematics_into(self, model: RobotModel, data: MechanismData, pose, velocity=None) -> bool:
         assert isinstance(data, CrossheadData)
-        q = np.asarray(pose, dtype=float)
-        qd = np.asarray(velocity, dtype=float)
         t = data.table
-        if k.leg_table(data.packed, q, t) or np.any(np.abs(t[:, k.L_COSG]) >= SINGULAR_COS):
+        if k.leg_table(data.packed, np.asarray(pose, dtype=float), t) or np.any(np.abs(t[:, k.L_COSG]) >= SINGULAR_COS):
             return False
         k.jacobian_from_table(t, data.jacobian)
         data.drive_positions[:] = t[:, k.L_DRIVE]
-        k.jdot_qdot_from_table(data.packed, t, data.jacobian, qd, data.drive_rates, data.jdot_qdot)
+        if velocity is not None:
+            k.jdot_qdot_from_table(data.packed, t, data.jacobian, np.asarray(velocity, dtype=float),
+                                   data.drive_rates, data.jdot_qdot)
         return True
+
+    def forward_kinematics_warm(self, model: RobotModel, readings, guess, pose_out: np.ndarray,
+                                residual_out: np.ndarray) -> bool:
+        it = k.forward_kinematics_lm(packed_geometry(model.geometry), readings, guess, _FK_ITERATIONS,
+                                     _FK_TOLERANCE, pose_out, residual_out)
+        return bool(it > 0)
+
+    def leg_residuals(self, model: RobotModel, readings, pose) -> np.ndarray:
+        """Inner-arm length error per leg: |B_i - C_i| - inner_length_i, C_i from the reading."""
+        g = model.geometry
+        phi = np.asarray(readings, dtype=float)
+        present = np.isfinite(phi)
+        b = inverse_kinematics(g, pose).platform_points
+        arm = np.where(present, phi, 0.0) - g.encoder_offset
+        elbow_x = g.base_x + g.outer_length * np.cos(arm)
+        elbow_y = g.base_y + g.outer_length * np.sin(arm)
+        length = np.hypot(b[:, 0] - elbow_x, b[:, 1] - elbow_y)
+        return np.where(present, length - g.inner_length, 0.0)
+
+    def cold_start_poses(self, model: RobotModel) -> list[np.ndarray]:
+        return [q.copy() for q in COLD_STARTS]
 
     def dynamics_into(self, model: RobotModel, data: MechanismData, pose, velocity) -> bool:
         assert isinstance(data, CrossheadData)
@@ -124,6 +167,9 @@ class CrossheadMechanism(Mechanism):
     def frame_pose(self, pose) -> tuple[np.ndarray, float]:
         q = np.asarray(pose, dtype=float)
         return np.array([q[0], q[1], 0.0]), float(q[2])
+
+    def task_from_frame(self, position: np.ndarray, yaw: float) -> np.ndarray:
+        return np.array([float(position[0]), float(position[1]), float(yaw)])
 
     def inverse_kinematics_batch(self, model: RobotModel, poses) -> tuple[np.ndarray, np.ndarray]:
         return drive_angles_batch(model.geometry, poses)

@@ -177,7 +177,7 @@ def _assembly_mode_matches(geometry: Geometry, encoder_angles: np.ndarray, pose:
 
 
 # Starting poses for a cold start: home first, then a coarse grid over the workspace.
-_COLD_STARTS = [np.zeros(3)] + [np.array([x, y, r]) for r in (0.0, -0.4, 0.4)
+COLD_STARTS = [np.zeros(3)] + [np.array([x, y, r]) for r in (0.0, -0.4, 0.4)
                                 for x in (-0.1, 0.0, 0.1) for y in (-0.1, 0.0, 0.1)]
 
 
@@ -207,7 +207,7 @@ def forward_kinematics(geometry: Geometry, encoder_angles, guess=None, *,
         if ok:
             return FKResult(pose.copy(), resid.copy(), it, True)
     best: FKResult | None = None
-    for start in _COLD_STARTS:
+    for start in COLD_STARTS:
         it = k.forward_kinematics_lm(p, phi, start, max_iterations, tolerance, pose, resid)
         if it > 0 and _assembly_mode_matches(geometry, phi, pose):
             cand = FKResult(pose.copy(), resid.copy(), it, True)

@@ -143,6 +143,8 @@ class Mechanism(ABC):
         geometry_fields: the per-drive geometry fields in the order of the calibration
             vector (field-major: all drives of the first field, then the next field).
         datum: the (field, drive index) pairs taken as measured by calibration.
+        task_scale: see above; the estimator's step tolerances use it.
+        gain_defaults: see above.
         margin_thresholds: the figures of :meth:`margin_figures` with their default
             planner thresholds (planner parameters ``margins.<name>``).
         holds_with_brakes: True when zero drive effort lets the robot move (a vertical axis
@@ -155,7 +157,18 @@ class Mechanism(ABC):
     task: tuple[Coordinate, ...] = ()
     geometry_fields: tuple[str, ...] = ()
     datum: tuple[tuple[str, int], ...] = ()
+    #: one line per geometry field: what it is, with its unit (parameter descriptions)
+    geometry_docs: Mapping[str, str] = {}
     holds_with_brakes: bool = False
+    #: per task coordinate, the length [m] one unit stands for: (1, 1, 0.1) makes the
+    #: Crosshead's psi comparable to a length at the platform radius
+    task_scale: tuple[float, ...] = ()
+    #: strategy name -> gain name -> default value for this mechanism (where the strategy's
+    #: own default, tuned for another robot, does not fit)
+    gain_defaults: Mapping[str, Mapping[str, Any]] = {}
+    #: the controller's default soft workspace box (lower, upper), each (m,): references
+    #: beyond it are clamped
+    soft_limits: tuple[tuple[float, ...], tuple[float, ...]] = ((), ())
     #: the names of ``margin_figures`` and the planner's default threshold of each
     margin_thresholds: Mapping[str, float] = {}
 
@@ -245,9 +258,14 @@ class Mechanism(ABC):
             if name not in self.geometry_fields:
                 raise GeometryError(f"unknown geometry parameter {key} "
                                     f"(expected geometry.{{{', '.join(self.geometry_fields)}}})")
-            arr = np.asarray(value, dtype=float)
-            if arr.shape != (n,) or not np.all(np.isfinite(arr)):
-                raise GeometryError(f"{key} must be {n} finite numbers, got {value!r}")
+            try:
+                arr = np.asarray(value, dtype=float)
+            except (TypeError, ValueError):
+                raise GeometryError(f"{key} must be numbers, got {value!r}") from None
+            if arr.shape != (n,):
+                raise GeometryError(f"{key} must have {n} entries, got {arr.size if arr.ndim == 1 else arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                raise GeometryError(f"{key} must be finite, got {arr.tolist()}")
             k = self.geometry_fields.index(name)
             v[k * n:(k + 1) * n] = arr
         return self.with_geometry_vector(model, v)
@@ -267,8 +285,32 @@ class Mechanism(ABC):
         a cold start. Raises ForwardKinematicsError when no pose in the assembly mode fits."""
 
     @abstractmethod
-    def kinematics_into(self, model: Any, data: MechanismData, pose, velocity) -> bool:
-        """Fill data.drive_positions, jacobian, drive_rates, jdot_qdot; False if unreachable."""
+    def kinematics_into(self, model: Any, data: MechanismData, pose, velocity=None) -> bool:
+        """Fill data.drive_positions and jacobian, and with a velocity also drive_rates and
+        jdot_qdot; False if the pose is unreachable."""
+
+    def forward_kinematics_warm(self, model: Any, readings, guess, pose_out: np.ndarray,
+                                residual_out: np.ndarray) -> bool:
+        """A warm-started solve near ``guess`` into the out arrays, without the cold-start
+        search or assembly-mode check (the caller accepts it only for a small step);
+        False if it did not converge."""
+        from .errors import ForwardKinematicsError
+        try:
+            fk = self.forward_kinematics(model, readings, guess)
+        except ForwardKinematicsError:
+            return False
+        pose_out[:] = fk.pose
+        residual_out[:] = fk.residual
+        return fk.converged
+
+    @abstractmethod
+    def leg_residuals(self, model: Any, readings, pose) -> np.ndarray:
+        """The loop-closure residual of each leg (n,) [m] for drive readings at a pose, the
+        quantity FK minimises; NaN readings give 0 for their leg."""
+
+    @abstractmethod
+    def cold_start_poses(self, model: Any) -> list[np.ndarray]:
+        """Starting poses of a search without a previous pose, home first."""
 
     @abstractmethod
     def dynamics_into(self, model: Any, data: MechanismData, pose, velocity) -> bool:
@@ -299,6 +341,11 @@ class Mechanism(ABC):
     @abstractmethod
     def energy(self, model: Any, pose, velocity) -> float:
         """Kinetic plus gravitational potential energy [J]."""
+
+    @abstractmethod
+    def task_from_frame(self, position: np.ndarray, yaw: float) -> np.ndarray:
+        """The task pose (m,) of a platform frame (position (3,) [m], yaw [rad]); the inverse
+        of :meth:`frame_pose` (reads ``ground_truth/pose`` and pose requests)."""
 
     @abstractmethod
     def markers(self, model: Any, pose) -> list[np.ndarray]:
@@ -371,9 +418,14 @@ class Mechanism(ABC):
 
     def _checked(self, model: Any, ok: bool, pose) -> None:
         if not ok:
-            self.inverse_kinematics(model, pose)   # raises with the leg and the reason
-            from .errors import UnreachablePoseError
-            raise UnreachablePoseError(f"pose {np.asarray(pose).tolist()} is unreachable")
+            self.raise_unreachable(model, pose)
+
+    def raise_unreachable(self, model: Any, pose) -> None:
+        """Raise UnreachablePoseError for a pose an in-place method found unreachable, with
+        inverse kinematics' reason (the leg and why) when it has one."""
+        self.inverse_kinematics(model, pose)
+        from .errors import UnreachablePoseError
+        raise UnreachablePoseError(f"pose {np.asarray(pose).tolist()} is unreachable")
 
 
 # -- registry -----------------------------------------------------------------------------------

@@ -8,17 +8,22 @@ rclpy, or one decoded from a bag), never import a node, and raise :class:`InputE
 
 What a message must be:
 - stamps: ``sec`` >= 0 and 0 <= ``nanosec`` < 1e9 (sim time starts at 0);
-- drive readings: names ``drive_1``..``drive_4`` (or the names given) once each, in any
-  order; ``position`` one entry per name, ``velocity`` and ``effort`` empty or one per name.
+- drive readings: the robot's drive names (``drive_1``..``drive_4`` on the Crosshead) once
+  each, in any order; ``position`` one entry per name, ``velocity`` and ``effort`` empty or one per name.
   A NaN entry is "no reading from that drive" (DESIGN §10) and valid; +-inf and values
   beyond ``MAX_DRIVE_ANGLE``, ``MAX_DRIVE_RATE``, ``MAX_EFFORT`` are not;
-- trajectories: joint names ``x``, ``y``, ``psi`` once each; 1 .. ``max_points`` points
+- trajectories: the task coordinates as joint names (``x``, ``y``, ``psi`` on the Crosshead,
+  ``x``, ``y``, ``z`` on the Delta 3-PRS) once each; 1 .. ``max_points`` points
   (checked before any point is read, so a huge message costs nothing); ``time_from_start``
   >= 0, strictly increasing and evenly spaced with a knot period in ``MIN_KNOT_PERIOD`` ..
-  ``MAX_KNOT_PERIOD``; 3 positions, velocities and accelerations per point, finite and
+  ``MAX_KNOT_PERIOD``; one position, velocity and acceleration per coordinate and point, finite and
   within ``KNOT_LIMITS`` (read in a few vectorised passes: about 0.1 s for 1e5 points);
-- planar poses: finite coordinates within ``MAX_POSITION``, a unit quaternion (norm within
-  ``QUATERNION_TOLERANCE`` of 1) that turns about z only (|x|, |y| within it); its yaw is psi.
+- poses: finite coordinates within ``MAX_POSITION``, a unit quaternion (norm within
+  ``QUATERNION_TOLERANCE`` of 1) that turns about z only (|x|, |y| within it); the mechanism
+  says what its task pose is in that frame (``Mechanism.frame_pose``): the Crosshead's
+  (x, y, yaw), the Delta's (x, y, z).
+
+The defaults of the names are the Crosshead's; a node passes its mechanism's.
 """
 from __future__ import annotations
 
@@ -33,6 +38,7 @@ from crosshead_model.trajectory import Trajectory, TrajectoryError
 
 from .errors import InputError
 
+#: the Crosshead's task coordinates, the default joint names of a trajectory
 AXIS_NAMES = ("x", "y", "psi")
 
 #: Largest |encoder reading| [rad]: no arm of the robot turns anywhere near this far.
@@ -194,15 +200,15 @@ def _point_times_ns(points) -> np.ndarray:
     return sec * NS_PER_S + nsec
 
 
-def _knot_field(points, field: str, order: np.ndarray) -> np.ndarray:
-    n = len(points)
+def _knot_field(points, field: str, order: np.ndarray, axes: Sequence[str]) -> np.ndarray:
+    n, m = len(points), len(axes)
     sizes = np.fromiter((len(getattr(p, field)) for p in points), np.int64, n)
-    if np.any(sizes != 3):
-        k = int(np.argmax(sizes != 3))
+    if np.any(sizes != m):
+        k = int(np.argmax(sizes != m))
         raise InputError("wrong_length", f"trajectory point {k} has {int(sizes[k])} {field}, "
-                                         f"expected 3 (x, y, psi)")
-    flat = np.fromiter(itertools.chain.from_iterable(getattr(p, field) for p in points), float, 3 * n)
-    values = flat.reshape(n, 3)[:, order]
+                                         f"expected {m} ({', '.join(axes)})")
+    flat = np.fromiter(itertools.chain.from_iterable(getattr(p, field) for p in points), float, m * n)
+    values = flat.reshape(n, m)[:, order]
     limit = KNOT_LIMITS[field]
     ok = np.abs(values) <= limit         # False for NaN and inf too
     if not ok.all():
@@ -214,8 +220,8 @@ def _knot_field(points, field: str, order: np.ndarray) -> np.ndarray:
 
 
 def trajectory_from_msg(msg, *, max_points: int = MAX_TRAJECTORY_POINTS,
-                        limit_name: str = "max_trajectory_points") -> Trajectory:
-    """A trajectory_msgs/JointTrajectory (joint names x, y, psi) -> Trajectory.
+                        limit_name: str = "max_trajectory_points", axes: Sequence[str] = AXIS_NAMES) -> Trajectory:
+    """A trajectory_msgs/JointTrajectory (joint names ``axes``, the task coordinates) -> Trajectory.
 
     The start time is header.stamp plus the first point's time_from_start; knots must be
     equally spaced (the knot period of DESIGN §3) and carry positions, velocities and
@@ -230,7 +236,7 @@ def trajectory_from_msg(msg, *, max_points: int = MAX_TRAJECTORY_POINTS,
         InputError: wrong_names, bad_stamp, no_points, too_many_points, bad_times,
             uneven_knots, wrong_length, not_finite or out_of_range (the message says which).
     """
-    order = name_order(msg.joint_names, AXIS_NAMES, "trajectory joint")
+    order = name_order(msg.joint_names, axes, "trajectory joint")
     start_ns = stamp_ns(msg.header.stamp, "trajectory header.stamp")
     points = msg.points
     n = len(points)
@@ -261,7 +267,7 @@ def trajectory_from_msg(msg, *, max_points: int = MAX_TRAJECTORY_POINTS,
     sec, nsec = divmod(int(times_ns[0]), NS_PER_S)
     first = sec + nsec * 1e-9
     start_sec, start_nsec = divmod(start_ns, NS_PER_S)
-    arrays = [_knot_field(points, field, order) for field in ("positions", "velocities", "accelerations")]
+    arrays = [_knot_field(points, field, order, axes) for field in ("positions", "velocities", "accelerations")]
     try:
         return Trajectory(start_sec + start_nsec * 1e-9 + first, h, *arrays)
     except TrajectoryError as exc:
@@ -282,8 +288,8 @@ def duration_msg(seconds: float):
     return Duration(sec=sec, nanosec=nanosec)
 
 
-def trajectory_to_msg(trajectory: Trajectory, frame_id: str = ""):
-    """Trajectory -> trajectory_msgs/JointTrajectory: joint names x, y, psi, one point per
+def trajectory_to_msg(trajectory: Trajectory, frame_id: str = "", axes: Sequence[str] = AXIS_NAMES):
+    """Trajectory -> trajectory_msgs/JointTrajectory: joint names ``axes``, one point per
     knot with positions, velocities, accelerations and time_from_start; header.stamp = the
     absolute start time on the sim clock (times to the nearest nanosecond)."""
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -291,7 +297,7 @@ def trajectory_to_msg(trajectory: Trajectory, frame_id: str = ""):
     msg = JointTrajectory()
     msg.header.stamp = time_msg(trajectory.start_time)
     msg.header.frame_id = frame_id
-    msg.joint_names = list(AXIS_NAMES)
+    msg.joint_names = list(axes)
     pos, vel, acc = (trajectory.positions.tolist(), trajectory.velocities.tolist(),
                      trajectory.accelerations.tolist())
     msg.points = [JointTrajectoryPoint(positions=pos[k], velocities=vel[k], accelerations=acc[k],
@@ -343,3 +349,25 @@ def set_planar_pose(pose, x: float, y: float, psi: float) -> None:
     pose.position.x, pose.position.y, pose.position.z = float(x), float(y), 0.0
     pose.orientation.x = pose.orientation.y = 0.0
     pose.orientation.z, pose.orientation.w = math.sin(psi / 2.0), math.cos(psi / 2.0)
+
+
+def set_task_pose(pose, mechanism, q) -> None:
+    """Write a task pose of ``mechanism`` into a geometry_msgs/Pose in place (its frame:
+    position and a rotation about z, ``Mechanism.frame_pose``)."""
+    position, yaw = mechanism.frame_pose(q)
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in position)
+    pose.orientation.x = pose.orientation.y = 0.0
+    pose.orientation.z, pose.orientation.w = math.sin(yaw / 2.0), math.cos(yaw / 2.0)
+
+
+def task_pose(position, orientation, mechanism, what: str = "pose") -> np.ndarray:
+    """The task pose of ``mechanism`` a geometry_msgs/Pose stands for (checked like
+    ``planar_pose``; ``Mechanism.task_from_frame`` picks the coordinates)."""
+    planar = planar_pose(position, orientation, what)
+    return mechanism.task_from_frame(np.array([planar[0], planar[1], float(position.z)]), float(planar[2]))
+
+
+def task_pose_reading(msg, mechanism, what: str = "pose") -> tuple[int, np.ndarray]:
+    """A geometry_msgs/PoseStamped: (stamp [ns], the task pose of ``mechanism``)."""
+    return stamp_ns(msg.header.stamp, f"{what} header.stamp"), task_pose(msg.pose.position, msg.pose.orientation,
+                                                                        mechanism, what)

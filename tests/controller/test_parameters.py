@@ -20,8 +20,8 @@ from crosshead_controller.controller import ControllerSettings
 from crosshead_controller.errors import SettingsError
 from crosshead_controller.parameters import (
     check_changes,
-    geometry_from_values,
     is_setting,
+    model_from_values,
     parameter_specs,
     setting_value,
     settings_from_values,
@@ -30,14 +30,14 @@ from crosshead_model.geometry import GEOMETRY_FIELDS, load_robot
 
 CONFIG = Path(__file__).resolve().parents[2] / "controller_node" / "config" / "controller.yaml"
 MODEL = load_robot()
-SPECS = {s.name: s for s in parameter_specs(MODEL.geometry)}
+SPECS = {s.name: s for s in parameter_specs(MODEL)}
 DEFAULTS = {name: s.default for name, s in SPECS.items()}
 PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 SETTINGS_PARAMETERS = sorted(name for name in SPECS if is_setting(name))
 
 
 def test_every_parameter_has_a_description_and_every_gain_a_range():
-    specs = parameter_specs(MODEL.geometry)
+    specs = parameter_specs(MODEL)
     names = [s.name for s in specs]
     assert len(names) == len(set(names))
     assert all(s.description for s in specs)
@@ -52,27 +52,27 @@ def test_every_parameter_has_a_description_and_every_gain_a_range():
 
 
 def test_defaults_make_valid_settings_and_the_robot_geometry():
-    values = {s.name: s.default for s in parameter_specs(MODEL.geometry)}
+    values = {s.name: s.default for s in parameter_specs(MODEL)}
     settings_ = settings_from_values(values)
     settings_.validate(MODEL)
     assert settings_.torque_limit is None           # 0 means the robot file's limit
     assert settings_ == ControllerSettings(gains=settings_.gains)      # the API's defaults
-    assert (geometry_from_values(MODEL, values).to_vector() == MODEL.geometry.to_vector()).all()
+    assert (model_from_values(MODEL, values).geometry.to_vector() == MODEL.geometry.to_vector()).all()
 
 
 def test_the_shipped_params_file_matches_the_table():
     data = yaml.safe_load(CONFIG.read_text())["/**"]["ros__parameters"]
-    specs = {s.name: s for s in parameter_specs(MODEL.geometry)}
+    specs = {s.name: s for s in parameter_specs(MODEL)}
     assert set(data) <= set(specs)
     values = {name: s.default for name, s in specs.items()} | data
     settings_from_values(values).validate(MODEL)
 
 
 def test_geometry_values_are_validated():
-    values = {s.name: s.default for s in parameter_specs(MODEL.geometry)}
+    values = {s.name: s.default for s in parameter_specs(MODEL)}
     values["geometry.inner_length"] = [0.35, 0.35, 0.35]
     with pytest.raises(ValueError, match="inner_length must have 4 entries, got 3"):
-        geometry_from_values(MODEL, values)
+        model_from_values(MODEL, values)
 
 
 # -- one rule, one message ------------------------------------------------------------------------
@@ -176,7 +176,7 @@ def test_parameter_values_are_refused_with_settings_errors_or_make_finite_settin
         values = {**DEFAULTS, **change}
         settings_ = settings_from_values(values)
         settings_.validate(MODEL)
-        geometry = geometry_from_values(MODEL, values)
+        geometry = model_from_values(MODEL, values).geometry
     except SettingsError:
         return
     for name in ("period", "antibacklash_min", "preload", "bumpless_time", "velocity_filter_time"):
