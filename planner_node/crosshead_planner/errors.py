@@ -47,7 +47,8 @@ class PlanningError(PlannerError):
         reason: what is wrong, for logs and diagnostics.
         segment: index of the first bad segment, or None.
         s: arc length within that segment of the first bad point [m], or None.
-        point: the first bad pose (3,) [m, m, rad], or None.
+        point: the first bad pose (3,) in task coordinates ([m, m, rad] on the Crosshead,
+            [m, m, m] on the Delta), or None.
     """
 
     def __init__(self, reason: str, *, segment: int | None = None, s: float | None = None,

@@ -4,6 +4,7 @@ Format (every key but ``segments`` optional)::
 
     name: my_path                    # default: the file name without suffix
     description: text
+    mechanism: crosshead             # default: the robot's (the Crosshead without a robot)
     start: [0.0, 0.0, 0.0]           # start pose x [m], y [m], psi [rad]; default home
     approach:                        # segments before the laps, run once
       - line: {to: [-0.05, -0.05]}
@@ -24,7 +25,12 @@ A segment is a mapping with one key, ``line`` or ``arc``:
   optional ``psi``: a number (the end psi, reached along a smoothstep), or
   ``{sine: {amplitude, wavelength, phase, mean}}`` with the wavelength in metres or
   ``lap`` (the lap length) and psi = mean + amplitude sin(2 pi s / wavelength + phase),
-  s counted from the lap start; absent: psi stays.
+  s counted from the lap start, or ``{ramp: {to: value}}`` (a linear rise to the value
+  along the segment); absent: psi stays.
+
+The key ``psi`` is the mechanism's third task coordinate by its name: ``psi`` [rad] on the
+Crosshead, ``z`` [m] on the Delta 3-PRS (``z: {ramp: {to: 0.13}}`` on an arc makes a
+helix). ``start`` is in the mechanism's task coordinates and defaults to its home pose.
 
 Every error is a :class:`PathFileError` whose message starts ``file:line: field:``.
 """
@@ -32,18 +38,21 @@ from __future__ import annotations
 
 import math
 from pathlib import Path as FilePath
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import yaml
 
+from crosshead_model.errors import GeometryError
+from crosshead_model.mechanism import DEFAULT_MECHANISM, Mechanism, get_mechanism, mechanism_of
+
 from .errors import LimitsError, PathError, PathFileError
-from .scenarios import HOME, Scenario
-from .segments import PathBuilder, Sine
+from .scenarios import Scenario
+from .segments import PathBuilder, RampTo, Sine
 from .time_law import Limits
 
 DEFAULT_LIMITS = Limits(0.3, 3.0, 100.0, 3.0, 30.0)
-_TOP_KEYS = ("name", "description", "start", "approach", "segments", "laps", "hold", "limits",
+_TOP_KEYS = ("name", "description", "mechanism", "start", "approach", "segments", "laps", "hold", "limits",
              "torque_fraction")
 
 
@@ -53,7 +62,7 @@ class _Reader:
     def __init__(self, source: str):
         self.source = source
 
-    def fail(self, node: yaml.Node | None, field: str, message: str, segment: int | None = None):
+    def fail(self, node: yaml.Node | None, field: str, message: str, segment: int | None = None) -> NoReturn:
         line = node.start_mark.line + 1 if node is not None else None
         where = f"{self.source}:{line}" if line is not None else self.source
         raise PathFileError(f"{where}: {field}: {message}", path=self.source, line=line, field=field,
@@ -118,23 +127,48 @@ def _shown(node: yaml.Node) -> str:
     return _kind(node)
 
 
-def load_path_file(path: str | FilePath) -> Scenario:
+def load_path_file(path: str | FilePath, *, model: Any = None) -> Scenario:
     """Read a path file into a :class:`Scenario`.
+
+    Args:
+        path: the file.
+        model: the robot it is for (its mechanism names the coordinates, its home is the
+            default start); None: the mechanism the file names, with its default robot.
 
     Raises:
         PathFileError: unreadable file, YAML syntax, or a malformed field (line and field
-            named), or a geometric problem of a segment (its line, ``segment`` set).
+            named), a file for another mechanism than the model's, or a geometric problem
+            of a segment (its line, ``segment`` set).
     """
     path = FilePath(path)
     try:
         text = path.read_text()
     except OSError as exc:
         raise PathFileError(f"{path}: cannot read the path file: {exc.strerror}", path=str(path)) from None
-    return parse_path_text(text, source=str(path), default_name=path.stem)
+    return parse_path_text(text, source=str(path), default_name=path.stem, model=model)
 
 
-def parse_path_text(text: str, *, source: str = "<path>", default_name: str = "path_file") -> Scenario:
-    """Parse the YAML text of a path file (see the module docstring)."""
+def _mechanism(reader: _Reader, top: dict[str, yaml.Node], model: Any) -> tuple[Mechanism, np.ndarray]:
+    """The file's mechanism (checked against the model's) and the default start pose."""
+    node = top.get("mechanism")
+    named = reader.string(node, "mechanism") if node is not None else None
+    if model is not None:
+        mech = mechanism_of(model)
+        if named is not None and named != mech.name:
+            reader.fail(node, "mechanism", f"the path file is for the {named} mechanism, but the robot is a "
+                                           f"{mech.name}")
+        return mech, np.asarray(mech.home_pose(model), dtype=float)
+    try:
+        mech = get_mechanism(named or DEFAULT_MECHANISM)
+    except GeometryError as exc:
+        reader.fail(node, "mechanism", str(exc))
+    return mech, np.asarray(mech.home_pose(mech.default_robot()), dtype=float)
+
+
+def parse_path_text(text: str, *, source: str = "<path>", default_name: str = "path_file",
+                    model: Any = None) -> Scenario:
+    """Parse the YAML text of a path file (see the module docstring); ``model`` as for
+    :func:`load_path_file`."""
     reader = _Reader(source)
     try:
         root = yaml.compose(text)
@@ -146,23 +180,26 @@ def parse_path_text(text: str, *, source: str = "<path>", default_name: str = "p
     if root is None:
         reader.fail(None, "segments", "the file is empty")
     top = reader.mapping(root, "", _TOP_KEYS)
+    mech, home = _mechanism(reader, top, model)
+    third = mech.task[2]
     name = reader.string(top["name"], "name") if "name" in top else default_name
     description = reader.string(top["description"], "description") if "description" in top else \
         f"path file {source}"
-    start = reader.vector(top["start"], "start", 3, "m, m, rad") if "start" in top else np.array(HOME)
+    units = ", ".join(c.unit for c in mech.task)
+    start = reader.vector(top["start"], "start", 3, units) if "start" in top else home
     if "segments" not in top:
         reader.fail(root, "segments", "missing (a list of line/arc segments)")
     approach_nodes = _segment_list(reader, top.get("approach"), "approach", allow_empty=True)
     lap_nodes = _segment_list(reader, top["segments"], "segments", allow_empty=False)
     # the lap length is known before psi profiles are placed (psi does not change lengths)
-    lap_length = _lap_length(reader, start, approach_nodes, lap_nodes)
-    builder = PathBuilder(start)
+    lap_length = _lap_length(reader, start, approach_nodes, lap_nodes, third.name)
+    builder = PathBuilder(start, third=third)
     for i, node in enumerate(approach_nodes):
-        _add_segment(reader, builder, node, f"approach[{i}]", lap_length, i)
+        _add_segment(reader, builder, node, f"approach[{i}]", lap_length, i, third.name)
     builder.mark()
     first = len(builder.segments)
     for i, node in enumerate(lap_nodes):
-        _add_segment(reader, builder, node, f"segments[{i}]", lap_length, first + i)
+        _add_segment(reader, builder, node, f"segments[{i}]", lap_length, first + i, third.name)
     laps = reader.integer(top["laps"], "laps", 1) if "laps" in top else 1
     hold = reader.number(top["hold"], "hold", non_negative=True) if "hold" in top else 0.5
     fraction = reader.number(top["torque_fraction"], "torque_fraction", positive=True) \
@@ -178,9 +215,9 @@ def parse_path_text(text: str, *, source: str = "<path>", default_name: str = "p
             limits = DEFAULT_LIMITS.with_overrides(**values)
         except LimitsError as exc:
             reader.fail(top["limits"], "limits", str(exc))
-    scenario = Scenario(name, description, tuple(float(v) for v in start),
+    scenario = Scenario(name, description, (float(start[0]), float(start[1]), float(start[2])),
                         tuple(builder.segments[:first]), tuple(builder.segments[first:]), limits,
-                        torque_fraction=fraction, laps=laps, hold=hold)
+                        torque_fraction=fraction, laps=laps, hold=hold, mechanism=mech.name)
     if laps > 1:
         lap_start = builder.segments[first].evaluate(np.zeros(1))[0][0]
         end = builder.pose
@@ -216,7 +253,7 @@ def _segment_kind(reader: _Reader, node: yaml.Node, field: str) -> tuple[str, ya
     return kind, body
 
 
-def _lap_length(reader: _Reader, start, approach_nodes, lap_nodes) -> float:
+def _lap_length(reader: _Reader, start, approach_nodes, lap_nodes, third: str) -> float:
     """Lay the geometry without psi to measure the lap (for ``wavelength: lap``)."""
     builder = PathBuilder(start)
     lap_start = None
@@ -224,15 +261,17 @@ def _lap_length(reader: _Reader, start, approach_nodes, lap_nodes) -> float:
         if prefix == "segments":
             lap_start = len(builder.segments)
         for i, node in enumerate(nodes):
-            _add_segment(reader, builder, node, f"{prefix}[{i}]", None, len(builder.segments), geometry_only=True)
+            _add_segment(reader, builder, node, f"{prefix}[{i}]", None, len(builder.segments), third,
+                         geometry_only=True)
     return float(sum(seg.length for seg in builder.segments[lap_start:]))
 
 
 def _add_segment(reader: _Reader, builder: PathBuilder, node: yaml.Node, field: str, lap_length,
-                 index: int, *, geometry_only: bool = False) -> None:
+                 index: int, third: str, *, geometry_only: bool = False) -> None:
+    """Append one segment; ``third`` is the key of the third coordinate's profile ("psi", "z")."""
     kind, body = _segment_kind(reader, node, field)
     field = f"{field}.{kind}"
-    allowed = ("to", "from", "psi") if kind == "line" else ("centre", "angle", "via", "to", "from", "psi")
+    allowed = ("to", "from", third) if kind == "line" else ("centre", "angle", "via", "to", "from", third)
     keys = reader.mapping(body, field, allowed)
     if "from" in keys:
         given = reader.vector(keys["from"], f"{field}.from", 2, "m")
@@ -242,7 +281,7 @@ def _add_segment(reader: _Reader, builder: PathBuilder, node: yaml.Node, field: 
             reader.fail(keys["from"], f"{field}.from",
                         f"segment {index} starts at ({given[0]:.6f}, {given[1]:.6f}) m but the path is at "
                         f"({here[0]:.6f}, {here[1]:.6f}) m: gap {gap:.3g} m", segment=index)
-    psi = None if geometry_only or "psi" not in keys else _psi(reader, keys["psi"], f"{field}.psi", lap_length)
+    psi = None if geometry_only or third not in keys else _psi(reader, keys[third], f"{field}.{third}", lap_length)
     try:
         if kind == "line":
             if "to" not in keys:
@@ -269,17 +308,25 @@ def _add_segment(reader: _Reader, builder: PathBuilder, node: yaml.Node, field: 
 
 
 def _psi(reader: _Reader, node: yaml.Node, field: str, lap_length: float | None):
+    """The profile spec of the third coordinate: a number, a sine or a ramp."""
     if isinstance(node, yaml.ScalarNode):
         return reader.number(node, field)
-    keys = reader.mapping(node, field, ("sine",))
-    if "sine" not in keys:
-        reader.fail(node, f"{field}.sine", "missing")
+    keys = reader.mapping(node, field, ("sine", "ramp"))
+    if len(keys) != 1:
+        reader.fail(node, field, "expected one of sine or ramp")
+    if "ramp" in keys:
+        ramp = reader.mapping(keys["ramp"], f"{field}.ramp", ("to",))
+        if "to" not in ramp:
+            reader.fail(keys["ramp"], f"{field}.ramp.to", "missing (the value at the segment's end)")
+        return RampTo(reader.number(ramp["to"], f"{field}.ramp.to"))
     sine = reader.mapping(keys["sine"], f"{field}.sine", ("amplitude", "wavelength", "phase", "mean"))
     for required in ("amplitude", "wavelength"):
         if required not in sine:
             reader.fail(keys["sine"], f"{field}.sine.{required}", "missing")
     wl_node = sine["wavelength"]
     if isinstance(wl_node, yaml.ScalarNode) and wl_node.value == "lap":
+        if lap_length is None:
+            reader.fail(wl_node, f"{field}.sine.wavelength", "the lap length is not known here")
         wavelength = lap_length
     else:
         wavelength = reader.number(wl_node, f"{field}.sine.wavelength", positive=True)

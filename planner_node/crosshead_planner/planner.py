@@ -1,17 +1,22 @@
 """The planner: path + limits + robot model -> a feasible trajectory (no rclpy here).
 
+The model may be of any mechanism (``crosshead_model.mechanism``): reachability, margins,
+dynamics and effort limits are the mechanism's; the path's third coordinate is the
+mechanism's third task coordinate (psi on the Crosshead, z on the Delta 3-PRS).
+
 Steps of :func:`plan_path`:
 
 1. Reachability of every path sample with margins (feasibility.check_reachable); an
    unreachable or near-singular path is refused with a :class:`PlanningError` that names
    the first bad segment and point.
 2. The time law at scale 1 (time_law.build_time_law): jerk-limited, within the speed,
-   total acceleration and angular limits, at rest at every stop.
+   total acceleration and third-coordinate limits, at rest at every stop. When the third
+   coordinate is a length (z), speed and acceleration are those of the point in space.
 3. Knots every ``knot_period`` (a multiple of the control period) with poses, velocities
    and accelerations computed from the law and the path (so they agree exactly), then a
    hold at the end.
-4. Nominal torques of the reference as the controller samples it (every control period)
-   against ``torque_fraction`` of the drive limits. If they exceed it the law is slowed by
+4. Nominal drive efforts of the reference as the controller samples it (every control
+   period) against ``torque_fraction`` of the drive limits. If they exceed it the law is slowed by
    a time scale g < 1 (limits scaled by g, g^2, g^3: exactly s(g t)) until the peak torque
    fraction lies in [``touch``, 1] of the allowance: the scaled plan touches the limit.
    With a fixed ``duration`` the scale is set by the duration and a torque excess is
@@ -24,10 +29,11 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
-from crosshead_model.geometry import RobotModel
+from crosshead_model.mechanism import DEFAULT_MECHANISM, Mechanism, get_mechanism, mechanism_of
 from crosshead_model.trajectory import Trajectory
 
 from .errors import LimitsError, PathError, PlanningError
@@ -35,11 +41,13 @@ from .feasibility import MarginReport, MarginSettings, TorqueReport, check_reach
 from .segments import MIN_LENGTH, Path, PathBuilder
 from .time_law import BaseTimeLaw, Limits, TimeLaw, TimeLawSettings, build_time_law
 
-#: Knot velocities/accelerations below this are a rest [m/s, m/s^2 and rad equivalents].
+#: Knot velocities/accelerations below this are a rest [m/s, m/s^2, and rad/s, rad/s^2].
 REST_TOLERANCE = 1e-9
 #: Largest |coordinate| of a waypoint [m]: far outside any reachable workspace, small enough
 #: that no length, square or ratio of the path arithmetic overflows.
 POSITION_LIMIT = 10.0
+#: What a drive's effort is called, by drive kind (in messages).
+EFFORT_WORDS = {"rotary": "torque", "prismatic": "force"}
 #: Default of ``max_knots``: most knots a plan may have (400 s at 2 ms, the controller's
 #: default ``max_trajectory_points``); a plan that would need more is refused before its knots
 #: are made.
@@ -53,7 +61,7 @@ class PlannerSettings:
     Attributes:
         period: control period Ts [s]; the torque check samples at this period.
         knot_period: time between knots [s], a whole multiple of ``period``.
-        torque_fraction: allowed share of each drive's torque limit (0..1].
+        torque_fraction: allowed share of each drive's effort limit (0..1].
         touch: a time-scaled plan ends with its peak torque within [touch, 1] of the
             allowance (so it touches the limit rather than crawling).
         max_iterations: time-scaling iterations before giving up.
@@ -94,13 +102,14 @@ class PlanResult:
         limits: the limits at scale 1.
         time_scaled: the torque check (or a fixed duration) slowed the law.
         time_scale: g in (0, 1]; the law runs 1/g times slower than the limits allow.
-        peak_torque: largest nominal |u| per drive (4,) [N m].
-        peak_torque_fraction: max over drives of peak torque / torque limit.
+        peak_torque: largest nominal |u| per drive (n,) [N m or N].
+        peak_torque_fraction: max over drives of peak effort / effort limit.
         torque_fraction: the allowance used.
-        margins: smallest margins along the path.
+        margins: smallest margin figures along the path.
         duration: trajectory duration including the hold [s]. hold: final hold [s].
         rest_times: absolute times where the reference is at rest (stops, end) [s].
         iterations: torque checks run.
+        mechanism: the mechanism the plan was made for (``crosshead_model.mechanism``).
     """
 
     trajectory: Trajectory
@@ -117,6 +126,7 @@ class PlanResult:
     hold: float
     rest_times: np.ndarray
     iterations: int
+    mechanism: str = DEFAULT_MECHANISM
 
     @property
     def start_time(self) -> float:
@@ -124,10 +134,11 @@ class PlanResult:
 
     def summary(self) -> str:
         scaled = f"time-scaled x{1.0 / self.time_scale:.3f} slower" if self.time_scaled else "not time-scaled"
+        figures = "".join(f", min {name.replace('_', ' ')} {value:.3f}" for name, value in self.margins.minimum.items())
         return (f"{self.trajectory.num_knots} knots, {self.duration:.3f} s, path {self.path.length:.4f} m, "
-                f"{scaled}, peak torque {100 * self.peak_torque_fraction:.1f}% of the limit "
-                f"(allowed {100 * self.torque_fraction:.0f}%), min leg margin {self.margins.leg_margin:.3f}, "
-                f"min inverse condition {self.margins.inverse_condition:.3f}")
+                f"{scaled}, peak {_effort_word(get_mechanism(self.mechanism))} "
+                f"{100 * self.peak_torque_fraction:.1f}% of the limit "
+                f"(allowed {100 * self.torque_fraction:.0f}%){figures}")
 
 
 def knots_from_law(path: Path, law: TimeLaw, hold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -170,7 +181,17 @@ def _trajectory(path: Path, law: TimeLaw, start_time: float, hold: float) -> tup
     return traj, rest_times
 
 
-def plan_path(path: Path, limits: Limits, model: RobotModel, *, settings: PlannerSettings | None = None,
+def _effort_word(mechanism: Mechanism) -> str:
+    return EFFORT_WORDS.get(mechanism.drive_kind, "effort")
+
+
+def spatial(mechanism: Mechanism) -> bool:
+    """True when the mechanism's third task coordinate is a length like x (the Delta's z):
+    then the time law's speed and acceleration limits bind the motion in space."""
+    return mechanism.task[2].unit == mechanism.task[0].unit
+
+
+def plan_path(path: Path, limits: Limits, model: Any, *, settings: PlannerSettings | None = None,
               start_time: float = 0.0, hold: float = 0.0, duration: float | None = None,
               max_knots: int | None = MAX_KNOTS) -> PlanResult:
     """Plan a feasible trajectory along a path.
@@ -178,7 +199,8 @@ def plan_path(path: Path, limits: Limits, model: RobotModel, *, settings: Planne
     Args:
         path: the path (at rest at its start, corners and end).
         limits: time-law limits at scale 1.
-        model: the nominal robot (its geometry for reachability, dynamics for torques).
+        model: the nominal robot of any mechanism (its kinematics and margins for
+            reachability, its dynamics and effort limits for the effort check).
         settings: planner settings (defaults if None).
         start_time: absolute sim time of the first knot [s].
         hold: rest at the end pose after the motion [s].
@@ -188,16 +210,16 @@ def plan_path(path: Path, limits: Limits, model: RobotModel, *, settings: Planne
 
     Raises:
         PlanningError: unreachable or near-singular path (segment and point named),
-            a fixed duration that the limits or torques cannot meet, more knots than
+            a fixed duration that the limits or efforts cannot meet, more knots than
             ``max_knots``.
-        LimitsError: invalid settings.
+        LimitsError: invalid settings (a margin threshold the mechanism does not have).
     """
     settings = settings or PlannerSettings()
     if not (math.isfinite(hold) and hold >= 0.0):
         raise LimitsError(f"hold must be non-negative [s], got {hold}")
     if not math.isfinite(start_time):
         raise LimitsError(f"start_time must be finite [s], got {start_time}")
-    margins = check_reachable(path, model.geometry, settings.margins)
+    margins = check_reachable(path, model, settings.margins)
     try:
         with np.errstate(all="ignore"):
             return _plan_reachable(path, limits, model, settings, start_time, hold, duration, max_knots, margins)
@@ -206,10 +228,12 @@ def plan_path(path: Path, limits: Limits, model: RobotModel, *, settings: Planne
         raise PlanningError(f"the time law cannot be formed with these limits ({limits.as_dict()}): {exc}") from None
 
 
-def _plan_reachable(path: Path, limits: Limits, model: RobotModel, settings: PlannerSettings, start_time: float,
+def _plan_reachable(path: Path, limits: Limits, model: Any, settings: PlannerSettings, start_time: float,
                     hold: float, duration: float | None, max_knots: int | None, margins: MarginReport) -> PlanResult:
     """:func:`plan_path` after the reachability check."""
-    base = build_time_law(path, limits, settings.time_law)
+    mech = mechanism_of(model)
+    efforts = f"{_effort_word(mech)}s"
+    base = build_time_law(path, limits, settings.time_law, spatial=spatial(mech))
     h = settings.knot_period
     allowed = settings.torque_fraction
 
@@ -222,7 +246,7 @@ def _plan_reachable(path: Path, limits: Limits, model: RobotModel, settings: Pla
     if duration is None:
         def hold_for(law: TimeLaw) -> float:
             return hold
-        scale, iterations, found = _scale_for_torque(attempt, allowed, settings)
+        scale, iterations, found = _scale_for_torque(attempt, allowed, settings, efforts)
     else:
         motion = _fixed_duration_motion(duration, hold, h)
         scale = _scale_for_duration(base, motion, h)
@@ -233,7 +257,7 @@ def _plan_reachable(path: Path, limits: Limits, model: RobotModel, settings: Pla
         iterations = 1
         if found[3].peak_fraction > allowed * (1.0 + 1e-9):
             raise PlanningError(
-                f"in the requested duration {duration:.3f} s the nominal torques reach "
+                f"in the requested duration {duration:.3f} s the nominal {efforts} reach "
                 f"{100 * found[3].peak_fraction:.1f}% of the drive limit at t = {found[3].peak_time:.3f} s, "
                 f"more than the allowed {100 * allowed:.0f}%; ask for a longer duration")
     law, traj, rest, torque = found
@@ -241,7 +265,7 @@ def _plan_reachable(path: Path, limits: Limits, model: RobotModel, settings: Pla
         trajectory=traj, path=path, time_law=law, limits=limits, time_scaled=scale < 1.0,
         time_scale=float(scale), peak_torque=torque.peak, peak_torque_fraction=torque.peak_fraction,
         torque_fraction=allowed, margins=margins, duration=traj.duration, hold=traj.duration - law.motion_end,
-        rest_times=rest, iterations=iterations)
+        rest_times=rest, iterations=iterations, mechanism=mech.name)
 
 
 def _fixed_duration_motion(duration: float, hold: float, h: float) -> float:
@@ -271,7 +295,7 @@ def _scale_for_duration(base: BaseTimeLaw, motion: float, h: float) -> float:
     return hi
 
 
-def _scale_for_torque(attempt, allowed: float, settings: PlannerSettings):
+def _scale_for_torque(attempt, allowed: float, settings: PlannerSettings, efforts: str = "torques"):
     """Largest scale (<= 1) whose peak torque fraction fits, aiming at [touch, 1] x allowed."""
     found = attempt(1.0)
     f = found[3].peak_fraction / allowed
@@ -303,30 +327,38 @@ def _scale_for_torque(attempt, allowed: float, settings: PlannerSettings):
         if hi - lo < 1e-6 * hi and best is not None:
             break
     if best is None:
-        raise PlanningError(f"no time scale down to {scale:.3g} brings the nominal torques within "
+        raise PlanningError(f"no time scale down to {scale:.3g} brings the nominal {efforts} within "
                             f"{100 * allowed:.0f}% of the drive limit (last peak {100 * f * allowed:.1f}%)")
     return lo, iterations, best
 
 
 # -- waypoints (path_request) ---------------------------------------------------------------
-def waypoint_path(start, waypoints, blend_radius: float) -> Path:
+def waypoint_path(start, waypoints, blend_radius: float, *, mechanism: Mechanism | None = None) -> Path:
     """Lines through waypoints with circular blends at the inner corners.
 
     Args:
-        start: start pose (3,) [m, m, rad] (the current reference).
-        waypoints: (M, 3) poses [m, m, rad] visited in order; one equal to the start (in
-            position and psi) at the front is skipped.
+        start: start pose (3,) in task coordinates (the current reference): [m, m, rad] on
+            the Crosshead (x, y, psi), [m, m, m] on the Delta (x, y, z).
+        waypoints: (M, 3) poses visited in order; one equal to the start (in position and
+            the third coordinate) at the front is skipped.
         blend_radius: radius of the arc replacing each inner corner [m]; 0 = stop at the
             corners. A blend is made smaller where the neighbouring lines are short.
+        mechanism: names the task coordinates in messages (default: the Crosshead).
 
-    psi moves along each line (smoothstep) from the previous waypoint's psi to the next
-    one's, and stays constant along the blends. A reversal of direction is a stop.
+    The third coordinate moves along each line (smoothstep) from the previous waypoint's
+    value to the next one's, and stays constant along the blends. A reversal of direction
+    is a stop.
 
     Raises:
         PathError: no waypoint, non-finite values or coordinates beyond ``POSITION_LIMIT``,
-            a waypoint that only changes psi (pure rotations have no arc length), a negative
-            radius.
+            a waypoint that only changes the third coordinate (a pure rotation or lift has
+            no arc length), a negative radius.
     """
+    mech = mechanism or get_mechanism(DEFAULT_MECHANISM)
+    third = mech.task[2]
+    units = ", ".join(dict.fromkeys(c.unit for c in mech.task))
+    # an angle turns, a length moves
+    verb, motion = ("turns", "rotations") if third.unit == "rad" else ("moves", f"{third.name} motions")
     q0 = np.asarray(start, dtype=float).reshape(3)
     pts = np.asarray(waypoints, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
@@ -338,7 +370,7 @@ def waypoint_path(start, waypoints, blend_radius: float) -> Path:
     if far.any() or not np.all(np.abs(q0) <= POSITION_LIMIT):
         bad = int(np.argmax(far.any(axis=1))) if far.any() else -1
         what = f"waypoint {bad} {pts[bad].tolist()}" if bad >= 0 else f"start {q0.tolist()}"
-        raise PathError(f"{what} lies beyond +-{POSITION_LIMIT:g} (m, rad), far outside the workspace",
+        raise PathError(f"{what} lies beyond +-{POSITION_LIMIT:g} ({units}), far outside the workspace",
                         segment=max(bad, 0))
     if not (math.isfinite(blend_radius) and blend_radius >= 0.0):
         raise PathError(f"blend_radius must be non-negative [m], got {blend_radius}")
@@ -346,35 +378,36 @@ def waypoint_path(start, waypoints, blend_radius: float) -> Path:
     for i, p in enumerate(pts):
         if np.hypot(*(p[:2] - chain[-1][:2])) < MIN_LENGTH:
             if abs(p[2] - chain[-1][2]) > 1e-9:
-                raise PathError(f"waypoint {i} only turns psi from {chain[-1][2]:.4f} to {p[2]:.4f} rad at the "
-                                "same position: pure rotations are not supported (paths are in arc length)",
-                                segment=i)
+                raise PathError(f"waypoint {i} only {verb} {third.name} from {chain[-1][2]:.4f} to {p[2]:.4f} "
+                                f"{third.unit} at the same position: pure {motion} are not supported (paths are "
+                                "in arc length)", segment=i)
             continue
         chain.append(p)
     if len(chain) < 2:
         raise PathError("every waypoint is at the start pose: nothing to do")
-    chain = np.array(chain)
-    d = np.diff(chain[:, :2], axis=0)
+    nodes = np.array(chain)
+    d = np.diff(nodes[:, :2], axis=0)
     lengths = np.hypot(d[:, 0], d[:, 1])
     u = d / lengths[:, None]
     # tangent length of the blend at each inner point
-    tangents = np.zeros(len(chain))
-    turns = np.zeros(len(chain))
-    for i in range(1, len(chain) - 1):
+    tangents = np.zeros(len(nodes))
+    turns = np.zeros(len(nodes))
+    for i in range(1, len(nodes) - 1):
         cross = u[i - 1, 0] * u[i, 1] - u[i - 1, 1] * u[i, 0]
         turn = math.atan2(cross, float(u[i - 1] @ u[i]))
         turns[i] = turn
         if blend_radius > 0.0 and 1e-9 < abs(turn) < math.pi - 1e-3:
             tangents[i] = min(blend_radius * math.tan(abs(turn) / 2.0),
                               0.45 * lengths[i - 1], 0.45 * lengths[i])
-    builder = PathBuilder(chain[0])
-    for i in range(1, len(chain)):
-        end = chain[i, :2] - u[i - 1] * tangents[i]
+    builder = PathBuilder(nodes[0], third=third)
+    for i in range(1, len(nodes)):
+        end = nodes[i, :2] - u[i - 1] * tangents[i]
         if np.hypot(*(end - builder.pose[:2])) >= MIN_LENGTH:
-            builder.line_to(end[0], end[1], float(chain[i, 2]))
-        else:       # the two blends meet: psi still has to arrive
-            if abs(builder.pose[2] - chain[i, 2]) > 1e-9:
-                raise PathError(f"waypoint {i - 1}: no room to turn psi between the blends", segment=i - 1)
+            builder.line_to(end[0], end[1], float(nodes[i, 2]))
+        else:       # the two blends meet: the third coordinate still has to arrive
+            if abs(builder.pose[2] - nodes[i, 2]) > 1e-9:
+                raise PathError(f"waypoint {i - 1}: no room to change {third.name} between the blends",
+                                segment=i - 1)
         if tangents[i] > 0.0:
             turn = turns[i]
             radius = tangents[i] / math.tan(abs(turn) / 2.0)
@@ -384,7 +417,7 @@ def waypoint_path(start, waypoints, blend_radius: float) -> Path:
 
 
 def plan_continuation(previous: PlanResult | None, now: float, make_path: Callable[[np.ndarray], Path],
-                      limits: Limits, model: RobotModel, *, settings: PlannerSettings | None = None,
+                      limits: Limits, model: Any, *, settings: PlannerSettings | None = None,
                       hold: float = 0.0, default_pose=None, max_knots: int | None = MAX_KNOTS) -> PlanResult:
     """Plan a new path from the reference state of a running plan at time ``now``.
 
@@ -399,8 +432,8 @@ def plan_continuation(previous: PlanResult | None, now: float, make_path: Callab
       section, then follows the new path.
 
     Args:
-        previous: the running plan, or None (then the new path starts at ``default_pose``
-            at ``now``).
+        previous: the running plan, or None (then the new path starts at ``default_pose``,
+            by default the mechanism's home pose, at ``now``).
         now: the current sim time [s].
         make_path: builds the new path from its start pose (3,).
         limits, model, settings, hold, max_knots: as for :func:`plan_path` (``max_knots``
@@ -413,7 +446,8 @@ def plan_continuation(previous: PlanResult | None, now: float, make_path: Callab
     if not math.isfinite(now):
         raise PlanningError(f"the present time must be finite [s], got {now}")
     if previous is None:
-        pose = np.zeros(3) if default_pose is None else np.asarray(default_pose, dtype=float)
+        pose = (mechanism_of(model).home_pose(model) if default_pose is None
+                else np.asarray(default_pose, dtype=float))
         return plan_path(make_path(pose), limits, model, settings=settings, start_time=now, hold=hold,
                          max_knots=max_knots)
     old = previous.trajectory

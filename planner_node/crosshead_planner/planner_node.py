@@ -1,19 +1,28 @@
 """Planner node: plans the scenario (or a path file) at start, and path requests later.
 
-Executable ``planner_node`` (DESIGN §2, §3). A thin shell around :mod:`.planner`:
+Executable ``planner_node`` (DESIGN §2, §3). A thin shell around :mod:`.planner`.
+
+The robot is the nominal model of ``robot_file`` (``crosshead_model.mechanism.load_robot_file``;
+a file names its mechanism), or without a file the default robot of ``mechanism`` (the
+Crosshead when that is '' too); a ``mechanism`` that differs from the file's is refused.
+Everything robot-specific follows its mechanism: task coordinates, margins, geometry.
 
 Publishes
     ``trajectory`` (trajectory_msgs/JointTrajectory; reliable, transient local, depth 1,
-    so a controller that starts later still gets it): joint names x, y, psi; one point per
+    so a controller that starts later still gets it): joint names the mechanism's task
+    coordinates (x, y, psi on the Crosshead; x, y, z on the Delta 3-PRS); one point per
     knot with positions, velocities, accelerations and time_from_start; header.stamp =
     the absolute start time on the sim clock.
-    ``planned_path`` (nav_msgs/Path, transient local): the path geometry every ~5 mm.
+    ``planned_path`` (nav_msgs/Path, transient local): the path geometry every ~5 mm, each
+    pose the platform frame (``Mechanism.frame_pose``: psi as the yaw on the Crosshead, z
+    as the height on the Delta).
     ``/diagnostics``: the plan's figures, accepted/refused requests, malformed messages,
     refused parameter updates, internal errors.
 Subscribes
     ``path_request`` (nav_msgs/Path, checked by ``messages.waypoints_from_message``: at
     most ``max_waypoints`` poses, finite, within the workspace's reach, unit quaternions
-    about z): waypoints (position and yaw -> psi) become lines with arc blends of radius
+    about z): waypoints (the frame read back into task coordinates: x, y and yaw -> psi on
+    the Crosshead, x, y, z on the Delta) become lines with arc blends of radius
     ``blend_radius``. The new trajectory starts at the first
     knot of the running one at or after the current time (the node clock: sim time from
     /clock under use_sim_time). If the reference is at rest there, the new path starts at
@@ -23,16 +32,18 @@ Subscribes
     the running trajectory untouched and says why in the log and on /diagnostics. A plan
     longer than ``max_knots`` is refused too.
 Parameters
-    See ``parameters.py``; ``geometry.*`` (DESIGN §3) default to the robot file and may be
-    changed at runtime (validated; used for plans made after the change), as may the
-    limits, margins, torque fraction and blend radius. A 0 for a limit, ``laps``,
-    ``torque_fraction`` or ``knot_period`` means the scenario's value (Ts for the knot
-    period). Invalid values are refused with a reason naming the parameter, counted and
-    warned about.
+    See ``parameters.py``; ``geometry.*`` (DESIGN §3, the mechanism's fields) default to
+    the robot file and may be changed at runtime (validated; used for plans made after the
+    change), as may the limits, margins (one per figure of the mechanism), torque fraction
+    and blend radius. ``scenario`` '' plans the mechanism's default preset. A 0 for a
+    limit, ``laps``, ``torque_fraction`` or ``knot_period`` means the scenario's value (Ts
+    for the knot period). Invalid values are refused with a reason naming the parameter,
+    counted and warned about.
 
 Start-up: a parameter of the wrong type or out of range, a robot file that cannot be read,
-a geometry that cannot reach home, an unknown scenario, a bad path file or a scenario that
-cannot be planned is a ``StartupError``; ``main`` prints "planner_node: cannot start:
+an unknown mechanism or one that differs from the robot file's, a geometry that cannot
+reach home, an unknown scenario or one of another mechanism, a bad path file or a scenario
+that cannot be planned is a ``StartupError``; ``main`` prints "planner_node: cannot start:
 parameter '...': ..." and exits 2.
 
 Every callback runs inside a guard (``crosshead_ros.guard``): an unexpected exception is
@@ -53,9 +64,9 @@ from rclpy.parameter import Parameter
 from trajectory_msgs.msg import JointTrajectory
 
 from crosshead_model.errors import CrossheadError, GeometryError
-from crosshead_model.geometry import GEOMETRY_FIELDS, RobotModel, load_robot
+from crosshead_model.mechanism import DEFAULT_MECHANISM, Mechanism, get_mechanism, load_robot_file, mechanism_of
 from crosshead_ros import diagnostics, qos
-from crosshead_ros.conversions import set_planar_pose, time_msg, trajectory_to_msg
+from crosshead_ros.conversions import set_task_pose, time_msg, trajectory_to_msg
 from crosshead_ros.errors import StartupError
 from crosshead_ros.guard import CallbackGuard, failed_parameters
 from crosshead_ros.main import run_node
@@ -67,33 +78,65 @@ from .messages import waypoints_from_message
 from .parameters import (
     PARAMETERS,
     check_changes,
-    geometry_specs,
     limits_from_values,
+    mechanism_specs,
     model_from_values,
     settings_from_values,
 )
 from .path_file import load_path_file
 from .planner import PlanResult, plan_continuation, plan_path, waypoint_path
-from .scenarios import Scenario, get_scenario
+from .scenarios import Scenario, check_mechanism, default_scenario, get_scenario
 from .segments import Path
 
 NODE_NAME = "planner_node"
 
 
 # -- message conversion (no state) ------------------------------------------------------------
-def path_message(path: Path, stamp: float, frame_id: str, spacing: float = 5e-3) -> PathMsg:
-    """The path geometry as nav_msgs/Path, a pose every ``spacing`` [m] (psi as a yaw quaternion)."""
+def path_message(path: Path, stamp: float, frame_id: str, spacing: float = 5e-3,
+                 mechanism: Mechanism | None = None) -> PathMsg:
+    """The path geometry as nav_msgs/Path, a pose every ``spacing`` [m]: the platform frame
+    of each pose (``Mechanism.frame_pose``; default the Crosshead's, psi as a yaw quaternion)."""
+    mech = mechanism or get_mechanism(DEFAULT_MECHANISM)
     msg = PathMsg()
     msg.header.stamp = time_msg(stamp)
     msg.header.frame_id = frame_id
     s, _, _ = path.sample_points(spacing)
     q, _, _ = path.evaluate(s)
-    for x, y, psi in q:
+    for pose in q:
         p = PoseStamped()
         p.header = msg.header
-        set_planar_pose(p.pose, x, y, psi)
+        set_task_pose(p.pose, mech, pose)
         msg.poses.append(p)
     return msg
+
+
+def trajectory_message(result: PlanResult, frame_id: str, mechanism: Mechanism) -> JointTrajectory:
+    """The plan's knots as trajectory_msgs/JointTrajectory, joints named by the mechanism's
+    task coordinates."""
+    return trajectory_to_msg(result.trajectory, frame_id, mechanism.task_names)
+
+
+def robot_from_parameters(robot_file: str, mechanism: str) -> Any:
+    """The nominal robot of the ``robot_file`` and ``mechanism`` parameters ('' = not given).
+
+    Raises:
+        StartupError: naming ``mechanism`` (unknown, or not the robot file's) or
+            ``robot_file`` (unreadable or malformed).
+    """
+    if mechanism:
+        try:
+            get_mechanism(mechanism)
+        except GeometryError as exc:
+            raise StartupError("mechanism", str(exc)) from None
+    try:
+        model = load_robot_file(robot_file or None, mechanism=None if robot_file else mechanism or None)
+    except GeometryError as exc:
+        raise StartupError("robot_file", str(exc)) from None
+    named = mechanism_of(model).name
+    if mechanism and named != mechanism:
+        raise StartupError("mechanism", f"{mechanism!r} differs from the robot file {robot_file}, which describes "
+                                        f"a {named} robot; leave mechanism empty or give a {mechanism} robot file")
+    return model
 
 
 # -- the node ----------------------------------------------------------------------------------
@@ -125,15 +168,17 @@ class PlannerNode(NamedRefusals, Node):
         self.throttle = Throttle(1.0)
         self.guard = CallbackGuard(self.get_logger().error)
         self._refusal: str | None = None
-        try:
-            self.base_model = load_robot(self.values["robot_file"] or None)
-        except GeometryError as exc:
-            raise StartupError("robot_file", str(exc)) from None
-        geometry = geometry_specs(self.base_model.geometry)
-        declare(self, geometry)     # read through get_parameter: they change as a set
-        self.specs = {spec.name: spec for spec in PARAMETERS + tuple(geometry)}
+        self.base_model = robot_from_parameters(self.values["robot_file"], self.values["mechanism"])
+        self.mechanism = mechanism_of(self.base_model)
+        own = mechanism_specs(self.base_model)
+        geometry = [spec for spec in own if spec.name.startswith("geometry.")]
+        # limits and margins are single values read from self.values; geometry.* is read
+        # through get_parameter, as it changes as a set
+        self.values.update(declare(self, [spec for spec in own if spec not in geometry]))
+        declare(self, geometry)
+        self.specs = {spec.name: spec for spec in PARAMETERS + tuple(own)}
         self.model = self._initial_model()
-        self._plan_initial()
+        planned = self._plan_initial()
 
         self.pub_trajectory = self.create_publisher(JointTrajectory, "trajectory", qos.latched())
         self.pub_path = self.create_publisher(PathMsg, "planned_path", qos.latched())
@@ -145,13 +190,13 @@ class PlannerNode(NamedRefusals, Node):
         # steady clock: with use_sim_time the node clock stands still until the first /clock
         self.create_timer(float(self.values["diagnostics_period"]), wrap(self._publish_diagnostics),
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self._publish(f"scenario {self.scenario.name}")
+        self._publish(f"scenario {planned.name}")
 
     # -- configuration ---------------------------------------------------------------------
     def _geometry_values(self) -> dict[str, Any]:
-        return {f"geometry.{f}": self.get_parameter(f"geometry.{f}").value for f in GEOMETRY_FIELDS}
+        return {f"geometry.{f}": self.get_parameter(f"geometry.{f}").value for f in self.mechanism.geometry_fields}
 
-    def _initial_model(self) -> RobotModel:
+    def _initial_model(self) -> Any:
         """The robot file's model with the geometry.* given at start."""
         try:
             return model_from_values(self.base_model, self._geometry_values())
@@ -190,7 +235,7 @@ class PlannerNode(NamedRefusals, Node):
             elif p.name in values:
                 values[p.name] = p.value
         try:
-            settings_from_values(values, self.scenario)
+            settings_from_values(values, self.scenario, self.mechanism)
             limits_from_values(values, self.scenario)
             model = None
             if geometry:
@@ -207,26 +252,30 @@ class PlannerNode(NamedRefusals, Node):
         return SetParametersResult(successful=True)
 
     # -- planning ----------------------------------------------------------------------------
-    def _plan_initial(self) -> None:
-        """Plan the scenario (or path file); a failure is the parameter's, at start-up."""
+    def _plan_initial(self) -> Scenario:
+        """Plan the scenario (or path file) and return it; a failure is the parameter's, at start-up."""
         values = self.values
         t0 = time.perf_counter()
         field = "path_file" if values["path_file"] else "scenario"
         try:
-            self.scenario = load_path_file(values["path_file"]) if values["path_file"] else \
-                get_scenario(values["scenario"])
+            if values["path_file"]:
+                self.scenario = load_path_file(values["path_file"], model=self.model)
+            else:
+                self.scenario = get_scenario(values["scenario"] or default_scenario(self.mechanism.name))
+                check_mechanism(self.scenario, self.model)
             laps = int(values["laps"]) or None
             result = plan_path(self.scenario.path(laps), limits_from_values(values, self.scenario), self.model,
-                               settings=settings_from_values(values, self.scenario),
+                               settings=settings_from_values(values, self.scenario, self.mechanism),
                                start_time=float(values["start_time"]), hold=self.scenario.hold,
                                max_knots=int(values["max_knots"]))
-        except KeyError as exc:          # an unknown scenario; the message lists the presets
+        except KeyError as exc:          # an unknown scenario (the message lists the presets) or none
             raise StartupError(field, exc.args[0]) from None
         except PathFileError as exc:     # names the file, line and field
             raise StartupError(field, str(exc)) from None
         except ValueError as exc:
             raise StartupError(field, f"cannot plan {values[field]!r}: {exc}") from None
         self._take(result, time.perf_counter() - t0)
+        return self.scenario
 
     def _take(self, result: PlanResult, elapsed: float) -> None:
         self.result = result
@@ -236,9 +285,11 @@ class PlannerNode(NamedRefusals, Node):
     def _publish(self, what: str) -> None:
         """Publish the plan taken last (trajectory and planned path) and say so."""
         result = self.result
+        if result is None:
+            return
         frame = self.values["frame_id"]
-        self.pub_trajectory.publish(trajectory_to_msg(result.trajectory, frame))
-        self.pub_path.publish(path_message(result.path, result.start_time, frame))
+        self.pub_trajectory.publish(trajectory_message(result, frame, self.mechanism))
+        self.pub_path.publish(path_message(result.path, result.start_time, frame, mechanism=self.mechanism))
         self.status_level = "ok"
         self.status_message = f"{what}: {result.summary()}"
         self.get_logger().info(f"planned {what} in {self.last_plan_ms:.0f} ms, start {result.start_time:.3f} s: "
@@ -258,7 +309,8 @@ class PlannerNode(NamedRefusals, Node):
 
     def _on_path_request(self, msg: PathMsg) -> None:
         try:
-            waypoints = waypoints_from_message(msg, max_poses=int(self.values["max_waypoints"]))
+            waypoints = waypoints_from_message(msg, max_poses=int(self.values["max_waypoints"]),
+                                               mechanism=self.mechanism)
         except InputError as exc:
             self._refuse(str(exc), malformed=True)
             return
@@ -267,9 +319,11 @@ class PlannerNode(NamedRefusals, Node):
         t0 = time.perf_counter()
         try:
             result = plan_continuation(
-                self.result, now, lambda start: waypoint_path(start, waypoints, float(values["blend_radius"])),
+                self.result, now,
+                lambda start: waypoint_path(start, waypoints, float(values["blend_radius"]), mechanism=self.mechanism),
                 limits_from_values(values, self.scenario), self.model,
-                settings=settings_from_values(values, self.scenario), hold=float(values["request_hold"]),
+                settings=settings_from_values(values, self.scenario, self.mechanism),
+                hold=float(values["request_hold"]),
                 max_knots=int(values["max_knots"]))
         except PlannerError as exc:
             self._refuse(str(exc))
@@ -285,18 +339,24 @@ class PlannerNode(NamedRefusals, Node):
     def _publish_diagnostics(self) -> None:
         values: dict[str, Any] = {**self.counters, "internal_errors": self.guard.count,
                                   "last_refusal": self.last_refusal, "plan_time_ms": self.last_plan_ms}
-        r = self.result
-        # times with fixed decimals: six significant digits would round a late start to 0.01 s
-        values.update({"scenario": self.scenario.name, "start_time": f"{r.start_time:.6f}",
-                       "duration_s": f"{r.duration:.6f}", "knots": r.trajectory.num_knots,
-                       "time_scaled": str(r.time_scaled).lower(), "time_scale": r.time_scale,
-                       "peak_torque_fraction": r.peak_torque_fraction, "torque_fraction": r.torque_fraction,
-                       "min_leg_margin": r.margins.leg_margin,
-                       "min_platform_margin": r.margins.platform_margin,
-                       "min_inverse_condition": r.margins.inverse_condition})
+        r, scenario = self.result, self.scenario
+        if r is not None and scenario is not None:
+            values.update(self._plan_values(r, scenario))
         status = diagnostics.status(self.get_name(), "planner", self.status_level, self.status_message[:1000],
                                     values)
         self.pub_diagnostics.publish(diagnostics.array(self.get_clock().now().to_msg(), [status]))
+
+    def _plan_values(self, r: PlanResult, scenario: Scenario) -> dict[str, Any]:
+        """The /diagnostics values of the plan taken last."""
+        values: dict[str, Any] = {}
+        # times with fixed decimals: six significant digits would round a late start to 0.01 s
+        values.update({"mechanism": self.mechanism.name, "scenario": scenario.name,
+                       "start_time": f"{r.start_time:.6f}",
+                       "duration_s": f"{r.duration:.6f}", "knots": r.trajectory.num_knots,
+                       "time_scaled": str(r.time_scaled).lower(), "time_scale": r.time_scale,
+                       "peak_torque_fraction": r.peak_torque_fraction, "torque_fraction": r.torque_fraction})
+        values.update({f"min_{name}": value for name, value in r.margins.minimum.items()})
+        return values
 
 
 def main(args=None) -> int:

@@ -1,22 +1,30 @@
-"""The scenarios of DESIGN §9: a path, its time law limits and the planner's run settings.
+"""The preset scenarios: a path, its time law limits and the planner's run settings.
 
 Each preset is a function returning a :class:`Scenario`; :func:`get_scenario` finds one by
-name. The control period (e.g. the paper's Ts = 10 ms) is a run setting, not part of a
-scenario's path.
+name. A scenario belongs to one mechanism (``crosshead_model.mechanism``): the Crosshead's
+are those of DESIGN §9 (stadium, stadium_fast, paper, calibration, circle, square,
+figure_eight, hold), the Delta 3-PRS has delta_square and delta_helix. The control period
+(e.g. the paper's Ts = 10 ms) is a run setting, not part of a scenario's path.
 """
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
-from .errors import PathError
-from .segments import Path, PathBuilder, Segment, Sine
+from crosshead_model.mechanism import DEFAULT_MECHANISM, get_mechanism, mechanism_of
+
+from .errors import PathError, PlanningError
+from .segments import Path, PathBuilder, RampTo, Segment, Sine
 from .time_law import Limits
 
+#: The Crosshead's home pose (x, y, psi) [m, m, rad].
 HOME = (0.0, 0.0, 0.0)
+#: The Delta 3-PRS's home pose (x, y, z) [m], z up.
+DELTA_HOME = (0.0, 0.0, 0.10)
 
 
 @dataclass(frozen=True)
@@ -25,12 +33,14 @@ class Scenario:
 
     Attributes:
         name: scenario name. description: one line for users.
-        start: start pose (3,) [m, m, rad].
+        start: start pose (3,) in the mechanism's task coordinates ([m, m, rad] on the
+            Crosshead, [m, m, m] on the Delta).
         approach: segments from the start to where the laps begin.
         segments: one lap (repeated ``laps`` times; a lap must end where it starts when
             repeated).
-        limits: time-law limits. torque_fraction: the planner's torque allowance.
+        limits: time-law limits. torque_fraction: the planner's effort allowance.
         laps: how many times the lap runs. hold: rest at the end [s].
+        mechanism: the registered mechanism the scenario is made for.
     """
 
     name: str
@@ -42,6 +52,7 @@ class Scenario:
     torque_fraction: float = 0.8
     laps: int = 1
     hold: float = 0.5
+    mechanism: str = DEFAULT_MECHANISM
 
     def path(self, laps: int | None = None) -> Path:
         """The full path: approach then the lap ``laps`` times (default: the scenario's).
@@ -52,12 +63,13 @@ class Scenario:
         n = self.laps if laps is None else int(laps)
         if self.segments and n < 1:
             raise PathError(f"laps must be at least 1, got {n}")
-        return Path(self.start, tuple(self.approach) + tuple(self.segments) * (n if self.segments else 0))
+        return Path(self.start, tuple(self.approach) + tuple(self.segments) * (n if self.segments else 0),
+                    third=get_mechanism(self.mechanism).task[2])
 
     def with_overrides(self, *, laps: int | None = None, hold: float | None = None,
                        torque_fraction: float | None = None, limits: Limits | None = None) -> Scenario:
-        changes = {k: v for k, v in dict(laps=laps, hold=hold, torque_fraction=torque_fraction,
-                                         limits=limits).items() if v is not None}
+        given = dict(laps=laps, hold=hold, torque_fraction=torque_fraction, limits=limits)
+        changes: dict[str, Any] = {k: v for k, v in given.items() if v is not None}
         return replace(self, **changes)
 
 
@@ -147,16 +159,78 @@ def hold() -> Scenario:
                     torque_fraction=0.8, laps=1, hold=2.0)
 
 
+# -- the Delta 3-PRS: the third coordinate is the height z [m]; omega_max, alpha_max bound z's
+# rate [m/s] and acceleration [m/s^2], and v_max, a_max the motion in space
+DELTA_LIMITS = Limits(0.3, 3.0, 100.0, 0.3, 3.0)
+
+
+def _delta_builder() -> PathBuilder:
+    return PathBuilder(DELTA_HOME, third=get_mechanism("delta_3prs").task[2])
+
+
+def delta_square() -> Scenario:
+    """A square of side 0.08 m centred on the axis in the plane z = 0.10 m, stopping at the corners."""
+    b = _delta_builder().line_to(-0.04, -0.04)
+    n = len(b.segments)
+    b.line_to(0.04, -0.04).line_to(0.04, 0.04).line_to(-0.04, 0.04).line_to(-0.04, -0.04)
+    return Scenario("delta_square", "square of side 0.08 m at z = 0.10 m about the axis, stopping at each corner",
+                    DELTA_HOME, tuple(b.segments[:n]), tuple(b.segments[n:]), DELTA_LIMITS,
+                    torque_fraction=0.8, laps=1, hold=0.5, mechanism="delta_3prs")
+
+
+def delta_helix() -> Scenario:
+    """Two turns of radius 0.04 m about the axis, z rising linearly from 0.08 to 0.13 m.
+
+    The approach runs from home down a linear ramp to the helix start (0.04, 0, 0.08),
+    where the platform stops (the tangent turns); the turns are one arc each with the same
+    z slope, so they join without a stop. A helix does not close: one lap only.
+    """
+    radius, z0, z1 = 0.04, 0.08, 0.13
+    b = _delta_builder().line_to(radius, 0.0, RampTo(z0))
+    n = len(b.segments)
+    b.arc((0.0, 0.0), 2 * math.pi, RampTo(0.5 * (z0 + z1))).arc((0.0, 0.0), 2 * math.pi, RampTo(z1))
+    return Scenario("delta_helix", "helix of radius 0.04 m about the axis, two turns, z rising 0.08 -> 0.13 m",
+                    DELTA_HOME, tuple(b.segments[:n]), tuple(b.segments[n:]), DELTA_LIMITS,
+                    torque_fraction=0.8, laps=1, hold=0.5, mechanism="delta_3prs")
+
+
 SCENARIOS: dict[str, Callable[[], Scenario]] = {
     "stadium": stadium, "stadium_fast": stadium_fast, "paper": paper, "calibration": calibration,
     "circle": circle, "square": square, "figure_eight": figure_eight, "hold": hold,
+    "delta_square": delta_square, "delta_helix": delta_helix,
 }
+#: The mechanism of each preset that is not the default mechanism's (as its Scenario says;
+#: listed so that naming presets builds none).
+PRESET_MECHANISMS = {"delta_square": "delta_3prs", "delta_helix": "delta_3prs"}
 
-DEFAULT_SCENARIO = "stadium"
+#: The preset a planner plans when it is given none, by mechanism.
+DEFAULT_SCENARIOS = {"crosshead": "stadium", "delta_3prs": "delta_square"}
+DEFAULT_SCENARIO = DEFAULT_SCENARIOS[DEFAULT_MECHANISM]
 
 
-def scenario_names() -> tuple[str, ...]:
+def scenario_names(mechanism: str | None = None) -> tuple[str, ...]:
+    """The presets of a mechanism (None: the default mechanism's, the Crosshead's), in order."""
+    wanted = mechanism or DEFAULT_MECHANISM
+    return tuple(name for name in SCENARIOS if PRESET_MECHANISMS.get(name, DEFAULT_MECHANISM) == wanted)
+
+
+def all_scenario_names() -> tuple[str, ...]:
+    """Every preset of every mechanism."""
     return tuple(SCENARIOS)
+
+
+def default_scenario(mechanism: str | None = None) -> str:
+    """The preset planned when none is named, for a mechanism (None: the default mechanism).
+
+    Raises:
+        KeyError: the mechanism has no preset.
+    """
+    name = mechanism or DEFAULT_MECHANISM
+    try:
+        return DEFAULT_SCENARIOS[name]
+    except KeyError:
+        raise KeyError(f"mechanism {name!r} has no preset scenario (presets exist for "
+                       f"{', '.join(DEFAULT_SCENARIOS)})") from None
 
 
 def get_scenario(name: str) -> Scenario:
@@ -175,9 +249,23 @@ def lap_closes(scenario: Scenario) -> bool:
     """True if the lap ends at its start pose (needed for laps > 1)."""
     if not scenario.segments:
         return True
-    p = Path(scenario.start, scenario.approach + scenario.segments)
-    first = Path(scenario.start, scenario.approach).end
+    third = get_mechanism(scenario.mechanism).task[2]
+    p = Path(scenario.start, scenario.approach + scenario.segments, third=third)
+    first = Path(scenario.start, scenario.approach, third=third).end
     return bool(np.allclose(p.end, first, atol=1e-6))
+
+
+def check_mechanism(scenario: Scenario, model: Any) -> None:
+    """Refuse to plan a scenario of one mechanism with a model of another.
+
+    Raises:
+        PlanningError: naming the scenario, its mechanism and the model's.
+    """
+    robot = mechanism_of(model).name
+    if scenario.mechanism != robot:
+        raise PlanningError(f"scenario {scenario.name!r} is made for the {scenario.mechanism} mechanism, but the "
+                            f"robot model is a {robot}; plan one of its scenarios "
+                            f"({', '.join(scenario_names(robot)) or 'none'}) or a path of its own")
 
 
 def plan_scenario(scenario: str | Scenario = DEFAULT_SCENARIO, *, model=None, period: float = 0.002,
@@ -187,7 +275,8 @@ def plan_scenario(scenario: str | Scenario = DEFAULT_SCENARIO, *, model=None, pe
 
     Args:
         scenario: a preset name or a :class:`Scenario`.
-        model: the nominal robot (default: the default robot of DESIGN §4).
+        model: the nominal robot (default: the default robot of the scenario's mechanism,
+            DESIGN §4 for the Crosshead); it must be of the scenario's mechanism.
         period: control period Ts [s]. knot_period: knot spacing [s] (default Ts).
         start_time: absolute sim time of the first knot [s].
         laps, torque_fraction, limits: overrides (None: the scenario's).
@@ -196,14 +285,16 @@ def plan_scenario(scenario: str | Scenario = DEFAULT_SCENARIO, *, model=None, pe
         planner.PlanResult.
 
     Raises:
-        KeyError: unknown preset name. PlanningError, LimitsError: as planner.plan_path.
+        KeyError: unknown preset name. PlanningError: a model of another mechanism, and
+            as planner.plan_path. LimitsError: as planner.plan_path.
     """
-    from crosshead_model.geometry import load_robot
-
     from .planner import PlannerSettings, plan_path
 
     sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
+    if model is None:
+        model = get_mechanism(sc.mechanism).default_robot()
+    check_mechanism(sc, model)
     settings = PlannerSettings(period=period, knot_period=knot_period or period,
                                torque_fraction=torque_fraction or sc.torque_fraction)
-    return plan_path(sc.path(laps), limits or sc.limits, model or load_robot(), settings=settings,
+    return plan_path(sc.path(laps), limits or sc.limits, model, settings=settings,
                      start_time=start_time, hold=sc.hold)

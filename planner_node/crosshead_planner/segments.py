@@ -1,15 +1,20 @@
-"""Path segments (line, arc), orientation profiles and the arc-length parameterised path.
+"""Path segments (line, arc), profiles of the third task coordinate, the arc-length path.
 
-A path is a chain of segments in the plane, each parameterised by its own arc length
-s in [0, length] [m], together with an orientation profile psi(s) [rad]. The platform pose
-along the path is q(s) = (x(s), y(s), psi(s)); its first and second derivatives with
-respect to s feed the time law (time_law.py): q_dot = q'(s) s_dot and
-q_ddot = q''(s) s_dot^2 + q'(s) s_ddot.
+A path is a chain of segments in the (x, y) plane, each parameterised by its own arc length
+s in [0, length] [m], together with a profile psi(s) of the mechanism's third task
+coordinate. In this module "psi" names that coordinate whatever the mechanism: the
+platform's orientation psi [rad] on the Crosshead, the height z [m] on the Delta 3-PRS (a
+helix is an arc with a :class:`Ramp`). The pose along the path is q(s) = (x(s), y(s),
+psi(s)); its first and second derivatives with respect to s feed the time law
+(time_law.py): q_dot = q'(s) s_dot and q_ddot = q''(s) s_dot^2 + q'(s) s_ddot.
 
 Where two segments meet, positions and psi must agree (checked, the error names the
 segment). Curvature may step there (a line meeting an arc, DESIGN §9). Where the tangent
 direction or the psi slope psi'(s) jumps, the path has a *corner*: a finite acceleration is
 only possible if the platform stops there, so the path reports those joins as stops.
+
+Error messages name the third coordinate by the :class:`Coordinate` a path is given
+(``third``; psi [rad] unless told otherwise).
 """
 from __future__ import annotations
 
@@ -19,21 +24,25 @@ from typing import Protocol
 
 import numpy as np
 
+from crosshead_model.mechanism import Coordinate
+
 from .errors import PathError
 
-#: Positions closer than this join [m]; psi values closer than this agree [rad].
+#: Positions closer than this join [m]; psi values closer than this agree [rad or m].
 JOIN_TOLERANCE = 1e-6
 #: A tangent turning more than this at a join is a corner [rad].
 CORNER_ANGLE = 1e-6
-#: A psi slope jumping more than this at a join is a corner [rad/m].
+#: A psi slope jumping more than this at a join is a corner [rad/m or m/m].
 PSI_SLOPE_JUMP = 1e-6
 #: Shortest segment [m].
 MIN_LENGTH = 1e-6
+#: The third coordinate when a path is not told otherwise (the Crosshead's).
+PSI = Coordinate("psi", "rad")
 
 
-# -- orientation profiles -------------------------------------------------------------------
+# -- profiles of the third coordinate ----------------------------------------------------------
 class PsiProfile(Protocol):
-    """psi along one segment as a function of the segment's arc length."""
+    """The third task coordinate along one segment as a function of the segment's arc length."""
 
     def evaluate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """psi, dpsi/ds, d2psi/ds2 at local arc lengths s (N,) [m] -> three (N,) arrays."""
@@ -41,7 +50,7 @@ class PsiProfile(Protocol):
 
 @dataclass(frozen=True)
 class PsiBlend:
-    """psi moves from ``start`` to ``end`` [rad] along a quintic smoothstep.
+    """psi moves from ``start`` to ``end`` [rad or m] along a quintic smoothstep.
 
     The slope and curvature of the smoothstep vanish at both ends, so psi'(s) is
     continuous (zero) where this segment meets another: no angular-rate step at the join.
@@ -81,6 +90,26 @@ class PsiSine:
 
 
 @dataclass(frozen=True)
+class Ramp:
+    """psi rises linearly from ``start`` to ``end`` [rad or m] over ``length`` [m].
+
+    The slope (end - start) / length is constant, so it steps where the segment meets one
+    of another slope: the path reports such a join as a corner (a stop). Two ramps of the
+    same slope join smoothly (the turns of a helix).
+    """
+
+    start: float
+    end: float
+    length: float
+
+    def evaluate(self, s):
+        s = np.asarray(s, dtype=float)
+        slope = (self.end - self.start) / self.length
+        u = np.clip(s / self.length, 0.0, 1.0)
+        return self.start + (self.end - self.start) * u, np.full(s.shape, slope), np.zeros(s.shape)
+
+
+@dataclass(frozen=True)
 class Sine:
     """A psi sine to be placed on a path by :class:`PathBuilder` (its offset follows).
 
@@ -94,13 +123,21 @@ class Sine:
     mean: float = 0.0
 
 
-PsiSpec = None | float | Sine
+@dataclass(frozen=True)
+class RampTo:
+    """A :class:`Ramp` to ``end`` [rad or m] to be placed on a path by :class:`PathBuilder`
+    (it starts at the current value and spans the new segment)."""
+
+    end: float
+
+
+PsiSpec = None | float | Sine | RampTo
 
 
 # -- segments --------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class LineSegment:
-    """A straight segment from ``start`` to ``end`` (2,) [m] with an orientation profile."""
+    """A straight segment from ``start`` to ``end`` (2,) [m] with a profile of the third coordinate."""
 
     start: np.ndarray
     end: np.ndarray
@@ -216,7 +253,7 @@ class Join:
 
     Attributes:
         index: index of the later segment. s: path arc length of the join [m].
-        turn: tangent direction change [rad]. psi_slope_jump: jump of psi'(s) [rad/m].
+        turn: tangent direction change [rad]. psi_slope_jump: jump of psi'(s) [rad/m or m/m].
         curvature_step: signed curvature after minus before [1/m].
         corner: the platform must stop here (turn or psi slope jump).
     """
@@ -233,18 +270,20 @@ class Path:
     """A chain of joined segments from a start pose, parameterised by arc length.
 
     Args:
-        start: start pose (3,) [m, m, rad].
+        start: start pose (3,) [m, m, and the third coordinate's unit].
         segments: the segments in order; each must start where the previous ends, with
             the same psi (the first where ``start`` is).
+        third: name and unit of the third coordinate, for messages.
 
     Raises:
         PathError: a segment does not join its predecessor; ``segment`` is its index.
     """
 
-    def __init__(self, start, segments: Sequence[Segment] = ()):
+    def __init__(self, start, segments: Sequence[Segment] = (), *, third: Coordinate = PSI):
+        self.third = third
         q0 = np.asarray(start, dtype=float)
         if q0.shape != (3,) or not np.all(np.isfinite(q0)):
-            raise PathError(f"start pose must be 3 finite numbers (x, y, psi), got {start!r}")
+            raise PathError(f"start pose must be 3 finite numbers (x, y, {third.name}), got {start!r}")
         self.start = q0
         self.segments = tuple(segments)
         lengths = np.array([seg.length for seg in self.segments], dtype=float)
@@ -282,8 +321,9 @@ class Path:
                                 f"{where} at ({prev_q[0]:.6f}, {prev_q[1]:.6f}) m: gap {gap:.3g} m",
                                 segment=i)
             if abs(q[0, 2] - prev_q[2]) > JOIN_TOLERANCE:
-                raise PathError(f"segment {i} ({seg.kind}) starts with psi {q[0, 2]:.6f} rad but {where} "
-                                f"with psi {prev_q[2]:.6f} rad", segment=i)
+                name, unit = self.third.name, self.third.unit
+                raise PathError(f"segment {i} ({seg.kind}) starts with {name} {q[0, 2]:.6f} {unit} but {where} "
+                                f"with {name} {prev_q[2]:.6f} {unit}", segment=i)
             kappa = seg.curvature(np.zeros(1))[0]
             if prev_dq is not None:
                 turn = _angle_between(prev_dq[:2], dq[0, :2])
@@ -361,20 +401,22 @@ class Path:
 class PathBuilder:
     """Builds a joined path segment by segment from a start pose.
 
-    Each method appends a segment starting where the path is. ``psi`` is the orientation
-    along the new segment: None keeps the current psi, a number [rad] is the end psi
-    reached along a smoothstep, a :class:`Sine` is a sine in the arc length since the last
-    :meth:`mark`.
+    Each method appends a segment starting where the path is. ``psi`` is the third task
+    coordinate along the new segment: None keeps its current value, a number is the end
+    value reached along a smoothstep, a :class:`Sine` is a sine in the arc length since the
+    last :meth:`mark`, a :class:`RampTo` rises linearly to its end value. ``third`` names the
+    coordinate in messages.
 
     Raises:
         PathError: a segment is degenerate or its psi profile does not start at the
             current psi; ``segment`` is the index it would have had.
     """
 
-    def __init__(self, start):
+    def __init__(self, start, *, third: Coordinate = PSI):
+        self.third = third
         q = np.asarray(start, dtype=float)
         if q.shape != (3,) or not np.all(np.isfinite(q)):
-            raise PathError(f"start pose must be 3 finite numbers (x, y, psi), got {start!r}")
+            raise PathError(f"start pose must be 3 finite numbers (x, y, {third.name}), got {start!r}")
         self.start = q
         self.segments: list[Segment] = []
         self._pose = q.copy()
@@ -392,8 +434,15 @@ class PathBuilder:
 
     def _profile(self, psi: PsiSpec, length: float) -> PsiProfile:
         index = len(self.segments)
+        name, unit = self.third.name, self.third.unit
         if psi is None:
             return PsiBlend(float(self._pose[2]), float(self._pose[2]), length)
+        if isinstance(psi, RampTo):
+            end = float(psi.end)
+            if not np.isfinite(end):
+                raise PathError(f"segment {index}: the {name} ramp must end at a finite value, got {psi.end!r}",
+                                segment=index)
+            return Ramp(float(self._pose[2]), end, length)
         if isinstance(psi, Sine):
             if psi.wavelength <= 0 or not np.isfinite(psi.wavelength):
                 raise PathError(f"segment {index}: sine wavelength must be positive, got {psi.wavelength}",
@@ -402,12 +451,12 @@ class PathBuilder:
             prof = PsiSine(float(psi.amplitude), float(psi.wavelength), float(offset), float(psi.mean))
             first = float(prof.evaluate(np.zeros(1))[0][0])
             if abs(first - self._pose[2]) > JOIN_TOLERANCE:
-                raise PathError(f"segment {index}: the psi sine starts at {first:.6f} rad but the path is at "
-                                f"{self._pose[2]:.6f} rad", segment=index)
+                raise PathError(f"segment {index}: the {name} sine starts at {first:.6f} {unit} but the path is at "
+                                f"{self._pose[2]:.6f} {unit}", segment=index)
             return prof
         value = float(psi)
         if not np.isfinite(value):
-            raise PathError(f"segment {index}: psi must be finite, got {psi!r}", segment=index)
+            raise PathError(f"segment {index}: {name} must be finite, got {psi!r}", segment=index)
         return PsiBlend(float(self._pose[2]), value, length)
 
     def _append(self, seg: Segment) -> PathBuilder:
@@ -474,7 +523,7 @@ class PathBuilder:
         return self
 
     def build(self) -> Path:
-        return Path(self.start, self.segments)
+        return Path(self.start, self.segments, third=self.third)
 
 
 def circumcentre(p0, p1, p2) -> np.ndarray:

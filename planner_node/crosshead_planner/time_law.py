@@ -1,5 +1,9 @@
 """Jerk-limited time law s(t) along a path, within speed, acceleration and angular limits.
 
+s is the arc length of the path in the (x, y) plane; "psi" is the third task coordinate
+(segments.py), and omega_max, alpha_max limit its rate and acceleration (psi [rad/s,
+rad/s^2] on the Crosshead, z [m/s, m/s^2] on the Delta 3-PRS).
+
 The path splits at its stops (start, corners, end) into *sections* that run from rest to
 rest. Each section is timed in two stages:
 
@@ -29,6 +33,15 @@ available. The jerk limit applies along the path (the third derivative of s), as
 asks; the centripetal acceleration may step where the curvature steps, and psi_ddot where
 psi'' steps.
 
+Spatial paths (``spatial=True``, for a third coordinate that is a length, the Delta's z):
+v_max and a_max bind the motion in space, not only its (x, y) part. The path point moves
+at s_dot w with w = sqrt(1 + psi'^2), and its acceleration s_ddot (p', psi') +
+s_dot^2 (p'', psi'') has the normal part |(p'', psi'')| = sqrt(kappa^2 + psi''^2) =: K and a
+cross term s_ddot s_dot^2 psi' psi''. The speed limit becomes v_max / w and K takes the
+place of kappa; with C = s_dot^2 K and X = s_dot^2 |psi' psi''| taken at their largest
+within +-Delta, |a|^2 <= w^2 s_ddot^2 + 2 X |s_ddot| + C^2 gives the tangential bound
+(sqrt(X^2 + w^2 (a_max^2 - C^2)) - X) / w^2 (which is sqrt(a_max^2 - C^2) when psi' = 0).
+
 Time scaling: the profile of limits (v, a, j, omega, alpha) scaled by (g, g^2, g^3, g, g^2)
 is exactly the profile s(g t) (same shape, time stretched by 1/g). :meth:`BaseTimeLaw.timed`
 applies such a scale, which is how the planner slows a path until the torques fit.
@@ -52,7 +65,8 @@ class Limits:
     Attributes:
         v_max: path speed [m/s]. a_max: total acceleration of the platform point
             (tangential and centripetal together) [m/s^2]. j_max: jerk along the path
-            [m/s^3]. omega_max: |psi_dot| [rad/s]. alpha_max: |psi_ddot| [rad/s^2].
+            [m/s^3]. omega_max: |psi_dot|, the rate of the third task coordinate [rad/s or
+            m/s]. alpha_max: |psi_ddot| [rad/s^2 or m/s^2].
     """
 
     v_max: float
@@ -279,25 +293,37 @@ def _sliding(values: np.ndarray, half: int, op) -> np.ndarray:
 
 
 def _section(path: Path, s_start: float, s_end: float, limits: Limits,
-             settings: TimeLawSettings) -> SectionProfile:
+             settings: TimeLawSettings, spatial: bool = False) -> SectionProfile:
     edges, kappa, dpsi, ddpsi = _grid(path, s_start, s_end, settings.grid_spacing, settings.max_cells)
     ds = np.diff(edges)
     c_a, c_w = settings.centripetal_share, settings.angular_share
+    stretch = np.sqrt(1.0 + dpsi * dpsi)
+    if spatial:
+        # speed and normal acceleration of the point in space (module docstring)
+        speed, bend = limits.v_max / stretch, np.hypot(kappa, ddpsi)
+    else:
+        speed, bend = np.full(ds.size, limits.v_max), kappa
     with np.errstate(divide="ignore"):
         v_raw = np.minimum.reduce([
-            np.full(ds.size, limits.v_max),
-            np.sqrt(c_a * limits.a_max / kappa),
+            speed,
+            np.sqrt(c_a * limits.a_max / bend),
             limits.omega_max / dpsi,
             np.sqrt(c_w * limits.alpha_max / ddpsi),
         ])
     # centripetal and psi'' v^2 parts the speed limit allows (at most c a_max, c_psi alpha_max)
-    centripetal = np.minimum(v_raw ** 2 * kappa, c_a * limits.a_max)
+    centripetal = np.minimum(v_raw ** 2 * bend, c_a * limits.a_max)
     angular = np.minimum(v_raw ** 2 * ddpsi, c_w * limits.alpha_max)
     window = 2.0 * limits.a_max / limits.j_max
     # the filter mixes values up to v_max * window apart along the path: erode over that
     half = int(math.ceil(limits.v_max * window / ds.min())) + 1
     v_cell = _sliding(v_raw, half, np.minimum)
-    a_circle = np.sqrt(limits.a_max ** 2 - _sliding(centripetal, half, np.maximum) ** 2)
+    if spatial:
+        w_top = _sliding(stretch, half, np.maximum)
+        cross = _sliding(v_raw ** 2 * dpsi * ddpsi, half, np.maximum)
+        room = limits.a_max ** 2 - _sliding(centripetal, half, np.maximum) ** 2
+        a_circle = (np.sqrt(cross * cross + w_top * w_top * room) - cross) / (w_top * w_top)
+    else:
+        a_circle = np.sqrt(limits.a_max ** 2 - _sliding(centripetal, half, np.maximum) ** 2)
     with np.errstate(divide="ignore"):
         a_psi = (limits.alpha_max - _sliding(angular, half, np.maximum)) / _sliding(dpsi, half, np.maximum)
     a_cell = np.minimum(a_circle, a_psi)
@@ -330,16 +356,19 @@ def _passes(w_lim: np.ndarray, a_cell: np.ndarray, ds: np.ndarray) -> np.ndarray
     return np.array(w)
 
 
-def build_time_law(path: Path, limits: Limits, settings: TimeLawSettings | None = None) -> BaseTimeLaw:
+def build_time_law(path: Path, limits: Limits, settings: TimeLawSettings | None = None, *,
+                   spatial: bool = False) -> BaseTimeLaw:
     """Time every rest-to-rest section of a path at scale 1.
 
     Args:
         path: the path; its stops (start, corners, end) are where the law is at rest.
         limits: the limits of the time law.
         settings: grid and limit split (defaults if None).
+        spatial: the third coordinate is a length (a height z): v_max and a_max bind the
+            motion in space (module docstring); False for an angle (the Crosshead's psi).
     """
     settings = settings or TimeLawSettings()
     stops = path.stops
-    sections = tuple(_section(path, float(a), float(b), limits, settings)
+    sections = tuple(_section(path, float(a), float(b), limits, settings, spatial)
                      for a, b in zip(stops[:-1], stops[1:]) if b - a > 0.0)
     return BaseTimeLaw(sections, limits, path.length)

@@ -168,7 +168,7 @@ def test_unreachable_path_refused_naming_segment_and_point(model):
     assert err.point[0] == pytest.approx(0.05) and err.point[1] == pytest.approx(err.s)
     # the point before the refused one was fine: the refusal is the first bad sample
     check_reachable(PathBuilder((0, 0, 0)).line_to(0.05, 0.0).line_to(0.05, err.s - 0.003).build(),
-                    model.geometry, no_margins.margins)
+                    model, no_margins.margins)
     # with the default margins the same path is refused earlier, where the leg nears stretched
     with pytest.raises(PlanningError, match=r"segment 1 .* leg \d is near stretched or folded") as near:
         plan_path(path, LIMITS, model)
@@ -186,7 +186,7 @@ def test_near_singular_path_refused_by_margins(model):
         plan_path(stretch, LIMITS, model)
     assert info.value.segment == 0
     # with looser margins the same path is accepted up to where the legs still reach
-    report = check_reachable(PathBuilder((0, 0, 0)).line_to(0.1, 0.1).build(), model.geometry, MarginSettings())
+    report = check_reachable(PathBuilder((0, 0, 0)).line_to(0.1, 0.1).build(), model, MarginSettings())
     assert report.leg_margin > 0.2 and report.inverse_condition > 0.15
 
 

@@ -31,7 +31,7 @@ from crosshead_ros.conversions import MAX_POSITION, QUATERNION_TOLERANCE
 from crosshead_ros.errors import InputError as MessageError
 
 MODEL = load_robot()
-SPECS = {s.name: s for s in parameter_specs(MODEL.geometry)}
+SPECS = {s.name: s for s in parameter_specs(MODEL)}
 DEFAULTS = {name: s.default for name, s in SPECS.items()}
 SQUARE = get_scenario("square")
 PROPERTY = settings(max_examples=150, deadline=None)

@@ -281,16 +281,16 @@ def test_plans_after_a_geometry_update_use_it(context):
         probe = Probe(context)
         executor.add_node(probe.node)
         assert spin_until(executor, lambda: probe.trajectories, timeout_sec=10.0)
-        old_geometry = planner.model.geometry
+        old_model = planner.model
         assert planner.set_parameters([Parameter("geometry.outer_length", value=[0.28, 0.3, 0.3, 0.3])])[0].successful
         probe.request([(0.06, -0.05, 0.0)])
         assert spin_until(executor, lambda: len(probe.trajectories) == 2, timeout_sec=10.0), planner.last_refusal
         result = planner.result
         margins = MarginSettings()
-        assert result.margins == check_reachable(result.path, planner.model.geometry, margins)
-        assert result.margins != check_reachable(result.path, old_geometry, margins)
+        assert result.margins == check_reachable(result.path, planner.model, margins)
+        assert result.margins != check_reachable(result.path, old_model, margins)
         # a shorter first arm cannot reach as far: a request the old geometry allowed is refused
-        assert check_reachable(_line_path(result.path.end, (0.15, 0.15)), old_geometry, margins)
+        assert check_reachable(_line_path(result.path.end, (0.15, 0.15)), old_model, margins)
         probe.request([(0.15, 0.15, 0.0)])
         assert spin_until(executor, lambda: planner.counters["requests_refused"] == 1, timeout_sec=10.0)
         assert "leg 1" in planner.last_refusal
