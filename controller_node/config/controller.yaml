@@ -28,8 +28,10 @@
     workspace_lower: [-0.12, -0.12, -0.6]
     # soft workspace limits, upper [x m, y m, psi rad]
     workspace_upper: [0.12, 0.12, 0.6]
-    # robot YAML the controller believes in; empty = the default robot
+    # robot YAML the controller believes in (it names its mechanism); empty = the default robot of mechanism
     robot_file: ''
+    # the robot's mechanism (crosshead, delta_3prs); empty = the robot file's, or the Crosshead
+    mechanism: ''
     # also publish effort_controller/commands (Float64MultiArray; free-run with ros2_control)
     publish_effort_commands: false
     # wall time without joint_states after which the node says so and sends zero torque on effort_controller/commands [s]

@@ -72,6 +72,10 @@ class CrossheadMechanism(Mechanism):
         from .plant import load_plant
         return load_plant(path, **overrides)
 
+    def plant_from_dict(self, data: Mapping[str, Any], *, base_dir: Path | None = None):
+        from .plant import plant_from_dict
+        return plant_from_dict(data, base_dir=base_dir)
+
     def generate_plant(self, nominal: Any = None, *, seed: int = 0, **deviations: Any):
         from .plant import generate_plant
         return generate_plant(nominal, seed=seed, **deviations)

@@ -222,6 +222,10 @@ class Mechanism(ABC):
         """A plant file of this mechanism (``None``: its default plant)."""
 
     @abstractmethod
+    def plant_from_dict(self, data: Mapping[str, Any], *, base_dir: Path | None = None) -> Any:
+        """The plant of a plant YAML mapping (``nominal`` relative to ``base_dir``)."""
+
+    @abstractmethod
     def generate_plant(self, nominal: Any = None, *, seed: int = 0, **deviations: Any) -> Any:
         """A plant drawn from ``nominal`` with seeded deviations that respect the datum."""
 
@@ -469,3 +473,43 @@ def load_robot_file(path: str | Path | None = None, *, mechanism: str | None = N
         return robot_from_dict(data)
     except GeometryError as exc:
         raise GeometryError(f"{path}: {exc}") from None
+
+
+def _file_mechanism(data: Mapping[str, Any], base_dir: Path | None) -> str | None:
+    """The mechanism a plant mapping names: its ``mechanism`` key, or its nominal robot file's."""
+    from .geometry import read_yaml_mapping
+    if "mechanism" in data:
+        return str(data["mechanism"])
+    nominal = data.get("nominal", "default")
+    if nominal in (None, "default"):
+        return None
+    path = Path(nominal)
+    if not path.is_absolute() and base_dir is not None:
+        path = base_dir / path
+    return str(read_yaml_mapping(path, "robot file").get("mechanism", DEFAULT_MECHANISM))
+
+
+def plant_mechanism(path: str | Path | None = None, mechanism: str | None = None) -> Mechanism:
+    """The mechanism of a plant file (its ``mechanism`` key or its nominal robot's), or of
+    ``mechanism`` for the default plant; a file of another mechanism than a given one is
+    refused (GeometryError)."""
+    from .geometry import read_yaml_mapping
+    if path is None:
+        return get_mechanism(mechanism or DEFAULT_MECHANISM)
+    path = Path(path)
+    named = _file_mechanism(read_yaml_mapping(path, "plant file"), path.parent) or mechanism or DEFAULT_MECHANISM
+    if mechanism is not None and named != mechanism:
+        raise GeometryError(f"{path}: the plant file describes mechanism {named!r}, not {mechanism!r}")
+    return get_mechanism(named)
+
+
+def load_plant_file(path: str | Path | None = None, *, mechanism: str | None = None, **overrides: Any) -> Any:
+    """Load a plant YAML of any mechanism (see :func:`plant_mechanism`); ``None`` loads the
+    default plant of ``mechanism``; ``overrides`` replace keys of the file."""
+    from .geometry import read_yaml_mapping
+    mech = plant_mechanism(path, mechanism)
+    if path is None:
+        return mech.load_plant(None, **overrides)
+    path = Path(path)
+    data = {k: v for k, v in read_yaml_mapping(path, "plant file").items() if k != "mechanism"}
+    return mech.plant_from_dict({**data, **overrides}, base_dir=path.parent)

@@ -8,8 +8,8 @@ ros2_control           here
 =====================  ======================================================================
 ``on_init``/``on_configure``  ``configure(settings)``: read and check settings, open devices
 ``on_activate``        ``activate()``: start delivering torque (the drives are enabled)
-``read(time, period)`` ``read(t, dt) -> (positions, velocities, efforts)``, each (4,)
-``write(time, period)`` ``write(t, dt, torques) -> saturated mask``: torques (4,) act over
+``read(time, period)`` ``read(t, dt) -> (positions, velocities, efforts)``, one per drive
+``write(time, period)`` ``write(t, dt, torques) -> saturated mask``: efforts act over
                        [t, t + dt)
 ``on_deactivate``      ``deactivate()``: stop delivering torque
 =====================  ======================================================================
@@ -18,9 +18,11 @@ Per control period the node calls ``write(t_k, Ts, u_k)`` then ``read(t_k + Ts, 
 publishes the reading stamped t_{k+1}. Times are sim times [s] chosen by the node (its own
 step counter), never the wall clock.
 
-The ``simulated`` backend (default) wraps :class:`~crosshead_model.plant_simulator.PlantSimulator`:
-``write`` integrates the plant over one period with the torques held (zero-order hold),
-``read`` returns the encoders, rates and applied torques of the current state.
+The ``simulated`` backend (default) wraps the plant simulator of the plant's mechanism
+(``Mechanism.create_plant_simulator``; the Crosshead's is
+:class:`~crosshead_model.plant_simulator.PlantSimulator`): ``write`` integrates the plant
+over one period with the torques held (zero-order hold), ``read`` returns the encoders,
+rates and applied torques of the current state.
 
 Plugging in a real drive bridge
 -------------------------------
@@ -53,7 +55,7 @@ Plugging in a real drive bridge
    ``effort_controller/commands`` to its topics.
 
 Optional capabilities (a real backend may leave the defaults): ``ground_truth`` (the true
-pose, only a simulation knows it; ``None`` otherwise), ``leg_points`` (for markers),
+pose, only a simulation knows it; ``None`` otherwise), ``markers`` (polylines of the robot),
 ``reset`` (put the robot back at a pose), ``check_pose`` (is a pose admissible).
 """
 from __future__ import annotations
@@ -62,15 +64,15 @@ import abc
 import importlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from crosshead_model.errors import CrossheadError, GeometryError, UnreachablePoseError
 from crosshead_model.geometry import DRIVE_NAMES
-from crosshead_model.kinematics import inverse_kinematics
-from crosshead_model.plant import VELOCITY_SOURCES, load_plant
-
-from crosshead_model.plant_simulator import PlantError, PlantSimulator
+from crosshead_model.mechanism import load_plant_file, mechanism_of
+from crosshead_model.plant import VELOCITY_SOURCES
+from crosshead_model.plant_simulator import PlantError
 
 
 class BackendError(CrossheadError, RuntimeError):
@@ -94,20 +96,23 @@ class BackendSettings:
         substeps: integrator substeps per period, None for automatic (simulation only).
         plant_file: plant YAML path, "" for the default plant (simulation only).
         seed: overrides the plant file's seed when >= 0 (simulation only).
-        initial_pose: (3,) [m, m, rad] where the robot starts (simulation only).
+        initial_pose: the task pose where the robot starts (simulation only); None: the
+            mechanism's home pose.
         options: backend-specific settings by name (see ``DriveBackend.OPTIONS``).
+        mechanism: the robot's mechanism; "" = the plant file's (or the Crosshead).
     """
 
     period: float = 0.002
     substeps: int | None = None
     plant_file: str = ""
     seed: int = -1
-    initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    initial_pose: tuple[float, ...] | None = None
     options: Mapping[str, str] = field(default_factory=dict)
+    mechanism: str = ""
 
 
 class DriveBackend(abc.ABC):
-    """The four drives as the node sees them (see the module docstring for the life cycle).
+    """The drives as the node sees them (see the module docstring for the life cycle).
 
     Class attributes:
         OPTIONS: backend-specific settings, name -> (default string, description); the node
@@ -127,11 +132,11 @@ class DriveBackend(abc.ABC):
 
     @abc.abstractmethod
     def read(self, t: float, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The sample at time t [s]: encoder positions [rad], velocities [rad/s], efforts [N m], (4,) each."""
+        """The sample at time t [s]: encoder positions, velocities, efforts, one per drive (SI units)."""
 
     @abc.abstractmethod
     def write(self, t: float, dt: float, torques: np.ndarray) -> np.ndarray:
-        """Apply torques (4,) [N m] over [t, t + dt); return the (4,) bool mask of drives saturated.
+        """Apply efforts (one per drive) over [t, t + dt); return the bool mask of drives saturated.
 
         Raises:
             BackendError: the drives cannot follow (a simulated plant left its workspace, a
@@ -145,7 +150,7 @@ class DriveBackend(abc.ABC):
     @property
     @abc.abstractmethod
     def torque_limit(self) -> np.ndarray:
-        """Per-drive torque limit (4,) [N m]."""
+        """Per-drive effort limit [N m or N]."""
 
     # -- optional capabilities -------------------------------------------------------------
     def close(self) -> None:
@@ -158,11 +163,11 @@ class DriveBackend(abc.ABC):
         return {}
 
     def ground_truth(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """True platform pose and velocity (3,) each, if the backend knows them (simulation)."""
+        """True task pose and velocity, if the backend knows them (simulation)."""
         return None
 
-    def leg_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """Drive pivots, elbows and platform points, (4, 2) each [m], for markers; None if unknown."""
+    def markers(self) -> list[np.ndarray] | None:
+        """Polylines that draw the robot as it is, each (k, 3) [m] (``Mechanism.markers``); None if unknown."""
         return None
 
     def check_pose(self, pose) -> str | None:
@@ -170,22 +175,24 @@ class DriveBackend(abc.ABC):
         return None
 
     def reset(self, pose, t: float) -> None:
-        """Put the robot at rest at pose (3,) with sim time t [s]."""
+        """Put the robot at rest at a task pose with sim time t [s]."""
         raise BackendError(f"backend {type(self).__name__} cannot reset the robot")
 
 
 class SimulatedBackend(DriveBackend):
-    """The default backend: the simulated plant (``PlantSimulator``) of a plant file."""
+    """The default backend: the simulated plant of a plant file, of its mechanism's simulator.
+
+    A mechanism that falls under zero effort (``holds_with_brakes``: the Delta's vertical
+    sliders) has its brakes engaged while the drives are disabled: the robot holds its pose.
+    """
 
     OPTIONS = {"velocity_source": ("", "drive rates the drives report: 'true', or 'differenced' from "
                                        "successive encoder readings; '' = the plant file's")}
 
     def __init__(self) -> None:
-        self.simulator: PlantSimulator | None = None
+        self.simulator: Any = None
+        self.mechanism: Any = None
         self._active = False
-        self._positions = np.zeros(4)
-        self._velocities = np.zeros(4)
-        self._efforts = np.zeros(4)
 
     def configure(self, settings: BackendSettings) -> None:
         overrides = {"seed": int(settings.seed)} if settings.seed >= 0 else {}
@@ -197,32 +204,43 @@ class SimulatedBackend(DriveBackend):
                                    "backend_options.velocity_source")
             overrides["velocity_source"] = source
         try:
-            plant = load_plant(settings.plant_file or None, **overrides)
+            plant = load_plant_file(settings.plant_file or None, mechanism=settings.mechanism or None, **overrides)
         except GeometryError as exc:
             raise BackendError(f"plant_file {settings.plant_file or '(default plant)'}: {exc}",
                                "plant_file") from None
-        pose = np.asarray(settings.initial_pose, dtype=float)
+        self.mechanism = mech = mechanism_of(plant.model)
+        self.joint_names = mech.drive_names
+        n = mech.num_drives
+        self._positions, self._velocities, self._efforts = np.zeros(n), np.zeros(n), np.zeros(n)
+        pose = (mech.home_pose(plant.model) if settings.initial_pose is None
+                else np.asarray(settings.initial_pose, dtype=float))
         reason = self._pose_problem(plant, pose)
         if reason:
             raise BackendError(f"initial_pose {pose.tolist()}: {reason}", "initial_pose")
         try:
-            self.simulator = PlantSimulator(plant, period=settings.period, substeps=settings.substeps,
-                                            initial_pose=pose)
+            self.simulator = mech.create_plant_simulator(plant, period=settings.period, substeps=settings.substeps,
+                                                         initial_pose=pose)
         except ValueError as exc:
             raise BackendError(str(exc), "substeps" if "substeps" in str(exc) else "period") from None
+        self._set_brakes(True)
         self._refresh()
 
-    @staticmethod
-    def _pose_problem(plant, pose: np.ndarray) -> str | None:
-        if pose.shape != (3,) or not np.all(np.isfinite(pose)):
-            return f"must be 3 finite numbers [x m, y m, psi rad], got {pose.tolist()}"
+    def _pose_problem(self, plant, pose: np.ndarray) -> str | None:
+        mech = self.mechanism
+        if pose.shape != (mech.num_task,) or not np.all(np.isfinite(pose)):
+            coords = ", ".join(f"{c.name} {c.unit}" for c in mech.task)
+            return f"must be {mech.num_task} finite numbers [{coords}], got {pose.tolist()}"
         try:
-            inverse_kinematics(plant.model.geometry, pose)
+            mech.inverse_kinematics(plant.model, pose)
         except UnreachablePoseError as exc:
             return f"unreachable: {exc.reason}"
         return None
 
-    def _sim(self) -> PlantSimulator:
+    def _set_brakes(self, engaged: bool) -> None:
+        if self.mechanism.holds_with_brakes:
+            self.simulator.set_brakes(engaged)
+
+    def _sim(self) -> Any:
         if self.simulator is None:
             raise BackendError("the simulated backend is not configured")
         return self.simulator
@@ -230,9 +248,12 @@ class SimulatedBackend(DriveBackend):
     def activate(self) -> None:
         self._sim()
         self._active = True
+        self._set_brakes(False)
 
     def deactivate(self) -> None:
         self._active = False
+        if self.simulator is not None:
+            self._set_brakes(True)
 
     @property
     def torque_limit(self) -> np.ndarray:
@@ -240,7 +261,7 @@ class SimulatedBackend(DriveBackend):
 
     @property
     def plant(self):
-        """The simulated plant (PlantSpec)."""
+        """The simulated plant (its mechanism's plant spec)."""
         return self._sim().plant
 
     def _refresh(self) -> None:
@@ -253,7 +274,7 @@ class SimulatedBackend(DriveBackend):
     def write(self, t: float, dt: float, torques: np.ndarray) -> np.ndarray:
         sim = self._sim()
         if not self._active:
-            torques = np.zeros(4)     # a disabled drive delivers nothing
+            torques = np.zeros(len(self._positions))     # a disabled drive delivers nothing
         if abs(dt - sim.period) > 1e-12:
             raise BackendError(f"the simulated plant steps by its period {sim.period} s, asked for {dt} s")
         step = sim.plant.torque_resolution
@@ -270,8 +291,9 @@ class SimulatedBackend(DriveBackend):
         sim = self._sim()
         return sim.pose, sim.velocity
 
-    def leg_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self._sim().leg_points()
+    def markers(self) -> list[np.ndarray]:
+        sim = self._sim()
+        return self.mechanism.markers(sim.plant.model, sim.pose)
 
     def check_pose(self, pose) -> str | None:
         return self._pose_problem(self._sim().plant, np.asarray(pose, dtype=float))
@@ -280,7 +302,7 @@ class SimulatedBackend(DriveBackend):
         reason = self.check_pose(pose)
         if reason:
             raise BackendError(f"reset pose {list(pose)}: {reason}", "initial_pose")
-        self._sim().reset(pose, (0.0, 0.0, 0.0), time=t)
+        self._sim().reset(pose, np.zeros(self.mechanism.num_task), time=t)
         self._refresh()
 
 

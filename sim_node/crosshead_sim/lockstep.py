@@ -184,13 +184,18 @@ class Watchdog:
 
     Attributes:
         timeout_ns: a command older than this (sim time since it arrived) is not applied.
+        drives: how many drives the commands hold.
     """
 
     timeout_ns: int
+    drives: int = 4
     trips: int = 0
-    _torques: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    _torques: np.ndarray = field(init=False)
     _received_ns: int | None = None
     _tripped: bool = False
+
+    def __post_init__(self) -> None:
+        self._torques = np.zeros(self.drives)
 
     def hold(self, torques: np.ndarray, now_ns: int) -> None:
         """A valid command arrived at sim time now_ns."""

@@ -6,6 +6,7 @@ start-up and at run time), so the rules live in one place and are testable witho
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -41,11 +42,14 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "time [s]; 0 = wait for a controller forever", 0.0, 86400.0),
     ParameterSpec("watchdog_timeout", 0.05, "free_run: a command older than this sim time gives zero "
                   "torque [s]", 1e-4, 3600.0),
-    ParameterSpec("plant_file", "", "plant YAML (true robot and sensors); empty = the default plant",
-                  read_only=True),
+    ParameterSpec("plant_file", "", "plant YAML (true robot and sensors; it names its mechanism); empty = the "
+                  "default plant of mechanism", read_only=True),
+    ParameterSpec("mechanism", "", "the robot's mechanism (crosshead, delta_3prs); empty = the plant file's, or "
+                  "the Crosshead", read_only=True),
     ParameterSpec("seed", -1, "overrides the plant file's seed when >= 0", -1, 2**31 - 1, True),
     ParameterSpec("initial_pose", [0.0, 0.0, 0.0], "start pose [x m, y m, psi rad]; also the pose the "
-                  "reset service returns to (a change applies at the next reset)"),
+                  "reset service returns to (a change applies at the next reset); on another mechanism "
+                  "its task coordinates, by default its home pose"),
     ParameterSpec("backend", "simulated", "drive backend by registry name (see crosshead_sim.backend)",
                   read_only=True),
     ParameterSpec("duration", 0.0, "stop after this sim time and exit 0 [s]; 0 = run until stopped",
@@ -67,6 +71,18 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
 SPECS: dict[str, ParameterSpec] = {spec.name: spec for spec in PARAMETERS}
 
 
+def parameters(mechanism=None) -> tuple[ParameterSpec, ...]:
+    """The table for a robot of ``mechanism`` (None: the Crosshead's ``PARAMETERS``): the
+    initial pose defaults to its home pose, in its task coordinates."""
+    if mechanism is None:
+        return PARAMETERS
+    coords = ", ".join(f"{c.name} {c.unit}" for c in mechanism.task)
+    home = [float(v) for v in mechanism.home_pose(mechanism.default_robot())]
+    pose = dataclasses.replace(SPECS["initial_pose"], default=home, description=(
+        f"start pose [{coords}]; also the pose the reset service returns to (a change applies at the next reset)"))
+    return tuple(pose if spec.name == "initial_pose" else spec for spec in PARAMETERS)
+
+
 def defaults() -> dict[str, Any]:
     """Parameter name -> default value (lists copied)."""
     return {s.name: (list(s.default) if isinstance(s.default, list) else s.default) for s in PARAMETERS}
@@ -76,8 +92,8 @@ def _finite(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def validate(values: Mapping[str, Any]) -> None:
-    """Check a complete set of parameter values.
+def validate(values: Mapping[str, Any], mechanism=None) -> None:
+    """Check a complete set of parameter values (for a robot of ``mechanism``; None: the Crosshead).
 
     Ranges are checked here too (not only by the ROS descriptors), so that plain-Python
     users get the same rules.
@@ -101,8 +117,11 @@ def validate(values: Mapping[str, Any]) -> None:
     if abs(period_ns * 1e-9 - values["period"]) > 1e-15 + 1e-12 * values["period"]:
         raise SettingsError("period", f"expected a whole number of nanoseconds, got {values['period']!r}")
     pose = list(values["initial_pose"])
-    if len(pose) != 3 or not all(_finite(v) for v in pose):
-        raise SettingsError("initial_pose", f"expected 3 finite numbers [x m, y m, psi rad], got {pose}")
+    size, coords = 3, "x m, y m, psi rad"
+    if mechanism is not None:
+        size, coords = mechanism.num_task, ", ".join(f"{c.name} {c.unit}" for c in mechanism.task)
+    if len(pose) != size or not all(_finite(v) for v in pose):
+        raise SettingsError("initial_pose", f"expected {size} finite numbers [{coords}], got {pose}")
     if values["stop_timeout"] < values["command_timeout"]:
         raise SettingsError("stop_timeout", f"must be >= command_timeout ({values['command_timeout']} s), "
                             f"got {values['stop_timeout']} s")

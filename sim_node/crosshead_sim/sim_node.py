@@ -60,6 +60,8 @@ from std_msgs.msg import Float64MultiArray, Header
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
+from crosshead_model.errors import CrossheadError
+from crosshead_model.mechanism import plant_mechanism
 from crosshead_ros import diagnostics as diag
 from crosshead_ros import qos
 from crosshead_ros.conversions import format_stamp, set_stamp, stamp_to_ns
@@ -130,7 +132,7 @@ class SimNode(NamedRefusals, LifecycleNode):
         self.fault_message = ""
         self.backend = None
         self._backend_cls, self._backend_options = self._backend_parameters()
-        self.parser = CommandParser()
+        self.parser = CommandParser(self.mechanism.drive_names)
         self._configure_error: StartupError | None = None
         self._fault_pending = False
 
@@ -144,8 +146,8 @@ class SimNode(NamedRefusals, LifecycleNode):
         self.command_latency = CommandLatency()
         self.gate = LockstepGate(self.values["command_timeout"], self.values["stop_timeout"],
                                  self.values["start_timeout"])
-        self.watchdog = Watchdog(int(round(self.values["watchdog_timeout"] * 1e9)))
-        self._messages = StateMessages(self.parser.names)
+        self.watchdog = Watchdog(int(round(self.values["watchdog_timeout"] * 1e9)), drives=self.mechanism.num_drives)
+        self._messages = StateMessages(self.parser.names, self.mechanism)
         self._markers = RobotMarkers()
         self._next_marker_ns = 0
         self._next_clock_ns = 0
@@ -202,7 +204,7 @@ class SimNode(NamedRefusals, LifecycleNode):
             self.get_logger().error(f"cannot configure the drives: {exc}")
             return TransitionCallbackReturn.FAILURE
         self.parser = CommandParser(self.backend.joint_names)
-        self._messages = StateMessages(self.backend.joint_names)
+        self._messages = StateMessages(self.backend.joint_names, self.mechanism)
         if self.step > 0:
             # configured again (after a fault): the plant starts over at rest at the initial
             # pose, and sim time goes on from the next step (it never goes back)
@@ -337,10 +339,15 @@ class SimNode(NamedRefusals, LifecycleNode):
 
     # -- set-up ------------------------------------------------------------------------------
     def _declare_parameters(self) -> dict[str, Any]:
-        values = declare(self, cfg.PARAMETERS)
+        robot = declare(self, [cfg.SPECS["plant_file"], cfg.SPECS["mechanism"]])
+        try:
+            self.mechanism = plant_mechanism(robot["plant_file"] or None, robot["mechanism"] or None)
+        except CrossheadError as exc:
+            raise StartupError("plant_file", str(exc)) from None
+        values = {**robot, **declare(self, [s for s in cfg.parameters(self.mechanism) if s.name not in robot])}
         values["initial_pose"] = [float(v) for v in values["initial_pose"]]
         try:
-            cfg.validate(values)
+            cfg.validate(values, self.mechanism)
         except cfg.SettingsError as exc:
             raise StartupError(exc.field, exc.message) from None
         return values
@@ -377,7 +384,7 @@ class SimNode(NamedRefusals, LifecycleNode):
             backend.configure(BackendSettings(period=self.period, substeps=substeps,
                                               plant_file=self.values["plant_file"], seed=self.values["seed"],
                                               initial_pose=tuple(self.values["initial_pose"]),
-                                              options=self._backend_options))
+                                              options=self._backend_options, mechanism=self.mechanism.name))
         except BackendError as exc:
             raise StartupError(exc.field or "backend", str(exc)) from None
         return backend
@@ -396,7 +403,7 @@ class SimNode(NamedRefusals, LifecycleNode):
                 candidate[p.name] = p.value
         try:
             candidate["initial_pose"] = [float(v) for v in candidate["initial_pose"]]
-            cfg.validate(candidate)
+            cfg.validate(candidate, self.mechanism)
         except (cfg.SettingsError, TypeError, ValueError) as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         if candidate["initial_pose"] != self.values["initial_pose"] and self.backend is not None:
@@ -460,9 +467,9 @@ class SimNode(NamedRefusals, LifecycleNode):
         self._next_marker_ns = max(self._next_marker_ns + step_ns, t_ns + 1)
         if self.pub_markers.get_subscription_count() == 0:
             return      # a MarkerArray costs about 0.5 ms to fill and publish: only for a listener
-        points = self.backend.leg_points()
-        if points is not None:
-            self._markers.fill(t_ns, *points)
+        lines = self.backend.markers()
+        if lines is not None:
+            self._markers.fill(t_ns, lines)
             self.pub_markers.publish(self._markers.array)
 
     def _advance(self, torques: np.ndarray, *, publish: bool = True) -> bool:
@@ -620,7 +627,8 @@ class SimNode(NamedRefusals, LifecycleNode):
         for _ in range(owed):
             # inactive: the drives are disabled (the backend delivers no torque) and the
             # readings go on
-            torques = self.watchdog.torques(self._stamp()) if self.state == RUNNING else np.zeros(4)
+            torques = (self.watchdog.torques(self._stamp()) if self.state == RUNNING
+                       else np.zeros(len(self.parser.names)))
             if not self._advance(torques):
                 return
         if self.watchdog.trips != trips:

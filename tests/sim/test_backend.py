@@ -225,7 +225,7 @@ def test_a_backend_registered_by_import_path_is_made_by_name(monkeypatch):
     b.configure(BackendSettings(options={"gain": "2"}))
     b.write(0.0, PERIOD, np.ones(4))
     np.testing.assert_array_equal(b.read(PERIOD, PERIOD)[2], 2 * np.ones(4))
-    assert b.ground_truth() is None and b.leg_points() is None
+    assert b.ground_truth() is None and b.markers() is None
     with pytest.raises(BackendError, match="cannot reset"):
         b.reset((0, 0, 0), 0.0)
     assert "loopback" in backend_mod.backend_names()

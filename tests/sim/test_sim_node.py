@@ -291,11 +291,17 @@ def test_markers_at_30_hz_of_sim_time(ctx):
     # before the probe subscribed)
     assert stamps == [t * 1_000_000 for t in (34, 68, 100, 134, 168, 200, 234)]
     last = probe.markers[-1]
-    assert [m.id for m in last.markers] == [0, 1, 2, 3, 4]
+    # four legs (pivot, elbow, platform point), the platform cross (two lines), the joints
+    assert [m.id for m in last.markers] == [0, 1, 2, 3, 4, 5, 6]
     assert all(m.header.frame_id == "world" for m in last.markers)
-    inner = last.markers[2].points
-    lengths = [math.hypot(inner[2 * i + 1].x - inner[2 * i].x, inner[2 * i + 1].y - inner[2 * i].y) for i in range(4)]
-    np.testing.assert_allclose(lengths, sim.backend.plant.model.geometry.inner_length, atol=1e-12)
+    geometry = sim.backend.plant.model.geometry
+    for i, leg in enumerate(last.markers[:4]):
+        pivot, elbow, platform = leg.points
+        assert (pivot.x, pivot.y) == (geometry.base_x[i], geometry.base_y[i])
+        assert math.hypot(elbow.x - pivot.x, elbow.y - pivot.y) == pytest.approx(geometry.outer_length[i], abs=1e-12)
+        assert math.hypot(platform.x - elbow.x, platform.y - elbow.y) == pytest.approx(geometry.inner_length[i],
+                                                                                      abs=1e-12)
+    assert len(last.markers[6].points) == 4 * 3 + 2 * 2
 
 
 # -- free run ------------------------------------------------------------------------------------

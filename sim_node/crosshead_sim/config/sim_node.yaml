@@ -12,7 +12,8 @@
     stop_timeout: 10.0         # lockstep: give up after this wall time on one state [s]
     start_timeout: 0.0         # lockstep: give up when no controller answered at all [s]; 0 = never
     watchdog_timeout: 0.05     # free_run: a command older than this sim time -> zero torque [s]
-    plant_file: ""             # plant YAML; "" = the default plant of crosshead_model
+    plant_file: ""             # plant YAML (it names its mechanism); "" = the default plant of mechanism
+    mechanism: ""              # crosshead or delta_3prs; "" = the plant file's, or the Crosshead
     seed: -1                   # >= 0 overrides the plant file's seed
     initial_pose: [0.0, 0.0, 0.0]   # [x m, y m, psi rad]; also where reset returns to
     backend: simulated         # drive backend (crosshead_sim.backend.BACKENDS)
