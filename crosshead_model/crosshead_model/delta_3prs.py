@@ -1386,7 +1386,7 @@ class DeltaData(MechanismData):
 
 class Delta3PrsMechanism(Mechanism):
     name = "delta_3prs"
-    drives = tuple(Coordinate(f"drive_{i}", "m") for i in range(1, NUM_DRIVES + 1))
+    drives = tuple(Coordinate(f"slider_{i}", "m") for i in range(1, NUM_DRIVES + 1))
     drive_kind = "prismatic"
     task = tuple(Coordinate(n, "m") for n in _TASK_NAMES)
     geometry_fields = GEOMETRY_FIELDS
@@ -1403,6 +1403,15 @@ class Delta3PrsMechanism(Mechanism):
     #: the default robot's workspace box plus 5 mm [m]
     soft_limits = ((-0.065, -0.065, -0.005), (0.065, 0.065, 0.155))
     margin_thresholds = {"bar_margin": 0.2, "inverse_condition": 0.15}
+    #: gains in the Delta's units where the strategies' own (tuned for the Crosshead's rotary
+    #: drives and its psi) do not fit: about 60 rad/s per slider (effective mass ~0.85 kg) and
+    #: 100 rad/s on the platform (effective mass ~1 kg in x, y, ~2.5 kg in z)
+    gain_defaults = {
+        "pid_joint": {"kp": 3000.0, "ki": 3.0e4, "kd": 100.0},
+        "pid_joint_projected": {"kp": 3000.0, "ki": 3.0e4, "kd": 100.0},
+        "pid_cartesian": {"kp": (1.2e4, 1.2e4, 2.5e4), "ki": (1.0e5, 1.0e5, 2.5e5), "kd": (300.0, 300.0, 600.0)},
+        "smc": {"eta": (2.0, 2.0, 2.0), "boundary": (0.022, 0.022, 0.022)},
+    }
 
     # -- files ------------------------------------------------------------------------------
     def robot_from_dict(self, data: Mapping[str, Any]) -> DeltaRobot:
