@@ -49,7 +49,8 @@ class ReferenceFollower:
     """Chooses and samples the active trajectory.
 
     Args:
-        lower, upper: soft workspace limits (3,) [m, m, rad].
+        lower, upper: soft workspace limits, one per task coordinate (the Crosshead's by
+            default, [m, m, rad]).
         keep: how many queued trajectories to keep at most (older ones are dropped).
     """
 
@@ -62,8 +63,8 @@ class ReferenceFollower:
         self.clamped_count = 0
 
     def set_limits(self, lower, upper) -> None:
-        lo, hi = np.asarray(lower, dtype=float).reshape(3), np.asarray(upper, dtype=float).reshape(3)
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+        lo, hi = np.asarray(lower, dtype=float).reshape(-1), np.asarray(upper, dtype=float).reshape(-1)
+        if not (lo.shape == hi.shape and np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
             raise ValueError(f"workspace limits need finite lower < upper, got {lo.tolist()} and {hi.tolist()}")
         self.lower, self.upper = lo, hi
 
@@ -87,7 +88,7 @@ class ReferenceFollower:
     def hold(self, pose, *, drop_before: float | None = None) -> None:
         """Hold ``pose`` while no trajectory is active; optionally drop trajectories starting
         at or before ``drop_before`` (used after a reset so the robot does not jump back)."""
-        self._hold = np.asarray(pose, dtype=float).reshape(3).copy()
+        self._hold = np.asarray(pose, dtype=float).reshape(self.lower.shape).copy()
         if drop_before is not None:
             self._trajectories = [tr for tr in self._trajectories if tr.start_time > drop_before]
 
@@ -112,11 +113,11 @@ class ReferenceFollower:
 
     # -- sampling ------------------------------------------------------------------------------
     def _raw(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        n = times.size
-        pos = np.empty((n, 3))
-        vel = np.zeros((n, 3))
-        acc = np.zeros((n, 3))
-        pos[:] = np.zeros(3) if self._hold is None else self._hold
+        n, m = times.size, self.lower.size
+        pos = np.empty((n, m))
+        vel = np.zeros((n, m))
+        acc = np.zeros((n, m))
+        pos[:] = np.zeros(m) if self._hold is None else self._hold
         # later-starting trajectories overwrite earlier ones from their start on
         for tr in self._trajectories:
             mask = times >= tr.start_time - 1e-12
@@ -129,8 +130,9 @@ class ReferenceFollower:
         """The (clamped) reference at ``time``; counts a clamp."""
         tr = self.active(time)
         if tr is None:
-            hold = np.zeros(3) if self._hold is None else self._hold
-            pos, vel, acc = hold.copy(), np.zeros(3), np.zeros(3)
+            m = self.lower.size
+            hold = np.zeros(m) if self._hold is None else self._hold
+            pos, vel, acc = hold.copy(), np.zeros(m), np.zeros(m)
         else:
             pos, vel, acc = sample_one(tr, float(time))
         ref = self._clamp(pos, vel, acc)

@@ -90,9 +90,9 @@ def _only_input_errors(reader: Callable) -> Callable:
     """A reader that raises only InputError: a field of the wrong kind (a string for a
     number, None for a list), which no decoded message has, is ``bad_field``."""
     @functools.wraps(reader)
-    def read(msg):
+    def read(msg, *args):
         try:
-            return reader(msg)
+            return reader(msg, *args)
         except InputError:
             raise
         except (TypeError, ValueError, AttributeError, OverflowError, IndexError) as exc:
@@ -112,50 +112,55 @@ def _stamp_seconds(stamp, what: str) -> float:
 
 
 @_only_input_errors
-def joint_state_reading(msg) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
-    """A sensor_msgs/JointState of the drives, in drive order (``conversions.drive_readings``).
+def joint_state_reading(msg, mechanism=None) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """A sensor_msgs/JointState of the drives, in drive order (``conversions.drive_readings``;
+    the drive names of ``mechanism``, None: the Crosshead's).
 
     Returns:
-        (stamp [s], positions (4,) [rad], velocities (4,) [rad/s], efforts (4,) [N m]);
-        NaN where a drive gave no reading; an empty velocity or effort array gives NaN x 4.
+        (stamp [s], positions (n,), velocities (n,), efforts (n,)); NaN where a drive gave no
+        reading; an empty velocity or effort array gives NaN x n.
 
     Raises:
         InputError: bad_stamp, wrong_names, wrong_length, not_finite, out_of_range, bad_field.
     """
     t = _stamp_seconds(msg.header.stamp, "joint_states header.stamp")
-    position, velocity, effort = conversions.drive_readings(msg)
+    position, velocity, effort = conversions.drive_readings(msg, *_drive_names(mechanism))
     missing = np.full(position.size, np.nan)
     return (t, position, missing if velocity is None else velocity,
             missing if effort is None else effort)
 
 
 @_only_input_errors
-def drive_command(msg) -> tuple[float, np.ndarray]:
-    """A drive_commands JointState: (stamp [s], torques (4,) [N m] in drive order), read by
+def drive_command(msg, mechanism=None) -> tuple[float, np.ndarray]:
+    """A drive_commands JointState: (stamp [s], efforts (n,) in drive order), read by
     ``conversions.drive_efforts`` (finite, one per drive).
 
     Raises:
         InputError: bad_stamp, wrong_names, wrong_length, not_finite, out_of_range, bad_field.
     """
     t = _stamp_seconds(msg.header.stamp, "drive_commands header.stamp")
-    return t, conversions.drive_efforts(msg)
+    return t, conversions.drive_efforts(msg, *_drive_names(mechanism))
 
 
 @_only_input_errors
-def pose_reading(msg) -> tuple[float, np.ndarray]:
-    """A geometry_msgs/PoseStamped of the platform: (stamp [s], (x, y, psi) [m, m, rad]),
-    read by ``conversions.pose_reading`` (a unit quaternion about z; psi in [-pi, pi]).
+def pose_reading(msg, mechanism=None) -> tuple[float, np.ndarray]:
+    """A geometry_msgs/PoseStamped of the platform: (stamp [s], the task pose), read by
+    ``conversions.pose_reading`` (a unit quaternion about z; the Crosshead's (x, y, psi), psi
+    in [-pi, pi]) or ``conversions.task_pose_reading`` for another ``mechanism``.
 
     Raises:
         InputError: bad_stamp, not_finite, out_of_range, bad_orientation, bad_field.
     """
     t = _stamp_seconds(msg.header.stamp, "pose header.stamp")
-    _, pose = conversions.pose_reading(msg)
+    if mechanism is None:
+        _, pose = conversions.pose_reading(msg)
+    else:
+        _, pose = conversions.task_pose_reading(msg, mechanism)
     return t, pose
 
 
 @_only_input_errors
-def trajectory_from_message(msg) -> Trajectory:
+def trajectory_from_message(msg, mechanism=None) -> Trajectory:
     """A Trajectory from a trajectory_msgs/JointTrajectory, read as the controller reads one
     (``conversions.trajectory_from_msg``, at most ``MAX_TRAJECTORY_POINTS`` points).
 
@@ -164,20 +169,28 @@ def trajectory_from_message(msg) -> Trajectory:
             uneven_knots, wrong_length, not_finite, out_of_range, bad_trajectory, bad_field.
     """
     _stamp_seconds(msg.header.stamp, "trajectory header.stamp")
+    axes = conversions.AXIS_NAMES if mechanism is None else mechanism.task_names
     return conversions.trajectory_from_msg(msg, max_points=MAX_TRAJECTORY_POINTS,
-                                           limit_name="MAX_TRAJECTORY_POINTS of the report")
+                                           limit_name="MAX_TRAJECTORY_POINTS of the report", axes=axes)
+
+
+def _drive_names(mechanism) -> tuple:
+    """The drive-name argument of the conversions for a mechanism (none: their default)."""
+    return () if mechanism is None else (mechanism.drive_names,)
 
 
 @_only_input_errors
-def calibration_estimate(msg) -> np.ndarray:
-    """A calibration/estimate Float64MultiArray: (56,) 28 parameters, then their std devs.
+def calibration_estimate(msg, mechanism=None) -> np.ndarray:
+    """A calibration/estimate Float64MultiArray: the geometry parameters, then their std
+    devs (56 values on the Crosshead: 28 and 28; twice the mechanism's ``num_parameters``).
 
     Raises:
-        InputError: wrong_length (not 56 values), not_finite, bad_field.
+        InputError: wrong_length, not_finite, bad_field.
     """
     values = np.asarray(msg.data, dtype=float)
-    if values.ndim != 1 or values.size != CALIBRATION_VALUES:
-        raise InputError("wrong_length", f"calibration/estimate must have {CALIBRATION_VALUES} values, "
+    expected = CALIBRATION_VALUES if mechanism is None else 2 * mechanism.num_parameters
+    if values.ndim != 1 or values.size != expected:
+        raise InputError("wrong_length", f"calibration/estimate must have {expected} values, "
                                           f"got shape {values.shape}")
     if not np.all(np.isfinite(values)):
         raise InputError("not_finite", f"calibration/estimate must be finite, got {preview(values.tolist())}")
@@ -267,9 +280,11 @@ class SuiteSeriesReader:
 
     Args:
         namespace: the suite's namespace; TOPIC_TYPES' relative names resolve in it.
+        mechanism: the robot's (its drive and task names); None: the Crosshead.
     """
 
-    def __init__(self, namespace: str = NAMESPACE):
+    def __init__(self, namespace: str = NAMESPACE, mechanism=None):
+        self.mechanism = mechanism
         ns = namespace.rstrip("/")
         self.topic_types = {(name if name.startswith("/") else f"{ns}/{name}"): type_name
                             for name, type_name in TOPIC_TYPES.items()}
@@ -317,29 +332,29 @@ class SuiteSeriesReader:
 
     # each handler appends only after the whole message was read
     def _ground_truth(self, msg, _log_time_ns):
-        t, pose = pose_reading(msg)
+        t, pose = pose_reading(msg, self.mechanism)
         self._gt[0].append(t)
         self._gt[1].append(pose)
 
     def _estimated_pose(self, msg, _log_time_ns):
-        t, pose = pose_reading(msg)
+        t, pose = pose_reading(msg, self.mechanism)
         self._est[0].append(t)
         self._est[1].append(pose)
 
     def _joint_states(self, msg, _log_time_ns):
-        for series, value in zip(self._js, joint_state_reading(msg)):
+        for series, value in zip(self._js, joint_state_reading(msg, self.mechanism)):
             series.append(value)
 
     def _drive_commands(self, msg, _log_time_ns):
-        t, effort = drive_command(msg)
+        t, effort = drive_command(msg, self.mechanism)
         self._cmd[0].append(t)
         self._cmd[1].append(effort)
 
     def _trajectory(self, msg, _log_time_ns):
-        self._trajectories.append(trajectory_from_message(msg))
+        self._trajectories.append(trajectory_from_message(msg, self.mechanism))
 
     def _calibration(self, msg, log_time_ns):
-        values = calibration_estimate(msg)
+        values = calibration_estimate(msg, self.mechanism)
         self._cal[0].append(log_time_ns * 1e-9)
         self._cal[1].append(values)
 
@@ -364,8 +379,9 @@ class SuiteSeriesReader:
 
 # ------------------------------------------------------------------ bags
 
-def read_suite_bag(path: str | Path, namespace: str = NAMESPACE) -> SuiteBag:
-    """Load the suite's topics from a bag directory (or its .mcap file).
+def read_suite_bag(path: str | Path, namespace: str = NAMESPACE, mechanism=None) -> SuiteBag:
+    """Load the suite's topics from a bag directory (or its .mcap file), read with the
+    names and sizes of ``mechanism`` (None: the Crosshead).
 
     An unfinished bag is read from a recovered copy of its complete chunks in a temporary
     folder (so is a bag whose metadata.yaml does not match its files); the bag is not
@@ -383,10 +399,10 @@ def read_suite_bag(path: str | Path, namespace: str = NAMESPACE) -> SuiteBag:
     try:
         inspection = inspect_bag(path)
         if inspection.complete:
-            return _read_bag(bag_dir, bag_dir, namespace)
+            return _read_bag(bag_dir, bag_dir, namespace, mechanism)
         with tempfile.TemporaryDirectory(prefix="crosshead-report-") as tmp:
             recovery = recover_bag(path, output=Path(tmp) / bag_dir.name)
-            bag = _read_bag(recovery.output_dir, bag_dir, namespace)
+            bag = _read_bag(recovery.output_dir, bag_dir, namespace, mechanism)
     except BagRecoveryError as exc:
         raise BagDataError(f"cannot read bag {bag_dir}: {exc}") from None
     bag.recovery = recovery
@@ -395,12 +411,12 @@ def read_suite_bag(path: str | Path, namespace: str = NAMESPACE) -> SuiteBag:
     return bag
 
 
-def _read_bag(source: Path, path: Path, namespace: str) -> SuiteBag:
+def _read_bag(source: Path, path: Path, namespace: str, mechanism=None) -> SuiteBag:
     """Read the complete bag at ``source``; the result names ``path``."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
-    series = SuiteSeriesReader(namespace)
+    series = SuiteSeriesReader(namespace, mechanism)
     topics: dict[str, int] = {}
     store = get_typestore(Stores.ROS2_JAZZY)
     try:

@@ -18,13 +18,20 @@ from collections.abc import Sequence
 
 
 def _add_run(sub) -> None:
+    from crosshead_model.mechanism import mechanism_names
+
     from .suite import MODES, SCENARIOS
     p = sub.add_parser("run", help="run the whole suite on a scenario and record it",
                        description="Start sim, planner, controller, calibration and recorder on a private "
                                    "ROS domain, in lockstep; write the bag, report.json and figures.")
-    p.add_argument("--scenario", default="stadium", choices=sorted(SCENARIOS), help="scenario (default stadium)")
+    p.add_argument("--mechanism", default=None, choices=mechanism_names(),
+                   help="the robot: crosshead (default) or delta_3prs; picks its default robot, plant and "
+                        "scenario (default: the scenario's)")
+    p.add_argument("--scenario", default=None, choices=sorted(SCENARIOS),
+                   help="scenario (default: stadium; delta_square with --mechanism delta_3prs)")
     p.add_argument("--strategy", default=None,
-                   help="control strategy (default: the scenario's, idc; gpc for paper)")
+                   help="control strategy (default: the scenario's: idc; gpc for paper, pd_computed_torque on the "
+                        "Delta)")
     p.add_argument("--duration", type=float, default=None,
                    help="sim time to run [s] (default: the planned trajectory plus its hold)")
     p.add_argument("--laps", type=int, default=None,
@@ -57,8 +64,11 @@ def _add_report(sub) -> None:
 
 
 def _add_compare(sub) -> None:
+    from crosshead_model.mechanism import mechanism_names
     p = sub.add_parser("compare", help="run several strategies on one scenario in-process and compare")
-    p.add_argument("--scenario", default="stadium")
+    p.add_argument("--mechanism", default=None, choices=mechanism_names(),
+                   help="the robot (default: the scenario's; crosshead when no scenario is named)")
+    p.add_argument("--scenario", default=None, help="scenario (default: the mechanism's, stadium on the Crosshead)")
     p.add_argument("--strategies", nargs="+", default=None, help="default: every registered strategy")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--duration", type=float, default=None)

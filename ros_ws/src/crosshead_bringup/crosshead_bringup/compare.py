@@ -22,31 +22,53 @@ COLUMNS = (
 
 
 def compare(scenario: str, strategies: list[str], *, seed: int = 1, duration: float | None = None):
-    """Run each strategy; returns {strategy: (RunResult, metrics dict)}."""
-    from crosshead_model.plant import load_plant
+    """Run each strategy on the default plant of the scenario's mechanism; returns
+    {strategy: (RunResult, metrics dict)}."""
+    from crosshead_controller.controller import ControllerSettings
+    from crosshead_model.mechanism import get_mechanism
+    from crosshead_planner.scenarios import plan_scenario
 
     from .harness import run
     from .metrics import metrics
     from .suite import SCENARIOS
 
     settings = SCENARIOS[scenario]
-    from crosshead_controller.controller import ControllerSettings
-    from crosshead_planner.scenarios import plan_scenario
+    mech = get_mechanism(settings.mechanism)
     plan = plan_scenario(settings.planner_scenario, period=settings.period, start_time=settings.start_time,
                          **settings.planner)
-    plant = load_plant(seed=seed)
+    plant = mech.load_plant(None, seed=seed)
     out = {}
     for name in strategies:
-        res = run(plant, plan.trajectory, ControllerSettings(strategy=name, period=settings.period),
-                  duration=duration)
+        res = run(plant, plan.trajectory,
+                  ControllerSettings.for_mechanism(mech, strategy=name, period=settings.period), duration=duration)
         out[name] = (res, metrics(res))
+    return out
+
+
+def _columns(results: dict) -> list[tuple[str, str, str]]:
+    """COLUMNS with the third coordinate's error of the results' mechanism (e_psi or e_z)
+    and its effort unit."""
+    from crosshead_model.mechanism import mechanism_of
+
+    from .metrics import third_axis
+    res = next(iter(results.values()))[0]
+    mech = mechanism_of(res.nominal)
+    name, unit, _ = third_axis(mech)
+    effort = mech.drive_units[2]
+    out = []
+    for label, sec, key in COLUMNS:
+        if key == "e_psi_max_mrad":
+            label, key = f"e_{name} max [{unit}]", f"e_{name}_max_{unit}"
+        label = label.replace("[N m]", f"[{effort}]").replace("[N m/s]", f"[{effort}/s]")
+        out.append((label, sec, key))
     return out
 
 
 def write_comparison(results: dict, out_dir: Path, scenario: str) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
-    header = ["strategy"] + [c[0] for c in COLUMNS]
-    rows = [[name] + [m[sec][key] for _, sec, key in COLUMNS] for name, (_, m) in results.items()]
+    columns = _columns(results)
+    header = ["strategy"] + [c[0] for c in columns]
+    rows = [[name] + [m[sec][key] for _, sec, key in columns] for name, (_, m) in results.items()]
     md = [f"# Strategies on `{scenario}`", "", "| " + " | ".join(header) + " |",
           "|" + "---|" * len(header)]
     for r in rows:
@@ -65,9 +87,11 @@ def write_comparison(results: dict, out_dir: Path, scenario: str) -> list[Path]:
     for name, (res, _) in results.items():
         diff = res.pose - res.reference
         axes[0].plot(res.t, np.hypot(diff[:, 0], diff[:, 1]) * 1e3, lw=1, label=name)
-        axes[1].plot(res.t, res.torques[:, 3], lw=1, label=name)
+        axes[1].plot(res.t, res.torques[:, -1], lw=1, label=name)
+    last = res.torques.shape[1]
     axes[0].set(xlabel="t [s]", ylabel="e_xy [mm]", title=f"tracking error on {scenario}")
-    axes[1].set(xlabel="t [s]", ylabel="u_4 [N m]", title="torque of drive 4")
+    axes[1].set(xlabel="t [s]", ylabel=f"u_{last} [{columns[4][0].split('[')[1].rstrip(']')}]",
+                title=f"effort of drive {last}")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     png = out_dir / "comparison.png"
@@ -79,10 +103,11 @@ def write_comparison(results: dict, out_dir: Path, scenario: str) -> list[Path]:
 def compare_command(args) -> int:
     from crosshead_controller.strategy import strategy_names
 
-    from .suite import SCENARIOS
-    if args.scenario not in SCENARIOS:
-        print(f"crosshead compare: unknown scenario {args.scenario!r}; valid: {', '.join(sorted(SCENARIOS))}",
-              file=sys.stderr)
+    from .suite import resolve_scenario
+    try:
+        scenario = resolve_scenario(args.scenario, args.mechanism)
+    except ValueError as exc:
+        print(f"crosshead compare: {exc}", file=sys.stderr)
         return 2
     names = args.strategies or strategy_names()
     unknown = [n for n in names if n not in strategy_names()]
@@ -90,9 +115,9 @@ def compare_command(args) -> int:
         print(f"crosshead compare: unknown strategy {unknown[0]!r}; valid: {', '.join(strategy_names())}",
               file=sys.stderr)
         return 2
-    out_dir = Path(args.out or f"runs/compare-{args.scenario}")
-    results = compare(args.scenario, names, seed=args.seed, duration=args.duration)
-    paths = write_comparison(results, out_dir, args.scenario)
+    out_dir = Path(args.out or f"runs/compare-{scenario}")
+    results = compare(scenario, names, seed=args.seed, duration=args.duration)
+    paths = write_comparison(results, out_dir, scenario)
     print(paths[0].read_text())
     print("written: " + ", ".join(str(p) for p in paths))
     return 0

@@ -23,10 +23,9 @@ import numpy as np
 
 from crosshead_controller.controller import Controller, ControllerSettings
 from crosshead_controller.reference import ReferenceFollower
-from crosshead_model.geometry import RobotModel
-from crosshead_model.plant import PlantSpec
+from crosshead_model.mechanism import mechanism_of
+from crosshead_model.plant_simulator import PlantError
 from crosshead_model.trajectory import Trajectory
-from crosshead_model.plant_simulator import PlantError, PlantSimulator
 
 #: (time [s], action(controller)) applied before the step stamped at or after ``time``.
 Event = tuple[float, Callable[[Controller], Any]]
@@ -38,16 +37,16 @@ class RunResult:
 
     Attributes:
         t: stamps (N,) [s].
-        pose: true platform pose (N, 3) (the sim's ground truth, for evaluation only).
-        reference: reference pose the controller used (N, 3) (NaN where it did not run the law;
+        pose: true platform pose (N, m) (the sim's ground truth, for evaluation only).
+        reference: reference pose the controller used (N, m) (NaN where it did not run the law;
             clamped to the soft workspace limits).
-        planned: the planner's reference at each stamp (N, 3): the trajectories (latest start
+        planned: the planner's reference at each stamp (N, m): the trajectories (latest start
             wins) or the start pose before any, unclamped; DESIGN §7 tracking uses this.
-        torques: commanded torques (N, 4) [N m] (as the controller sent them, within the limit).
-        estimated_pose: the controller's FK estimate (N, 3).
-        positions: encoder readings (N, 4) [rad].
+        torques: commanded efforts (N, n) [N m or N] (as the controller sent them, within the limit).
+        estimated_pose: the controller's FK estimate (N, m).
+        positions: encoder readings (N, n) [rad or m].
         fk_residual: norm of the controller's FK residual (N,) [m].
-        saturated: drives at the limit (N, 4) bool (the controller's report).
+        saturated: drives at the limit (N, n) bool (the controller's report).
         compute_time: wall time of each controller step (N,) [s].
         status: the controller's status per step (N,) (``ok``, ``estop``, ...).
         period: Ts [s]. strategy: name at the start. settings: the initial settings.
@@ -71,8 +70,8 @@ class RunResult:
     period: float
     strategy: str
     settings: ControllerSettings
-    nominal: RobotModel
-    plant: PlantSpec
+    nominal: Any
+    plant: Any
     wall_time: float
     error: str | None = None
     events: list[float] = field(default_factory=list)
@@ -96,7 +95,7 @@ class RunResult:
         return mask
 
 
-def plan_scenario(scenario, model: RobotModel, *, period: float = 0.002) -> Trajectory:
+def plan_scenario(scenario, model, *, period: float = 0.002) -> Trajectory:
     """The planner's trajectory for a scenario (a DESIGN §9 name or a crosshead_planner
     Scenario), with knots every control period and the scenario's torque allowance and hold."""
     from crosshead_planner.planner import PlannerSettings, plan_path
@@ -106,7 +105,7 @@ def plan_scenario(scenario, model: RobotModel, *, period: float = 0.002) -> Traj
     return plan_path(sc.path(), sc.limits, model, settings=settings, hold=sc.hold).trajectory
 
 
-def _trajectories(reference, model: RobotModel | None = None, period: float = 0.002) -> list[Trajectory]:
+def _trajectories(reference, model=None, period: float = 0.002) -> list[Trajectory]:
     """Accept a Trajectory, a scenario name or planner Scenario (planned with ``model``),
     something with a ``trajectory`` attribute (a plan result), a sequence of those, or None
     (hold the start pose)."""
@@ -128,26 +127,27 @@ def _trajectories(reference, model: RobotModel | None = None, period: float = 0.
                     f"them, got {type(reference).__name__}")
 
 
-def run(plant: PlantSpec, reference=None, settings: ControllerSettings | None = None, *,
-        duration: float | None = None, period: float | None = None, nominal: RobotModel | None = None,
-        initial_pose=None, initial_velocity=(0.0, 0.0, 0.0), start_time: float = 0.0,
+def run(plant, reference=None, settings: ControllerSettings | None = None, *,
+        duration: float | None = None, period: float | None = None, nominal=None,
+        initial_pose=None, initial_velocity=None, start_time: float = 0.0,
         events: Iterable[Event] = (), controller: Controller | None = None,
         substeps: int | None = None) -> RunResult:
     """Run the closed loop for ``duration`` seconds of sim time.
 
     Args:
-        plant: the true robot (e.g. ``crosshead_model.plant.load_plant()``).
+        plant: the true robot of any mechanism (e.g. ``crosshead_model.plant.load_plant()``,
+            ``crosshead_model.mechanism.load_plant_file(path)``).
         reference: Trajectory; scenario name (e.g. "stadium") or crosshead_planner Scenario,
             planned here with the nominal model at the control period; a plan result (an
             object with ``.trajectory``); a list of those; or None (hold).
-        settings: controller settings; ``settings.period`` is overridden by ``period`` when
-            given.
+        settings: controller settings (default: the mechanism's defaults);
+            ``settings.period`` is overridden by ``period`` when given.
         duration: sim time to run [s]; default: until the last trajectory's end + 0.2 s
             (0.5 s when holding).
         period: control period Ts [s]; default ``settings.period``.
         nominal: the model the controller knows; default the plant's nominal robot.
         initial_pose: the plant's start pose; default the first trajectory's first knot, or
-            home.
+            home. initial_velocity: default at rest.
         start_time: sim time of the first step [s].
         events: (time, action) pairs, e.g. ``(1.0, lambda c: c.configure(...))``.
         controller: an existing controller to drive instead of building one.
@@ -157,34 +157,38 @@ def run(plant: PlantSpec, reference=None, settings: ControllerSettings | None = 
         A :class:`RunResult` (``error`` set if the plant left its workspace; the series then
         stop there).
     """
-    settings = ControllerSettings() if settings is None else settings
+    mech = mechanism_of(plant.model)
+    settings = ControllerSettings.for_mechanism(mech) if settings is None else settings
     if period is not None:
         settings = settings.replace(period=float(period))
     period = settings.period
     nominal = plant.nominal if nominal is None else nominal
     trajs = _trajectories(reference, nominal, period)
+    n, m = mech.num_drives, mech.num_task
     if initial_pose is None:
-        initial_pose = trajs[0].positions[0] if trajs else np.zeros(3)
+        initial_pose = trajs[0].positions[0] if trajs else mech.home_pose(nominal)
+    if initial_velocity is None:
+        initial_velocity = np.zeros(m)
     if duration is None:
         duration = (max(tr.end_time for tr in trajs) - start_time + 0.2) if trajs else 0.5
     steps = int(round(duration / period))
     ctrl = Controller(nominal, settings) if controller is None else controller
     for tr in trajs:
         ctrl.set_trajectory(tr)
-    sim = PlantSimulator(plant, period=period, substeps=substeps, initial_pose=initial_pose,
-                         initial_velocity=initial_velocity)
+    sim = mech.create_plant_simulator(plant, period=period, substeps=substeps, initial_pose=initial_pose,
+                                      initial_velocity=initial_velocity)
     sim.reset(initial_pose, initial_velocity, time=start_time)
     pending: list[Event] = sorted(events, key=lambda ev: ev[0])
     applied: list[float] = []
 
     t = np.empty(steps)
-    pose = np.empty((steps, 3))
-    ref = np.full((steps, 3), np.nan)
-    torques = np.empty((steps, 4))
-    est = np.full((steps, 3), np.nan)
-    positions = np.empty((steps, 4))
+    pose = np.empty((steps, m))
+    ref = np.full((steps, m), np.nan)
+    torques = np.empty((steps, n))
+    est = np.full((steps, m), np.nan)
+    positions = np.empty((steps, n))
     resid = np.full(steps, np.nan)
-    sat = np.zeros((steps, 4), dtype=bool)
+    sat = np.zeros((steps, n), dtype=bool)
     ctime = np.empty(steps)
     status = np.empty(steps, dtype=object)
     error = None
@@ -218,19 +222,19 @@ def run(plant: PlantSpec, reference=None, settings: ControllerSettings | None = 
     else:
         k = steps
     wall = _time.perf_counter() - wall0
-    n = k
-    planner = ReferenceFollower()
+    done = k
+    planner = ReferenceFollower(*mech.soft_limits)
     planner.hold(initial_pose)
     for tr in trajs:
         planner.add(tr)
-    planned = planner.sample_many(t[:n], clamp=False)[0]
-    return RunResult(t[:n], pose[:n], ref[:n], planned, torques[:n], est[:n], positions[:n], resid[:n], sat[:n],
-                     ctime[:n], status[:n], period, settings.strategy, settings, nominal, plant, wall, error,
-                     applied)
+    planned = planner.sample_many(t[:done], clamp=False)[0]
+    return RunResult(t[:done], pose[:done], ref[:done], planned, torques[:done], est[:done], positions[:done],
+                     resid[:done], sat[:done], ctime[:done], status[:done], period, settings.strategy, settings,
+                     nominal, plant, wall, error, applied)
 
 
-def run_many(plant: PlantSpec, reference, strategies: Sequence[str], settings: ControllerSettings | None = None,
+def run_many(plant, reference, strategies: Sequence[str], settings: ControllerSettings | None = None,
              **kwargs) -> dict[str, RunResult]:
     """The same run for several strategies (``crosshead compare``): name -> result."""
-    base = ControllerSettings() if settings is None else settings
+    base = ControllerSettings.for_mechanism(mechanism_of(plant.model)) if settings is None else settings
     return {name: run(plant, reference, base.replace(strategy=name), **kwargs) for name in strategies}

@@ -32,12 +32,12 @@ from typing import Any
 import numpy as np
 import yaml
 
-from crosshead_model.geometry import RobotModel, load_robot
+from crosshead_model.mechanism import Mechanism, get_mechanism, load_plant_file, load_robot_file, mechanism_of
 from crosshead_model.trajectory import Trajectory
 from crosshead_ros.processes import module_command
 
 from .bag_data import BagDataError, SuiteBag, read_suite_bag
-from .metrics import metrics, run_kinematics
+from .metrics import metrics, run_kinematics, third_axis
 from .report_figures import figure_paths
 
 #: What a free-run drive node measures of its loop (its /diagnostics keys), for report.json's
@@ -65,15 +65,15 @@ class BagRun:
     compute_time: np.ndarray
     status: np.ndarray
     period: float
-    nominal: RobotModel
+    nominal: Any
     wall_time: float = float("nan")
 
 
 def _reference_at(trajectories: list[Trajectory], t: np.ndarray) -> np.ndarray:
     """Reference pose at each stamp: the trajectory with the latest start not after it."""
-    ref = np.full((t.size, 3), np.nan)
     if not trajectories:
-        return ref
+        return np.full((t.size, 3), np.nan)
+    ref = np.full((t.size, trajectories[0].positions.shape[1]), np.nan)
     ordered = sorted(trajectories, key=lambda tr: tr.start_time)
     starts = np.array([tr.start_time for tr in ordered])
     which = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(ordered) - 1)
@@ -96,7 +96,7 @@ def _at(series, t: np.ndarray) -> np.ndarray:
     return out
 
 
-def bag_run(bag: SuiteBag, nominal: RobotModel, end_time: float | None = None) -> BagRun:
+def bag_run(bag: SuiteBag, nominal, end_time: float | None = None) -> BagRun:
     """The steps of a recorded run: each command with the state of its stamp.
 
     Args:
@@ -116,7 +116,7 @@ def bag_run(bag: SuiteBag, nominal: RobotModel, end_time: float | None = None) -
     torques = _at(bag.commands, t)
     positions = _at(bag.joint_positions, t)
     period = float(np.median(np.diff(t))) if t.size > 1 else 0.002
-    limit = nominal.drives.torque_limit
+    limit = mechanism_of(nominal).effort_limit(nominal)
     return BagRun(t=t, pose=pose, reference=_reference_at(bag.trajectories, t), torques=torques,
                   positions=positions, saturated=np.abs(torques) >= limit * (1 - 1e-9),
                   compute_time=np.full(t.size, np.nan), status=np.full(t.size, "ok"), period=period,
@@ -167,12 +167,17 @@ class Report:
     def summary(self) -> str:
         d = self.data
         tr, tq, lp, cal = d["tracking"], d["torque"], d["loop"], d["calibration"]
+        mech = get_mechanism(d.get("mechanism", "crosshead"))
+        name, unit, _ = third_axis(mech)
+        effort = mech.drive_units[2]
         lines = [
             f"scenario {d['scenario']}, strategy {d['strategy']}, {d['duration_s']:.2f} s",
             f"  tracking  e_xy max {tr['e_xy_max_mm']:.4f} mm, rms {tr['e_xy_rms_mm']:.4f} mm; "
-            f"e_psi max {tr['e_psi_max_mrad']:.4f} mrad; kinematic floor {tr['kinematic_floor_mm']:.4f} mm",
-            f"  torque    peak {tq['peak_Nm']:.2f} N m, internal rms {tq['internal_rms_Nm']:.4f} N m, "
-            f"saturated {100 * tq['saturated_fraction']:.1f} %, TV {tq['tv_per_s']:.1f} N m/s",
+            f"e_{name} max {tr[f'e_{name}_max_{unit}']:.4f} {unit}; "
+            f"kinematic floor {tr['kinematic_floor_mm']:.4f} mm",
+            f"  {'torque' if effort == 'N m' else 'force':<9} peak {tq['peak_Nm']:.2f} {effort}, "
+            f"internal rms {tq['internal_rms_Nm']:.4f} {effort}, "
+            f"saturated {100 * tq['saturated_fraction']:.1f} %, TV {tq['tv_per_s']:.1f} {effort}/s",
             f"  loop      rtf {lp['rtf']:.2f}, controller step p50 {lp['controller_step_us_p50']:.0f} us / "
             f"p99 {lp['controller_step_us_p99']:.0f} us, missed steps {lp['missed_steps']}",
         ]
@@ -205,7 +210,7 @@ def _run_settings(bag_dir: Path) -> dict[str, Any]:
     return {}
 
 
-def calibration_section(bag: SuiteBag, run: BagRun, settings: dict[str, Any], nominal: RobotModel) -> dict:
+def calibration_section(bag: SuiteBag, run: BagRun, settings: dict[str, Any], nominal) -> dict:
     """Convergence from the estimates on the bag; errors against the truth when the plant is known."""
     out: dict[str, Any] = {"converged": False, "param_rms_um_before": float("nan"),
                            "param_rms_um_after": float("nan"), "fk_err_um_before": float("nan"),
@@ -217,16 +222,16 @@ def calibration_section(bag: SuiteBag, run: BagRun, settings: dict[str, Any], no
         out["status"] = diag.get("status", "")
     if not len(bag.calibration) or "seed" not in settings:
         return out
-    from crosshead_model.plant import load_plant
     try:
         from crosshead_calibration.scoring import report_section
     except ImportError:
         return out
-    plant = load_plant(settings.get("plant_file") or None, seed=int(settings["seed"]))
+    mech = mechanism_of(nominal)
+    plant = load_plant_file(settings.get("plant_file") or None, mechanism=mech.name, seed=int(settings["seed"]))
     if settings.get("robot_file"):
         plant = dataclasses.replace(plant, nominal=nominal)
     # held-out poses off the run's path (the calibration package's test set), DESIGN §7 keys
-    out.update(report_section(bag.calibration.values[-1, :28], plant, converged=out["converged"]))
+    out.update(report_section(bag.calibration.values[-1, :mech.num_parameters], plant, converged=out["converged"]))
     return out
 
 
@@ -289,13 +294,14 @@ def _report(bag_dir: Path, out_dir: Path, scenario: str | None, strategy: str | 
             partial_reason: str | None, helper: _FigureHelper | None) -> tuple[Report, dict[str, np.ndarray]]:
     """report.json written, and the figures' arrays (handed to the helper as soon as known)."""
     settings = _run_settings(bag_dir)
-    nominal = load_robot(settings.get("robot_file") or None)
-    bag = read_suite_bag(bag_dir)
+    mech = get_mechanism(str(settings.get("mechanism", "crosshead")))
+    nominal = load_robot_file(settings.get("robot_file") or None, mechanism=mech.name)
+    bag = read_suite_bag(bag_dir, mechanism=mech)
     end = settings.get("duration_s")
     run = bag_run(bag, nominal, float(end) if end is not None else None)
     kinematics = run_kinematics(nominal, run.positions, run.torques)   # for the metrics and the figures
     sim = _latest_diagnostics(bag, "sim")
-    arrays = _figure_arrays(bag, run, kinematics, sim)
+    arrays = _figure_arrays(bag, run, kinematics, sim, mech)
     if helper is not None:
         helper.draw(arrays, out_dir)
     m = metrics(run, nominal, kinematics=kinematics)
@@ -325,6 +331,7 @@ def _report(bag_dir: Path, out_dir: Path, scenario: str | None, strategy: str | 
     reasons = [reason for reason in (partial_reason, _unfinished_reason(bag)) if reason]
     data = {"scenario": scenario or settings.get("scenario", "unknown"),
             "strategy": strategy or settings.get("strategy", "unknown"),
+            "mechanism": mech.name,
             "duration_s": float(run.t[-1] - run.t[0] + run.period) if run.t.size else 0.0,
             **m, "calibration": calibration_section(bag, run, settings, nominal),
             "bag": str(bag_dir), "topics": bag.topics,
@@ -368,21 +375,28 @@ def _latency_histogram(sim: dict[str, str]) -> np.ndarray:
 
 
 def _figure_arrays(bag: SuiteBag, run: BagRun, kinematics: tuple[np.ndarray, np.ndarray],
-                   sim: dict[str, str]) -> dict[str, np.ndarray]:
+                   sim: dict[str, str], mech: Mechanism) -> dict[str, np.ndarray]:
     """What the figures show, as ``report_figures.FIGURE_ARRAYS`` (``sim``: the drive node's
     last /diagnostics values, for a free run's latency histogram)."""
     fk, internal = kinematics
     calibration = bag.calibration
-    std = (np.sqrt(np.mean(calibration.values[:, 28:52] ** 2, axis=1)) if len(calibration)
+    p, n = mech.num_parameters, mech.num_drives
+    # the std devs of the lengths: every geometry field but the encoder offsets
+    lengths = np.array([p + k * n + i for k, f in enumerate(mech.geometry_fields) if f != "encoder_offset"
+                        for i in range(n)], dtype=int)
+    std = (np.sqrt(np.mean(calibration.values[:, lengths] ** 2, axis=1)) if len(calibration)
            else np.zeros(0))
+    is_length = np.array([c.unit == "m" for c in mech.task])
     return {"t": run.t, "pose": run.pose, "reference": run.reference,
-            "floor": np.hypot(fk[:, 0] - run.pose[:, 0], fk[:, 1] - run.pose[:, 1]),
+            "floor": np.sqrt(np.sum((fk[:, is_length] - run.pose[:, is_length]) ** 2, axis=1)),
             "torques": run.torques, "internal": internal,
             "calibration_t": calibration.t if len(calibration) else np.zeros(0), "calibration_std": std,
-            "latency_counts": _latency_histogram(sim)}
+            "latency_counts": _latency_histogram(sim),
+            "task_names": np.array(mech.task_names), "task_units": np.array([c.unit for c in mech.task]),
+            "effort_unit": np.array(mech.drive_units[2]), "drive_names": np.array(mech.drive_names)}
 
 
-def write_figures(bag: SuiteBag, run: BagRun, nominal: RobotModel, out_dir: Path, *,
+def write_figures(bag: SuiteBag, run: BagRun, nominal, out_dir: Path, *,
                   kinematics: tuple[np.ndarray, np.ndarray] | None = None) -> list[Path]:
     """Draw the PNG figures in this process (``report_figures.draw_figures``): report.png
     (path against reference, tracking errors, torques, internal torque) and, when the bag
@@ -395,7 +409,8 @@ def write_figures(bag: SuiteBag, run: BagRun, nominal: RobotModel, out_dir: Path
 
     if kinematics is None:
         kinematics = run_kinematics(nominal, run.positions, run.torques)
-    return draw_figures(_figure_arrays(bag, run, kinematics, _latest_diagnostics(bag, "sim")), out_dir)
+    return draw_figures(_figure_arrays(bag, run, kinematics, _latest_diagnostics(bag, "sim"), mechanism_of(nominal)),
+                        out_dir)
 
 
 class _FigureHelper:

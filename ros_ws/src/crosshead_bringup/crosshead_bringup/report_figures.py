@@ -1,7 +1,9 @@
 """The PNG figures of ``crosshead report``, drawn from plain arrays.
 
 ``report.png``: the platform path against the reference, the tracking errors with the
-kinematic floor, the drive torques and the internal torque; ``calibration.png``: the
+kinematic floor, the drive efforts and the internal torque (on a robot whose third task
+coordinate is a length, the Delta's z, the path in a second projection x-z instead: it has
+no internal torque); ``calibration.png``: the
 convergence of the calibration (RMS standard deviation of the lengths), when the bag has
 estimates. :func:`draw_figures` takes the arrays (:data:`FIGURE_ARRAYS`) and needs nothing
 but numpy and matplotlib, so that the report can also have them drawn by a helper process
@@ -24,13 +26,17 @@ import numpy as np
 #: What draw_figures takes: name -> (shape, meaning).
 FIGURE_ARRAYS = {
     "t": ("(N,)", "stamps of the run's steps [s]"),
-    "pose": ("(N, 3)", "true platform pose [m, m, rad]"),
+    "pose": ("(N, 3)", "true platform pose (the task coordinates: [m, m, rad] on the Crosshead)"),
     "reference": ("(N, 3)", "reference pose at the same stamps"),
-    "floor": ("(N,)", "kinematic floor: |FK_nominal(encoders) - truth| in x, y [m]"),
-    "torques": ("(N, 4)", "drive torques [N m]"),
+    "floor": ("(N,)", "kinematic floor: |FK_nominal(encoders) - truth| over the coordinates that are lengths [m]"),
+    "torques": ("(N, n)", "drive efforts [N m or N]"),
     "internal": ("(N,)", "internal torque |(I - J J+) u| [N m]"),
     "calibration_t": ("(M,)", "times of the calibration estimates [s] (M may be 0)"),
-    "calibration_std": ("(M,)", "RMS standard deviation of the 24 lengths [m]"),
+    "calibration_std": ("(M,)", "RMS standard deviation of the geometry lengths [m]"),
+    "task_names": ("(3,)", "names of the task coordinates (optional; default x, y, psi)"),
+    "task_units": ("(3,)", "their units (optional; default m, m, rad)"),
+    "effort_unit": ("()", "unit of the drive efforts (optional; default N m)"),
+    "drive_names": ("(n,)", "names of the drives (optional; default drive 1..n)"),
     "latency_counts": ("(B,)", "free-run: state-to-command latencies in LATENCY_BIN-wide bins from 0, the last "
                                "one open-ended (B may be 0)"),
 }
@@ -143,27 +149,40 @@ def draw_figures(arrays: Mapping[str, np.ndarray], out_dir: str | Path) -> list[
     else:
         fig = _figure(12, 8, _REPORT_MARGINS)
         axes = fig.subplots(2, 2)
+    names = [str(v) for v in arrays.get("task_names", ("x", "y", "psi"))]
+    units = [str(v) for v in arrays.get("task_units", ("m", "m", "rad"))]
+    effort = str(arrays.get("effort_unit", "N m"))
+    drives = [str(v) for v in arrays.get("drive_names", [f"drive {i + 1}" for i in range(arrays["torques"].shape[1])])]
+    spatial = units[2] == "m"
     ax = axes[0, 0]
     _path(ax, reference[:, :2], "k--", lw=1, label="reference")
     _path(ax, pose[:, :2], lw=1, label="platform (truth)")
-    _titled(ax, "platform path", xlabel="x [mm]", ylabel="y [mm]")
+    _titled(ax, "platform path" + (" from above" if spatial else ""), xlabel="x [mm]", ylabel="y [mm]")
     ax.axis("equal")
     ax.legend()
     ax = axes[0, 1]
     diff = pose - reference
+    third = "mm" if spatial else "mrad"
     _series(ax, t, np.hypot(diff[:, 0], diff[:, 1]) * 1e3, label="e_xy [mm]")
-    _series(ax, t, np.abs(diff[:, 2]) * 1e3, label="e_psi [mrad]")
+    _series(ax, t, np.abs(diff[:, 2]) * 1e3, label=f"e_{names[2]} [{third}]")
     _series(ax, t, arrays["floor"] * 1e3, ":", label="kinematic floor [mm]")
     _titled(ax, "tracking errors", xlabel="t [s]")
     ax.legend()
     ax = axes[1, 0]
     for i in range(arrays["torques"].shape[1]):
-        _series(ax, t, arrays["torques"][:, i], lw=1, label=f"drive {i + 1}")
-    _titled(ax, "drive torques", xlabel="t [s]", ylabel="u [N m]")
+        _series(ax, t, arrays["torques"][:, i], lw=1, label=drives[i])
+    _titled(ax, "drive " + ("torques" if effort == "N m" else "forces"), xlabel="t [s]", ylabel=f"u [{effort}]")
     ax.legend()
     ax = axes[1, 1]
-    _series(ax, t, arrays["internal"], lw=1)
-    _titled(ax, "internal torque", xlabel="t [s]", ylabel="|(I - J J+) u| [N m]")
+    if spatial:
+        # no internal torque without redundancy: the path seen from the side instead
+        _path(ax, reference[:, [0, 2]], "k--", lw=1, label="reference")
+        _path(ax, pose[:, [0, 2]], lw=1, label="platform (truth)")
+        _titled(ax, "platform path from the side", xlabel="x [mm]", ylabel=f"{names[2]} [mm]")
+        ax.axis("equal")
+    else:
+        _series(ax, t, arrays["internal"], lw=1)
+        _titled(ax, "internal torque", xlabel="t [s]", ylabel="|(I - J J+) u| [N m]")
     paths = figure_paths(arrays, out_dir)
     _save(fig, paths[0])
     if len(paths) > 1:

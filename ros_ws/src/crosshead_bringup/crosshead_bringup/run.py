@@ -29,7 +29,17 @@ from .launcher import (
     ros_environment,
     run_profile,
 )
-from .suite import LOOP_NODES, MANAGED_NODES, NAMESPACE, NODES, SCENARIOS, ScenarioSettings, node_parameters, start_time
+from .suite import (
+    LOOP_NODES,
+    MANAGED_NODES,
+    NAMESPACE,
+    NODES,
+    SCENARIOS,
+    ScenarioSettings,
+    node_parameters,
+    resolve_scenario,
+    start_time,
+)
 
 #: Free-run: least sim time between enabling the drives and the trajectory's start [s].
 FREE_RUN_MARGIN = 0.3
@@ -179,7 +189,13 @@ class RunOutcome:
 
 
 def run_suite(args) -> int:
-    settings = SCENARIOS[args.scenario]
+    try:
+        scenario = resolve_scenario(args.scenario, args.mechanism)
+    except ValueError as exc:
+        print(f"crosshead run: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    args.scenario = scenario
+    settings = SCENARIOS[scenario]
     if args.laps is not None:
         if args.laps < 1:
             print("crosshead run: --laps must be at least 1", file=sys.stderr)
@@ -214,7 +230,8 @@ def run_suite(args) -> int:
     write_params_file(params_file, params)
     plan = {} if args.single_process or args.no_pinning else cpu_plan([spec.name for spec in nodes], LOOP_NODES)
     (out / "run.yaml").write_text(yaml.safe_dump({
-        "scenario": args.scenario, "strategy": strategy, "seed": args.seed, "duration_s": duration,
+        "scenario": args.scenario, "mechanism": settings.mechanism, "strategy": strategy, "seed": args.seed,
+        "duration_s": duration,
         "period": settings.period, "plant_file": args.plant, "robot_file": args.robot,
         "mode": "single_process" if args.single_process else "processes", "loop": args.mode,
         "cpus": {name or "crosshead": sorted(cpus) for name, cpus in plan.items()}}))

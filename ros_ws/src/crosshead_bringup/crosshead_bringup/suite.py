@@ -61,6 +61,12 @@ class ScenarioSettings:
     start_time: float = 0.2
     description: str = ""
 
+    @property
+    def mechanism(self) -> str:
+        """The mechanism the scenario's path is made for (the planner preset's)."""
+        from crosshead_planner.scenarios import get_scenario
+        return get_scenario(self.planner_scenario).mechanism
+
 
 SCENARIOS: dict[str, ScenarioSettings] = {s.name: s for s in (
     ScenarioSettings("stadium", "stadium", description="two laps of the stadium, torques near 3 N m"),
@@ -78,7 +84,39 @@ SCENARIOS: dict[str, ScenarioSettings] = {s.name: s for s in (
     ScenarioSettings("square", "square"),
     ScenarioSettings("figure_eight", "figure_eight"),
     ScenarioSettings("hold", "hold"),
+    ScenarioSettings("delta_square", "delta_square", strategy="pd_computed_torque",
+                     description="Delta 3-PRS: a square of side 0.08 m at z = 0.10 m"),
+    ScenarioSettings("delta_helix", "delta_helix", strategy="pd_computed_torque",
+                     description="Delta 3-PRS: two turns of radius 0.04 m rising from z = 0.08 to 0.13 m"),
 )}
+
+
+def scenario_names(mechanism: str | None = None) -> list[str]:
+    """The scenarios of a mechanism (None: all), sorted."""
+    return sorted(name for name, s in SCENARIOS.items() if mechanism is None or s.mechanism == mechanism)
+
+
+def resolve_scenario(scenario: str | None, mechanism: str | None) -> str:
+    """The scenario a run or comparison uses: the one named, else the mechanism's default.
+
+    Raises:
+        ValueError: an unknown scenario, or one made for another mechanism than ``mechanism``
+            (the message lists that mechanism's scenarios).
+    """
+    name = scenario or default_scenario(mechanism or "crosshead")
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(sorted(SCENARIOS))}")
+    own = SCENARIOS[name].mechanism
+    if mechanism is not None and own != mechanism:
+        raise ValueError(f"scenario {name} is a {own} scenario; {mechanism} runs "
+                         f"{', '.join(scenario_names(mechanism))}")
+    return name
+
+
+def default_scenario(mechanism: str) -> str:
+    """The scenario ``crosshead run --mechanism NAME`` runs when none is named."""
+    from crosshead_planner.scenarios import default_scenario as planner_default
+    return planner_default(mechanism)
 
 
 def start_time(settings: ScenarioSettings, mode: str = "lockstep") -> float:
@@ -91,6 +129,9 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
                     calibration_output: str = "", calibration: bool = True,
                     mode: str = "lockstep", backend: str = "simulated") -> dict[str, dict[str, Any]]:
     """Parameters per node name for one run (``use_sim_time`` everywhere).
+
+    Every node that knows the robot gets the scenario's ``mechanism`` (a robot or plant file
+    of another mechanism is then refused by the node that reads it).
 
     Args:
         calibration: start the calibration node.
@@ -105,7 +146,7 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
     at the same step in every run): the run is the same on any machine, however loaded.
     """
     common = {"use_sim_time": True}
-    model = {"robot_file": robot_file} if robot_file else {}
+    model = {"mechanism": settings.mechanism, **({"robot_file": robot_file} if robot_file else {})}
     controller = {**common, **model, "strategy": strategy, "period": settings.period, "autostart": False}
     controller.update(settings.controller if strategy == settings.strategy else {})
     # /clock at 50 Hz of sim time: every node on sim time handles each one (at every step,
@@ -114,7 +155,7 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     sim = {**common, "autostart": False, "mode": mode, "backend": backend, "period": settings.period, "seed": seed,
            "clock_period": 0.02,
-           "plant_file": plant_file, "duration": duration,
+           "plant_file": plant_file, "mechanism": settings.mechanism, "duration": duration,
            # crosshead run activates the sim once every node is connected
            "wait_for_subscribers": 0, "start_delay": 0.0}
     params = {
@@ -123,7 +164,7 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
         "recorder_node": {**common, "output": bag_dir, "flush_period": 1.0, "lockstep_lag": 1.0,
                           "discovery_period": 0.1},
         # the final solve, with every sample, once the run's last state has been taken
-        "calibration_node": {**common, "apply": settings.calibration_apply, "final_time": duration,
+        "calibration_node": {**common, **model, "apply": settings.calibration_apply, "final_time": duration,
                              **({"output_file": calibration_output} if calibration_output else {})},
         "planner_node": {**common, **model, "scenario": settings.planner_scenario,
                          "start_time": start_time(settings, mode), "period": settings.period, **settings.planner},
