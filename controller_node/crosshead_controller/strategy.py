@@ -26,21 +26,25 @@ import numpy as np
 class ControlInput:
     """Everything a strategy may use at one control step.
 
+    Sizes are the robot's: n drives, m task coordinates (the Crosshead 4 and 3, the Delta
+    3-PRS 3 and 3); efforts in N m for rotary drives, N for prismatic ones.
+
     Attributes:
         time: stamp of the state being answered [s] (sim time; never the wall clock).
         period: control period Ts [s].
-        pose, velocity: platform state estimated from the encoders (3,) each.
-        drive_angles, drive_rates: the measured encoder readings and rates (4,) each.
-        jacobian: J (4, 3) of the controller's model at ``pose``.
-        ref_pose, ref_velocity, ref_acceleration: the reference at ``time`` (3,) each.
+        pose, velocity: platform state estimated from the encoders (m,) each.
+        drive_angles, drive_rates: the measured encoder readings and rates (n,) each.
+        jacobian: J (n, m) of the controller's model at ``pose``.
+        ref_pose, ref_velocity, ref_acceleration: the reference at ``time`` (m,) each.
         preview: ``preview(steps, step_period) -> (poses, velocities, accelerations)``, each
-            (steps, 3), the reference at time + k step_period for k = 1..steps.
-        ref_drive_angles: IK of ``ref_pose`` with the controller's model (4,) (drive-space
+            (steps, m), the reference at time + k step_period for k = 1..steps.
+        ref_drive_angles: IK of ``ref_pose`` with the controller's model (n,) (drive-space
             strategies use it as their set-point).
-        ref_drive_rates: J(ref_pose) ref_velocity (4,).
-        ref_drive_accelerations: J(ref_pose) ref_acceleration + J_dot ref_velocity (4,), or
-            None when the caller does not provide it.
-        torque_limit: the drive limit in force (4,) [N m], or None (the model's).
+        ref_drive_rates: J(ref_pose) ref_velocity (n,).
+        ref_drive_accelerations: J(ref_pose) ref_acceleration + J_dot ref_velocity (n,), or
+            None when the caller does not provide it (the Controller always does; a law
+            that needs it then approximates it at the measured pose).
+        torque_limit: the drive limit in force (n,), or None (the model's).
 
     ``drive_rates`` are the drives' reported rates, or J velocity when the drives report
     none (absent or NaN).
@@ -110,9 +114,10 @@ class StrategySettings:
     Attributes:
         name: the registered strategy name.
         period: control period Ts [s].
-        torque_limit: drive limit (4,) [N m] (the settings' or the robot file's).
-        redundancy: one of ``crosshead_model.redundancy_resolution.RESOLUTION_METHODS``.
-        antibacklash_sign: (4,) of +1/-1 (antibacklash and the orientation of the preload).
+        torque_limit: drive limit (n,) (the settings' or the robot file's).
+        redundancy: one of ``crosshead_model.redundancy_resolution.RESOLUTION_METHODS``
+            (no effect without actuation redundancy).
+        antibacklash_sign: (n,) of +1/-1 (antibacklash and the orientation of the preload).
         antibacklash_min: least torque magnitude under antibacklash [N m], below the limit.
         preload: null-space torque under ``preload`` [N m].
         bumpless_time: decay time of the bumpless-transfer offset [s].
@@ -140,12 +145,13 @@ class StrategyResult:
     """What one strategy step produced.
 
     Attributes:
-        torques: (4,) [N m], within the drive limits.
-        saturated: (4,) bool, drives whose wanted torque the limit cut back in this step.
+        torques: (n,) efforts, within the drive limits.
+        saturated: (n,) bool, drives whose wanted torque the limit cut back in this step.
         resolution: the redundancy resolution that chose the torques: a name of
             ``RESOLUTION_METHODS`` (the configured one, or ``min_peak`` when the saturation
             step moved the torques along the null space to bring every drive within the
-            limit), ``none`` for laws that set each drive on its own (``pid_joint``).
+            limit), ``none`` for laws that set each drive on its own (``pid_joint``),
+            ``identity`` on a robot without redundancy (u = J^-T F, the one solution).
         fell_back: the configured resolution did not decide the torques as asked: its
             constraints cannot hold for this platform force (antibacklash signs, the drive
             limit: the best effort is applied) or the saturation step overrode it.
