@@ -93,9 +93,9 @@ def bench_plant(steps: int) -> None:
 
 def bench_forward_dynamics(calls: int) -> None:
     from crosshead_model import kernels
+    from crosshead_model import plant_simulator as ps
     from crosshead_model.dynamics import forward_dynamics
     from crosshead_model.plant import load_plant
-    from crosshead_model import plant_simulator as ps
 
     model = load_plant().model
     packed = kernels.pack_model(model)

@@ -27,9 +27,9 @@ from crosshead_model.dynamics import inverse_dynamics_batch
 from crosshead_model.geometry import RobotModel, load_robot
 from crosshead_model.kinematics import drive_angles, forward_kinematics, jacobian, velocity_from_drive_rates
 from crosshead_model.plant import PlantSpec, load_plant
+from crosshead_model.plant_simulator import PlantError, PlantSimulator
 from crosshead_model.redundancy import projector
 from crosshead_model.trajectory import Trajectory
-from crosshead_model.plant_simulator import PlantError, PlantSimulator
 
 
 # -- the stadium stand-in --------------------------------------------------------------------

@@ -115,6 +115,10 @@ class Cia402Backend(DriveBackend):
 
         from .cia402_emulation import EDS_FILE, EmulatedDriveSet
 
+        if settings.mechanism not in ("", "crosshead"):
+            # its scaling (counts per revolution, rated torque) and emulation are the Crosshead's
+            raise BackendError(f"the cia402 backend drives the Crosshead's four rotary drives; the "
+                               f"{settings.mechanism} needs a backend for its own drives", "backend")
         v = self._settings(settings)
         load = cia402.bus_load(4, float(settings.period), float(v["bitrate"]))
         try:

@@ -34,6 +34,7 @@ class TorqueDriver(Node):
         profile: t [s] -> torques (4,) [N m].
         kp: stiffness [N m/rad]; kd: damping [N m s/rad].
         max_steps: stop answering after this many answers (None: never).
+        names: the drive names of the commands (default the Crosshead's).
         node_name, **node_kwargs: passed to rclpy's Node.
 
     Attributes:
@@ -43,8 +44,8 @@ class TorqueDriver(Node):
     """
 
     def __init__(self, profile: Callable[[float], np.ndarray] = default_profile, *, kp: float = 20.0,
-                 kd: float = 0.5, max_steps: int | None = None, node_name: str = "torque_driver",
-                 **node_kwargs):
+                 kd: float = 0.5, max_steps: int | None = None, names=DRIVE_NAMES,
+                 node_name: str = "torque_driver", **node_kwargs):
         super().__init__(node_name, **node_kwargs)
         self.profile = profile
         self.kp, self.kd = kp, kd
@@ -57,7 +58,7 @@ class TorqueDriver(Node):
         self._sent_at: float | None = None
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self._command = JointState()
-        self._command.name = list(DRIVE_NAMES)
+        self._command.name = list(names)
         self.pub = self.create_publisher(JointState, "drive_commands", qos)
         self.create_subscription(JointState, "joint_states", self._on_state, qos)
 

@@ -12,8 +12,8 @@ from crosshead_controller.strategy import ControlInput, strategy_names
 from crosshead_model.geometry import load_robot
 from crosshead_model.kinematics import drive_angles, jacobian
 from crosshead_model.plant import load_plant
-from crosshead_model.trajectory import Trajectory
 from crosshead_model.plant_simulator import PlantSimulator
+from crosshead_model.trajectory import Trajectory
 
 MODEL = load_robot()
 

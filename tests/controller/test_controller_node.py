@@ -19,9 +19,9 @@ from crosshead_controller.controller_node import ControllerNode
 from crosshead_model.geometry import DRIVE_NAMES, load_robot
 from crosshead_model.kinematics import drive_angles
 from crosshead_model.plant import load_plant
+from crosshead_model.plant_simulator import PlantSimulator
 from crosshead_model.trajectory import Trajectory
 from crosshead_ros.conversions import trajectory_to_msg
-from crosshead_model.plant_simulator import PlantSimulator
 from ros_helpers import executor_for, next_domain_id, ros_context, spin_until
 
 

@@ -22,9 +22,9 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from crosshead_controller.controller_node import ControllerNode
 from crosshead_model.geometry import DRIVE_NAMES
 from crosshead_model.plant import load_plant
+from crosshead_model.plant_simulator import PlantSimulator
 from crosshead_model.trajectory import Trajectory
 from crosshead_ros.conversions import trajectory_to_msg
-from crosshead_model.plant_simulator import PlantSimulator
 from ros_helpers import executor_for, spin_until
 
 GOAL = np.array([0.01, -0.005, 0.05])

@@ -18,9 +18,9 @@ from crosshead_controller.strategy import ControlInput, StrategyResult
 from crosshead_model.geometry import load_robot
 from crosshead_model.kinematics import drive_angles, jacobian
 from crosshead_model.plant import load_plant
+from crosshead_model.plant_simulator import PlantSimulator
 from crosshead_model.redundancy_resolution import RESOLUTION_METHODS
 from crosshead_model.trajectory import Trajectory
-from crosshead_model.plant_simulator import PlantSimulator
 
 MODEL = load_robot()
 CLASSICAL = ["pid_joint", "pid_joint_projected", "pid_cartesian", "pd_computed_torque", "idc", "smc"]

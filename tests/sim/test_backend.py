@@ -6,6 +6,7 @@ import pytest
 
 from crosshead_model import kernels
 from crosshead_model.plant import DriveFault, generate_plant, load_plant
+from crosshead_model.plant_simulator import PlantError, PlantSimulator
 from crosshead_sim import backend as backend_mod
 from crosshead_sim.backend import (
     BACKENDS,
@@ -17,7 +18,6 @@ from crosshead_sim.backend import (
     make_backend,
     register_backend,
 )
-from crosshead_model.plant_simulator import PlantError, PlantSimulator
 
 PERIOD = 0.002
 

@@ -22,8 +22,8 @@ from visualization_msgs.msg import MarkerArray
 import crosshead_sim
 import ros_helpers
 from crosshead_model.plant import load_plant
-from crosshead_ros.conversions import stamp_to_ns
 from crosshead_model.plant_simulator import PlantSimulator
+from crosshead_ros.conversions import stamp_to_ns
 from crosshead_sim.sim_node import FAULTED, FINISHED, RUNNING, SimNode, StartupError
 from crosshead_sim.torque_driver import TorqueDriver
 from ros_helpers import executor_for, spin_until

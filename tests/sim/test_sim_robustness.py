@@ -19,10 +19,10 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from crosshead_model.plant import load_plant
+from crosshead_model.plant_simulator import PlantSimulator
 from crosshead_ros.conversions import stamp_to_ns
 from crosshead_sim import settings as cfg
 from crosshead_sim.lockstep import DROP_REASONS, MAX_ABS_TORQUE, CommandError, CommandParser
-from crosshead_model.plant_simulator import PlantSimulator
 from crosshead_sim.sim_node import RUNNING, SimNode, StartupError
 from crosshead_sim.torque_driver import TorqueDriver
 from ros_helpers import executor_for, spin_until

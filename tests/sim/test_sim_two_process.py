@@ -17,8 +17,8 @@ from std_srvs.srv import Trigger
 
 import ros_helpers
 from crosshead_model.plant import load_plant
-from crosshead_ros.conversions import stamp_to_ns
 from crosshead_model.plant_simulator import PlantSimulator
+from crosshead_ros.conversions import stamp_to_ns
 from crosshead_sim.torque_driver import TorqueDriver
 from ros_helpers import executor_for, spin_until
 
