@@ -1033,12 +1033,14 @@ def perfect_plant(nominal: DeltaRobot | None = None) -> DeltaPlant:
     return DeltaPlant(model=nominal, nominal=nominal, quantize=False)
 
 
-_PLANT_KEYS = ("nominal", "seed", "deviations", "encoders", "velocity_source", "faults", "torque_resolution")
+_PLANT_KEYS = ("mechanism", "nominal", "seed", "deviations", "encoders", "velocity_source", "faults", "torque_resolution")
 
 
 def plant_from_dict(data: Mapping[str, Any], *, base_dir: Path | None = None) -> DeltaPlant:
     """A plant from its YAML mapping (see ``config/delta_3prs_plant.yaml``)."""
     _check_keys(data, _PLANT_KEYS, "plant")
+    if data.get("mechanism", "delta_3prs") != "delta_3prs":
+        raise GeometryError(f"plant.mechanism must be 'delta_3prs' here, got {data['mechanism']!r}")
     nominal_ref = data.get("nominal", "default")
     if nominal_ref in (None, "default"):
         nominal = default_robot()

@@ -490,14 +490,14 @@ def _file_mechanism(data: Mapping[str, Any], base_dir: Path | None) -> str | Non
 
 
 def plant_mechanism(path: str | Path | None = None, mechanism: str | None = None) -> Mechanism:
-    """The mechanism of a plant file (its ``mechanism`` key or its nominal robot's), or of
-    ``mechanism`` for the default plant; a file of another mechanism than a given one is
-    refused (GeometryError)."""
+    """The mechanism of a plant file (its ``mechanism`` key, or its nominal robot file's; a
+    file with neither is a Crosshead's), or of ``mechanism`` for the default plant; a file of
+    another mechanism than a given one is refused (GeometryError)."""
     from .geometry import read_yaml_mapping
     if path is None:
         return get_mechanism(mechanism or DEFAULT_MECHANISM)
     path = Path(path)
-    named = _file_mechanism(read_yaml_mapping(path, "plant file"), path.parent) or mechanism or DEFAULT_MECHANISM
+    named = _file_mechanism(read_yaml_mapping(path, "plant file"), path.parent) or DEFAULT_MECHANISM
     if mechanism is not None and named != mechanism:
         raise GeometryError(f"{path}: the plant file describes mechanism {named!r}, not {mechanism!r}")
     return get_mechanism(named)

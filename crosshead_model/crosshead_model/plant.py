@@ -156,12 +156,14 @@ def perfect_plant(nominal: RobotModel | None = None) -> PlantSpec:
     return PlantSpec(model=nominal, nominal=nominal, quantize=False)
 
 
-_PLANT_KEYS = ("nominal", "seed", "deviations", "encoders", "velocity_source", "faults", "torque_resolution")
+_PLANT_KEYS = ("mechanism", "nominal", "seed", "deviations", "encoders", "velocity_source", "faults", "torque_resolution")
 
 
 def plant_from_dict(data: Mapping[str, Any], *, base_dir: Path | None = None) -> PlantSpec:
     """Build a plant from its YAML description (see ``config/default_plant.yaml``)."""
     _check_keys(data, _PLANT_KEYS, "plant")
+    if data.get("mechanism", "crosshead") != "crosshead":
+        raise GeometryError(f"plant.mechanism must be 'crosshead' here, got {data['mechanism']!r}")
     nominal_ref = data.get("nominal", "default")
     if nominal_ref in (None, "default"):
         nominal = load_robot()

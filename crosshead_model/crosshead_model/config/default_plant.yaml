@@ -1,5 +1,6 @@
 # The default plant (DESIGN §4): the default robot plus seeded deviations that respect the
 # calibration datum. The simulator integrates this; controllers only know the nominal file.
+mechanism: crosshead
 nominal: default              # or a robot YAML path, relative to this file
 seed: 1
 deviations:

@@ -1,6 +1,7 @@
 # The default Delta 3-PRS plant: the default Delta robot plus seeded deviations that respect
 # the calibration datum (the column positions stay exact). The simulator integrates this;
 # controllers only know the nominal file.
+mechanism: delta_3prs
 nominal: default              # or a Delta robot YAML path, relative to this file
 seed: 1
 deviations:
