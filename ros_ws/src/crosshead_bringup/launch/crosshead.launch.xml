@@ -3,10 +3,13 @@
      bag (DESIGN §2, §3). For machines with the ROS 2 launch system:
 
        ros2 launch crosshead_bringup crosshead.launch.xml scenario:=stadium strategy:=idc bag:=/tmp/run1
+       ros2 launch crosshead_bringup crosshead.launch.xml mechanism:=delta_3prs scenario:=delta_helix \
+           strategy:=pd_computed_torque
 
      Without it, `crosshead run` starts the same nodes with the same parameters file. -->
 <launch>
-  <arg name="scenario" default="stadium" description="planner preset (DESIGN §9)"/>
+  <arg name="mechanism" default="crosshead" description="the robot: crosshead or delta_3prs (its default robot and plant)"/>
+  <arg name="scenario" default="stadium" description="planner preset (DESIGN §9) of that robot"/>
   <arg name="strategy" default="idc" description="controller strategy"/>
   <arg name="period" default="0.002" description="control period Ts [s]"/>
   <arg name="seed" default="1" description="seed of the plant's deviations"/>
@@ -25,18 +28,21 @@
 
     <node pkg="crosshead_calibration" exec="calibration_node" name="calibration_node" output="screen">
       <param from="$(var params)"/>
+      <param name="mechanism" value="$(var mechanism)"/>
     </node>
 
     <node pkg="crosshead_planner" exec="planner_node" name="planner_node" output="screen">
       <param from="$(var params)"/>
       <param name="scenario" value="$(var scenario)"/>
       <param name="period" value="$(var period)"/>
+      <param name="mechanism" value="$(var mechanism)"/>
     </node>
 
     <node pkg="crosshead_controller" exec="controller_node" name="controller_node" output="screen">
       <param from="$(var params)"/>
       <param name="strategy" value="$(var strategy)"/>
       <param name="period" value="$(var period)"/>
+      <param name="mechanism" value="$(var mechanism)"/>
     </node>
 
     <node pkg="crosshead_sim" exec="sim_node" name="sim_node" output="screen">
@@ -44,6 +50,7 @@
       <param name="period" value="$(var period)"/>
       <param name="seed" value="$(var seed)"/>
       <param name="duration" value="$(var duration)"/>
+      <param name="mechanism" value="$(var mechanism)"/>
     </node>
   </group>
 </launch>
