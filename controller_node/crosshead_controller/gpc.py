@@ -1,4 +1,10 @@
-"""Generalized predictive control of the redundant drive (paper 000; paper 001 eqs. 11-16).
+"""Generalized predictive control of a parallel robot (paper 000; paper 001 eqs. 11-16).
+
+Sizes come from the robot's mechanism: n drives, m task coordinates (the Crosshead: 4 and 3,
+one redundant drive; the Delta 3-PRS: 3 and 3, none). The Crosshead's prediction model is
+compiled on its packed model; any other mechanism's is linearised through the mechanism
+interface (``gpc_model.MechanismPredictionModel``), then predicted and stacked by the same
+compiled kernels.
 
 Each step:
 
@@ -6,8 +12,8 @@ Each step:
    discretise at the prediction step h = ``prediction_multiple`` * Ts and build the
    prediction y_hat = G u + f over N steps (``gpc_model``).
 2. Minimise |W (G u + f - w)|^2 + lambda |u - u_ff|^2 + rho |D u - e|^2 over the stacked
-   torques u = (u_0 .. u_(N-1)), with w the previewed reference at t + h .. t + N h, u_ff the
-   nominal inverse-dynamics torques (zero unless ``feedforward``) and D u - e the torque
+   efforts u = (u_0 .. u_(N-1)) (nN,), with w the previewed reference at t + h .. t + N h,
+   u_ff the nominal inverse-dynamics efforts (zero unless ``feedforward``) and D u - e the
    increments (u_0 - u_prev, u_1 - u_0, ...). By QR of the stacked problem, or for lambda
    below the rank cut-off by the minimum-norm complete orthogonal decomposition
    (``gpc_qp``).
@@ -17,12 +23,16 @@ Each step:
    failure the saturated unconstrained solution is used and counted.
 4. Apply u_0 (receding horizon).
 
-Penalty units. ``paper_units``: lambda is taken as is, in the paper's units
-(criterion in m^2 and rad^2, torques in N m; the paper's setting is 1e-10 at Ts = 10 ms,
-N = 10). Its useful size scales with the fourth power of h, because G does. Otherwise
-(the default) lambda = penalty * sigma_max(W G)^2, with sigma_max estimated each step by a warm-started
-power iteration, so one number carries across Ts, N and output weights. The increment
-weight rho follows the same units.
+Without redundancy (n = m) G is square: the minimum-norm choice and the anti-backlash signs
+have no null space to act in, so ``redundancy`` has no effect (the drives cannot preload each
+other) and every result names the resolution ``identity``, as the other strategies do.
+
+Penalty units. ``paper_units``: lambda is taken as is, in the paper's units (criterion in
+the squared task units, m^2 and rad^2, efforts in N m or N; the paper's setting for the
+Crosshead is 1e-10 at Ts = 10 ms, N = 10). Its useful size scales with the fourth power of
+h, because G does. Otherwise (the default) lambda = penalty * sigma_max(W G)^2, with
+sigma_max estimated each step by a warm-started power iteration, so one number carries
+across Ts, N, output weights and mechanisms. The increment weight rho follows the same units.
 
 Result: each ``step`` returns a ``StrategyResult`` with the first move, its counts (QP
 solves, iterations, failures, fallbacks to the clipped unconstrained plan, skipped QPs, bad
@@ -38,8 +48,10 @@ import numpy as np
 
 from crosshead_model.dynamics import inverse_dynamics_batch
 from crosshead_model.geometry import RobotModel
+from crosshead_model.mechanism import mechanism_of
 
-from .gpc_model import FRICTION_MODES, PredictionModel, assemble, fill_stacked
+from .errors import SettingsError
+from .gpc_model import FRICTION_MODES, MechanismPredictionModel, PredictionModel, fill_stacked
 from .gpc_qp import BoxActiveSet, TriangularQP, solve_min_norm, solve_qr, triangular_factor
 from .strategy import ControlInput, GainSpec, StrategyResult, StrategySettings
 
@@ -48,8 +60,9 @@ from .strategy import ControlInput, GainSpec, StrategyResult, StrategySettings
 #: through a settings mapping only. The controller's common settings come on top: period,
 #: torque_limit, redundancy ("antibacklash" turns on the sign constraints with
 #: antibacklash_sign and antibacklash_min; every other value leaves the GPC's own
-#: minimum-norm choice) and bumpless_time (after ``reset`` the first command equals the last
-#: one and the difference to the optimum decays with this time constant; 0: none).
+#: minimum-norm choice; without redundant drives it has no effect) and bumpless_time (after
+#: ``reset`` the first command equals the last one and the difference to the optimum decays
+#: with this time constant; 0: none).
 GAINS = {
     "horizon": GainSpec(10.0, "prediction horizon N [steps]", 1.0, 60.0, kind="integer"),
     "prediction_multiple": GainSpec(5.0, "prediction step as a multiple of Ts", 1.0, 20.0, kind="integer"),
@@ -57,11 +70,12 @@ GAINS = {
     "paper_units": GainSpec(0.0, "1: penalties in the paper's absolute units (m^2 per (N m)^2)", 0.0, 1.0,
                             kind="flag"),
     "increment_penalty": GainSpec(0.0, "weight of torque increments, same units as penalty", 0.0),
-    "output_weights": GainSpec((1.0, 1.0, 1.0), "weights of the x, y, psi errors", 1e-9),
+    "output_weights": GainSpec((1.0, 1.0, 1.0), "weights of the task errors (x, y, psi; the Delta: x, y, z)",
+                               1e-9),
     "constrained": GainSpec(1.0, "1: torque limits by QP (OSQP); 0: clip the optimum", 0.0, 1.0, kind="flag"),
     "feedforward": GainSpec(1.0, "1: penalise the deviation from nominal inverse dynamics", 0.0, 1.0,
                             kind="flag"),
-    "increment_limit": GainSpec(0.0, "torque increment limit per prediction step [N m] (0: off)", 0.0),
+    "increment_limit": GainSpec(0.0, "effort increment limit per prediction step [N m or N] (0: off)", 0.0),
     "qp_max_iter": GainSpec(4000.0, "OSQP iteration cap", 10.0, 100000.0, kind="integer"),
     "qp_active_set": GainSpec(0.0, "1: exact active-set solve of the torque box instead of OSQP "
                                    "(not with increment limits)", 0.0, 1.0, kind="flag"),
@@ -97,14 +111,20 @@ class _Workspace:
     def __init__(self, strategy: GpcStrategy, period: float):
         s = strategy.settings
         n_steps = s.horizon
-        n = 4 * n_steps
+        drives, outputs = strategy.num_drives, strategy.num_task
+        n = drives * n_steps
         self.period = period
         self.step = period * s.prediction_multiple
-        self.model = PredictionModel(strategy._packed, n_steps, self.step, s.friction)
-        rows = 3 * n_steps + n + (n if s.increment_penalty > 0 else 0)
+        self.model: PredictionModel | MechanismPredictionModel
+        if strategy.compiled:
+            self.model = PredictionModel(strategy._packed, n_steps, self.step, s.friction)
+        else:
+            self.model = MechanismPredictionModel(strategy.mechanism, strategy.model, n_steps, self.step,
+                                                  s.friction)
+        rows = outputs * n_steps + n + (n if s.increment_penalty > 0 else 0)
         self.stacked = np.zeros((rows, n + 1), order="F")
-        self.wg = np.zeros((3 * n_steps, n))
-        self.target = np.zeros(3 * n_steps)
+        self.wg = np.zeros((outputs * n_steps, n))
+        self.target = np.zeros(outputs * n_steps)
         self.power_vec = np.ones(n) / np.sqrt(n)
         self.power_iters = 30          # first call; then 3 from the previous vector
         self.u_ff = np.zeros(n)
@@ -113,56 +133,84 @@ class _Workspace:
         self.qp = None
         self.qp_previous_step = False
         if s.constrained and s.qp_active_set and strategy.increment_limit is None:
-            self.qp = BoxActiveSet(n, max_iter=max(50, min(s.qp_max_iter, 20 * n)))
+            self.qp = BoxActiveSet(n, max_iter=max(50, min(s.qp_max_iter, 20 * n)), block=drives)
         elif s.constrained:
             self.qp = TriangularQP(n, increments=strategy.increment_limit is not None,
                                    eps_abs=s.qp_eps_abs, eps_rel=s.qp_eps_rel,
-                                   max_iter=s.qp_max_iter, polish=s.qp_polish, verbose=s.qp_verbose)
+                                   max_iter=s.qp_max_iter, polish=s.qp_polish, verbose=s.qp_verbose,
+                                   block=drives)
 
 
 class GpcStrategy:
-    """State-space GPC of the four drives; see the module docstring.
+    """State-space GPC of the robot's drives; see the module docstring.
 
     Args:
-        model: the controller's robot model (nominal or calibrated).
+        model: the controller's robot model (nominal or calibrated), of any mechanism.
         settings: validated settings (``crosshead_controller.settings``; ``GAINS`` here),
             trusted as they are.
+        compiled: predict with the Crosshead's compiled kernels (None: whenever the model is
+            a Crosshead ``RobotModel``); False runs the mechanism-interface prediction on the
+            Crosshead too (for checking one against the other).
 
     Attributes:
         settings: the gains by name (``settings.horizon``, ...) with ``bumpless_time`` and
             ``antibacklash_min`` of the common settings.
-        plan: the last optimal torque sequence (N, 4) [N m] (None before the first step).
+        plan: the last optimal effort sequence (N, n) [N m or N] (None before the first step).
+        resolution: ``min_norm`` or ``antibacklash`` (redundant drives), ``identity`` (none).
+
+    Raises:
+        SettingsError: ``output_weights`` of differing entries whose count is not the
+            mechanism's task size (equal weights are spread over every task coordinate).
     """
 
     name = "gpc"
     GAINS = GAINS
 
-    def __init__(self, model: RobotModel, settings: StrategySettings):
+    def __init__(self, model, settings: StrategySettings, *, compiled: bool | None = None):
         self.settings = SimpleNamespace(**settings.gains, bumpless_time=settings.bumpless_time,
                                         antibacklash_min=settings.antibacklash_min)
         self.model = model
-        self._packed = model.packed
+        self.mechanism = mech = mechanism_of(model)
+        self.num_drives = nd = mech.num_drives
+        self.num_task = mech.num_task
+        self.compiled = isinstance(model, RobotModel) if compiled is None else bool(compiled)
+        if self.compiled and not isinstance(model, RobotModel):
+            raise ValueError(f"the compiled GPC kernels are the Crosshead's; a {mech.name} model needs compiled=False")
+        self._packed = model.packed if self.compiled else None
         s = self.settings
         self.torque_limit = np.array(settings.torque_limit, dtype=float)
-        self.increment_limit = np.full(4, s.increment_limit) if s.increment_limit > 0 else None
-        self.signs = (np.array(settings.antibacklash_sign, dtype=float) if settings.redundancy == "antibacklash"
-                      else None)
-        self.resolution = "min_norm" if self.signs is None else "antibacklash"
-        self.weights = np.array(s.output_weights, dtype=float)
+        self.increment_limit = np.full(nd, s.increment_limit) if s.increment_limit > 0 else None
+        # without a null space the signs would only forbid efforts the motion needs
+        redundant = mech.redundancy > 0
+        self.signs = (np.array(settings.antibacklash_sign, dtype=float)
+                      if redundant and settings.redundancy == "antibacklash" else None)
+        self.resolution = ("identity" if not redundant else "min_norm" if self.signs is None else "antibacklash")
+        self.weights = self._task_weights(s.output_weights)
         self._ws: _Workspace | None = None
-        self._last_command = np.zeros(4)
-        self._plan: np.ndarray | None = None     # last optimal sequence (4N,)
-        self._offset = np.zeros(4)                # bumpless-transfer offset, decaying
+        self._last_command = np.zeros(nd)
+        self._plan: np.ndarray | None = None     # last optimal sequence (nN,)
+        self._offset = np.zeros(nd)               # bumpless-transfer offset, decaying
         self._take_offset = False
+
+    def _task_weights(self, weights) -> np.ndarray:
+        w = np.array(weights, dtype=float).reshape(-1)
+        m = self.num_task
+        if w.size == m:
+            return w
+        if np.all(w == w[0]):
+            return np.full(m, w[0])
+        raise SettingsError(f"'gains.gpc.output_weights' has {w.size} entries {w.tolist()}, but the "
+                            f"{self.mechanism.name} mechanism has {m} task coordinates "
+                            f"({', '.join(self.mechanism.task_names)}); give equal weights or {m} entries")
 
     @property
     def plan(self) -> np.ndarray | None:
-        return None if self._plan is None else self._plan.reshape(-1, 4).copy()
+        return None if self._plan is None else self._plan.reshape(-1, self.num_drives).copy()
 
     # -- protocol ---------------------------------------------------------------------------
     def reset(self, inp: ControlInput, last_command: np.ndarray) -> None:
         """Forget the plan and warm starts; continue from ``last_command`` (bumpless)."""
-        self._last_command = np.clip(np.asarray(last_command, dtype=float).reshape(4),
+        self._last_command = np.clip(np.asarray(last_command, dtype=float).reshape(self.num_drives),
                                      -self.torque_limit, self.torque_limit)
         self._plan = None
         self._offset[:] = 0.0
@@ -173,33 +221,38 @@ class GpcStrategy:
                 self._ws.qp.clear()
 
     def step(self, inp: ControlInput) -> StrategyResult:
-        """The first move (4,) [N m] of this step's optimal plan, within the limits.
+        """The first move (n,) [N m or N] of this step's optimal plan, within the limits.
 
         Counts: ``COUNTS``. Figures: ``lambda`` and ``sigma_max`` (absolute penalty and
         sigma_max(W G)), ``solver`` (qr or min_norm), ``rank`` (of the minimum-norm solve),
         ``qp_setups``; after a QP ``qp_last_status``, ``qp_last_iterations`` and
         ``active_constraints``; after a fallback ``fallback_reason``. The resolution is
         min_norm (antibacklash with the sign constraints); it falls back when the first move
-        had to be clipped or the QP fell back.
+        had to be clipped or the QP fell back. Without redundant drives the resolution is
+        identity and never falls back (the counts still tell clipping and fallbacks).
         """
         counts = dict.fromkeys(COUNTS, 0)
         figures: dict[str, Any] = {}
         pose = np.asarray(inp.pose, dtype=float)
         vel = np.asarray(inp.velocity, dtype=float)
-        if pose.shape != (3,) or vel.shape != (3,) or not (np.all(np.isfinite(pose)) and np.all(np.isfinite(vel))):
+        nd, m = self.num_drives, self.num_task
+        if pose.shape != (m,) or vel.shape != (m,) or not (np.all(np.isfinite(pose)) and np.all(np.isfinite(vel))):
             return self._hold("bad_input", counts)
         ws = self._workspace(float(inp.period))
         s = self.settings
         n_steps = s.horizon
-        n = 4 * n_steps
+        n = nd * n_steps
         h = ws.step
         # reference w at t + h .. t + N h; feedforward torques at the interval midpoints
         try:
             if s.feedforward:
                 poses, vels, accs = (np.asarray(a, dtype=float) for a in inp.preview(2 * n_steps, 0.5 * h))
                 w = poses[1::2]
-                u_ff = inverse_dynamics_batch(self.model, poses[0::2], vels[0::2], accs[0::2],
-                                              packed=self._packed).reshape(-1)
+                if self.compiled:
+                    u_ff = inverse_dynamics_batch(self.model, poses[0::2], vels[0::2], accs[0::2],
+                                                  packed=self._packed).reshape(-1)
+                else:
+                    u_ff = ws.model.dynamics.inverse_dynamics(poses[0::2], vels[0::2], accs[0::2]).reshape(-1)
                 if u_ff.shape != (n,) or not np.all(np.isfinite(u_ff)):
                     counts["feedforward_invalid"] += 1
                     u_ff = ws.u_ff
@@ -208,14 +261,12 @@ class GpcStrategy:
                 u_ff = ws.u_ff
         except (ValueError, IndexError, TypeError):
             return self._hold("bad_input", counts)
-        if w.shape != (n_steps, 3) or not np.all(np.isfinite(w)):
+        if w.shape != (n_steps, m) or not np.all(np.isfinite(w)):
             return self._hold("bad_input", counts)
-        m = ws.model
-        bad, sigma, lam, rho = assemble(
-            self._packed, pose, vel, self._last_command, m.mode_code, h, m.dest, m.src, self.weights,
-            np.ascontiguousarray(w, dtype=float), u_ff, s.feedforward, self._last_command,
-            s.penalty, s.increment_penalty, not s.paper_units, ws.power_vec, ws.power_iters,
-            m.a_c, m.b_c, m.drift, m.phi, m.b_d, m.d_d, m.markov, m.free, m.G, ws.wg, ws.target, ws.stacked)
+        bad, sigma, lam, rho = ws.model.assemble(
+            pose, vel, self._last_command, self.weights, np.ascontiguousarray(w, dtype=float), u_ff,
+            s.feedforward, self._last_command, s.penalty, s.increment_penalty, not s.paper_units,
+            ws.power_vec, ws.power_iters, ws.wg, ws.target, ws.stacked)
         ws.power_iters = 3
         if bad != 0:
             return self._hold("model_invalid", counts)
@@ -246,18 +297,18 @@ class GpcStrategy:
             counts["qp_skipped"] += 1
             ws.qp_previous_step = False
         self._plan = plan
-        counts["clipped_steps"] += int(np.any(np.abs(plan[:4]) > self.torque_limit + 1e-9))
+        counts["clipped_steps"] += int(np.any(np.abs(plan[:nd]) > self.torque_limit + 1e-9))
         figures["qp_setups"] = getattr(ws.qp, "setups", 0)
-        u0 = plan[:4]
+        u0 = plan[:nd]
         if self._take_offset:
             # bumpless transfer: start from the last command, approach the optimum
             self._offset = u_prev - u0
             self._take_offset = False
         elif self._offset.any():
             self._offset *= np.exp(-inp.period / self.settings.bumpless_time)
-        u0 = np.clip(u0 + self._offset, lo[:4], hi[:4])
+        u0 = np.clip(u0 + self._offset, lo[:nd], hi[:nd])
         self._last_command = u0
-        fell_back = bool(counts["clipped_steps"] or counts["fallbacks"])
+        fell_back = self.resolution != "identity" and bool(counts["clipped_steps"] or counts["fallbacks"])
         return StrategyResult(u0.copy(), self._saturated(u0), self.resolution, fell_back, "", counts, figures)
 
     # -- internals ---------------------------------------------------------------------------
@@ -298,11 +349,12 @@ class GpcStrategy:
             return ws.lo, ws.hi
         # the first increment is taken from the previous command brought inside the box, so
         # that holding it is always feasible
-        n = 4 * n_steps
+        nd = self.num_drives
+        n = nd * n_steps
         lo, hi = ws.lo.copy(), ws.hi.copy()
-        start = np.clip(u_prev, lo[:4], hi[:4])
-        lo[n:n + 4] += start
-        hi[n:n + 4] += start
+        start = np.clip(u_prev, lo[:nd], hi[:nd])
+        lo[n:n + nd] += start
+        hi[n:n + nd] += start
         return lo, hi
 
     def _feasible(self, plan: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
@@ -310,7 +362,8 @@ class GpcStrategy:
         if not ((plan >= lo[:n]) & (plan <= hi[:n])).all():
             return False
         if self.increment_limit is not None:
-            inc = np.concatenate([plan[:4], plan[4:] - plan[:-4]])
+            nd = self.num_drives
+            inc = np.concatenate([plan[:nd], plan[nd:] - plan[:-nd]])
             if np.any(inc < lo[n:]) or np.any(inc > hi[n:]):
                 return False
         return True
@@ -329,7 +382,8 @@ class GpcStrategy:
         if self._plan is not None:
             # the previous plan shifted by one step; its dual likewise if it came from the
             # QP, else zero (an interior optimum has no active constraint)
-            guess = np.concatenate([self._plan[4:], self._plan[-4:]])
+            nd = self.num_drives
+            guess = np.concatenate([self._plan[nd:], self._plan[-nd:]])
             if ws.qp_previous_step:
                 ws.qp.shift()
             else:
@@ -355,7 +409,7 @@ class GpcStrategy:
         return res.u
 
     def _fallback(self, plan, lo, hi, why, counts, figures) -> np.ndarray:
-        """The unconstrained plan clipped into the torque (and sign) box, counted."""
+        """The unconstrained plan clipped into the effort (and sign) box, counted."""
         counts["fallbacks"] += 1
         figures["fallback_reason"] = why
         n = plan.size

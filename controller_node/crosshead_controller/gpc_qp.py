@@ -1,7 +1,8 @@
 """Least-squares and QP solvers of the GPC criterion.
 
 The criterion (paper 000 eq. 5, paper 001 eq. 15, with optional terms) is a linear
-least-squares problem in the stacked torques u (4N,):
+least-squares problem in the stacked efforts u (nN,) of n drives over N steps (the Crosshead:
+n = 4, m = 3 task coordinates):
 
     |S u - b|^2,   S = [W G; sqrt(lambda) I; sqrt(rho) D],   b = [W (w - f); sqrt(lambda) u_ff; sqrt(rho) e]
 
@@ -9,16 +10,17 @@ with W the output weights, D the block difference operator (u_0 - u_prev, u_1 - 
 and e = (u_prev, 0, ...). It is never solved through the normal equations G^T G + lambda I
 (whose condition number is the square of S's):
 
-* ``solve_qr``: Householder QR of the augmented [S | b] (one LAPACK dgeqrf) gives R (4N, 4N)
+* ``solve_qr``: Householder QR of the augmented [S | b] (one LAPACK dgeqrf) gives R (nN, nN)
   and c = Q^T b, then R u = c. Backward stable for any lambda > 0.
-* ``solve_min_norm``: lambda (numerically) zero: G has rank 3N of 4N columns, the problem has
-  a null space of dimension N, and the answer is the minimum-norm least-squares solution from
-  the complete orthogonal decomposition (LAPACK gelsy: QR with column pivoting, rank cut-off,
-  then RZ), finite and smooth however small the penalty.
+* ``solve_min_norm``: lambda (numerically) zero: G has rank mN of nN columns, so with
+  redundant drives (n > m) the problem has a null space of dimension (n - m) N, and the answer
+  is the minimum-norm least-squares solution from the complete orthogonal decomposition
+  (LAPACK gelsy: QR with column pivoting, rank cut-off, then RZ), finite and smooth however
+  small the penalty; without redundancy it is the exact-tracking solution.
 * ``TriangularQP``: the constrained problem. With z = R u the criterion becomes
   |z - c|^2, so OSQP gets the identity Hessian (never G^T G) and the constraints
   l <= R^-1 z <= u_max (torque box, anti-backlash signs) and l <= D R^-1 z <= u (increment
-  limits). R^-1 is upper triangular and D R^-1 has lower bandwidth 4 whatever the numbers,
+  limits). R^-1 is upper triangular and D R^-1 has lower bandwidth n whatever the numbers,
   so the sparsity pattern is fixed: OSQP is set up once and afterwards only Ax, q, l, u
   are updated, warm-started from the previous solution shifted by one step.
 
@@ -115,10 +117,11 @@ def solve_min_norm(matrix: np.ndarray, rhs: np.ndarray, rank_tolerance: float) -
     return x[:n].copy(), int(rank)
 
 
-def increment_pattern(n: int) -> np.ndarray:
-    """Structural pattern (n, n) bool of D R^-1 for upper triangular R (rows i cover cols >= i - 4)."""
+def increment_pattern(n: int, block: int = 4) -> np.ndarray:
+    """Structural pattern (n, n) bool of D R^-1 for upper triangular R and ``block`` drives per
+    step (rows i cover cols >= i - block)."""
     i, j = np.indices((n, n))
-    return j >= i - 4
+    return j >= i - block
 
 
 @dataclass
@@ -145,8 +148,9 @@ class TriangularQP:
     """min |z - c|^2 s.t. lo <= R^-1 z <= hi (and dlo <= D R^-1 z <= dhi), OSQP set up once.
 
     Args:
-        n: number of torques (4N).
+        n: number of efforts (block * N).
         increments: include the increment rows.
+        block: drives per prediction step (4 on the Crosshead).
         eps_abs, eps_rel: OSQP tolerances (see docs/gpc.md for the values and why).
         max_iter: OSQP iteration cap; hitting it counts as a failure.
         polish: OSQP solution polishing (an active-set refinement; makes the answer exact to
@@ -156,8 +160,9 @@ class TriangularQP:
     """
 
     def __init__(self, n: int, *, increments: bool, eps_abs: float, eps_rel: float,
-                 max_iter: int, polish: bool = True, verbose: bool = False):
+                 max_iter: int, polish: bool = True, verbose: bool = False, block: int = 4):
         self.n = n
+        self.block = int(block)
         self.increments = increments
         self.verbose = bool(verbose)
         # scaling = 0: z is already normalised (see ``solve``) and the Hessian is the identity;
@@ -171,7 +176,7 @@ class TriangularQP:
         pattern = np.zeros((rows, n), dtype=bool)
         pattern[:n] = np.triu(np.ones((n, n), dtype=bool))
         if increments:
-            pattern[n:] = increment_pattern(n)
+            pattern[n:] = increment_pattern(n, self.block)
         # CSC order: column by column, rows ascending within a column
         cols, rws = np.nonzero(pattern.T)
         self._rows = rws
@@ -186,12 +191,12 @@ class TriangularQP:
         self.setups = 0
 
     def _constraint_values(self, r_inv: np.ndarray) -> np.ndarray:
-        n = self.n
+        n, b = self.n, self.block
         dt = self._dense_t
         dt[:, :n] = r_inv.T
         if self.increments:
-            dt[:, n:n + 4] = r_inv[0:4].T
-            dt[:, n + 4:] = (r_inv[4:] - r_inv[:-4]).T
+            dt[:, n:n + b] = r_inv[0:b].T
+            dt[:, n + b:] = (r_inv[b:] - r_inv[:-b]).T
         return np.take(dt, self._take)
 
     def solve(self, r: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -244,12 +249,12 @@ class TriangularQP:
         self._y[:] = 0.0
 
     def shift(self) -> None:
-        """Shift the stored dual by one step (4 entries per block), as the primal is shifted."""
-        n = self.n
+        """Shift the stored dual by one step (``block`` entries per step), as the primal is shifted."""
+        n, b = self.n, self.block
         y = self._y
         for start in range(0, self._rows_total, n):
-            block = y[start:start + n]
-            block[:-4] = block[4:].copy()
+            rows = y[start:start + n]
+            rows[:-b] = rows[b:].copy()
 
 
 @njit(cache=True)
@@ -394,12 +399,14 @@ class BoxActiveSet:
     Compiled (numba), so an iteration costs microseconds.
 
     Args:
-        n: number of torques (4N).
+        n: number of efforts (block * N).
         max_iter: iteration cap (a failure beyond it).
+        block: drives per prediction step (4 on the Crosshead).
     """
 
-    def __init__(self, n: int, *, max_iter: int = 200):
+    def __init__(self, n: int, *, max_iter: int = 200, block: int = 4):
         self.n = n
+        self.block = int(block)
         self.max_iter = max_iter
         self.state = np.zeros(n, dtype=np.int64)     # 0 free, -1 at lo, +1 at hi
 
@@ -407,8 +414,9 @@ class BoxActiveSet:
         self.state[:] = 0
 
     def shift(self) -> None:
-        """Shift the active bounds by one step (4 entries), as the warm start is shifted."""
-        self.state[:-4] = self.state[4:].copy()
+        """Shift the active bounds by one step (``block`` entries), as the warm start is shifted."""
+        b = self.block
+        self.state[:-b] = self.state[b:].copy()
 
     def solve(self, r: np.ndarray, c: np.ndarray, lo: np.ndarray, hi: np.ndarray,
               u_guess: np.ndarray | None) -> QPResult:
