@@ -146,7 +146,7 @@ class Mechanism(ABC):
         task_scale: see above; the estimator's step tolerances use it.
         gain_defaults: see above.
         margin_thresholds: the figures of :meth:`margin_figures` with their default
-            planner thresholds (planner parameters ``margins.<name>``).
+            planner thresholds (planner parameters of the same names, e.g. ``leg_margin``).
         holds_with_brakes: True when zero drive effort lets the robot move (a vertical axis
             under gravity): its drives hold the pose with brakes when disabled.
     """
