@@ -3,15 +3,17 @@
 # "sim time" is counted in the stamps of joint_states, never on a clock of the node.
 calibration_node:
   ros__parameters:
-    robot_file: ""               # robot YAML the suite runs with ('' = default robot)
-    mode: self                   # self: encoders only; external: plus ground_truth/pose
+    robot_file: ""               # robot YAML the suite runs with (it names its mechanism; '' = default robot)
+    mechanism: ""                # crosshead, delta_3prs; '' = the robot file's, or the Crosshead
+    mode: self                   # self: encoders only (a robot without a redundant drive runs external);
+                                 # external: plus ground_truth/pose
     external:
       position_sigma: 1.0e-5     # std of the external position measurement [m]
       angle_sigma: 1.0e-4        # std of the external angle measurement [rad]
       add_noise: false           # add that noise to ground_truth/pose (simulated tracker)
       noise_seed: 0              # seed of that noise (a sample's noise depends on seed and stamp only)
     sample:
-      min_step: 5.0e-4           # least drive motion between kept samples [rad]
+      min_step: 5.0e-4           # least drive motion between kept samples [rad, or m for linear drives]
     estimate_period: 2.0         # sim time between solves [s]
     final_time: 0.0              # sim time of the final solve with every sample [s]; 0 = at shutdown
     apply_delay: 1.0             # an adopted estimate applies from its batch's closing stamp + this [s sim time]

@@ -1,20 +1,29 @@
-"""calibration_node: online self-calibration from the redundant encoders, on sim time.
+"""calibration_node: online calibration of the robot's geometry, on sim time.
+
+The robot comes from ``robot_file`` (which names its mechanism) or ``mechanism``
+(``crosshead_model.mechanism.load_robot_file``). The Crosshead self-calibrates from its
+redundant encoders (``mode: self``) or adds measured poses (``mode: external``); a robot
+without a redundant drive (the Delta 3-PRS) is calibrated in external mode whatever
+``mode`` says, and the node says why in one log line.
 
 A thin shell around :class:`session.CalibrationSession`, which decides everything (batches
 by stamps, solves in order, adoption, apply queues, the lockstep horizon, the final solve,
 the calibrated YAML). The node owns the parameters, QoS, timers and the conversion between
 messages and the session's plain values:
 
-- subscribes ``joint_states`` (sensor_msgs/JointState, names ``drive_1``..``drive_4``) and,
-  in external mode, ``ground_truth/pose`` (geometry_msgs/PoseStamped), both reliable with
-  the streams' deep queue so that no sample is lost; ``inputs`` checks every message, and a
-  refused one goes to the session to be counted and warned about (throttled);
-- publishes every estimate on ``calibration/estimate`` (std_msgs/Float64MultiArray: the 28
-  parameters of DESIGN §3, then their 28 standard deviations), the session's status on
-  /diagnostics ("calibration_node: calibration") and its horizon on ``lockstep/horizon``
+- subscribes ``joint_states`` (sensor_msgs/JointState, the mechanism's drive names:
+  ``drive_1``..``drive_4``, ``slider_1``..``slider_3``) and, in external mode,
+  ``ground_truth/pose`` (geometry_msgs/PoseStamped, read as the mechanism's task pose),
+  both reliable with the streams' deep queue so that no sample is lost; ``inputs`` checks
+  every message, and a refused one goes to the session to be counted and warned about
+  (throttled);
+- publishes every estimate on ``calibration/estimate`` (std_msgs/Float64MultiArray: the P
+  parameters of the geometry vector, then their P standard deviations; the Crosshead's 28
+  of DESIGN §3, the Delta's 18), the session's status on /diagnostics ("calibration_node:
+  calibration", the mode in force in its message) and its horizon on ``lockstep/horizon``
   (std_msgs/Header, latched);
-- sends the session's apply calls: one ``set_parameters_atomically`` per target with the 7
-  ``geometry.*`` arrays and ``geometry_apply_time``, and hands the answers back;
+- sends the session's apply calls: one ``set_parameters_atomically`` per target with the
+  mechanism's ``geometry.*`` arrays and ``geometry_apply_time``, and hands the answers back;
 - runs the solves in one worker thread, or in a child process with ``solver_process`` (no
   callback waits for a solve, except at the final one); a 20 ms timer takes up finished ones;
 - ``close()`` at shutdown: the final solve unless it came, its estimate and status
@@ -44,8 +53,8 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 
-from crosshead_model.errors import GeometryError
-from crosshead_model.geometry import DATUM, load_robot
+from crosshead_model.errors import CrossheadError
+from crosshead_model.mechanism import load_robot_file
 from crosshead_ros import diagnostics, qos
 from crosshead_ros.conversions import set_stamp
 from crosshead_ros.errors import InputError, StartupError
@@ -69,7 +78,7 @@ RETRY_PERIOD = 0.02
 
 
 class CalibrationNode(NamedRefusals, Node):
-    """The online self-calibration node (see the module docstring).
+    """The online calibration node (see the module docstring).
 
     Parameters: the table ``settings.PARAMETERS`` (each with its description and range);
     ``estimate_period``, ``final_time``, ``apply_delay`` and ``max_stamp_jump`` are sim time,
@@ -89,23 +98,25 @@ class CalibrationNode(NamedRefusals, Node):
         self.values = self._declare_parameters()
         v = self.values
         try:
-            model = load_robot(v["robot_file"] or None)
-        except GeometryError as exc:
+            model = load_robot_file(v["robot_file"] or None, mechanism=v["mechanism"] or None)
+        except (CrossheadError, OSError, ValueError) as exc:
             raise StartupError("robot_file", str(exc)) from None
 
         # clients are made at start so that they are discovered before the first estimate is adopted
         self._target_clients: dict[str, rclpy.client.Client] = {}
         self._update_clients()
+        # the session says in one line when the robot cannot be calibrated in the mode asked for
         self.session = CalibrationSession(
             v, model, runner=concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="calibration"),
             is_available=self._target_ready, log=self.get_logger())
+        self.mechanism = self.session.mechanism
 
         self.add_on_set_parameters_callback(self.guard.wrap(self._on_set_parameters, failed_parameters))
         self.add_post_set_parameters_callback(self.guard.wrap(self._after_set_parameters))
         lost = SubscriptionEventCallbacks(message_lost=self.guard.wrap(self._on_lost))
         self.create_subscription(JointState, "joint_states", self.guard.wrap(self._on_joint_state), qos.stream(),
                                  event_callbacks=lost)
-        if v["mode"] == "external":
+        if self.session.mode == "external":
             self.create_subscription(PoseStamped, "ground_truth/pose", self.guard.wrap(self._on_pose), qos.stream())
         self.estimate_pub = self.create_publisher(Float64MultiArray, "calibration/estimate",
                                                   qos.reliable(ESTIMATE_DEPTH))
@@ -120,10 +131,10 @@ class CalibrationNode(NamedRefusals, Node):
         self.create_timer(v["diagnostics_period"], self.guard.wrap(self._publish_diagnostics), clock=steady)
         self.create_timer(RETRY_PERIOD, self.guard.wrap(self._on_solved), clock=steady)
         self.get_logger().info(
-            f"calibrating in {v['mode']} mode from {v['robot_file'] or 'the default robot'}; solves every "
-            f"{v['estimate_period']} s of sim time"
+            f"calibrating {self.mechanism.name} in {self.session.mode} mode from "
+            f"{v['robot_file'] or 'the default robot'}; solves every {v['estimate_period']} s of sim time"
             + (f", final solve at {v['final_time']} s" if v["final_time"] > 0 else "")
-            + f"; datum {', '.join(f'{f}[{i + 1}]' for f, i in DATUM)} held as measured")
+            + f"; {self.session.datum_text()}")
 
     # -- parameters ------------------------------------------------------------------------------
     def _declare_parameters(self) -> dict:
@@ -167,7 +178,7 @@ class CalibrationNode(NamedRefusals, Node):
     # -- input -------------------------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
         try:
-            t_ns, angles = parse_joint_state(msg)
+            t_ns, angles = parse_joint_state(msg, self.mechanism.drive_names)
         except InputError as exc:
             self.session.refused("joint_states", exc)
             return
@@ -175,7 +186,7 @@ class CalibrationNode(NamedRefusals, Node):
 
     def _on_pose(self, msg: PoseStamped) -> None:
         try:
-            t_ns, pose = parse_pose(msg)
+            t_ns, pose = parse_pose(msg, self.mechanism)
         except InputError as exc:
             self.session.refused("ground_truth/pose", exc)
             return
@@ -190,10 +201,11 @@ class CalibrationNode(NamedRefusals, Node):
 
     # -- what the session decided --------------------------------------------------------------------
     def _act(self, actions: Actions) -> None:
+        size = self.mechanism.num_parameters
         for values in actions.estimates:
             msg = Float64MultiArray()
-            msg.layout.dim = [MultiArrayDimension(label="value_then_std", size=2, stride=56),
-                              MultiArrayDimension(label="parameter", size=28, stride=28)]
+            msg.layout.dim = [MultiArrayDimension(label="value_then_std", size=2, stride=2 * size),
+                              MultiArrayDimension(label="parameter", size=size, stride=size)]
             msg.data = [float(x) for x in values]
             self.estimate_pub.publish(msg)
         for call in actions.calls:

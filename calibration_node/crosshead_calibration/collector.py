@@ -43,8 +43,8 @@ class Batch:
 
     Attributes:
         index: 0, 1, ... in order of closing.
-        angles: kept encoder readings (n, 4) [rad], in stamp order.
-        poses: measured poses (n, 3) [m, m, rad] in external mode, else None.
+        angles: kept encoder readings (n, drives) [rad or m], in stamp order.
+        poses: measured poses (n, task coordinates) in external mode, else None.
         stamps: their stamps (n,) [ns].
         close_ns: stamp of the sample that closed the batch [ns] (of the last sample taken
             for a batch closed by ``close()``; 0 when there was none).
@@ -64,10 +64,11 @@ class SampleCollector:
 
     Args:
         estimate_period_ns: sim time between solves [ns], > 0.
-        min_step: least drive motion between kept samples [rad].
+        min_step: least drive motion between kept samples [rad or m].
         external: samples need a measured pose of the same stamp.
         max_stamp_jump_ns: largest step between successive stamps of one stream [ns].
         final_time_ns: stamp from which the final batch closes [ns]; 0 = none.
+        num_drives, pose_size: readings and measured pose per sample (the Crosshead's 4, 3).
 
     Attributes:
         counters: samples (completed, stamped samples), kept, duplicates_skipped,
@@ -76,12 +77,14 @@ class SampleCollector:
     """
 
     def __init__(self, *, estimate_period_ns: int, min_step: float, external: bool = False,
-                 max_stamp_jump_ns: int = 10_000_000_000, final_time_ns: int = 0):
+                 max_stamp_jump_ns: int = 10_000_000_000, final_time_ns: int = 0, num_drives: int = NUM_DRIVES,
+                 pose_size: int = 3):
         if estimate_period_ns <= 0:
             raise ValueError(f"estimate_period_ns must be > 0, got {estimate_period_ns}")
         self.estimate_period_ns = int(estimate_period_ns)
         self.final_time_ns = int(final_time_ns)
         self.external = bool(external)
+        self.num_drives, self.pose_size = int(num_drives), int(pose_size)
         self.filter = DistinctSampleFilter(min_step)
         self.state_clock = StampClock("joint_states", max_stamp_jump_ns)
         self.pose_clock = StampClock("ground_truth/pose", max_stamp_jump_ns)
@@ -110,7 +113,7 @@ class SampleCollector:
         return min(due, self.final_time_ns) if self.final_time_ns > 0 else due
 
     def add_state(self, t_ns: int, angles: np.ndarray) -> Batch | None:
-        """Take the readings (4,) [rad] (NaN = missing) stamped t_ns; the batch they close, if any.
+        """Take the readings (num_drives,) (NaN = missing) stamped t_ns; the batch they close, if any.
 
         Raises:
             InputError: bad_stamp (see StampClock); nothing is changed then.
@@ -130,7 +133,7 @@ class SampleCollector:
         return self._sample(t_ns, angles, pose)
 
     def add_pose(self, t_ns: int, pose: np.ndarray) -> Batch | None:
-        """External mode: take the measured pose (3,) stamped t_ns; the batch it closes, if any.
+        """External mode: take the measured pose (pose_size,) stamped t_ns; the batch it closes, if any.
 
         Raises:
             InputError: bad_stamp (see StampClock); nothing is changed then.
@@ -196,8 +199,8 @@ class SampleCollector:
         return self._close(t_ns, final=False)
 
     def _close(self, t_ns: int, *, final: bool) -> Batch:
-        angles = np.array(self._angles, dtype=float).reshape(-1, NUM_DRIVES)
-        poses = np.array(self._poses, dtype=float).reshape(-1, 3) if self.external else None
+        angles = np.array(self._angles, dtype=float).reshape(-1, self.num_drives)
+        poses = np.array(self._poses, dtype=float).reshape(-1, self.pose_size) if self.external else None
         batch = Batch(index=self._batches, angles=angles, poses=poses,
                       stamps=np.array(self._stamps, dtype=np.int64), close_ns=int(t_ns), final=final)
         self._batches += 1

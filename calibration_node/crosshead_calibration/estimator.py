@@ -41,18 +41,33 @@ Robust loss: Huber on each sample's reduced residual, scale from the median abso
 residual (re-estimated every iteration, so the large structured residuals of a wrong
 starting model are not mistaken for outliers), and hard rejection beyond
 ``reject_threshold`` scales (a glitching encoder); rejected samples are counted.
+
+Other mechanisms: :class:`MechanismEstimator` runs the same solver (truncated SVD, robust
+loss, folding, held-out check) on the equations of ``mechanism_identification``: the
+whitened leg residuals at the measured pose, from the ``Mechanism`` interface alone. It
+needs the measured pose (external mode) and holds the mechanism's datum.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from crosshead_model.errors import ForwardKinematicsError
 from crosshead_model.geometry import NUM_DRIVES, Geometry, datum_indices
 from crosshead_model.kinematics import forward_kinematics
+from crosshead_model.mechanism import mechanism_of
 
-from .identification import NUM_PARAMETERS, OFFSET_INDICES, reduced_system
+from .identification import NUM_PARAMETERS, OFFSET_INDICES, ReducedSystem, reduced_system
+from .mechanism_identification import LegIdentification, Linearisation
+
+#: Move of the estimate [m, scaled units] beyond which MechanismEstimator recomputes the
+#: derivatives and weights of its samples. They change with the geometry relative to the
+#: robot's size (20 um on bars of 0.25 m: 1e-4 of themselves), which only slows the
+#: Gauss-Newton steps by that factor: the residuals are evaluated afresh at every iteration,
+#: so the optimum is unchanged. Successive solves move by a few um: no recomputation.
+RELINEARISE = 2e-5
 
 
 class CalibrationError(ValueError):
@@ -78,7 +93,8 @@ class EstimatorSettings:
         holdout_every: every n-th sample goes to the held-out set (0: none).
         max_samples: raw samples kept for re-linearisation; older ones are folded into the
             accumulated information term.
-        pose_sigma: std of external pose measurements (x, y, psi) [m, m, rad].
+        pose_sigma: std of external pose measurements, one per task coordinate (the
+            Crosshead's x, y, psi [m, m, rad]; the Delta's x, y, z [m]).
     """
 
     encoder_sigma: float | None = None
@@ -90,7 +106,7 @@ class EstimatorSettings:
     step_tolerance: float = 0.01
     holdout_every: int = 5
     max_samples: int = 20000
-    pose_sigma: tuple[float, float, float] = (1e-5, 1e-5, 1e-4)
+    pose_sigma: tuple[float, ...] = (1e-5, 1e-5, 1e-4)
 
     def validate(self) -> None:
         """Raise CalibrationError naming the first bad field."""
@@ -110,13 +126,17 @@ class EstimatorSettings:
             if not (np.all(np.isfinite(value)) and ok):
                 raise CalibrationError(f"estimator setting {name} is invalid: got {value!r}")
         ps = np.asarray(self.pose_sigma, dtype=float)
-        if ps.shape != (3,) or not np.all(np.isfinite(ps)) or np.any(ps <= 0):
-            raise CalibrationError(f"estimator setting pose_sigma must be 3 positive numbers, got {self.pose_sigma!r}")
+        if ps.ndim != 1 or ps.size == 0 or not np.all(np.isfinite(ps)) or np.any(ps <= 0):
+            raise CalibrationError(f"estimator setting pose_sigma must be positive numbers, one per task "
+                                   f"coordinate, got {self.pose_sigma!r}")
 
 
 @dataclass(frozen=True)
 class CalibrationResult:
     """One solve of the estimator.
+
+    Sizes are the Crosshead's (28 parameters, 21 free); another mechanism's are its own
+    (the Delta 3-PRS: 18 and 12).
 
     Attributes:
         parameters: the estimate, (28,) in DESIGN §3 order [m, rad].
@@ -129,8 +149,8 @@ class CalibrationResult:
         condition_number: s_max / s_min of the free spectrum (inf when rank deficient).
         observability: Borm-Menq O1 [1/m].
         min_singular_value: O3 [1/m].
-        residual_scale: a posteriori std of the reduced residuals in encoder sigmas (about 1
-            when only quantization remains).
+        residual_scale: a posteriori std of the reduced residuals in units of their noise
+            (about 1 when only quantization, and in external mode the pose noise, remains).
         fit_samples, holdout_samples: counts used.
         outliers: fit samples rejected by the robust loss or whose pose did not solve.
         iterations: Gauss-Newton iterations run.
@@ -156,6 +176,7 @@ class CalibrationResult:
     message: str
 
     def geometry(self, elbow) -> Geometry:
+        """The Crosshead geometry of the estimate."""
         return Geometry.from_vector(self.parameters, elbow=elbow)
 
 
@@ -166,6 +187,10 @@ class _Buffer:
     angles: np.ndarray = field(default_factory=lambda: np.empty((0, NUM_DRIVES)))
     measured: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))
     guess: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))
+
+    @classmethod
+    def empty(cls, num_drives: int, pose_size: int) -> _Buffer:
+        return cls(np.empty((0, num_drives)), np.empty((0, pose_size)), np.empty((0, pose_size)))
 
     def __len__(self) -> int:
         return len(self.angles)
@@ -181,43 +206,103 @@ class _Buffer:
         return head
 
 
+@dataclass
+class _LinearisedBuffer(_Buffer):
+    """A sample store that also keeps the whitening and whitened Jacobian of its first
+    ``linearised`` samples, all taken at the geometry ``at`` (MechanismEstimator)."""
+
+    at: np.ndarray | None = None
+    weight: np.ndarray | None = None
+    jacobian: np.ndarray | None = None
+    ok: np.ndarray | None = None
+
+    @property
+    def linearised(self) -> int:
+        return 0 if self.weight is None else len(self.weight)
+
+    def set_linearisation(self, at: np.ndarray, lin: Linearisation) -> None:
+        self.at = np.array(at, dtype=float)
+        self.weight, self.jacobian, self.ok = lin.weight, lin.jacobian, lin.ok
+
+    def extend_linearisation(self, lin: Linearisation) -> None:
+        assert self.weight is not None and self.jacobian is not None and self.ok is not None
+        self.weight = np.concatenate([self.weight, lin.weight])
+        self.jacobian = np.concatenate([self.jacobian, lin.jacobian])
+        self.ok = np.concatenate([self.ok, lin.ok])
+
+    def pop_front(self, n: int) -> _LinearisedBuffer:
+        head = _LinearisedBuffer(self.angles[:n], self.measured[:n], self.guess[:n])
+        self.angles, self.measured, self.guess = self.angles[n:], self.measured[n:], self.guess[n:]
+        if self.weight is not None and self.jacobian is not None and self.ok is not None:
+            k = min(n, self.linearised)
+            head.at = self.at
+            head.weight, head.jacobian, head.ok = self.weight[:k], self.jacobian[:k], self.ok[:k]
+            self.weight, self.jacobian, self.ok = self.weight[k:], self.jacobian[k:], self.ok[k:]
+        return head
+
+
 class CalibrationEstimator:
-    """Collects samples and estimates the 28 geometry parameters (see module docstring).
+    """Collects samples and estimates the 28 geometry parameters of the Crosshead (see
+    module docstring).
 
     Args:
         nominal: the geometry the robot was built to (start point, datum values, prior mean).
         encoder_resolution: one encoder count [rad].
         settings: EstimatorSettings.
         external: samples carry a measured pose (external-measurement mode).
+
+    Attributes:
+        num_drives, pose_size, num_parameters: the sizes of a sample and of the estimate.
+        nominal_vector: the start model's parameters (num_parameters,), the datum values.
+        datum, free: indices of the held and of the estimated parameters.
+        scale: the length [m] one unit of each parameter stands for (offsets as arc lengths).
     """
 
     def __init__(self, nominal: Geometry, *, encoder_resolution: float,
                  settings: EstimatorSettings | None = None, external: bool = False) -> None:
-        self.settings = settings or EstimatorSettings()
-        self.settings.validate()
-        if not (np.isfinite(encoder_resolution) and encoder_resolution > 0):
-            raise CalibrationError(f"encoder_resolution must be > 0 [rad], got {encoder_resolution!r}")
         self.nominal = nominal
         self.elbow = nominal.elbow
+        # Scaled units: offsets become arc lengths (x nominal outer arm length).
+        scale = np.ones(NUM_PARAMETERS)
+        scale[OFFSET_INDICES] = nominal.outer_length
+        self._setup(nominal.to_vector(), datum_indices(), scale, num_drives=NUM_DRIVES, pose_size=3,
+                    encoder_resolution=encoder_resolution, settings=settings, external=external)
+        self._last_pose: np.ndarray | None = None
+
+    def _setup(self, nominal_vector: np.ndarray, datum: np.ndarray, scale: np.ndarray, *, num_drives: int,
+               pose_size: int, encoder_resolution: float, settings: EstimatorSettings | None, external: bool,
+               unit: str = "rad") -> None:
+        """What every estimator holds: settings, sizes, datum, scale, sample buffers and the
+        accumulated information (``unit``: the drives' position unit, for messages)."""
+        self.settings = settings or EstimatorSettings()
+        self.settings.validate()
+        if len(self.settings.pose_sigma) != pose_size:
+            raise CalibrationError(f"estimator setting pose_sigma must have {pose_size} entries (one per task "
+                                   f"coordinate), got {self.settings.pose_sigma!r}")
+        if not (np.isfinite(encoder_resolution) and encoder_resolution > 0):
+            raise CalibrationError(f"encoder_resolution must be > 0 [{unit}], got {encoder_resolution!r}")
         self.external = bool(external)
+        self.num_drives, self.pose_size = int(num_drives), int(pose_size)
+        self.nominal_vector = np.array(nominal_vector, dtype=float)
+        self.num_parameters = len(self.nominal_vector)
         self.encoder_resolution = float(encoder_resolution)
         self.encoder_sigma = (self.settings.encoder_sigma if self.settings.encoder_sigma is not None
                               else self.encoder_resolution / np.sqrt(12.0))
-        self.datum = datum_indices()
-        self.free = np.setdiff1d(np.arange(NUM_PARAMETERS), self.datum)
-        # Scaled units: offsets become arc lengths (x nominal outer arm length).
-        self.scale = np.ones(NUM_PARAMETERS)
-        self.scale[OFFSET_INDICES] = nominal.outer_length
-        self.estimate = nominal.to_vector().copy()
-        self._fit = _Buffer()
-        self._holdout = _Buffer()
+        self.datum = np.asarray(datum, dtype=int)
+        self.free = np.setdiff1d(np.arange(self.num_parameters), self.datum)
+        self.scale = np.asarray(scale, dtype=float)
+        self.estimate = self.nominal_vector.copy()
+        self._fit = self._new_buffer()
+        self._holdout = self._new_buffer()
         self._counter = 0
         self.rejected_input = 0
-        self._info_h = np.zeros((NUM_PARAMETERS, NUM_PARAMETERS))
-        self._info_c = np.zeros(NUM_PARAMETERS)
+        self._info_h = np.zeros((self.num_parameters, self.num_parameters))
+        self._info_c = np.zeros(self.num_parameters)
         self._info_equations = 0
         self._folded_samples = 0
-        self._last_pose: np.ndarray | None = None
+
+    def _new_buffer(self) -> _Buffer:
+        return _Buffer.empty(self.num_drives, self.pose_size)
 
     # -- samples -------------------------------------------------------------------------
     @property
@@ -229,23 +314,43 @@ class CalibrationEstimator:
         return len(self._holdout)
 
     def add_samples(self, encoder_angles, measured_poses=None) -> int:
-        """Add samples (n, 4) [rad] (and measured poses (n, 3) in external mode).
+        """Add samples (n, 4) [rad] (and measured poses (n, 3) in external mode); another
+        mechanism's are (n, num_drives) and (n, pose_size) in its units.
 
         Samples whose pose cannot be found under the current estimate (readings from no
         pose of the assembly mode, e.g. a gross glitch) are refused and counted in
         ``rejected_input``. Returns the number accepted.
         """
+        nd, m = self.num_drives, self.pose_size
         phi = np.atleast_2d(np.asarray(encoder_angles, dtype=float))
-        if phi.ndim != 2 or phi.shape[1] != NUM_DRIVES:
-            raise CalibrationError(f"encoder_angles must have shape (n, 4), got {phi.shape}")
+        if phi.ndim != 2 or phi.shape[1] != nd:
+            raise CalibrationError(f"encoder_angles must have shape (n, {nd}), got {phi.shape}")
         if self.external:
             if measured_poses is None:
-                raise CalibrationError("external mode: measured_poses (n, 3) are required")
+                raise CalibrationError(f"external mode: measured_poses (n, {m}) are required")
             meas = np.atleast_2d(np.asarray(measured_poses, dtype=float))
-            if meas.shape != (len(phi), 3):
-                raise CalibrationError(f"measured_poses must have shape ({len(phi)}, 3), got {meas.shape}")
+            if meas.shape != (len(phi), m):
+                raise CalibrationError(f"measured_poses must have shape ({len(phi)}, {m}), got {meas.shape}")
         else:
-            meas = np.zeros((len(phi), 3))
+            meas = np.zeros((len(phi), m))
+        keep, guesses = self._admit(phi, meas)
+        if not keep:
+            return 0
+        keep_arr = np.array(keep)
+        guess_arr = np.array(guesses)
+        index = self._counter + np.arange(len(keep_arr))
+        self._counter += len(keep_arr)
+        every = self.settings.holdout_every
+        to_holdout = (index % every == every - 1) if every else np.zeros(len(keep_arr), dtype=bool)
+        self._holdout.append(phi[keep_arr][to_holdout], meas[keep_arr][to_holdout], guess_arr[to_holdout])
+        self._fit.append(phi[keep_arr][~to_holdout], meas[keep_arr][~to_holdout], guess_arr[~to_holdout])
+        if len(self._fit) > self.settings.max_samples:
+            self._fold(len(self._fit) - self.settings.max_samples)
+        return len(keep_arr)
+
+    def _admit(self, phi: np.ndarray, meas: np.ndarray) -> tuple[list[int], list[np.ndarray]]:
+        """The rows to keep and their starting poses: those whose pose solves under the
+        current estimate (the others are counted in ``rejected_input``)."""
         geometry = Geometry.from_vector(self.estimate, elbow=self.elbow)
         keep, guesses = [], []
         previous = self._last_pose
@@ -265,21 +370,9 @@ class CalibrationEstimator:
             guesses.append(fk.pose)
             previous = fk.pose
         self._last_pose = previous
-        if not keep:
-            return 0
-        keep_arr = np.array(keep)
-        guess_arr = np.array(guesses)
-        index = self._counter + np.arange(len(keep_arr))
-        self._counter += len(keep_arr)
-        every = self.settings.holdout_every
-        to_holdout = (index % every == every - 1) if every else np.zeros(len(keep_arr), dtype=bool)
-        self._holdout.append(phi[keep_arr][to_holdout], meas[keep_arr][to_holdout], guess_arr[to_holdout])
-        self._fit.append(phi[keep_arr][~to_holdout], meas[keep_arr][~to_holdout], guess_arr[~to_holdout])
-        if len(self._fit) > self.settings.max_samples:
-            self._fold(len(self._fit) - self.settings.max_samples)
-        return len(keep_arr)
+        return keep, guesses
 
-    def _system(self, parameters, buf: _Buffer):
+    def _system(self, parameters, buf: _Buffer) -> ReducedSystem:
         return reduced_system(parameters, self.elbow, buf.angles, buf.guess, encoder_sigma=self.encoder_sigma,
                               measured_poses=buf.measured if self.external else None,
                               pose_weight=1.0 / np.asarray(self.settings.pose_sigma) if self.external else None)
@@ -317,8 +410,8 @@ class CalibrationEstimator:
         """Re-estimate from all samples, warm-started at ``initial`` (default: last estimate)."""
         s = self.settings
         p = np.array(self.estimate if initial is None else initial, dtype=float)
-        p[self.datum] = self.nominal.to_vector()[self.datum]
-        nominal = self.nominal.to_vector()
+        p[self.datum] = self.nominal_vector[self.datum]
+        nominal = self.nominal_vector.copy()
         free, scale = self.free, self.scale[self.free]
         iterations = 0
         outliers = 0
@@ -387,7 +480,7 @@ class CalibrationEstimator:
         if rank < len(free):
             vt = vec[:, ~keep]
             cov_s += vt @ vt.T * s.prior_sigma ** 2
-        cov = np.zeros((NUM_PARAMETERS, NUM_PARAMETERS))
+        cov = np.zeros((self.num_parameters, self.num_parameters))
         cov[np.ix_(free, free)] = cov_s / np.outer(scale, scale)
         std = np.sqrt(np.maximum(np.diag(cov), 0.0))
         cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else float("inf")
@@ -411,7 +504,8 @@ class CalibrationEstimator:
 
     # -- held-out check ---------------------------------------------------------------------------
     def holdout_error(self, *parameter_sets) -> list[float]:
-        """RMS reduced residual [rad] on the held-out samples for each parameter vector.
+        """RMS reduced residual [rad; the drives' unit for another mechanism] on the held-out
+        samples for each parameter vector.
 
         The samples compared are the same for every vector: those that solve under all of
         them and are not outliers (beyond ``reject_threshold`` robust scales) under the
@@ -419,7 +513,7 @@ class CalibrationEstimator:
         """
         if len(self._holdout) == 0:
             return [float("nan")] * len(parameter_sets)
-        systems = [self._system(np.asarray(ps, dtype=float), self._holdout) for ps in parameter_sets]
+        systems = self._holdout_systems(parameter_sets)
         valid = np.logical_and.reduce([rs.valid for rs in systems])
         if not np.any(valid):
             return [float("nan")] * len(parameter_sets)
@@ -431,6 +525,93 @@ class CalibrationEstimator:
             e = rs.residual[use]
             out.append(float(np.sqrt(np.mean(e * e))) * self.encoder_sigma if e.size else float("nan"))
         return out
+
+    def _holdout_systems(self, parameter_sets) -> list[ReducedSystem]:
+        return [self._system(np.asarray(ps, dtype=float), self._holdout) for ps in parameter_sets]
+
+
+class MechanismEstimator(CalibrationEstimator):
+    """External-mode estimator of any mechanism's geometry vector, from the ``Mechanism``
+    interface alone (``mechanism_identification``).
+
+    A sample is the n drive readings and the measured pose (m,); its n equations are the
+    whitened leg residuals at the measured pose. Solving, truncation, robust loss, folding,
+    held-out check and the result are those of :class:`CalibrationEstimator`; the datum is
+    the mechanism's (``Mechanism.datum_indices``: the Delta's column positions, the one of
+    each column / platform-joint pair that a measured pose cannot tell apart).
+
+    Derivatives and weights are kept per sample and recomputed only when the estimate has
+    moved more than ``relinearise`` since (they change at second order; the residuals are
+    evaluated afresh at every iteration), so an iteration costs one ``leg_residuals`` call
+    per sample, a new sample about 1 + F + 1 + m.
+
+    Args:
+        model: the robot the suite starts with (start point, datum values, prior mean).
+        settings: EstimatorSettings; ``pose_sigma`` has one entry per task coordinate.
+        scale: the length [m] one unit of each parameter stands for (prior_sigma and the
+            truncation are in m); default 1 for every parameter, right when every parameter
+            is a length (the Delta's, its encoder offsets included).
+        relinearise: see above [m, scaled units].
+    """
+
+    def __init__(self, model: Any, *, settings: EstimatorSettings | None = None, scale=None,
+                 relinearise: float = RELINEARISE) -> None:
+        mech = mechanism_of(model)
+        self.mechanism = mech
+        self.model = model
+        vector = mech.geometry_vector(model)
+        self._setup(vector, mech.datum_indices(), np.ones(len(vector)) if scale is None else scale,
+                    num_drives=mech.num_drives, pose_size=mech.num_task,
+                    encoder_resolution=mech.encoder_resolution(model), settings=settings, external=True,
+                    unit=mech.drive_units[0])
+        if self.scale.shape != vector.shape or not np.all(np.isfinite(self.scale) & (self.scale > 0)):
+            raise CalibrationError(f"scale must be {len(vector)} positive numbers, got {scale!r}")
+        self.relinearise = float(relinearise)
+        self.identification = LegIdentification(mech, model, encoder_sigma=self.encoder_sigma,
+                                                pose_sigma=self.settings.pose_sigma)
+
+    def _new_buffer(self) -> _LinearisedBuffer:
+        m = self.pose_size
+        return _LinearisedBuffer(np.empty((0, self.num_drives)), np.empty((0, m)), np.empty((0, m)))
+
+    def _admit(self, phi: np.ndarray, meas: np.ndarray) -> tuple[list[int], list[np.ndarray]]:
+        """Finite samples whose residuals evaluate under the current estimate; the measured
+        pose is the sample's pose."""
+        finite = np.flatnonzero(np.all(np.isfinite(phi), axis=1) & np.all(np.isfinite(meas), axis=1))
+        _, ok = self.identification.residuals(self.estimate, phi[finite], meas[finite])
+        keep = finite[ok]
+        self.rejected_input += len(phi) - len(keep)
+        return [int(k) for k in keep], [meas[k] for k in keep]
+
+    def _linearised(self, parameters: np.ndarray, buf: _LinearisedBuffer, *, refresh: bool = True) -> None:
+        """Bring ``buf``'s derivatives up to date: all of them again at ``parameters`` when
+        the estimate moved too far (and ``refresh``), else the new samples' at ``buf.at``."""
+        moved = (buf.at is None or (refresh and float(np.max(np.abs(parameters - buf.at) * self.scale))
+                                    > self.relinearise))
+        if moved:
+            buf.set_linearisation(parameters, self.identification.linearise(parameters, buf.angles, buf.measured))
+        elif buf.linearised < len(buf):
+            k = buf.linearised
+            buf.extend_linearisation(self.identification.linearise(buf.at, buf.angles[k:], buf.measured[k:]))
+
+    def _system(self, parameters, buf: _Buffer, *, refresh: bool = True) -> ReducedSystem:
+        assert isinstance(buf, _LinearisedBuffer)
+        p = np.asarray(parameters, dtype=float)
+        self._linearised(p, buf, refresh=refresh)
+        assert buf.weight is not None and buf.jacobian is not None and buf.ok is not None
+        r, ok = self.identification.residuals(p, buf.angles, buf.measured)
+        valid = ok & buf.ok
+        residual = np.einsum("kij,kj->ki", buf.weight, r)
+        residual[~valid] = 0.0
+        return ReducedSystem(residual, buf.jacobian, valid, buf.measured)
+
+    def _holdout_systems(self, parameter_sets) -> list[ReducedSystem]:
+        # every vector is compared with the weights of the first (the estimate), so that the
+        # comparison is fair and the held-out samples are not re-linearised back and forth
+        systems = []
+        for k, ps in enumerate(parameter_sets):
+            systems.append(self._system(np.asarray(ps, dtype=float), self._holdout, refresh=k == 0))
+        return systems
 
 
 @dataclass

@@ -5,12 +5,13 @@ The checks themselves are those of ``crosshead_ros.conversions``, shared by ever
 bounded work whatever the size of a message (lengths before values, at most a few entries
 quoted), and an ``InputError`` whose ``reason`` the node counts.
 
-- ``parse_joint_state``: stamp and the four encoder readings in drive order. A NaN position
-  means "no reading from that drive" (an encoder dropout); it is returned as NaN, not
-  refused. Infinite readings or ones beyond ``MAX_DRIVE_ANGLE``, wrong lengths and wrong,
-  missing or duplicate names are refused.
-- ``parse_pose``: stamp and planar pose (x, y, psi) of a measured pose (position and a unit
-  quaternion about z).
+- ``parse_joint_state``: stamp and the encoder readings in drive order (the Crosshead's
+  four, or the drive names of the robot's mechanism). A NaN position means "no reading
+  from that drive" (an encoder dropout); it is returned as NaN, not refused. Infinite
+  readings or ones beyond ``MAX_DRIVE_ANGLE``, wrong lengths and wrong, missing or
+  duplicate names are refused.
+- ``parse_pose``: stamp and task pose of a measured pose (position and a unit quaternion
+  about z): the Crosshead's (x, y, psi), or the mechanism's (``Mechanism.task_from_frame``).
 - ``StampClock``: one input stream's stamps must not go back, nor jump ahead by more than
   a limit (a single stray stamp would otherwise move the node's sim time); a repeat of the
   last stamp is a re-publish of the same sample.
@@ -19,9 +20,12 @@ quoted), and an ``InputError`` whose ``reason`` the node counts.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
-from crosshead_ros.conversions import MAX_DRIVE_ANGLE, drive_readings, pose_reading, stamp_ns
+from crosshead_model.geometry import DRIVE_NAMES
+from crosshead_ros.conversions import MAX_DRIVE_ANGLE, drive_readings, pose_reading, stamp_ns, task_pose_reading
 from crosshead_ros.errors import InputError
 
 __all__ = ["MAX_DRIVE_ANGLE", "REASONS", "InputError", "StampClock", "parse_joint_state", "parse_pose",
@@ -31,27 +35,32 @@ __all__ = ["MAX_DRIVE_ANGLE", "REASONS", "InputError", "StampClock", "parse_join
 REASONS = ("wrong_names", "wrong_length", "not_finite", "out_of_range", "bad_orientation", "bad_stamp")
 
 
-def parse_joint_state(msg) -> tuple[int, np.ndarray]:
-    """A sensor_msgs/JointState of the drives: (stamp [ns], readings (4,) in drive order [rad]).
+def parse_joint_state(msg, names: Sequence[str] = DRIVE_NAMES) -> tuple[int, np.ndarray]:
+    """A sensor_msgs/JointState of the drives: (stamp [ns], readings (n,) in the order of
+    ``names`` [rad or m]).
 
-    Names are drive_1..drive_4, each once, in any order; velocity and effort empty or one
-    per name (their values are checked, not used). NaN = no reading from that drive.
+    Names are ``names`` (drive_1..drive_4 by default), each once, in any order; velocity and
+    effort empty or one per name (their values are checked, not used). NaN = no reading
+    from that drive.
 
     Raises:
         InputError: wrong_names, wrong_length, not_finite, out_of_range or bad_stamp.
     """
-    positions, _, _ = drive_readings(msg, what="joint_states")
+    positions, _, _ = drive_readings(msg, names, what="joint_states")
     return stamp_ns(msg.header.stamp, "joint_states header.stamp"), positions
 
 
-def parse_pose(msg) -> tuple[int, np.ndarray]:
-    """A geometry_msgs/PoseStamped measured pose: (stamp [ns], (x, y, psi) (3,) [m, m, rad]),
-    psi in [-pi, pi]; q and -q give the same psi.
+def parse_pose(msg, mechanism=None) -> tuple[int, np.ndarray]:
+    """A geometry_msgs/PoseStamped measured pose: (stamp [ns], task pose). Without a
+    mechanism the Crosshead's (x, y, psi) (3,) [m, m, rad], psi in [-pi, pi] (q and -q give
+    the same psi); with one, its task pose of that frame.
 
     Raises:
         InputError: not_finite, out_of_range, bad_orientation or bad_stamp.
     """
-    return pose_reading(msg, "ground_truth/pose")
+    if mechanism is None:
+        return pose_reading(msg, "ground_truth/pose")
+    return task_pose_reading(msg, mechanism, "ground_truth/pose")
 
 
 class StampClock:
@@ -95,10 +104,11 @@ class StampClock:
 
 
 def tracker_noise(seed: int, t_ns: int, sigma: np.ndarray) -> np.ndarray:
-    """Measurement noise (3,) [m, m, rad] of the simulated pose tracker for the sample
-    stamped t_ns.
+    """Measurement noise of the simulated pose tracker for the sample stamped t_ns, one
+    entry per task coordinate with std ``sigma`` (the Crosshead's (3,) [m, m, rad]).
 
     A function of (seed, stamp) alone: the same run gets the same noise however its
     messages are timed.
     """
-    return np.random.default_rng([int(seed), int(t_ns)]).normal(size=3) * np.asarray(sigma, dtype=float)
+    sigma = np.asarray(sigma, dtype=float)
+    return np.random.default_rng([int(seed), int(t_ns)]).normal(size=sigma.shape) * sigma

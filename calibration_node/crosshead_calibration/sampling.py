@@ -8,12 +8,18 @@ the calibration README it gave the largest minimum singular value per sample).
 ``poses_from_trajectory`` samples any
 ``crosshead_model.trajectory.Trajectory`` (e.g. the planner's ``calibration`` scenario) the
 same way. ``encoder_samples`` turns true poses into what the plant's encoders report.
+
+Any mechanism: ``workspace_excitation`` runs the same Lissajous motion through the central
+part of the mechanism's workspace box, and ``plant_readings`` gives its plant's readings.
 """
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 
 from crosshead_model.kinematics import inverse_kinematics
+from crosshead_model.mechanism import Mechanism, mechanism_of
 
 #: Calibration box of DESIGN §9 [m, m, rad].
 CALIBRATION_BOX = np.array([0.1, 0.1, 0.5])
@@ -50,9 +56,49 @@ def encoder_samples(plant, poses: np.ndarray, rng: np.random.Generator | None = 
                      for q in np.asarray(poses, dtype=float)])
 
 
+def workspace_excitation(mechanism: Mechanism, model: Any, count: int, *, duration: float = 60.0,
+                         fill: float = 0.85) -> np.ndarray:
+    """Poses (k, 3), k <= count, along the Lissajous path of :func:`excitation_poses` through
+    the central ``fill`` of the mechanism's soft workspace box (``Mechanism.soft_limits``),
+    those inside the workspace of ``model`` (``workspace_margin`` > 0), in path order.
+
+    For the Delta 3-PRS: |x|, |y| <= 55 mm and z in 7 .. 143 mm, every coordinate excited.
+    """
+    lower, upper = (np.asarray(b, dtype=float) for b in mechanism.soft_limits)
+    if lower.shape != (len(_FREQ),):
+        raise ValueError(f"workspace_excitation needs {len(_FREQ)} task coordinates, {mechanism.name} has "
+                         f"{lower.size}")
+    poses = 0.5 * (lower + upper) + excitation_poses(count, duration=duration, box=0.5 * fill * (upper - lower))
+    inside = np.array([mechanism.workspace_margin(model, q)[0] > 0.0 for q in poses], dtype=bool)
+    return poses[inside]
+
+
+def plant_readings(plant, poses: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+    """The drive readings (N, n) a plant of any mechanism reports at true poses (N, m).
+
+    The Crosshead's through :func:`encoder_samples`; another mechanism's are the exact
+    readings of its true model (``inverse_kinematics``, offsets included) plus the plant's
+    ``noise_sigma`` (with ``rng``), rounded to whole counts when the plant ``quantize``-s.
+    """
+    mech = mechanism_of(plant.model)
+    if mech.name == "crosshead":
+        return encoder_samples(plant, poses, rng)
+    res = mech.encoder_resolution(plant.model)
+    noise = float(getattr(plant, "noise_sigma", 0.0))
+    out = []
+    for q in np.asarray(poses, dtype=float):
+        reading = mech.inverse_kinematics(plant.model, q)
+        if noise > 0.0 and rng is not None:
+            reading = reading + rng.normal(0.0, noise, mech.num_drives)
+        if getattr(plant, "quantize", True):
+            reading = np.rint(reading / res) * res
+        out.append(reading)
+    return np.array(out).reshape(-1, mech.num_drives)
+
+
 class DistinctSampleFilter:
     """Skips near-duplicate samples: keeps a reading only when some drive moved at least
-    ``min_step`` [rad] since the last kept one.
+    ``min_step`` [rad, or m for linear drives] since the last kept one.
 
     Readings at rest (holds, stops, slow corners) repeat the same quantization error, so
     counting them as independent would make the covariance overconfident; this keeps the

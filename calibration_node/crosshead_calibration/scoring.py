@@ -16,19 +16,32 @@ alignment leaves free (the aligned error vector lives in a 21-dimensional space)
 figure is per identifiable parameter. The absolute error (no alignment, over all 28) is
 reported apart: it needs an external reference to be small.
 
+Other mechanisms (calibrated in external mode, ``estimator.MechanismEstimator``): the
+tracker fixes the frame, so only the mechanism's own unobservable directions remain (found
+numerically, ``mechanism_identification.gauge_directions``: for the Delta 3-PRS a column
+moved with its platform joint). An estimate is moved along them onto the truth's datum,
+and the parameter RMS is taken per identifiable parameter (the Delta's 12: column -
+platform joint in x and y, bar lengths and encoder offsets, all in m). The FK error is the
+position error of the platform frame [m] (``Mechanism.frame_pose``) on random poses of
+the workspace, and the accuracy ratio the parameter RMS in encoder counts.
+
 Plain numpy/scipy; no rclpy.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
 
 from crosshead_model.geometry import Geometry
 from crosshead_model.kinematics import forward_kinematics, inverse_kinematics
+from crosshead_model.mechanism import Mechanism, mechanism_of
 
 from .identification import NUM_PARAMETERS, OFFSET_INDICES
+from .mechanism_identification import LegIdentification, gauge_directions
+from .sampling import plant_readings
 
 GAUGE_FREEDOMS = 7
 
@@ -163,16 +176,20 @@ def report_section(estimate: np.ndarray, plant, *, converged: bool, poses: np.nd
     """The ``calibration`` section of report.json (DESIGN §7) for an estimate on a plant.
 
     Args:
-        estimate: the 28-vector.
-        plant: the PlantSpec the samples came from (truth and sensor).
+        estimate: the 28-vector (another mechanism's: its geometry vector).
+        plant: the PlantSpec the samples came from (truth and sensor), of any mechanism.
         converged: what the estimator decided.
-        poses: FK test poses (N, 3); default ``held_out_poses()``.
+        poses: FK test poses (N, 3); default ``held_out_poses()`` (another mechanism's:
+            :func:`workspace_poses`).
 
     Returns:
         dict with converged, param_rms_um_before/after (aligned), fk_err_um_before/after
         (RMS FK position error on the test poses), accuracy_ratio, and the absolute RMS
         param_abs_rms_um_before/after.
     """
+    mech = mechanism_of(plant.model)
+    if mech.name != "crosshead":
+        return _mechanism_report_section(mech, estimate, plant, converged=converged, poses=poses)
     nominal = plant.nominal.geometry
     rep = parameter_report(estimate, plant.model.geometry.to_vector(), nominal, plant.model.encoder_resolution)
     test = held_out_poses() if poses is None else np.asarray(poses, dtype=float)
@@ -185,5 +202,88 @@ def report_section(estimate: np.ndarray, plant, *, converged: bool, poses: np.nd
             "param_abs_rms_um_after": rep["param_abs_rms_um_after"]}
 
 
+# -- any mechanism (external mode) -----------------------------------------------------------------------
+def workspace_poses(mechanism: Mechanism, model: Any, count: int = 150, *, seed: int = 99) -> np.ndarray:
+    """Random poses (count, m) inside the workspace of ``model`` (uniform in the mechanism's
+    soft workspace box, those with ``workspace_margin`` > 0), reproducible by seed: the FK
+    test set of another mechanism."""
+    rng = np.random.default_rng(seed)
+    lower, upper = (np.asarray(b, dtype=float) for b in mechanism.soft_limits)
+    out: list[np.ndarray] = []
+    while len(out) < count:
+        q = rng.uniform(lower, upper)
+        if mechanism.workspace_margin(model, q)[0] > 0.0:
+            out.append(q)
+    return np.array(out)
+
+
+def mechanism_parameter_report(estimate: np.ndarray, plant, *, poses: np.ndarray | None = None) -> dict:
+    """Parameter errors of an external-mode estimate of any mechanism's plant, in m.
+
+    The estimate (and the nominal geometry, for "before") is first moved along the
+    directions no measured pose sees (:func:`gauge_directions` at ``poses``) so that its
+    datum entries match the truth's; the RMS divides by the identifiable count (P minus
+    those directions). Every parameter counts as a length (true of the Delta 3-PRS).
+
+    Returns:
+        dict with param_rms_um_before/after, param_abs_rms_um_before/after (no moving,
+        over all P), identifiable (the count), accuracy_ratio (RMS after in encoder counts;
+        NaN for rotary drives, whose count is an angle).
+    """
+    mech = mechanism_of(plant.model)
+    nominal = plant.nominal
+    truth = mech.geometry_vector(plant.model)
+    test = workspace_poses(mech, plant.model, 60, seed=7) if poses is None else np.asarray(poses, dtype=float)
+    res = mech.encoder_resolution(plant.model)
+    ident = LegIdentification(mech, nominal, encoder_sigma=res, pose_sigma=np.ones(mech.num_task))
+    start = mech.geometry_vector(nominal)
+    gauge = gauge_directions(ident, start, plant_readings(plant, test), test)
+    datum = mech.datum_indices()
+    identifiable = mech.num_parameters - gauge.shape[1]
+
+    def errors(vector: np.ndarray) -> tuple[float, float]:
+        v = np.asarray(vector, dtype=float)
+        shift = np.linalg.lstsq(gauge[datum], truth[datum] - v[datum], rcond=None)[0] if gauge.size else []
+        moved = v + gauge @ shift if gauge.size else v
+        rms = float(np.sqrt(np.sum((moved - truth) ** 2) / max(identifiable, 1)))
+        return rms, float(np.sqrt(np.mean((v - truth) ** 2)))
+
+    before, after = errors(start), errors(estimate)
+    ratio = after[0] / res if mech.drive_kind == "prismatic" else float("nan")
+    return {"param_rms_um_before": before[0] * 1e6, "param_rms_um_after": after[0] * 1e6,
+            "param_abs_rms_um_before": before[1] * 1e6, "param_abs_rms_um_after": after[1] * 1e6,
+            "identifiable": int(identifiable), "accuracy_ratio": float(ratio)}
+
+
+def mechanism_fk_errors(model: Any, plant, poses: np.ndarray, rng: np.random.Generator | None = None) -> PoseErrors:
+    """FK error of ``model`` on the plant's readings at true poses (N, m), any mechanism:
+    the platform frame's position error [m] and yaw error [rad] (``Mechanism.frame_pose``)."""
+    mech = mechanism_of(plant.model)
+    qs = np.asarray(poses, dtype=float)
+    readings = plant_readings(plant, qs, rng)
+    pos, ang = [], []
+    for q, phi in zip(qs, readings):
+        fk = mech.forward_kinematics(model, phi, q)
+        (p_fk, yaw_fk), (p_true, yaw_true) = mech.frame_pose(fk.pose), mech.frame_pose(q)
+        pos.append(float(np.linalg.norm(p_fk - p_true)))
+        ang.append(abs(yaw_fk - yaw_true))
+    return PoseErrors(np.array(pos), np.array(ang))
+
+
+def _mechanism_report_section(mech: Mechanism, estimate: np.ndarray, plant, *, converged: bool,
+                              poses: np.ndarray | None) -> dict:
+    test = workspace_poses(mech, plant.model) if poses is None else np.asarray(poses, dtype=float)
+    rep = mechanism_parameter_report(estimate, plant)
+    before = mechanism_fk_errors(plant.nominal, plant, test)
+    after = mechanism_fk_errors(mech.with_geometry_vector(plant.nominal, np.asarray(estimate, dtype=float)),
+                                plant, test)
+    return {"converged": bool(converged), "param_rms_um_before": rep["param_rms_um_before"],
+            "param_rms_um_after": rep["param_rms_um_after"], "fk_err_um_before": before.position_rms * 1e6,
+            "fk_err_um_after": after.position_rms * 1e6, "accuracy_ratio": rep["accuracy_ratio"],
+            "param_abs_rms_um_before": rep["param_abs_rms_um_before"],
+            "param_abs_rms_um_after": rep["param_abs_rms_um_after"]}
+
+
 __all__ = ["GAUGE_FREEDOMS", "Alignment", "PoseErrors", "accuracy_ratio", "align", "fk_pose_errors",
-           "gauge_transform", "held_out_poses", "parameter_report", "report_section"]
+           "gauge_transform", "held_out_poses", "mechanism_fk_errors", "mechanism_parameter_report",
+           "parameter_report", "report_section", "workspace_poses"]

@@ -18,7 +18,11 @@ send, lockstep horizons to publish, whether to publish the status now). It owns:
   there), else of the next batch that can close; ``HORIZON_NEVER_NS`` after the final
   solve and with ``apply`` false. A sim that holds every state stamped at or after the
   horizon therefore never runs past an apply time before the targets have the geometry;
-- the final solve (at ``final_time`` or on ``close``) and the calibrated robot YAML.
+- the final solve (at ``final_time`` or on ``close``) and the calibrated robot YAML;
+- the robot's mechanism: its sizes and names, and the mode in force (a robot without a
+  redundant drive is calibrated in external mode, ``settings.effective_mode``). The
+  Crosshead is estimated by ``CalibrationEstimator`` (self or external), any other
+  mechanism by ``MechanismEstimator`` (external).
 
 Threads: only ``submit`` of the runner and the ``on_solved`` callback run in the worker;
 every method of the session is called from one thread (the node's executor).
@@ -36,15 +40,23 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from crosshead_model.geometry import DATUM, Geometry, RobotModel, save_robot
+from crosshead_model.geometry import save_robot
+from crosshead_model.mechanism import mechanism_of
 from crosshead_ros.conversions import seconds_to_ns
 from crosshead_ros.errors import InputError
 from crosshead_ros.throttle import Throttle
 
+from . import settings as cfg
 from .collector import Batch, SampleCollector
-from .estimator import CalibrationEstimator, CalibrationResult, ConvergenceMonitor, EstimatorSettings
-from .identification import parameter_names
+from .estimator import (
+    CalibrationEstimator,
+    CalibrationResult,
+    ConvergenceMonitor,
+    EstimatorSettings,
+    MechanismEstimator,
+)
 from .inputs import tracker_noise
+from .mechanism_identification import parameter_names
 from .pipeline import CalibrationPipeline, SolveOutcome
 from .solver_process import PipelineProcess
 
@@ -91,7 +103,8 @@ class ApplyCall:
             takes it back.
         apply_time: ``geometry_apply_time`` [s sim time], the nearest double to
             close_ns + apply_delay in whole nanoseconds.
-        parameters: the seven ``geometry.*`` arrays, name -> (4,) values.
+        parameters: the mechanism's ``geometry.*`` arrays (the Crosshead's seven), name ->
+            one value per drive (``Mechanism.geometry_parameters``).
     """
 
     target: str
@@ -105,8 +118,8 @@ class Actions:
     """What the node must do after a call into the session, in this order.
 
     Attributes:
-        estimates: (56,) arrays to publish on calibration/estimate: 28 parameters, then
-            their 28 standard deviations.
+        estimates: (2 P,) arrays to publish on calibration/estimate: the P parameters (the
+            Crosshead's 28, the Delta's 18), then their P standard deviations.
         calls: apply calls to send now.
         horizons: lockstep horizons to publish [ns], in order (each differs from the last).
         publish_status: publish the status now (after the final solve).
@@ -140,7 +153,7 @@ class SessionStatus:
 
 @dataclass
 class _Queued:
-    parameters: np.ndarray           # (28,)
+    parameters: np.ndarray           # (P,)
     apply_time: float                # [s]
     close_ns: int
 
@@ -151,7 +164,8 @@ class CalibrationSession:
     Args:
         values: every parameter of ``settings.PARAMETERS`` by name, valid
             (``settings.validate``).
-        model: the robot the suite starts with (start point of the estimate and its datum).
+        model: the robot the suite starts with (start point of the estimate and its datum),
+            of any mechanism.
         runner: runs the solves (default: one worker thread).
         is_available: whether a target can be called now (the node: its client's
             ``service_is_ready``); a target that is not there when an estimate is adopted
@@ -159,34 +173,49 @@ class CalibrationSession:
         on_solved: called from the worker thread when a solve finished, so that the node
             calls ``poll`` soon.
         log: where the session says what it decides (``info``, ``warning``, ``error``).
+
+    Attributes:
+        mechanism: the robot's mechanism.
+        mode: the mode in force; ``mode_reason`` says why it is not the requested one ('').
+
+    Raises:
+        SettingsError: a mode the mechanism cannot be calibrated in (self mode on a
+            redundant robot other than the Crosshead).
     """
 
-    def __init__(self, values: Mapping[str, Any], model: RobotModel, *, runner: SolveRunner | None = None,
+    def __init__(self, values: Mapping[str, Any], model: Any, *, runner: SolveRunner | None = None,
                  is_available: Callable[[str], bool] = lambda target: True,
                  on_solved: Callable[[], None] | None = None, log: Any = None):
         self.values = dict(values)
         v = self.values
         self.model = model
-        self.mode = v["mode"]
+        self.mechanism = mech = mechanism_of(model)
         self.log = log if log is not None else logging.getLogger("calibration_node")
+        self.mode, self.mode_reason = cfg.effective_mode(v["mode"], mech)
+        if self.mode_reason:
+            self.log.warning(self.mode_reason)
         self._throttle = Throttle(WARN_PERIOD)
         self._is_available = is_available
         self._on_solved = on_solved
-        self.pose_sigma = np.array([v["external.position_sigma"]] * 2 + [v["external.angle_sigma"]])
-        self.estimator = CalibrationEstimator(
-            model.geometry, encoder_resolution=model.encoder_resolution, external=self.mode == "external",
-            settings=EstimatorSettings(
-                prior_sigma=v["prior_sigma"], truncation_ratio=v["truncation_ratio"],
-                huber_threshold=v["huber_threshold"], reject_threshold=v["reject_threshold"],
-                holdout_every=v["holdout_every"], max_samples=v["max_samples"], pose_sigma=tuple(self.pose_sigma)))
+        self.pose_sigma = cfg.pose_sigma(v, mech)
+        settings = EstimatorSettings(
+            prior_sigma=v["prior_sigma"], truncation_ratio=v["truncation_ratio"],
+            huber_threshold=v["huber_threshold"], reject_threshold=v["reject_threshold"],
+            holdout_every=v["holdout_every"], max_samples=v["max_samples"], pose_sigma=tuple(self.pose_sigma))
+        self.estimator: CalibrationEstimator
+        if mech.name == "crosshead":
+            self.estimator = CalibrationEstimator(model.geometry, encoder_resolution=model.encoder_resolution,
+                                                  external=self.mode == "external", settings=settings)
+        else:
+            self.estimator = MechanismEstimator(model, settings=settings)
         self.monitor = ConvergenceMonitor(
             min_samples=v["min_samples"], change_threshold=v["convergence.change_threshold"],
             holdout_tolerance=v["convergence.holdout_tolerance"], required=v["convergence.required"])
         self.collector = SampleCollector(
             estimate_period_ns=seconds_to_ns(v["estimate_period"]), min_step=v["sample.min_step"],
             external=self.mode == "external", max_stamp_jump_ns=seconds_to_ns(v["max_stamp_jump"]),
-            final_time_ns=seconds_to_ns(v["final_time"]))
-        self.pipeline = CalibrationPipeline(self.estimator, self.monitor, model.geometry.to_vector(),
+            final_time_ns=seconds_to_ns(v["final_time"]), num_drives=mech.num_drives, pose_size=mech.num_task)
+        self.pipeline = CalibrationPipeline(self.estimator, self.monitor, mech.geometry_vector(model),
                                             apply_min_improvement=v["apply_min_improvement"])
         if v.get("solver_process"):
             # the thread below only waits for the child, without the interpreter lock
@@ -199,8 +228,8 @@ class CalibrationSession:
 
         self._counts = dict.fromkeys(COUNTERS, 0)
         self.last_malformed = ""
-        #: (28,) the model the targets run: the last adopted estimate, or the start model.
-        self.current_parameters = model.geometry.to_vector()
+        #: (P,) the model the targets run: the last adopted estimate, or the start model.
+        self.current_parameters = mech.geometry_vector(model)
         self.result: CalibrationResult | None = None
         self.holdout = (float("nan"), float("nan"))      # held-out error of (estimate, current model) [rad]
         self.converged = False
@@ -259,13 +288,14 @@ class CalibrationSession:
         return Actions(horizons=self._update_horizon())
 
     def joint_state(self, t_ns: int, angles: np.ndarray) -> Actions:
-        """A well-formed joint_states message: stamp [ns], readings (4,) in drive order [rad]
-        (NaN = no reading from that drive)."""
+        """A well-formed joint_states message: stamp [ns], readings (n,) in drive order [rad
+        or m] (NaN = no reading from that drive)."""
         self._counts["joint_states"] += 1
         return self._sample(self.collector.add_state, "joint_states", t_ns, angles)
 
     def pose(self, t_ns: int, pose: np.ndarray) -> Actions:
-        """External mode: a well-formed measured pose (3,) [m, m, rad] stamped t_ns."""
+        """External mode: a well-formed measured task pose (m,) stamped t_ns (the Crosshead's
+        x, y, psi [m, m, rad], the Delta's x, y, z [m])."""
         self._counts["poses"] += 1
         if self.values["external.add_noise"] and not self.finished:
             pose = pose + tracker_noise(self.values["external.noise_seed"], t_ns, self.pose_sigma)
@@ -349,6 +379,16 @@ class CalibrationSession:
         return Actions(horizons=self._update_horizon())
 
     # -- status and output -----------------------------------------------------------------------
+    @property
+    def unit(self) -> str:
+        """The drives' position unit (rad, m): the unit of the held-out errors."""
+        return self.mechanism.drive_units[0]
+
+    def datum_text(self) -> str:
+        """The datum, for the start-up line: "datum base_x[1], ... held as measured"."""
+        names = parameter_names(self.mechanism)
+        return f"datum {', '.join(names[i] for i in self.mechanism.datum_indices())} held as measured"
+
     def status(self, *, internal_errors: int = 0, last_internal_error: str = "") -> SessionStatus:
         """The readable status (what /diagnostics carries), with the node's count of internal
         errors (a non-zero count makes it a warning)."""
@@ -372,6 +412,7 @@ class CalibrationSession:
             message += "; last estimate adopted: " + ", ".join(f"{k} {v}" for k, v in self.apply_status.items())
         elif counters["adopted"]:
             message += "; last estimate adopted (apply is false)"
+        message += f"; {self.mode} mode" + (" (no redundant drive)" if self.mode_reason else "")
         if counters["apply_refused"] or internal_errors:
             level = "warn"
         last = self.collector.last_sample_ns
@@ -395,6 +436,7 @@ class CalibrationSession:
             "min_singular_value": "" if r is None else f"{r.min_singular_value:.4g}",
             "residual_scale": "" if r is None else f"{r.residual_scale:.3f}",
             "outliers": "" if r is None else r.outliers,
+            # micro-units of the drives' position: urad for the Crosshead, um for linear drives
             "held_out_error_urad": f"{self.holdout[0] * 1e6:.3f}",
             "held_out_error_current_model_urad": f"{self.holdout[1] * 1e6:.3f}",
             "last_change_std": f"{self._last_change:.3f}",
@@ -407,15 +449,17 @@ class CalibrationSession:
         return SessionStatus(level, message, {k: str(v) for k, v in values.items()})
 
     def write_calibration(self, path: Path, result: CalibrationResult, holdout: tuple[float, float]) -> None:
-        """Write the calibrated robot YAML: ``load_robot`` reads it; its ``calibration``
-        section holds the datum, std, covariance (28x28), samples, rank, condition and the
-        held-out errors [rad]."""
-        model = self.model.with_geometry(result.geometry(self.model.geometry.elbow))
+        """Write the calibrated robot YAML: ``load_robot_file`` reads it; its ``calibration``
+        section holds the datum, std, covariance (P x P), samples, rank, condition and the
+        held-out errors [rad, or m for linear drives]."""
+        mech = self.mechanism
+        model = mech.with_geometry_vector(self.model, result.parameters)
+        names, start = parameter_names(mech), mech.geometry_vector(self.model)
         extra = {"calibration": {
             "written": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "mode": self.mode,
-            "datum": {f"{f}[{i + 1}]": float(getattr(self.model.geometry, f)[i]) for f, i in DATUM},
-            "parameter_order": parameter_names(),
+            "datum": {names[i]: float(start[i]) for i in mech.datum_indices()},
+            "parameter_order": names,
             "std": [float(v) for v in result.std],
             "covariance": [[float(v) for v in row] for row in result.covariance],
             "samples": {"fit": int(result.fit_samples), "held_out": int(result.holdout_samples),
@@ -424,9 +468,9 @@ class CalibrationSession:
             "condition_number": float(result.condition_number),
             "observability_O1": float(result.observability),
             "residual_scale": float(result.residual_scale),
-            "held_out_error_rad": {"calibrated": float(holdout[0]), "previous": float(holdout[1])},
+            f"held_out_error_{self.unit}": {"calibrated": float(holdout[0]), "previous": float(holdout[1])},
         }}
-        save_robot(model, path, extra=extra)
+        save_robot(model, path, extra=extra)      # any model with to_dict()
 
     # -- internals: input ------------------------------------------------------------------------
     def _malformed(self, topic: str, error: InputError) -> None:
@@ -512,8 +556,9 @@ class CalibrationSession:
         apply = self.values["apply"]
         what = (f"applying calibrated geometry from t = {apply_time:.3f} s" if apply
                 else "adopting calibrated geometry (apply is false)")
+        unit = f"u{self.unit}"
         self.log.info(f"{what}, batch closed at t = {close_ns * 1e-9:.3f} s: held-out error "
-                      f"{holdout[0] * 1e6:.2f} urad vs {holdout[1] * 1e6:.2f} urad, rank "
+                      f"{holdout[0] * 1e6:.2f} {unit} vs {holdout[1] * 1e6:.2f} {unit}, rank "
                       f"{result.rank}/{result.free_count}, {result.fit_samples} samples")
         path = self.values["output_file"]
         if path:
@@ -540,8 +585,9 @@ class CalibrationSession:
                 self.apply_status[target] = "waiting for the node"
                 continue
             entry = queue[0]
-            geometry = Geometry.from_vector(entry.parameters, elbow=self.model.geometry.elbow)
-            calls.append(ApplyCall(target, entry.close_ns, entry.apply_time, geometry.to_parameters()))
+            model = self.mechanism.with_geometry_vector(self.model, entry.parameters)
+            calls.append(ApplyCall(target, entry.close_ns, entry.apply_time,
+                                   self.mechanism.geometry_parameters(model)))
             self._in_flight[target] = entry.close_ns
         return calls
 

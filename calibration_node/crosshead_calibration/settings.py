@@ -12,6 +12,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from crosshead_model.mechanism import Mechanism, mechanism_names
 from crosshead_model.parameter_spec import ParameterSpec
 from crosshead_ros.errors import StartupError
 
@@ -28,18 +31,21 @@ class SettingsError(StartupError):
 
 
 PARAMETERS: tuple[ParameterSpec, ...] = (
-    ParameterSpec("robot_file", "", "robot YAML the suite runs with ('' = default robot): start point and datum",
+    ParameterSpec("robot_file", "", "robot YAML the suite runs with (it names its mechanism; '' = the default "
+                  "robot of 'mechanism'): start point and datum", read_only=True),
+    ParameterSpec("mechanism", "", "the robot's mechanism (crosshead, delta_3prs); '' = the robot file's, or the "
+                  "Crosshead", read_only=True),
+    ParameterSpec("mode", "self", "'self': encoders only (needs a redundant drive; a robot without one is "
+                  "calibrated in external mode); 'external': encoders plus measured poses from ground_truth/pose",
                   read_only=True),
-    ParameterSpec("mode", "self", "'self': encoders only; 'external': encoders plus measured poses from "
-                  "ground_truth/pose", read_only=True),
     ParameterSpec("external.position_sigma", 1e-5, "std of the external position measurement [m]", 1e-9, 1e-2, True),
     ParameterSpec("external.angle_sigma", 1e-4, "std of the external angle measurement [rad]", 1e-9, 1e-1, True),
     ParameterSpec("external.add_noise", False, "add that noise to ground_truth/pose (simulated tracker)",
                   read_only=True),
     ParameterSpec("external.noise_seed", 0, "seed of that noise; a sample's noise depends on seed and stamp only",
                   0, 2**31 - 1, True),
-    ParameterSpec("sample.min_step", 5e-4, "least drive motion between kept samples [rad]; repeated readings carry "
-                  "no information", 0.0, 0.1),
+    ParameterSpec("sample.min_step", 5e-4, "least drive motion between kept samples [rad, or m for linear "
+                  "drives]; repeated readings carry no information", 0.0, 0.1),
     ParameterSpec("estimate_period", 2.0, "sim time between solves, counted in joint_states stamps [s]",
                   0.01, 3600.0, True),
     ParameterSpec("final_time", 0.0, "sim time of the final solve with every sample, after which input is ignored "
@@ -52,8 +58,8 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("max_samples", 20000, "raw samples kept for re-linearisation; older ones are folded into "
                   "accumulated information", 100, 10_000_000, True),
     ParameterSpec("holdout_every", 5, "every n-th kept sample is held out for validation", 2, 1000, True),
-    ParameterSpec("prior_sigma", 3e-4, "manufacturing tolerance of every parameter [m] (offsets as arc lengths)",
-                  1e-7, 1e-1, True),
+    ParameterSpec("prior_sigma", 3e-4, "manufacturing tolerance of every parameter [m] (angular offsets as arc "
+                  "lengths)", 1e-7, 1e-1, True),
     ParameterSpec("truncation_ratio", 1.0, "a direction is identified when its std is below this times prior_sigma",
                   1e-3, 1e3, True),
     ParameterSpec("huber_threshold", 2.5, "Huber corner [robust scales]", 0.5, 100.0, True),
@@ -142,6 +148,9 @@ def validate(values: Mapping[str, Any]) -> None:
             raise SettingsError(spec.name, reason.removeprefix(f"parameter '{spec.name}': "))
     if values["mode"] not in MODES:
         raise SettingsError("mode", f"expected one of {', '.join(MODES)}, got {values['mode']!r}")
+    if values["mechanism"] not in ("", *mechanism_names()):
+        raise SettingsError("mechanism", f"expected '' or one of {', '.join(mechanism_names())}, "
+                            f"got {values['mechanism']!r}")
     if values["reject_threshold"] <= values["huber_threshold"]:
         raise SettingsError("reject_threshold", f"expected more than huber_threshold ({values['huber_threshold']}), "
                             f"got {values['reject_threshold']}")
@@ -150,3 +159,32 @@ def validate(values: Mapping[str, Any]) -> None:
         if reason:
             raise SettingsError(name, reason)
 
+
+
+def effective_mode(requested: str, mechanism: Mechanism) -> tuple[str, str]:
+    """The mode the node calibrates in, and why it is not the requested one ('' when it is).
+
+    Self-calibration needs a redundant drive: without one, forward kinematics fits the
+    readings of every posture exactly whatever the geometry, so the encoders alone carry no
+    information about it; such a robot is calibrated in external mode. Self-calibration is
+    implemented for the Crosshead only.
+
+    Raises:
+        SettingsError: self mode on a redundant robot other than the Crosshead.
+    """
+    if requested != "self":
+        return requested, ""
+    if mechanism.redundancy == 0:
+        return "external", (f"{mechanism.name} has no redundant drive: encoders alone cannot see its geometry; "
+                            "calibrating in external mode from ground_truth/pose")
+    if mechanism.name != "crosshead":
+        raise SettingsError("mode", f"expected 'external' for mechanism {mechanism.name} (self-calibration is "
+                            "implemented for the crosshead only), got 'self'")
+    return requested, ""
+
+
+def pose_sigma(values: Mapping[str, Any], mechanism: Mechanism) -> np.ndarray:
+    """The std of each measured task coordinate, (m,): ``external.position_sigma`` for one
+    in m, ``external.angle_sigma`` for one in rad."""
+    by_unit = {"m": values["external.position_sigma"], "rad": values["external.angle_sigma"]}
+    return np.array([float(by_unit[c.unit]) for c in mechanism.task])

@@ -21,12 +21,18 @@ MAX_OUTSTANDING = 1500
 
 class FakeTarget:
     """A node declaring geometry.* and geometry_apply_time, as the controller and planner do;
-    records every set call as {name: value}."""
+    records every set call as {name: value}. ``model``: whose geometry.* (default: the
+    Crosshead's default robot)."""
 
-    def __init__(self, name, context, *, refuse=None):
+    def __init__(self, name, context, *, refuse=None, model=None):
         self.refuse = refuse
         self.node = rclpy.create_node(name, context=context)
-        for key, value in load_robot().geometry.to_parameters().items():
+        if model is None:
+            params = load_robot().geometry.to_parameters()
+        else:
+            from crosshead_model.mechanism import mechanism_of
+            params = mechanism_of(model).geometry_parameters(model)
+        for key, value in params.items():
             self.node.declare_parameter(key, value)
         self.node.declare_parameter("geometry_apply_time", 0.0)
         self.calls = []
