@@ -231,10 +231,7 @@ def calibration_section(bag: SuiteBag, run: BagRun, settings: dict[str, Any], no
     if settings.get("robot_file"):
         plant = dataclasses.replace(plant, nominal=nominal)
     # held-out poses off the run's path (the calibration package's test set), DESIGN §7 keys
-    try:
-        out.update(report_section(bag.calibration.values[-1, :mech.num_parameters], plant, converged=out["converged"]))
-    except (AttributeError, TypeError, ValueError) as exc:     # a scoring that does not know this robot
-        out["scoring_error"] = f"{type(exc).__name__}: {exc}"
+    out.update(report_section(bag.calibration.values[-1, :mech.num_parameters], plant, converged=out["converged"]))
     return out
 
 
