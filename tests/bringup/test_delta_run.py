@@ -67,6 +67,12 @@ def test_delta_run_leaves_a_report_with_the_z_errors_and_equals_the_harness(delt
     assert "e_z max" in proc.stdout and "force" in proc.stdout
     run_settings = yaml.safe_load((out / "run.yaml").read_text())
     assert run_settings["mechanism"] == "delta_3prs"
+    # no redundant drive: the calibration node calibrates from ground_truth/pose instead, and says why
+    calibration = report["calibration"]
+    assert calibration["estimates"] >= 1 and "external mode (no redundant drive)" in calibration["status"]
+    assert calibration["fk_err_um_after"] < calibration["fk_err_um_before"]
+    log = (out / "logs" / "calibration_node.log").read_text()
+    assert log.count("no redundant drive") == 1
 
     bag = read_suite_bag(out / "bag", mechanism=DELTA_3PRS)
     harness = _harness()
