@@ -61,8 +61,20 @@ from .errors import ForwardKinematicsError, GeometryError, UnreachablePoseError
 from .geometry import _check_keys, read_yaml_mapping
 from .kernels import solve3_spd
 from .mechanism import Coordinate, FKResult, MarginFigure, Mechanism, MechanismData
-from .plant import VELOCITY_SOURCES, DriveFault
-from .plant_simulator import DriveReadings, PlantError
+from .plant import FAILED_EFFORTS, VELOCITY_SOURCES, DriveFault, faults_from_entries
+from .plant_simulator import (
+    F_SIZE,
+    DriveReadings,
+    PlantError,
+    brake_at,
+    brake_gains,
+    brake_substeps,
+    brake_torque,
+    encoder_faults,
+    fault_noise_seed,
+    fault_table,
+    torque_faults,
+)
 
 NUM_DRIVES = 3
 #: the per-drive geometry fields in the order of the 18-entry calibration vector
@@ -430,16 +442,23 @@ def _friction_force(p, i, rate):
     return p[P_VISC + i] * rate + p[P_COUL + i] * math.tanh(rate / p[P_WIDTH])
 
 
+# the integrated state: pose, rates, work of u, friction loss, brake anchors [m], brake work
+Y_WORK, Y_FRICTION, Y_ANCHOR, Y_BRAKE = 6, 7, 8, 11
+Y_SIZE = 12
 # scratch layout of the simulator kernels
 W_H, W_JAC, W_HD, W_JDQD, W_MASS, W_BIAS, W_GRAV, W_RHS, W_QDD = 0, 3, 12, 15, 18, 27, 30, 33, 36
-W_K = 39                  # k1..k4 and tmp, 8 each
-W_Y0 = W_K + 40           # the state at the start of a step, restored if the step fails
-W_SIZE = W_Y0 + 8
+W_K = 39                  # k1..k4 and tmp, Y_SIZE each
+W_Y0 = W_K + 5 * Y_SIZE   # the state at the start of a step, restored if the step fails
+# the brakes of locked drives during a step: engaged, capacity, stiffness, damping (3,) each, any
+W_BRAKE_ON = W_Y0 + Y_SIZE
+W_BRAKE_CAP, W_BRAKE_K, W_BRAKE_C, W_BRAKE_ANY = W_BRAKE_ON + 3, W_BRAKE_ON + 6, W_BRAKE_ON + 9, W_BRAKE_ON + 12
+W_SIZE = W_BRAKE_ANY + 1
 
 
 @njit(cache=True, error_model="numpy")
 def _derivative(p, y, u, dy, w):
-    """dy = f(y, u) for y = (q, q_dot, work of u, friction loss), (8,); returns the bad count."""
+    """dy = f(y, u) for y = (q, q_dot, work of u, friction loss, brake anchors, brake work),
+    (Y_SIZE,); returns the bad count."""
     h = w[W_H:W_JAC]
     jac = w[W_JAC:W_HD].reshape((3, 3))
     hd = w[W_HD:W_JDQD]
@@ -452,20 +471,34 @@ def _derivative(p, y, u, dy, w):
     bad = _terms_into(p, y[0:3], y[3:6], h, jac, hd, jdqd, mass, bias, grav)
     power_u = 0.0
     power_f = 0.0
+    power_b = 0.0
+    full = dy.shape[0] == Y_SIZE         # brake states integrated (only with a locked drive)
+    braking = full and w[W_BRAKE_ANY] != 0.0
     for r in range(3):
         rhs[r] = grav[r] - bias[r]
     for i in range(3):
         f = _friction_force(p, i, hd[i])
         power_u += u[i] * hd[i]
         power_f += f * hd[i]
+        net = u[i] - f
+        if full:
+            dy[Y_ANCHOR + i] = 0.0
+        if braking and w[W_BRAKE_ON + i] != 0.0:
+            fb, slip = brake_torque(w[W_BRAKE_K + i], w[W_BRAKE_C + i], w[W_BRAKE_CAP + i],
+                                    h[i] - y[Y_ANCHOR + i], hd[i])
+            dy[Y_ANCHOR + i] = slip
+            power_b += fb * hd[i]
+            net -= fb
         for r in range(3):
-            rhs[r] += jac[i, r] * (u[i] - f)
+            rhs[r] += jac[i, r] * net
     solve3_spd(mass, rhs, qdd)
     for r in range(3):
         dy[r] = y[3 + r]
         dy[3 + r] = qdd[r]
-    dy[6] = power_u
-    dy[7] = power_f
+    dy[Y_WORK] = power_u
+    dy[Y_FRICTION] = power_f
+    if full:
+        dy[Y_BRAKE] = power_b
     return bad
 
 
@@ -473,40 +506,52 @@ def _derivative(p, y, u, dy, w):
 def _rk4(p, y, u, dt, substeps, w):
     """Advance y by dt with fixed RK4 substeps, u held; returns the bad count met."""
     h = dt / substeps
-    k1 = w[W_K:W_K + 8]
-    k2 = w[W_K + 8:W_K + 16]
-    k3 = w[W_K + 16:W_K + 24]
-    k4 = w[W_K + 24:W_K + 32]
-    tmp = w[W_K + 32:W_K + 40]
+    n = y.shape[0]
+    k1 = w[W_K:W_K + n]
+    k2 = w[W_K + n:W_K + 2 * n]
+    k3 = w[W_K + 2 * n:W_K + 3 * n]
+    k4 = w[W_K + 3 * n:W_K + 4 * n]
+    tmp = w[W_K + 4 * n:W_K + 5 * n]
     bad = 0
     for _ in range(substeps):
         bad += _derivative(p, y, u, k1, w)
-        for j in range(8):
+        for j in range(n):
             tmp[j] = y[j] + 0.5 * h * k1[j]
         bad += _derivative(p, tmp, u, k2, w)
-        for j in range(8):
+        for j in range(n):
             tmp[j] = y[j] + 0.5 * h * k2[j]
         bad += _derivative(p, tmp, u, k3, w)
-        for j in range(8):
+        for j in range(n):
             tmp[j] = y[j] + h * k3[j]
         bad += _derivative(p, tmp, u, k4, w)
-        for j in range(8):
+        for j in range(n):
             y[j] += h / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
     return bad
 
 
-# sensor/actuator array of the step kernel, and its output array
-S_OFF, S_FAULT, S_LIMIT = 0, 3, 6        # (3,) each
-S_RES, S_QUANT, S_DIFF = 9, 10, 11       # scalars (flags as 0.0 / 1.0)
-S_SIZE = 12
-O_APPLIED, O_CLIPPED, O_READ, O_LAST, O_RATES = 0, 3, 6, 9, 12
-O_SIZE = 15
+# sensor/actuator array of the step kernel (the fault table of plant_simulator at its end),
+# and its output array
+S_OFF, S_LIMIT, S_BRAKE_K, S_BRAKE_C = 0, 3, 6, 9           # (3,) each
+S_RES, S_QUANT, S_DIFF = 12, 13, 14                          # scalars (flags as 0.0 / 1.0)
+S_ZERO_FAILED, S_HAS_LOCK, S_HAS_ENC, S_NFAULT = 15, 16, 17, 18
+S_FAULTS = 19
+S_SIZE = S_FAULTS
+O_APPLIED, O_CLIPPED, O_READ, O_LAST, O_RATES, O_REPORTED = 0, 3, 6, 9, 12, 15
+O_SIZE = 18
 STEP_OK, STEP_LEFT_WORKSPACE, STEP_BAD_EFFORT = 0, 1, 2
 
 
 @njit(cache=True, error_model="numpy")
-def _sense(p, s, y, noise, period, first, out, w):
-    """Encoder readings and drive rates at state y into out (the previous readings kept)."""
+def _faults(s):
+    """The fault table inside the sensor/actuator array (a view)."""
+    nf = int(s[S_NFAULT])
+    return s[S_FAULTS:S_FAULTS + nf * F_SIZE].reshape((nf, F_SIZE))
+
+
+@njit(cache=True, error_model="numpy")
+def _sense(p, s, y, noise, fnoise, t, period, first, out, w):
+    """Encoder readings and drive rates at state y (sampled at time t) into out (the previous
+    readings kept), the encoder faults applied."""
     h = w[W_H:W_JAC]
     jac = w[W_JAC:W_HD].reshape((3, 3))
     hd = w[W_HD:W_JDQD]
@@ -524,39 +569,68 @@ def _sense(p, s, y, noise, period, first, out, w):
             out[O_RATES + i] = 0.0 if first else (out[O_READ + i] - out[O_LAST + i]) / period
         else:
             out[O_RATES + i] = hd[i]
+    if s[S_HAS_ENC] != 0.0:
+        encoder_faults(_faults(s), fnoise, t, period, first, s[S_DIFF] != 0.0, 3, out, O_READ, O_LAST, O_RATES)
     return bad
 
 
 @njit(cache=True, error_model="numpy")
 def _apply(s, u_cmd, time, out):
-    """Saturate the commanded efforts, zero failed drives; False if an effort is not finite."""
+    """Saturate the commanded efforts, apply the effort faults acting at ``time``; False if an
+    effort is not finite."""
     for i in range(3):
         if not math.isfinite(u_cmd[i]):
             return False
+    faults = _faults(s)
+    zero_failed = s[S_ZERO_FAILED] != 0.0
     for i in range(3):
         lim = s[S_LIMIT + i]
         ui = u_cmd[i]
         out[O_CLIPPED + i] = 1.0 if abs(ui) > lim else 0.0
         ui = min(max(ui, -lim), lim)
-        if time >= s[S_FAULT + i]:
-            ui = 0.0
-        out[O_APPLIED + i] = ui
+        applied, reported = torque_faults(faults, i, time, ui, zero_failed)
+        out[O_APPLIED + i] = applied
+        out[O_REPORTED + i] = reported
     return True
 
 
 @njit(cache=True, error_model="numpy")
-def _plant_step(p, s, y, u_cmd, time, period, substeps, braked, noise, out, w):
-    """One control period: saturate, apply faults, integrate (unless braked), sense."""
+def _engage_brakes(p, s, y, time, w):
+    """Set the brakes of the locked drives for the step starting at ``time``: a brake that
+    engages anchors where its slider is now."""
+    faults = _faults(s)
+    h = w[W_H:W_JAC]
+    _legs_into(p, y[0:3], y[3:6], h, w[W_JAC:W_HD].reshape((3, 3)), w[W_HD:W_JDQD], w[W_JDQD:W_MASS])
+    engaged = 0.0
+    for i in range(3):
+        on, cap = brake_at(faults, i, time)
+        if on and w[W_BRAKE_ON + i] == 0.0:
+            y[Y_ANCHOR + i] = h[i]
+        w[W_BRAKE_ON + i] = 1.0 if on else 0.0
+        w[W_BRAKE_CAP + i] = cap
+        w[W_BRAKE_K + i] = s[S_BRAKE_K + i]
+        w[W_BRAKE_C + i] = s[S_BRAKE_C + i]
+        if on:
+            engaged = 1.0
+    w[W_BRAKE_ANY] = engaged
+
+
+@njit(cache=True, error_model="numpy")
+def _plant_step(p, s, y, u_cmd, time, t_next, period, substeps, braked, noise, fnoise, out, w):
+    """One control period from ``time`` to ``t_next``: saturate, apply faults, integrate
+    (unless braked), sense."""
     if not _apply(s, u_cmd, time, out):
         return STEP_BAD_EFFORT
+    if s[S_HAS_LOCK] != 0.0:
+        _engage_brakes(p, s, y, time, w)
     if not braked:
-        for j in range(8):
+        for j in range(y.shape[0]):
             w[W_Y0 + j] = y[j]
         if _rk4(p, y, out[O_APPLIED:O_APPLIED + 3], period, substeps, w):
-            for j in range(8):
+            for j in range(y.shape[0]):
                 y[j] = w[W_Y0 + j]
             return STEP_LEFT_WORKSPACE
-    _sense(p, s, y, noise, period, False, out, w)
+    _sense(p, s, y, noise, fnoise, t_next, period, False, out, w)
     return STEP_OK
 
 
@@ -948,10 +1022,13 @@ class DeltaPlant:
         quantize: round readings to whole encoder counts.
         velocity_source: "true" (the drive reports its true rate) or "differenced" (rate from
             successive readings, as a drive without a velocity sensor).
-        faults: drives that deliver no force from a time on.
-        seed: the seed of the deviations and of the noise stream.
+        faults: what fails during the run (``plant.DriveFault``, drives 0-based; encoder
+            values in m, effort values in N).
+        seed: the seed of the deviations and of the noise streams.
         torque_resolution: the drives deliver their command rounded to this step [N] (0:
             exactly); the drive backend applies it, as for the Crosshead.
+        failed_effort: what a drive whose motor delivers nothing (torque_loss, locked)
+            reports: "command" or "zero" (as for the Crosshead).
     """
 
     model: DeltaRobot
@@ -962,6 +1039,7 @@ class DeltaPlant:
     faults: tuple[DriveFault, ...] = ()
     seed: int = 0
     torque_resolution: float = 0.0
+    failed_effort: str = "command"
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.noise_sigma) and self.noise_sigma >= 0):
@@ -971,9 +1049,13 @@ class DeltaPlant:
         if self.velocity_source not in VELOCITY_SOURCES:
             raise GeometryError(f"velocity_source must be one of {', '.join(VELOCITY_SOURCES)}, "
                                 f"got {self.velocity_source!r}")
+        if self.failed_effort not in FAILED_EFFORTS:
+            raise GeometryError(f"failed_effort must be one of {', '.join(FAILED_EFFORTS)}, "
+                                f"got {self.failed_effort!r}")
         for f in self.faults:
-            if not (0 <= f.drive < NUM_DRIVES) or not np.isfinite(f.time):
-                raise GeometryError(f"fault must name drive 1..{NUM_DRIVES} and a finite time, got {f}")
+            if not isinstance(f, DriveFault) or not 0 <= f.drive < NUM_DRIVES:
+                raise GeometryError(f"fault must be a DriveFault of drive 1..{NUM_DRIVES} (0-based below "
+                                    f"{NUM_DRIVES}), got {f}")
 
     @property
     def has_unmodelled_error(self) -> bool:
@@ -1000,7 +1082,7 @@ def datum_indices() -> np.ndarray:
 def generate_plant(nominal: DeltaRobot | None = None, *, seed: int = 0, geometry_sigma: float = 3e-4,
                    offset_sigma: float = 1e-4, friction_sigma: float = 0.0, noise_sigma: float = 0.0,
                    quantize: bool = True, velocity_source: str = "true", faults: tuple[DriveFault, ...] = (),
-                   torque_resolution: float = 0.0) -> DeltaPlant:
+                   torque_resolution: float = 0.0, failed_effort: str = "command") -> DeltaPlant:
     """Draw a plant from the nominal robot (the default robot if None), reproducibly by ``seed``.
 
     Args:
@@ -1024,7 +1106,7 @@ def generate_plant(nominal: DeltaRobot | None = None, *, seed: int = 0, geometry
         model = dataclasses.replace(model, viscous=model.viscous * scale[0], coulomb=model.coulomb * scale[1])
     return DeltaPlant(model=model, nominal=nominal, noise_sigma=float(noise_sigma), quantize=bool(quantize),
                       velocity_source=velocity_source, faults=tuple(faults), seed=int(seed),
-                      torque_resolution=float(torque_resolution))
+                      torque_resolution=float(torque_resolution), failed_effort=failed_effort)
 
 
 def perfect_plant(nominal: DeltaRobot | None = None) -> DeltaPlant:
@@ -1033,7 +1115,8 @@ def perfect_plant(nominal: DeltaRobot | None = None) -> DeltaPlant:
     return DeltaPlant(model=nominal, nominal=nominal, quantize=False)
 
 
-_PLANT_KEYS = ("mechanism", "nominal", "seed", "deviations", "encoders", "velocity_source", "faults", "torque_resolution")
+_PLANT_KEYS = ("mechanism", "nominal", "seed", "deviations", "encoders", "velocity_source", "faults",
+               "torque_resolution", "failed_effort")
 
 
 def plant_from_dict(data: Mapping[str, Any], *, base_dir: Path | None = None) -> DeltaPlant:
@@ -1053,14 +1136,7 @@ def plant_from_dict(data: Mapping[str, Any], *, base_dir: Path | None = None) ->
     _check_keys(dev, ("geometry_sigma", "encoder_offset_sigma", "friction_sigma"), "plant.deviations")
     enc = dict(data.get("encoders") or {})
     _check_keys(enc, ("noise_sigma", "quantize"), "plant.encoders")
-    faults = []
-    for n, f in enumerate(data.get("faults") or []):
-        if not isinstance(f, Mapping) or set(f) != {"drive", "time"}:
-            raise GeometryError(f"plant.faults[{n}] must be {{drive: 1..{NUM_DRIVES}, time: s}}, got {f!r}")
-        drive = int(f["drive"])
-        if not 1 <= drive <= NUM_DRIVES:
-            raise GeometryError(f"plant.faults[{n}].drive must be 1..{NUM_DRIVES}, got {drive}")
-        faults.append(DriveFault(drive - 1, float(f["time"])))
+    faults = faults_from_entries(data.get("faults"), NUM_DRIVES)
     try:
         return generate_plant(
             nominal, seed=int(data.get("seed", 0)),
@@ -1068,8 +1144,9 @@ def plant_from_dict(data: Mapping[str, Any], *, base_dir: Path | None = None) ->
             offset_sigma=float(dev.get("encoder_offset_sigma", 1e-4)),
             friction_sigma=float(dev.get("friction_sigma", 0.0)),
             noise_sigma=float(enc.get("noise_sigma", 0.0)), quantize=bool(enc.get("quantize", True)),
-            velocity_source=str(data.get("velocity_source", "true")), faults=tuple(faults),
-            torque_resolution=float(data.get("torque_resolution", 0.0)))
+            velocity_source=str(data.get("velocity_source", "true")), faults=faults,
+            torque_resolution=float(data.get("torque_resolution", 0.0)),
+            failed_effort=str(data.get("failed_effort", "command")))
     except (TypeError, ValueError) as exc:
         if isinstance(exc, GeometryError):
             raise
@@ -1098,9 +1175,15 @@ class DeltaPlantSimulator:
     The state is (q, q_dot) = (x, y, z and rates) plus two integrated energies (the work of the
     drive forces and the friction loss); slider heights always come from closed-form IK of the
     true geometry, so the loops never drift. ``step`` holds the efforts for one period (zero-
-    order hold), saturates them at the force limit, zeroes failed drives and integrates with
-    fixed RK4 substeps (``stable_substeps``). The workspace the simulator enforces is the
-    physical one: every bar assembled and every slider within its stroke.
+    order hold), saturates them at the force limit, applies the drive faults and integrates
+    with fixed RK4 substeps (``stable_substeps``; with a locked slider also its brake's,
+    ``plant_simulator.brake_substeps``). The workspace the simulator enforces is the physical
+    one: every bar assembled and every slider within its stroke.
+
+    Faults (``plant.DriveFault``) work as in the Crosshead's simulator (see
+    ``plant_simulator``): the brake of a locked slider is a stiff spring-damper about where the
+    slider was when it engaged, clipped at its capacity (default: the force limit), slipping
+    beyond; its work is kept apart from friction (``brake_work``, ``brake_loss``).
 
     Beyond the Crosshead's simulator: brakes (:meth:`set_brakes`), which hold the sliders as a
     vertical axis does with its drives disabled, and :meth:`step_law`, which evaluates a
@@ -1116,29 +1199,45 @@ class DeltaPlantSimulator:
             raise ValueError(f"period must be positive [s], got {period}")
         self.plant = plant
         self.period = float(period)
-        self.substeps = stable_substeps(plant.model, period) if substeps is None else int(substeps)
+        model = plant.model
+        locked = any(f.kind == "locked" for f in plant.faults)
+        if substeps is None:
+            self.substeps = stable_substeps(model, period)
+            if locked:
+                slope = model.viscous + model.coulomb / model.coulomb_smoothing
+                self.substeps = max(self.substeps, brake_substeps(model.lumped_slider_mass, slope, period))
+        else:
+            self.substeps = int(substeps)
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
-        model = plant.model
         self._packed = model.packed
         self._limit = model.force_limit.copy()
-        s = np.zeros(S_SIZE)
+        table = fault_table(plant.faults, self._limit)
+        s = np.zeros(S_SIZE + table.size)
         s[S_OFF:S_OFF + 3] = model.encoder_offset
-        s[S_FAULT:S_FAULT + 3] = np.inf
-        for fault in plant.faults:
-            s[S_FAULT + fault.drive] = min(s[S_FAULT + fault.drive], fault.time)
         s[S_LIMIT:S_LIMIT + 3] = self._limit
+        s[S_BRAKE_K:S_BRAKE_K + 3], s[S_BRAKE_C:S_BRAKE_C + 3] = brake_gains(model.lumped_slider_mass)
         s[S_RES] = model.encoder_resolution
         s[S_QUANT] = float(plant.quantize)
         s[S_DIFF] = float(plant.velocity_source == "differenced")
+        s[S_ZERO_FAILED] = float(plant.failed_effort == "zero")
+        s[S_HAS_LOCK] = float(locked)
+        s[S_HAS_ENC] = float(any(f.kind.startswith("encoder_") for f in plant.faults))
+        s[S_NFAULT] = len(plant.faults)
+        s[S_FAULTS:] = table.ravel()
         self._sensor = s
         self._noise_sigma = float(plant.noise_sigma)
         self._no_noise = np.zeros(3)
-        self._y = np.zeros(8)
+        self._fault_noise = any(f.kind == "encoder_noise" for f in plant.faults)
+        self._no_fault_noise = np.zeros(max(1, len(plant.faults)))
+        self._y = np.zeros(Y_SIZE)
+        # what a step integrates: the brake states only with a locked drive
+        self._y_step = self._y if locked else self._y[:Y_ANCHOR]
         self._out = np.zeros(O_SIZE)
         self._work = np.zeros(W_SIZE)
         self._braked = False
         self._rng = np.random.default_rng(plant.seed + 7919)
+        self._fault_rng = np.random.default_rng(fault_noise_seed(plant.seed))
         self.reset(model.home_pose if initial_pose is None else initial_pose,
                    np.zeros(3) if initial_velocity is None else initial_velocity)
 
@@ -1163,16 +1262,25 @@ class DeltaPlantSimulator:
         self._y[0:3] = pose
         self._y[3:6] = velocity
         self._out[:] = 0.0
+        self._work[:] = 0.0          # every fault brake released
         self.step_index = 0
         self._start_time = float(time)
         self._rng = np.random.default_rng(self.plant.seed + 7919)
-        _sense(self._packed, self._sensor, self._y, self._draw_noise(), self.period, True, self._out, self._work)
+        self._fault_rng = np.random.default_rng(fault_noise_seed(self.plant.seed))
+        _sense(self._packed, self._sensor, self._y, self._draw_noise(), self._draw_fault_noise(), self._start_time,
+               self.period, True, self._out, self._work)
         self._out[O_LAST:O_LAST + 3] = self._out[O_READ:O_READ + 3]
 
     def _draw_noise(self) -> np.ndarray:
         if self._noise_sigma > 0.0:
             return self._rng.normal(0.0, self._noise_sigma, 3)
         return self._no_noise
+
+    def _draw_fault_noise(self) -> np.ndarray:
+        # one draw per fault row every sample, used or not: the stream does not depend on timing
+        if self._fault_noise:
+            return self._fault_rng.standard_normal(len(self.plant.faults))
+        return self._no_fault_noise
 
     @property
     def time(self) -> float:
@@ -1192,12 +1300,33 @@ class DeltaPlantSimulator:
     @property
     def torque_work(self) -> float:
         """Work done by the applied drive forces since reset [J]."""
-        return float(self._y[6])
+        return float(self._y[Y_WORK])
 
     @property
     def friction_loss(self) -> float:
         """Energy dissipated by drive friction (and by brakes engaged while moving) since reset [J]."""
-        return float(self._y[7])
+        return float(self._y[Y_FRICTION])
+
+    @property
+    def brake_work(self) -> float:
+        """Work taken by the brakes of locked sliders since reset [J] (``brake_loss +
+        brake_energy``; the brakes of :meth:`set_brakes` count in ``friction_loss``)."""
+        return float(self._y[Y_BRAKE])
+
+    @property
+    def brake_energy(self) -> float:
+        """Energy held in the springs of the engaged brakes of locked sliders now [J]."""
+        on = self._work[W_BRAKE_ON:W_BRAKE_ON + 3] != 0.0
+        if not on.any():
+            return 0.0
+        deflection = slider_heights(self.plant.model, self._y[0:3]) - self._y[Y_ANCHOR:Y_ANCHOR + 3]
+        stiffness = self._sensor[S_BRAKE_K:S_BRAKE_K + 3]
+        return float(np.sum(np.where(on, 0.5 * stiffness * deflection ** 2, 0.0)))
+
+    @property
+    def brake_loss(self) -> float:
+        """Energy the brakes of locked sliders dissipated since reset [J]."""
+        return self.brake_work - self.brake_energy
 
     @property
     def torque_limit(self) -> np.ndarray:
@@ -1233,7 +1362,7 @@ class DeltaPlantSimulator:
         once, and the kinetic energy the brakes absorb is counted in ``friction_loss``."""
         engaged = bool(engaged)
         if engaged and not self._braked:
-            self._y[7] += self.kinetic_energy()
+            self._y[Y_FRICTION] += self.kinetic_energy()
             self._y[3:6] = 0.0
         self._braked = engaged
 
@@ -1260,8 +1389,9 @@ class DeltaPlantSimulator:
                 the start of the step).
         """
         u = np.asarray(torques, dtype=float).reshape(3)
-        code = _plant_step(self._packed, self._sensor, self._y, u, self.time, self.period, self.substeps,
-                           self._braked, self._draw_noise(), self._out, self._work)
+        t_next = self._start_time + (self.step_index + 1) * self.period
+        code = _plant_step(self._packed, self._sensor, self._y_step, u, self.time, t_next, self.period, self.substeps,
+                           self._braked, self._draw_noise(), self._draw_fault_noise(), self._out, self._work)
         if code == STEP_BAD_EFFORT:
             raise ValueError(f"drive forces must be finite [N], got {u.tolist()}")
         if code == STEP_LEFT_WORKSPACE:
@@ -1275,17 +1405,21 @@ class DeltaPlantSimulator:
 
         ``h`` and ``h_dot`` are the true slider heights and rates (no encoder offset, noise or
         quantization). The efforts reported by :meth:`read` are the RK-weighted mean over the
-        period (the effort whose hold would do the same impulse). Returns the mask of drives
-        clipped at any stage.
+        period (the effort whose hold would do the same impulse). Faults act as in
+        :meth:`step` (effort faults at each stage's time, brakes engaged at the period's
+        start). Returns the mask of drives clipped at any stage.
 
         Raises:
             ValueError: the law returned a non-finite effort (the state is left unchanged).
             PlantError: the platform left the workspace (the state is left unchanged).
         """
         out, w, p = self._out, self._work, self._packed
+        if self._sensor[S_HAS_LOCK] != 0.0:
+            _engage_brakes(p, self._sensor, self._y, self.time, w)
         y0 = self._y.copy()
         clipped = np.zeros(3, dtype=bool)
         mean_u = np.zeros(3)
+        mean_reported = np.zeros(3)
         h_buf, jac, hd, jdqd = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty(3)
 
         def rate(t: float, y: np.ndarray, dy: np.ndarray) -> np.ndarray:
@@ -1303,11 +1437,11 @@ class DeltaPlantSimulator:
             if bad and not self._braked:
                 self._y[:] = y0
                 raise self._left()
-            return out[O_APPLIED:O_APPLIED + 3].copy()
+            return np.concatenate([out[O_APPLIED:O_APPLIED + 3], out[O_REPORTED:O_REPORTED + 3]])
 
         dt = self.period / self.substeps
         y = self._y
-        ks = [np.zeros(8) for _ in range(4)]
+        ks = [np.zeros(Y_SIZE) for _ in range(4)]
         for sub in range(self.substeps):
             t0 = self.time + sub * dt
             u1 = rate(t0, y, ks[0])
@@ -1315,27 +1449,36 @@ class DeltaPlantSimulator:
             u3 = rate(t0 + 0.5 * dt, y + 0.5 * dt * ks[1], ks[2])
             u4 = rate(t0 + dt, y + dt * ks[2], ks[3])
             y += dt / 6.0 * (ks[0] + 2.0 * ks[1] + 2.0 * ks[2] + ks[3])
-            mean_u += (u1 + 2.0 * u2 + 2.0 * u3 + u4) / (6.0 * self.substeps)
-        if _sense(p, self._sensor, y, self._draw_noise(), self.period, False, out, w):
+            both = (u1 + 2.0 * u2 + 2.0 * u3 + u4) / (6.0 * self.substeps)
+            mean_u += both[:3]
+            mean_reported += both[3:]
+        t_next = self._start_time + (self.step_index + 1) * self.period
+        if _sense(p, self._sensor, y, self._draw_noise(), self._draw_fault_noise(), t_next, self.period, False,
+                  out, w):
             self._y[:] = y0
             raise self._left()
         out[O_APPLIED:O_APPLIED + 3] = mean_u
+        out[O_REPORTED:O_REPORTED + 3] = mean_reported
         out[O_CLIPPED:O_CLIPPED + 3] = clipped
         self.step_index += 1
         return clipped
 
     def read(self) -> DriveReadings:
-        """The drives' report of the current state: readings [m], rates [m/s], applied forces [N]."""
+        """The drives' report of the current state: readings [m], rates [m/s], applied and
+        reported forces [N]."""
         out = self._out
         return DriveReadings(out[O_READ:O_READ + 3].copy(), out[O_RATES:O_RATES + 3].copy(),
-                             out[O_APPLIED:O_APPLIED + 3].copy())
+                             out[O_APPLIED:O_APPLIED + 3].copy(), out[O_REPORTED:O_REPORTED + 3].copy())
 
-    def read_into(self, positions: np.ndarray, velocities: np.ndarray, efforts: np.ndarray) -> None:
-        """Like :meth:`read`, into caller-owned (3,) arrays (no allocation; for hot loops)."""
+    def read_into(self, positions: np.ndarray, velocities: np.ndarray, efforts: np.ndarray, *,
+                  reported: bool = False) -> None:
+        """Like :meth:`read`, into caller-owned (3,) arrays (no allocation; for hot loops);
+        ``efforts`` the applied forces, or with ``reported`` those the drives report."""
         out = self._out
         positions[:] = out[O_READ:O_READ + 3]
         velocities[:] = out[O_RATES:O_RATES + 3]
-        efforts[:] = out[O_APPLIED:O_APPLIED + 3]
+        at = O_REPORTED if reported else O_APPLIED
+        efforts[:] = out[at:at + 3]
 
 
 def create_plant_simulator(plant: DeltaPlant, period: float = 0.002, substeps: int | None = None,

@@ -22,7 +22,10 @@ The ``simulated`` backend (default) wraps the plant simulator of the plant's mec
 (``Mechanism.create_plant_simulator``; the Crosshead's is
 :class:`~crosshead_model.plant_simulator.PlantSimulator`): ``write`` integrates the plant
 over one period with the torques held (zero-order hold), ``read`` returns the encoders,
-rates and applied torques of the current state.
+rates and torques the drives report for the current state. The plant file's faults
+(``crosshead_model.plant.DriveFault``) act in the plant: what the drives deliver, and what
+they report (a failed drive's effort per the plant's ``failed_effort``, NaN readings during
+an encoder dropout).
 
 Plugging in a real drive bridge
 -------------------------------
@@ -264,8 +267,14 @@ class SimulatedBackend(DriveBackend):
         """The simulated plant (its mechanism's plant spec)."""
         return self._sim().plant
 
+    @property
+    def faults(self) -> tuple:
+        """The plant's faults (``crosshead_model.plant.DriveFault``, drives 0-based)."""
+        return tuple(self._sim().plant.faults)
+
     def _refresh(self) -> None:
-        self.simulator.read_into(self._positions, self._velocities, self._efforts)
+        # what the drives say they applied: a faulty drive may report its command
+        self.simulator.read_into(self._positions, self._velocities, self._efforts, reported=True)
 
     def read(self, t: float, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The current state of the plant (t is the node's time of it; the plant keeps its own)."""

@@ -12,6 +12,13 @@ Readings of the dictionary by SDO (statusword, positions, mode display, error co
 drive's live values. A drive can be put into fault (:meth:`EmulatedDriveSet.fault`: fault
 state and an EMCY) or made to stop its heartbeat (:meth:`EmulatedDriveSet.silence`).
 
+The plant file's faults act in the plant behind the drives, so the drives report them as a
+real drive would: the torque actual of a drive that lost its torque follows the plant's
+``failed_effort``, a frozen, jumping or noisy encoder is what the drive counts. A drive can
+send no "no reading" (the objects are integers): when its encoder drops out it goes into
+fault with an EMCY (error code ``ENCODER_LOST``, as a drive that lost its encoder signal) and
+keeps showing its last position and velocity.
+
 python-can's ``virtual`` bus lives in one process: the drive node starts these drives in its
 own process (``can_interface: virtual``); on a real bus they are absent.
 """
@@ -32,6 +39,8 @@ SYNC_COB_ID = 0x80
 _RPDO = struct.Struct("<Hh")           # controlword, target torque
 _TPDO1 = struct.Struct("<Hi")          # statusword, position actual
 _TPDO2 = struct.Struct("<ih")          # velocity actual, torque actual
+#: EMCY error code of a drive whose encoder signal is lost (CiA 402: incremental sensor 1 fault).
+ENCODER_LOST = 0x7305
 
 
 class _Drive:
@@ -86,7 +95,11 @@ class EmulatedDriveSet:
                 node.nmt.start_heartbeat(heartbeat_ms)
             self.drives.append(drive)
         network.subscribe(SYNC_COB_ID, self._on_sync)
-        self._readings = self.plant.read(0.0, self.period)
+        n = len(self.drives)
+        self._readings = (np.zeros(n), np.zeros(n), np.zeros(n))
+        with self._lock:
+            lost = self._take_readings(0.0)
+        self._send_emcy(lost)
 
     # -- the dictionary -------------------------------------------------------------------------
     def _on_read(self, drive: _Drive, index: int, subindex: int, od):
@@ -126,10 +139,32 @@ class EmulatedDriveSet:
                                 d.mode == cia402.CYCLIC_SYNCHRONOUS_TORQUE else 0.0 for d in self.drives])
             self.plant.write(self.time, self.period, torques)
             self.time += self.period
-            self._readings = self.plant.read(self.time, self.period)
+            lost = self._take_readings(self.time)
             frames = self._frames()
+        self._send_emcy(lost)
         for can_id, payload in frames:
             self._network.send_message(can_id, payload)
+
+    def _take_readings(self, t: float) -> list[int]:
+        """The plant's sample at t as the drives count it (with the lock held): a drive without
+        a reading keeps its last one and goes into fault. Returns the drives that just did."""
+        positions, velocities, efforts = self.plant.read(t, self.period)
+        last_positions, last_velocities, _ = self._readings
+        lost = []
+        for i, d in enumerate(self.drives):
+            if np.isfinite(positions[i]) and np.isfinite(velocities[i]):
+                continue
+            positions[i], velocities[i] = last_positions[i], last_velocities[i]
+            if d.state is not State.FAULT:
+                self._enter_fault(d, ENCODER_LOST)
+                lost.append(i)
+        self._readings = (positions, velocities, efforts)
+        return lost
+
+    def _send_emcy(self, drives: list[int]) -> None:
+        for i in drives:
+            d = self.drives[i]
+            d.node.emcy.send(d.error_code, register=0x01)
 
     def _frames(self) -> list[tuple[int, bytes]]:
         positions, velocities, efforts = self._readings
@@ -146,9 +181,13 @@ class EmulatedDriveSet:
         and send its EMCY."""
         d = self.drives[drive]
         with self._lock:
-            d.state = State.FAULT
-            d.error_code = error_code
+            self._enter_fault(d, error_code)
         d.node.emcy.send(error_code, register=0x01)
+
+    @staticmethod
+    def _enter_fault(d: _Drive, error_code: int) -> None:
+        d.state = State.FAULT
+        d.error_code = error_code
 
     def silence(self, drive: int) -> None:
         """Stop drive ``drive``'s heartbeat (as a drive that lost power would)."""

@@ -53,6 +53,11 @@ def _add_run(sub) -> None:
                         "their own, the other nodes the rest)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS domain id (default: a random private one)")
     p.add_argument("--no-report", action="store_true", help="skip report.json and figures")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND:DRIVE@TIME[=VALUE]",
+                   help="a fault of the plant (repeatable): KIND:DRIVE@TIME[+DURATION][=VALUE], drive 1-based, "
+                        "times [s], e.g. torque_loss:2@1.0 or encoder_jump:3@2.0=0.01; kinds torque_loss, "
+                        "torque_gain, locked, encoder_freeze, encoder_jump, encoder_noise, encoder_dropout "
+                        "(the run's plant file, with them, is written to plant.yaml in the run directory)")
 
 
 def _add_report(sub) -> None:

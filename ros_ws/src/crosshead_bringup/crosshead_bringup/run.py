@@ -3,6 +3,11 @@
 The run ends when the sim node reaches the run's duration (it exits 0 by itself); then the
 other nodes are stopped in reverse start order, the recorder last, so the bag is complete
 before the report is computed from it.
+
+``--fault KIND:DRIVE@TIME[+DURATION][=VALUE]`` (repeatable) injects faults into the plant
+(DESIGN §10): the run's plant file (``--plant`` or the mechanism's default plant, with the
+faults added) is written to ``plant.yaml`` in the run directory and given to the drive node;
+``run.yaml`` lists every fault of it.
 """
 from __future__ import annotations
 
@@ -55,6 +60,87 @@ def planned_duration(settings: ScenarioSettings, mode: str = "lockstep") -> floa
     plan = plan_scenario(settings.planner_scenario, period=settings.period, start_time=start_time(settings, mode),
                          **settings.planner)
     return round(plan.trajectory.end_time + 0.1, 6)
+
+
+def parse_fault_options(specs, mechanism: str) -> list[dict]:
+    """The plant-file entries of ``--fault`` options (``KIND:DRIVE@TIME[+DURATION][=VALUE]``),
+    each checked against the mechanism's drives.
+
+    Raises:
+        ValueError: naming the option and why (its syntax, or the value at fault).
+    """
+    from crosshead_model.mechanism import get_mechanism
+    from crosshead_model.plant import fault_entry_from_spec, fault_from_entry
+    drives = get_mechanism(mechanism).num_drives
+    entries = []
+    for text in specs:
+        try:
+            entries.append(fault_from_entry(fault_entry_from_spec(text), drives, name="").to_entry())
+        except ValueError as exc:
+            raise ValueError(f"--fault {text}: {exc}") from None
+    return entries
+
+
+def _default_plant_resource(mechanism: str) -> str:
+    if mechanism == "crosshead":
+        from crosshead_model.plant import PLANT_FILE
+        return PLANT_FILE
+    if mechanism == "delta_3prs":
+        from crosshead_model.delta_3prs import PLANT_FILE as DELTA_PLANT_FILE
+        return DELTA_PLANT_FILE
+    raise RunError(f"no default plant file known for mechanism {mechanism!r}; give --plant")
+
+
+def write_fault_plant(path: Path, plant_file: str, mechanism: str, faults: list[dict]) -> list[dict]:
+    """Write the run's plant file to ``path``: ``plant_file`` (the mechanism's default plant if
+    "") with ``faults`` (plant-file entries) after its own, its nominal robot path made
+    absolute; then load it as the drive node will. Returns every fault of it as entries.
+
+    Raises:
+        GeometryError: the plant file is bad or of another mechanism.
+    """
+    from importlib import resources
+
+    from crosshead_model.errors import GeometryError
+    from crosshead_model.geometry import read_yaml_mapping
+    from crosshead_model.mechanism import load_plant_file
+    if plant_file:
+        base = Path(plant_file).resolve()
+        data = dict(read_yaml_mapping(base, "plant file"))
+        nominal = data.get("nominal", "default")
+        if nominal not in (None, "default") and not Path(str(nominal)).is_absolute():
+            data["nominal"] = str(base.parent / str(nominal))
+        source = str(base)
+    else:
+        resource = _default_plant_resource(mechanism)
+        data = yaml.safe_load(resources.files("crosshead_model").joinpath(resource).read_text())
+        source = f"the default plant of {mechanism} ({resource})"
+    own = data.get("faults") or []
+    if not isinstance(own, list):
+        raise GeometryError(f"{source}: plant.faults must be a list, got {own!r}")
+    data["faults"] = own + list(faults)
+    path.write_text(f"# {source}, with the faults of crosshead run --fault\n"
+                    + yaml.safe_dump(data, sort_keys=False))
+    plant = load_plant_file(path, mechanism=mechanism)
+    return [f.to_entry() for f in plant.faults]
+
+
+def listed_faults(plant_file: str, mechanism: str) -> list:
+    """The faults of a plant file as entries, for run.yaml ([] for a default plant); the
+    file's own entries as they are if they do not read (the drive node will say why)."""
+    if not plant_file:
+        return []
+    from crosshead_model.geometry import read_yaml_mapping
+    from crosshead_model.mechanism import get_mechanism
+    from crosshead_model.plant import faults_from_entries
+    try:
+        raw = read_yaml_mapping(Path(plant_file), "plant file").get("faults") or []
+    except (OSError, ValueError):
+        return []
+    try:
+        return [f.to_entry() for f in faults_from_entries(raw, get_mechanism(mechanism).num_drives)]
+    except ValueError:
+        return list(raw) if isinstance(raw, list) else [raw]
 
 
 def write_params_file(path: Path, params: dict[str, dict]) -> None:
@@ -211,6 +297,12 @@ def run_suite(args) -> int:
     if duration <= 0:
         print("crosshead run: --duration must be positive", file=sys.stderr)
         return EXIT_USAGE
+    fault_options = list(getattr(args, "fault", None) or [])
+    try:
+        injected = parse_fault_options(fault_options, settings.mechanism)
+    except ValueError as exc:
+        print(f"crosshead run: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = Path(args.out or f"runs/{stamp}-{args.scenario}-{strategy}").resolve()
     bag_dir = out / "bag"
@@ -218,8 +310,19 @@ def run_suite(args) -> int:
         print(f"crosshead run: {bag_dir} already holds a bag; choose another --out", file=sys.stderr)
         return EXIT_USAGE
     out.mkdir(parents=True, exist_ok=True)
+    plant_file = args.plant
+    if injected:
+        from crosshead_model.errors import GeometryError
+        plant_file = str(out / "plant.yaml")
+        try:
+            faults = write_fault_plant(Path(plant_file), args.plant, settings.mechanism, injected)
+        except (GeometryError, RunError, OSError) as exc:
+            print(f"crosshead run: --fault: the run's plant file: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    else:
+        faults = listed_faults(args.plant, settings.mechanism)
     params = node_parameters(settings, strategy=strategy, seed=args.seed, duration=duration,
-                             bag_dir=str(bag_dir), plant_file=args.plant, robot_file=args.robot,
+                             bag_dir=str(bag_dir), plant_file=plant_file, robot_file=args.robot,
                              calibration_output=str(out / "calibrated_robot.yaml"),
                              calibration=not args.no_calibration, mode=args.mode, backend=args.backend)
     if args.single_process and "calibration_node" in params:
@@ -232,10 +335,12 @@ def run_suite(args) -> int:
     (out / "run.yaml").write_text(yaml.safe_dump({
         "scenario": args.scenario, "mechanism": settings.mechanism, "strategy": strategy, "seed": args.seed,
         "duration_s": duration,
-        "period": settings.period, "plant_file": args.plant, "robot_file": args.robot,
+        "period": settings.period, "plant_file": plant_file, "robot_file": args.robot, "faults": faults,
+        **({"plant_source": args.plant} if injected else {}),
         "mode": "single_process" if args.single_process else "processes", "loop": args.mode,
         "cpus": {name or "crosshead": sorted(cpus) for name, cpus in plan.items()}}))
-    print(f"crosshead run: scenario {args.scenario}, strategy {strategy}, {duration:.2f} s sim, output {out}")
+    print(f"crosshead run: scenario {args.scenario}, strategy {strategy}, {duration:.2f} s sim, output {out}"
+          + (f", faults {' '.join(fault_options)}" if fault_options else ""))
     if args.single_process:
         from .single_process import run_single_process
         outcome = run_single_process(nodes, params, duration)
