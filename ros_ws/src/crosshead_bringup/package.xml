@@ -33,8 +33,8 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <!-- Python packages without a rosdep key (osqp, numba, mcap, rosbags) come from
-       the repository requirements.txt through pip. -->
+  <!-- Python packages without a rosdep key (osqp, numba, mcap, rosbags, dask and
+       distributed for crosshead sweep) come from the repository requirements.txt through pip. -->
 
   <test_depend>python3-pytest</test_depend>
 

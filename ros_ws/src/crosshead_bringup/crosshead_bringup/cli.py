@@ -5,6 +5,7 @@
     crosshead play BAG [--rate R] [--topics T ...]
     crosshead bag recover BAG      (an unfinished bag, its recorder killed, made readable)
     crosshead compare [--scenario NAME] [--strategies A B ...] [--out DIR]
+    crosshead sweep --scenarios A B ... [--strategies A B ...] [--seeds A-B] [--out DIR]
     crosshead workspace antibacklash|conditioning [options]   (PNG maps)
 
 Exit codes: 0 success; 1 a run, recovery or report failed or a node died (the message says
@@ -88,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .player import add_play_arguments
     add_play_arguments(sub.add_parser("play", help="republish a bag with its original timing"))
     _add_compare(sub)
+    from .sweep import add_sweep_arguments
+    add_sweep_arguments(sub.add_parser("sweep", help="a grid of in-process runs (scenarios x strategies x seeds) "
+                                                     "on Dask, with statistics"))
     from .bag_recover import add_bag_arguments
     add_bag_arguments(sub.add_parser("bag", help="bag tools: recover an unfinished bag"))
     ws = sub.add_parser("workspace", help="anti-backlash regions and conditioning maps (PNG)",
@@ -115,6 +119,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "compare":
             from .compare import compare_command
             return compare_command(args)
+        if args.command == "sweep":
+            from .sweep import sweep_command
+            return sweep_command(args)
         if args.command == "bag":
             from .bag_recover import bag_command
             return bag_command(args)
