@@ -60,7 +60,7 @@ def test_delta_run_leaves_a_report_with_the_z_errors_and_equals_the_harness(delt
     assert "e_psi_max_mrad" not in tracking
     # tracked: within 0.1 mm of the kinematic floor (the nominal model's geometry error)
     assert tracking["e_xy_max_mm"] < tracking["kinematic_floor_mm"] + 0.1
-    assert tracking["e_z_max_mm"] < tracking["kinematic_floor_mm"] + 0.1
+    assert tracking["e_z_max_mm"] < tracking["kinematic_floor_z_mm"] + 0.1
     assert report["torque"]["internal_rms_Nm"] == 0.0       # three drives, three DOF: no fighting
     assert 0 < report["torque"]["peak_Nm"] < 50.0
     assert (out / "report.png").stat().st_size > 10_000

@@ -11,10 +11,10 @@ on the Delta 3-PRS):
   e_xy in the plane [mm], and the third coordinate on its own: e_psi [mrad] on the
   Crosshead, e_z [mm] on the Delta (``e_<name>_max_<unit>``, ``e_<name>_rms_<unit>``); max
   and RMS.
-- kinematic floor: max over the run of |FK_nominal(encoder readings) - true pose| over the
-  coordinates that are lengths (mm; the Crosshead's x, y, the Delta's x, y, z) and
-  ``kinematic_floor_<name>_<unit>`` the same for the third coordinate: what even a perfect
-  controller using the same model would make.
+- kinematic floor: max over the run of |FK_nominal(encoder readings) - true pose| in x, y
+  (mm, beside e_xy) and ``kinematic_floor_<name>_<unit>`` the same for the third coordinate
+  (psi, or the Delta's z, beside its error): what even a perfect controller using the same
+  model would make.
 - internal torque: |(I - J J^+) u| with the nominal J at the FK pose [N m] (zero on a robot
   without redundancy).
 - smoothness: total variation of u per second, sum_k sum_i |u_i(k+1) - u_i(k)| / duration.
@@ -93,10 +93,6 @@ def third_axis(mech: Mechanism) -> tuple[str, str, float]:
     return coord.name, ("mm" if coord.unit == "m" else "mrad"), 1e3
 
 
-def _lengths(mech: Mechanism) -> np.ndarray:
-    return np.array([c.unit == "m" for c in mech.task])
-
-
 def _max(x: np.ndarray) -> float:
     x = x[np.isfinite(x)]
     return float(x.max()) if x.size else float("nan")
@@ -149,8 +145,7 @@ def metrics(result, nominal=None, *, start: float | None = None,
         if fk.shape != (t.size, m) or internal.shape != (t.size,):
             raise ValueError(f"kinematics must be FK poses ({t.size}, {m}) and internal torques ({t.size},), "
                              f"got {fk.shape} and {internal.shape}")
-    lengths = _lengths(mech)
-    floor = np.sqrt(np.sum((fk[:, lengths] - pose[:, lengths]) ** 2, axis=1))
+    floor = np.hypot(fk[:, 0] - pose[:, 0], fk[:, 1] - pose[:, 1])
     name, unit, scale = third_axis(mech)
     duration = mask.sum() * period
     tv = float(np.abs(np.diff(u, axis=0)).sum() / duration) if u.shape[0] > 1 else 0.0

@@ -386,9 +386,8 @@ def _figure_arrays(bag: SuiteBag, run: BagRun, kinematics: tuple[np.ndarray, np.
                         for i in range(n)], dtype=int)
     std = (np.sqrt(np.mean(calibration.values[:, lengths] ** 2, axis=1)) if len(calibration)
            else np.zeros(0))
-    is_length = np.array([c.unit == "m" for c in mech.task])
     return {"t": run.t, "pose": run.pose, "reference": run.reference,
-            "floor": np.sqrt(np.sum((fk[:, is_length] - run.pose[:, is_length]) ** 2, axis=1)),
+            "floor": np.hypot(fk[:, 0] - run.pose[:, 0], fk[:, 1] - run.pose[:, 1]),
             "torques": run.torques, "internal": internal,
             "calibration_t": calibration.t if len(calibration) else np.zeros(0), "calibration_std": std,
             "latency_counts": _latency_histogram(sim),

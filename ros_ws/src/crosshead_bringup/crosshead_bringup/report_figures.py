@@ -28,7 +28,7 @@ FIGURE_ARRAYS = {
     "t": ("(N,)", "stamps of the run's steps [s]"),
     "pose": ("(N, 3)", "true platform pose (the task coordinates: [m, m, rad] on the Crosshead)"),
     "reference": ("(N, 3)", "reference pose at the same stamps"),
-    "floor": ("(N,)", "kinematic floor: |FK_nominal(encoders) - truth| over the coordinates that are lengths [m]"),
+    "floor": ("(N,)", "kinematic floor: |FK_nominal(encoders) - truth| in x, y [m]"),
     "torques": ("(N, n)", "drive efforts [N m or N]"),
     "internal": ("(N,)", "internal torque |(I - J J+) u| [N m]"),
     "calibration_t": ("(M,)", "times of the calibration estimates [s] (M may be 0)"),
