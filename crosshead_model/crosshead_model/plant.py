@@ -224,6 +224,22 @@ def fault_entry_from_spec(text: str) -> dict[str, Any]:
     return entry
 
 
+def fault_entries(specs, num_drives: int) -> list[dict[str, Any]]:
+    """The checked plant-file entries of command-line faults (``KIND:DRIVE@TIME[+DURATION][=VALUE]``)
+    for a robot of ``num_drives`` drives.
+
+    Raises:
+        ValueError: naming the option and why (its syntax, or the value at fault).
+    """
+    entries = []
+    for text in specs:
+        try:
+            entries.append(fault_from_entry(fault_entry_from_spec(text), num_drives, name="").to_entry())
+        except ValueError as exc:
+            raise ValueError(f"--fault {text}: {exc}") from None
+    return entries
+
+
 @dataclass(frozen=True)
 class PlantSpec:
     """The true robot and its sensors.

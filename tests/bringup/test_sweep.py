@@ -235,3 +235,24 @@ def test_run_case_refuses_other_code_and_reports_what_ran():
     rec = sw.run_case(case, code=sw.worker_fingerprint())
     assert rec["status"] == "ok" and rec["steps"] == 50 and rec["mechanism"] == "crosshead", rec["error"]
     assert rec["key"] == case.key(sw.worker_fingerprint()) and rec["inputs"]["seed"] == 3
+
+
+def test_a_fault_reaches_every_case_and_equals_the_same_plant_run_directly(tmp_path):
+    from crosshead_bringup.harness import run
+    from crosshead_controller.controller import ControllerSettings
+    from crosshead_model.plant import load_plant
+    from crosshead_planner.scenarios import plan_scenario
+
+    cases = sw.build_cases(["stadium"], ["idc"], [1], duration=1.2, faults=["torque_loss:2@1.0"])
+    record = sw.run_case(cases[0])
+    assert record["status"] == "ok"
+    plan = plan_scenario("stadium", period=0.002, start_time=0.2)
+    faulty = run(load_plant(seed=1, faults=[{"kind": "torque_loss", "drive": 2, "time": 1.0}]), plan.trajectory,
+                 ControllerSettings(strategy="idc"), duration=1.2)
+    healthy = run(load_plant(seed=1), plan.trajectory, ControllerSettings(strategy="idc"), duration=1.2)
+    got = record["metrics"]["tracking"]["e_xy_max_mm"]
+    from crosshead_bringup.metrics import metrics
+    assert got == pytest.approx(metrics(faulty)["tracking"]["e_xy_max_mm"], rel=1e-12)
+    assert not (faulty.pose == healthy.pose).all()          # the fault does move the platform
+    with pytest.raises(sw.SweepError, match="--fault torque_loss:5@1.0"):
+        sw.build_cases(["stadium"], ["idc"], [1], faults=["torque_loss:5@1.0"])

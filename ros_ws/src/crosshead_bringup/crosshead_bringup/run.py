@@ -70,15 +70,8 @@ def parse_fault_options(specs, mechanism: str) -> list[dict]:
         ValueError: naming the option and why (its syntax, or the value at fault).
     """
     from crosshead_model.mechanism import get_mechanism
-    from crosshead_model.plant import fault_entry_from_spec, fault_from_entry
-    drives = get_mechanism(mechanism).num_drives
-    entries = []
-    for text in specs:
-        try:
-            entries.append(fault_from_entry(fault_entry_from_spec(text), drives, name="").to_entry())
-        except ValueError as exc:
-            raise ValueError(f"--fault {text}: {exc}") from None
-    return entries
+    from crosshead_model.plant import fault_entries
+    return fault_entries(specs, get_mechanism(mechanism).num_drives)
 
 
 def _default_plant_resource(mechanism: str) -> str:

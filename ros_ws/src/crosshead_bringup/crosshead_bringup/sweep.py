@@ -183,7 +183,8 @@ def build_cases(scenarios: Sequence[str], strategies: Sequence[str], seeds: Iter
         plants: plant YAML files, ``"default"`` for the default plant (None: only the
             default). Each file goes with the scenarios of its own mechanism.
         duration: sim time per case [s] (None: each scenario's trajectory and hold).
-        faults: fault specs every case gets (part of the key; not run yet).
+        faults: fault specs ``KIND:DRIVE@TIME[+DURATION][=VALUE]`` every case gets, after
+            the plant file's own (checked against each scenario's mechanism).
 
     Raises:
         SweepError: an unknown scenario or strategy, a bad seed or duration, a plant file
@@ -211,7 +212,13 @@ def build_cases(scenarios: Sequence[str], strategies: Sequence[str], seeds: Iter
     if duration is not None and not (math.isfinite(duration) and duration > 0):
         raise SweepError(f"duration must be a positive number of seconds, got {duration}")
     if faults:
-        raise SweepError("fault injection in sweeps is not available yet")
+        from crosshead_model.mechanism import get_mechanism
+        from crosshead_model.plant import fault_entries
+        for mech_name in {SCENARIOS[s].mechanism for s in scenarios}:
+            try:
+                fault_entries(faults, get_mechanism(mech_name).num_drives)
+            except ValueError as exc:
+                raise SweepError(f"{exc} (for the {mech_name} scenarios)") from None
     # (path, sha, mechanism) per plant; None mechanism: the default plant of any scenario
     plant_list: list[tuple[str, str, str | None]] = []
     for item in (plants or [DEFAULT_PLANT]):
@@ -356,8 +363,6 @@ def run_case(case: Case, code: str | None = None) -> dict[str, Any]:
     record: dict[str, Any] = {"key": case.key(own), "inputs": case.inputs(), "mechanism": "", "status": "ok",
                               "error": "", "metrics": None, "steps": 0, "sim_s": 0.0}
     try:
-        if case.faults:
-            raise SweepError("fault injection in sweeps is not available yet")
         if case.plant and case.plant_sha256 and plant_digest(case.plant) != case.plant_sha256:
             raise SweepError(f"plant file {case.plant} differs from the one the sweep was set up with")
         from crosshead_model.mechanism import get_mechanism, load_plant_file
@@ -369,10 +374,16 @@ def run_case(case: Case, code: str | None = None) -> dict[str, Any]:
         scenario = SCENARIOS[case.scenario]
         mech = get_mechanism(scenario.mechanism)
         record["mechanism"] = mech.name
+        overrides: dict[str, Any] = {"seed": int(case.seed)}
+        if case.faults:
+            from crosshead_model.geometry import read_yaml_mapping
+            from crosshead_model.plant import fault_entries
+            own = list(read_yaml_mapping(Path(case.plant), "plant file").get("faults") or []) if case.plant else []
+            overrides["faults"] = own + fault_entries(case.faults, mech.num_drives)
         if case.plant:
-            plant = load_plant_file(case.plant, mechanism=mech.name, seed=int(case.seed))
+            plant = load_plant_file(case.plant, mechanism=mech.name, **overrides)
         else:
-            plant = mech.load_plant(None, seed=int(case.seed))
+            plant = mech.load_plant(None, **overrides)
         plan = plan_scenario(scenario.planner_scenario, period=scenario.period, start_time=scenario.start_time,
                              **scenario.planner)
         result = run(plant, plan.trajectory, controller_settings(scenario, mech, case.strategy),
@@ -794,6 +805,8 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                              "'default' is the scenario's default plant (default: only that)")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="sim time per case [s] (default: the scenario's trajectory and hold)")
+    parser.add_argument("--fault", action="append", default=[], metavar="KIND:DRIVE@TIME[+DURATION][=VALUE]",
+                        help="a fault every case's plant gets (repeatable), e.g. torque_loss:2@1.0")
     parser.add_argument("--workers", type=int, default=None, metavar="N",
                         help="worker processes of the local cluster (default: one per core)")
     parser.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
@@ -818,7 +831,7 @@ def sweep_command(args: argparse.Namespace) -> int:
         if args.scheduler and not re.fullmatch(r"(tcp|tls|inproc|ucx|ws|wss)://\S+", args.scheduler):
             raise SweepError(f"--scheduler must be an address like tcp://HOST:PORT, got {args.scheduler!r}")
         cases = build_cases(args.scenarios, args.strategies or strategy_names(), parse_seeds(args.seeds),
-                            plants=args.plants, duration=args.duration)
+                            plants=args.plants, duration=args.duration, faults=args.fault)
     except SweepError as exc:
         print(f"crosshead sweep: {exc}", file=sys.stderr)
         return 2
