@@ -28,6 +28,8 @@
     workspace_lower: [-0.12, -0.12, -0.6]
     # soft workspace limits, upper [x m, y m, psi rad]
     workspace_upper: [0.12, 0.12, 0.6]
+    # 1: detect, isolate and accommodate one drive or encoder fault from what the drives report (crosshead_controller.fault_monitor); 0: off; 0 or 1
+    fault_detection: 1.0
     # robot YAML the controller believes in (it names its mechanism); empty = the default robot of mechanism
     robot_file: ''
     # the robot's mechanism (crosshead, delta_3prs); empty = the robot file's, or the Crosshead

@@ -15,6 +15,14 @@ non-finite torque becomes zero torque, counted). The result goes out in ``StepOu
 into a tally per strategy over the run (``Controller.strategy_diagnostics``). An emergency
 stop gives zero torque until ``reset``.
 
+Faults (``fault_monitor``, setting ``fault_detection``): the monitor checks the raw sample
+before the estimate (an encoder it names is a missing reading from that step on) and the
+estimate before the law (a drive it names is commanded zero from that step on and the
+strategy distributes the platform force over the others, ``set_failed_drives``); it never
+changes a step before it names a fault. A fault beyond the redundancy, or one it cannot
+isolate, gives zero torque with status ``fault`` until ``clear_faults``. ``faults`` lists
+what was declared.
+
 Settings are checked in one place, ``crosshead_controller.settings`` (``ControllerSettings``
 lives there and is re-exported here).
 """
@@ -33,6 +41,7 @@ from crosshead_model.trajectory import Trajectory
 
 from .errors import InputError, SettingsError
 from .estimator import Estimate, MissingReadingsError, StateEstimator
+from .fault_monitor import Fault, FaultMonitor
 from .reference import Reference, ReferenceFollower
 from .settings import ControllerSettings
 from .strategy import ControlInput, Figure, Strategy, StrategyResult, StrategyTally
@@ -42,6 +51,9 @@ __all__ = ["Controller", "ControllerSettings", "StepOutput"]
 #: Step statuses.
 OK, REPEATED, ESTOP, INVALID, STALE, FK_FAILED = "ok", "repeated", "estop", "invalid", "stale", "fk_failed"
 NO_POSE, NONFINITE = "no_pose", "nonfinite_torque"
+#: A fault the redundancy does not cover, or one that cannot be isolated: zero torque until
+#: ``clear_faults`` (the node takes it through error processing).
+FAULT = "fault"
 #: Stamps are whole nanoseconds, and sec + nanosec * 1e-9 may land just below the decimal
 #: time it stands for: an apply time is reached within half a nanosecond.
 STAMP_TOLERANCE = 0.5e-9
@@ -56,7 +68,8 @@ class StepOutput:
         status: one of ok, repeated (same stamp as the last step: the last command again),
             estop, invalid, stale (stamp older than the last), fk_failed, no_pose (fewer
             than three encoders report), nonfinite_torque (the law gave NaN or inf: zero
-            torque instead).
+            torque instead), fault (a fault beyond the redundancy or not isolable: zero
+            torque until ``clear_faults``).
         saturated: (n,) bool, drives at the limit in this step.
         estimate: the state estimate (None when the input was refused).
         reference: the reference used (None when the step did not run the law).
@@ -120,6 +133,10 @@ class Controller:
         self.tallies: dict[str, StrategyTally] = {}
         self.last_residual = np.nan
         self._note = ""
+        self.monitor = FaultMonitor(model, self.settings.period) if self.settings.fault_detection else None
+        self._failed_applied = np.zeros(self._n, dtype=bool)
+        self._drive_faults = 0          # failed drives handed to the strategy
+        self._masked_strategy = None
 
     # -- requests (applied between two steps) -------------------------------------------------------
     def configure(self, settings: ControllerSettings) -> None:
@@ -237,6 +254,8 @@ class Controller:
                 self.model = model
                 self.estimator.set_model(model)
                 self._ref_data = self.mechanism.create_data(model)
+                if self.monitor is not None:
+                    self.monitor.set_model(model)       # the latched faults stay
         if self._pending_settings is not None:
             settings, strategy = self._pending_settings
             self._pending_settings = None
@@ -245,6 +264,15 @@ class Controller:
                 self.estimator.velocity_source = settings.velocity_source
                 self.estimator.filter_time_constant = settings.velocity_filter_time
             self.follower.set_limits(settings.workspace_lower, settings.workspace_upper)
+            if not settings.fault_detection:
+                self.monitor = None
+                self._failed_applied = np.zeros(self._n, dtype=bool)
+                self._drive_faults = 0
+                self._masked_strategy = None
+            elif self.monitor is None:
+                self.monitor = FaultMonitor(self.model, settings.period)
+            elif settings.period != self.settings.period:
+                self.monitor.set_period(settings.period)
             self.settings = settings
             self.strategy = strategy
             self._needs_reset = True
@@ -259,7 +287,7 @@ class Controller:
         accel = jac @ ref.acceleration + data.jdot_qdot
         return data.drive_positions.copy(), rates, accel, jac
 
-    def step(self, stamp: float, positions, velocities=None) -> StepOutput:
+    def step(self, stamp: float, positions, velocities=None, efforts=None) -> StepOutput:
         """Answer one joint state.
 
         Args:
@@ -267,6 +295,9 @@ class Controller:
             positions: encoder readings (n,); a NaN entry is a missing reading (as many
                 encoders as degrees of freedom still give the pose, fewer give ``no_pose``).
             velocities: drive rates (n,); None or NaN entries when not reported.
+            efforts: the efforts the drives report having applied over the last period (n,)
+                [N m or N], None when the message has none; only the fault monitor reads
+                them (a wrong size or NaN entries count as none).
 
         Returns:
             A :class:`StepOutput`; never raises for bad input (it is refused with zero torque).
@@ -306,17 +337,35 @@ class Controller:
         missing = not np.isfinite(phi).all() or (rates is not None and not np.isfinite(rates).all())
         if missing:
             self.counters["missing_readings"] += 1
+        monitor = self.monitor
+        excluded = None
+        if monitor is not None:
+            monitor.check_encoders(stamp, phi, rates)
+            if monitor.encoder_faults:
+                # a faulty encoder is a missing reading from its isolation on
+                excluded = monitor.excluded_encoders
+                phi = np.where(excluded, np.nan, phi)
+                rates = None if rates is None else np.where(excluded, np.nan, rates)
         try:
             est = self.estimator.update(stamp, phi, rates)
         except MissingReadingsError as exc:
             # the warm start stays: the pose is found again when the readings return
             self._needs_reset = True
             self.last_command = np.zeros(n)
-            return self._refuse(NO_POSE, f"{exc}: zero torque until they return", start)
+            if monitor is not None:
+                monitor.reset()
+            out = self._refuse(NO_POSE, f"{exc}: zero torque until they return", start)
+            return self._stopped(out) if monitor is not None and monitor.fatal else out
         except ForwardKinematicsError as exc:
             self.estimator.reset()
             self._needs_reset = True
+            if monitor is not None:
+                monitor.reset()
             return self._refuse(FK_FAILED, f"{exc}: zero torque", start)
+        if monitor is not None:
+            monitor.check_drives(stamp, est, _efforts(efforts, n))
+            if monitor.fatal:
+                return self._stopped(self._refuse(FAULT, "", start, est))
         self.last_residual = est.residual_norm
         self._last_stamp = stamp
         if self.follower.holding_pose is None or self._reset_hold:
@@ -327,8 +376,13 @@ class Controller:
         messages = [self._note] if self._note else []
         if est.missing is not None:
             names = self.mechanism.drive_names
-            messages.append(f"no reading from {', '.join(names[i] for i in np.flatnonzero(est.missing))}: "
-                            "pose from the other encoders")
+            silent = est.missing if excluded is None else est.missing & ~excluded
+            if silent.any():
+                messages.append(f"no reading from {', '.join(names[i] for i in np.flatnonzero(silent))}: "
+                                "pose from the other encoders")
+            if excluded is not None:
+                messages.append(f"encoder fault on {', '.join(names[i] for i in np.flatnonzero(excluded))}: "
+                                "pose from the other encoders")
         if ref.was_clamped:
             self.counters["clamped"] += 1
             messages.append(f"reference clamped to the soft workspace limits on axes "
@@ -348,7 +402,7 @@ class Controller:
         ref_angles, ref_rates, ref_accel, _ = drive_ref
         # the drive rates the laws see follow velocity_source too: filtered J v when differenced
         meas_rates = rates if est.velocity_from_rates else est.jacobian @ est.velocity
-        if missing:
+        if missing or excluded is not None:
             # a drive without a reading is seen at the model's angle and rate of the estimate
             if est.drive_angles is not None:
                 phi = est.drive_angles
@@ -368,10 +422,15 @@ class Controller:
             # keep the strategy ready to start from zero torque when reset
             self._needs_reset = True
             self.last_command = np.zeros(n)
+            if monitor is not None:
+                monitor.record_command(self.last_command, est)
             out = StepOutput(np.zeros(n), ESTOP, np.zeros(n, dtype=bool), est, ref,
                              _time.perf_counter() - start, "emergency stop: zero torque until reset")
             self._last_output = out
             return out
+        if monitor is not None and (monitor.drive_faults != self._drive_faults or (
+                self._drive_faults and self._masked_strategy is not self.strategy)):
+            self._apply_drive_faults(messages)
         if self._needs_reset:
             self.strategy.reset(inp, self.last_command)
             self._needs_reset = False
@@ -384,10 +443,15 @@ class Controller:
         limit = inp.torque_limit
         sat = np.asarray(result.saturated, dtype=bool)
         u = np.minimum(np.maximum(u, -limit), limit)
+        if self._drive_faults:
+            # whatever the law: a failed drive is commanded nothing
+            u = np.where(self._failed_applied, 0.0, u)
         if not np.isfinite(u).all():
             self.counters["nonfinite_torque"] += 1
             self._needs_reset = True
             self.last_command = np.zeros(n)
+            if monitor is not None:
+                monitor.record_command(self.last_command, est)
             out = StepOutput(np.zeros(n), NONFINITE, np.zeros(n, dtype=bool), est, ref,
                              _time.perf_counter() - start, f"the {self.settings.strategy} law gave torques "
                              f"{u.tolist()}: zero torque, the strategy restarts", result)
@@ -400,11 +464,62 @@ class Controller:
             self.counters["saturated_steps"] += 1
         self.counters["steps"] += 1
         self.last_command = u
+        if monitor is not None:
+            monitor.record_command(u, est)
         elapsed = _time.perf_counter() - start
         self.compute_times.append(elapsed)
         out = StepOutput(u.copy(), OK, sat, est, ref, elapsed, "; ".join(messages), result)
         self._last_output = out
         return out
+
+    # -- faults ---------------------------------------------------------------------------------------
+    @property
+    def faults(self) -> list[Fault]:
+        """The faults the monitor declared, in order (kind, drive, time detected, residual, ...);
+        empty without a monitor (``fault_detection`` off)."""
+        return [] if self.monitor is None else list(self.monitor.faults)
+
+    def clear_faults(self) -> None:
+        """Forget the declared faults and their accommodation (the operator's restart): every
+        encoder and drive is trusted again, the strategy restarts from its last command."""
+        if self.monitor is not None:
+            self.monitor.clear()
+        if self._drive_faults:
+            self._failed_applied = np.zeros(self._n, dtype=bool)
+            self._drive_faults = 0
+            self._set_strategy_drives()
+            self._needs_reset = True
+
+    def _stopped(self, out: StepOutput) -> StepOutput:
+        """Zero torque for a fault the redundancy does not cover (or that cannot be isolated)."""
+        self._needs_reset = True
+        self.last_command = np.zeros(self._n)
+        out = dataclasses.replace(out, status=FAULT, torques=np.zeros(self._n), message=self.monitor.fatal)
+        self._last_output = out
+        return out
+
+    def _set_strategy_drives(self) -> None:
+        """The failed drives to the strategy (one without ``set_failed_drives`` has its
+        failed drives zeroed after its step)."""
+        setter = getattr(self.strategy, "set_failed_drives", None)
+        if setter is not None:
+            setter(self._failed_applied.copy() if self._failed_applied.any() else None)
+        self._masked_strategy = self.strategy
+
+    def _apply_drive_faults(self, messages: list[str]) -> None:
+        """Hand a newly failed drive to the strategy (and to a strategy switched in since)."""
+        failed = self.monitor.failed_drives
+        if self.monitor.drive_faults != self._drive_faults:
+            self._failed_applied = failed.copy()
+            self._drive_faults = self.monitor.drive_faults
+            names = self.mechanism.drive_names
+            lost = ", ".join(names[i] for i in np.flatnonzero(failed))
+            messages.append(f"drive fault on {lost}: the remaining drives carry the platform")
+            if self.settings.redundancy in ("antibacklash", "preload"):
+                messages.append(f"{self.settings.redundancy} dropped: with {lost} failed the null space is gone")
+            self._set_strategy_drives()
+        elif self._failed_applied.any() and self._masked_strategy is not self.strategy:
+            self._set_strategy_drives()
 
     def strategy_limit(self) -> np.ndarray:
         """The drive limit in force (n,): the settings' or the robot file's."""
@@ -415,3 +530,14 @@ class Controller:
             self._limit = (self.mechanism.effort_limit(self.model) if s.torque_limit is None
                            else np.full(self._n, float(s.torque_limit)))
         return self._limit
+
+
+def _efforts(efforts, n: int) -> np.ndarray | None:
+    """The reported efforts as (n,) floats, None when absent or not (n,) finite numbers."""
+    if efforts is None:
+        return None
+    try:
+        e = np.asarray(efforts, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    return e if e.shape == (n,) and np.isfinite(e).all() else None

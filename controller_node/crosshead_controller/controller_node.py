@@ -27,6 +27,14 @@ and applied between two steps, bumpless; the seven ``geometry.*`` set in one ato
 swap the model between two steps, at once or, with ``geometry_apply_time`` in the same
 call, at the first state stamped at or after that time.
 
+Faults (``fault_monitor``, parameter ``fault_detection``): the controller watches the drives'
+reports for a failed encoder or drive (the efforts of ``joint_states`` go to it when the
+message has them). An isolated fault is accommodated (the encoder left out of the pose, the
+drive commanded zero), logged once and reported in ``/diagnostics`` with one status per drive,
+``<node>: drive_i``, ERROR with the fault's kind, time and residual; a fault beyond the
+redundancy, or one that cannot be isolated, answers that state with zero torque and takes the
+node through error processing. Configuring the node again clears the faults.
+
 Bad input (crosshead_ros.conversions and ``messages.py`` hold the rules) is refused with the
 reason, counted in /diagnostics and warned about (throttled); the node keeps everything it
 held. Every callback runs inside a guard: an unexpected exception is logged with its
@@ -64,7 +72,7 @@ from crosshead_ros.main import run_node
 from crosshead_ros.parameters import NamedRefusals, declare
 from crosshead_ros.throttle import Throttle
 
-from .controller import FK_FAILED, INVALID, NO_POSE, NONFINITE, Controller
+from .controller import FAULT, FK_FAILED, INVALID, NO_POSE, NONFINITE, Controller
 from .errors import SettingsError
 from .messages import check_state_stamp, check_trajectory_timing
 from .parameters import (
@@ -135,6 +143,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         self._pending: tuple[dict[str, Any], Any, Any, float] | None = None
         self._refusal: str | None = None
         self._fault_pending = False
+        self._faults_reported = 0
 
         self.pub_command = self.create_publisher(JointState, "drive_commands", qos.stream())
         self.pub_effort = (self.create_publisher(Float64MultiArray, "effort_controller/commands", qos.reliable())
@@ -185,6 +194,12 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             self.fault_message = f"warm-up failed: {type(exc).__name__}: {exc}"
             self.get_logger().error(self.fault_message)
             return TransitionCallbackReturn.FAILURE
+        if self.controller.faults:
+            # configuring again is the operator's restart: every drive and encoder is trusted again
+            self.get_logger().warning(f"clearing {len(self.controller.faults)} declared fault(s): "
+                                      "every encoder and drive is in use again")
+            self.controller.clear_faults()
+            self._faults_reported = 0
         self.fault_message = ""
         return TransitionCallbackReturn.SUCCESS
 
@@ -271,7 +286,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
     def _on_joint_state(self, msg: JointState) -> None:
         received = time.perf_counter()
         try:
-            positions, velocities, _ = drive_readings(msg, self.mechanism.drive_names)
+            positions, velocities, efforts = drive_readings(msg, self.mechanism.drive_names)
             stamp_s = stamp_seconds(msg.header.stamp, "joint_states header.stamp")
             check_state_stamp(stamp_s, self.controller.last_stamp, float(self.values["max_state_gap"]))
         except InputError as exc:
@@ -288,7 +303,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             self.last_status = self.lifecycle_state
             self._answer(stamp, [0.0] * self.mechanism.num_drives)
             return
-        out = self.controller.step(stamp_s, positions, velocities)
+        out = self.controller.step(stamp_s, positions, velocities, efforts)
         self.last_status = out.status
         missing = out.estimate.missing if out.estimate is not None else None
         names = self.mechanism.drive_names
@@ -304,6 +319,19 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             p.header.stamp = stamp
             set_task_pose(p.pose, self.mechanism, out.estimate.pose)
             self.pub_pose.publish(p)
+        if len(self.controller.faults) != self._faults_reported:
+            self._report_faults()
+        if out.status == FAULT:
+            # zero torque went out above; the fault takes the node through error processing
+            self._fault(out.message)
+
+    def _report_faults(self) -> None:
+        """Log each newly declared fault once and publish the per-drive statuses at once."""
+        faults = self.controller.faults
+        for fault in faults[self._faults_reported:]:
+            self.get_logger().error(f"fault at t = {fault.time:.3f} s ({fault.kind}): {fault.message}")
+        self._faults_reported = len(faults)
+        self.publish_diagnostics()
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
         try:
@@ -422,10 +450,13 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             level, message = "error", "emergency stop: zero torque"
         elif self.last_status == "stale":
             level, message = "warn", f"no joint_states for more than {self.values['state_timeout']} s: zero torque"
-        elif self.last_status in (FK_FAILED, INVALID, NO_POSE, NONFINITE):
+        elif self.last_status in (FK_FAILED, INVALID, NO_POSE, NONFINITE, FAULT):
             level, message = "error", self.last_message
         elif self.answered == 0:
             level, message = "warn", "waiting for joint_states"
+        elif c.faults:
+            kinds = ", ".join(f"{f.kind} on {self.mechanism.drive_names[f.drive]}" for f in c.faults if f.drive >= 0)
+            level, message = "warn", f"running {c.settings.strategy} with {kinds}: accommodated"
         elif self.last_missing:
             level, message = "warn", (f"running {c.settings.strategy}; no reading from {self.last_missing}: "
                                       f"pose from three encoders")
@@ -455,13 +486,39 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             "pending_geometry_apply_time": "" if pending is None else f"{pending:.6f}",
             "internal_errors": self.guard.count,
             "estop": c.estopped, "last_message": self.last_message,
+            "fault_detection": c.monitor is not None, "faults": len(c.faults),
             # the strategies' own tallies (QP solves, fallbacks, ...), "<strategy>.<name>"
             **c.strategy_diagnostics(),
         }
         return diag.status(self.get_name(), "control", level, message, values)
 
+    def drive_statuses(self) -> list[DiagnosticStatus]:
+        """One status per drive, ``<node>: drive_i``: OK, or ERROR with the fault that drive had
+        (its kind, when it was detected, the residual that showed it) and what was done."""
+        c = self.controller
+        monitor = c.monitor
+        names = self.mechanism.drive_names
+        out = []
+        for i, name in enumerate(names):
+            faults = [f for f in c.faults if f.drive == i]
+            values: dict[str, Any] = {
+                "encoder": "left out" if monitor is not None and monitor.excluded_encoders[i] else "in use",
+                "drive": "commanded zero" if monitor is not None and monitor.failed_drives[i] else "in use",
+            }
+            if faults:
+                f = faults[-1]
+                values.update({"kind": f.kind, "time_detected": f"{f.time:.6f}", "onset": f"{f.onset:.6f}",
+                               "residual": f"{f.residual:.6g}", "unit": f.unit, "threshold": f"{f.threshold:.6g}",
+                               "value": f"{f.value:.6g}", "source": f.source, "faults": len(faults)})
+                level, message = "error", f.message
+            else:
+                level, message = "ok", "no fault" if monitor is not None else "fault detection off"
+            out.append(diag.status(self.get_name(), name, level, message, values))
+        return out
+
     def publish_diagnostics(self) -> None:
-        self.pub_diagnostics.publish(diag.array(self.get_clock().now().to_msg(), [self.diagnostics_status()]))
+        self.pub_diagnostics.publish(diag.array(self.get_clock().now().to_msg(),
+                                                [self.diagnostics_status(), *self.drive_statuses()]))
 
 
 def main(args=None) -> int:

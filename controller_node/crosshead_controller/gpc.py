@@ -27,6 +27,12 @@ Without redundancy (n = m) G is square: the minimum-norm choice and the anti-bac
 have no null space to act in, so ``redundancy`` has no effect (the drives cannot preload each
 other) and every result names the resolution ``identity``, as the other strategies do.
 
+A failed drive (``set_failed_drives``, from the controller's fault monitor) has its columns
+of the stacked problem fixed at zero: the criterion, its QR and the QP are solved over the
+other drives' efforts only (the Crosshead's three remaining drives leave no null space, so
+the anti-backlash signs are dropped and the resolution is ``identity``), and the failed
+drive is commanded zero.
+
 Penalty units. ``paper_units``: lambda is taken as is, in the paper's units (criterion in
 the squared task units, m^2 and rad^2, efforts in N m or N; the paper's setting for the
 Crosshead is 1e-10 at Ts = 10 ms, N = 10). Its useful size scales with the fourth power of
@@ -130,15 +136,59 @@ class _Workspace:
         self.u_ff = np.zeros(n)
         self.lo: np.ndarray | None = None    # constant parts of the QP bounds
         self.hi: np.ndarray | None = None
-        self.qp = None
         self.qp_previous_step = False
-        if s.constrained and s.qp_active_set and strategy.increment_limit is None:
-            self.qp = BoxActiveSet(n, max_iter=max(50, min(s.qp_max_iter, 20 * n)), block=drives)
-        elif s.constrained:
-            self.qp = TriangularQP(n, increments=strategy.increment_limit is not None,
-                                   eps_abs=s.qp_eps_abs, eps_rel=s.qp_eps_rel,
-                                   max_iter=s.qp_max_iter, polish=s.qp_polish, verbose=s.qp_verbose,
-                                   block=drives)
+        self.qp = _qp_solver(strategy, n, drives)
+        self.reduced: _Reduced | None = None
+
+
+def _qp_solver(strategy: GpcStrategy, n: int, block: int):
+    """The constrained solver for n efforts in steps of ``block`` drives (None: unconstrained)."""
+    s = strategy.settings
+    if s.constrained and s.qp_active_set and strategy.increment_limit is None:
+        return BoxActiveSet(n, max_iter=max(50, min(s.qp_max_iter, 20 * n)), block=block)
+    if s.constrained:
+        return TriangularQP(n, increments=strategy.increment_limit is not None, eps_abs=s.qp_eps_abs,
+                            eps_rel=s.qp_eps_rel, max_iter=s.qp_max_iter, polish=s.qp_polish,
+                            verbose=s.qp_verbose, block=block)
+    return None
+
+
+class _Reduced:
+    """The stacked problem without the failed drives' efforts (their columns fixed at zero).
+
+    Attributes:
+        failed: (n,) bool. keep: the free efforts' indices in the stacked u (N * free,).
+        cols: ``keep`` and the right-hand side's column of the stacked matrix.
+        rows: the constraint rows of the free efforts (torques, then increments).
+        lo, hi: the constant bounds of every row, the failed drives' torques at zero and
+            no anti-backlash signs (no null space is left for them).
+        qp: the constrained solver of the free efforts.
+    """
+
+    def __init__(self, strategy: GpcStrategy, failed: np.ndarray, n_steps: int):
+        nd = strategy.num_drives
+        n = nd * n_steps
+        self.failed = failed.copy()
+        self.keep = np.flatnonzero(np.tile(~failed, n_steps))
+        self.size = self.keep.size
+        self.cols = np.append(self.keep, n)
+        self.rows = self.keep if strategy.increment_limit is None else np.concatenate([self.keep, n + self.keep])
+        self.lo, self.hi = strategy._constant_bounds(n_steps, None)
+        zero = np.tile(failed, n_steps)
+        self.lo[:n][zero] = 0.0
+        self.hi[:n][zero] = 0.0
+        self.qp = _qp_solver(strategy, self.size, int((~failed).sum()))
+        self._n = n
+
+    def stacked(self, full: np.ndarray) -> np.ndarray:
+        """The free efforts' columns of the stacked [S | b] (a Fortran-ordered copy)."""
+        return np.asfortranarray(full[:, self.cols])
+
+    def expand(self, free: np.ndarray) -> np.ndarray:
+        """The full plan (n N,) of the free efforts, zero for the failed drives."""
+        plan = np.zeros(self._n)
+        plan[self.keep] = free
+        return plan
 
 
 class GpcStrategy:
@@ -191,6 +241,26 @@ class GpcStrategy:
         self._plan: np.ndarray | None = None     # last optimal sequence (nN,)
         self._offset = np.zeros(nd)               # bumpless-transfer offset, decaying
         self._take_offset = False
+        #: (n,) bool of drives commanded zero, None while every drive works
+        self.failed_drives: np.ndarray | None = None
+        self._configured_resolution = self.resolution
+
+    def set_failed_drives(self, failed: np.ndarray | None) -> None:
+        """Fix the efforts of the drives of ``failed`` (n,) bool at zero from the next step on
+        (None or none set: every drive works again); the plan and its warm starts restart."""
+        mask = None if failed is None else np.asarray(failed, dtype=bool).reshape(self.num_drives)
+        self.failed_drives = mask if mask is not None and mask.any() else None
+        redundant_left = self.mechanism.redundancy - (0 if self.failed_drives is None else int(mask.sum()))
+        self.resolution = self._configured_resolution if self.failed_drives is None else (
+            "identity" if redundant_left <= 0 else "min_norm")
+        if self.failed_drives is not None:
+            self._offset[self.failed_drives] = 0.0
+            self._last_command = np.where(self.failed_drives, 0.0, self._last_command)
+        self._plan = None
+        if self._ws is not None:
+            self._ws.qp_previous_step = False
+            if self._ws.qp is not None:
+                self._ws.qp.clear()
 
     def _task_weights(self, weights) -> np.ndarray:
         w = np.array(weights, dtype=float).reshape(-1)
@@ -273,14 +343,23 @@ class GpcStrategy:
         wg, target = ws.wg, ws.target
         figures["lambda"] = lam
         figures["sigma_max"] = sigma
+        red = self._reduced(ws, n_steps)
         # unconstrained optimum
         u_prev = self._last_command
         full_rank = lam > (s.rank_tolerance * sigma) ** 2 or rho > 0
         if full_rank:
-            plan, qr, info = solve_qr(ws.stacked, n)
+            if red is None:
+                plan, qr, info = solve_qr(ws.stacked, n)
+            else:
+                free, qr, info = solve_qr(red.stacked(ws.stacked), red.size)
+                plan = red.expand(free)
             figures["solver"] = "qr"
         else:
-            plan, rank = solve_min_norm(wg, target, s.rank_tolerance)
+            if red is None:
+                plan, rank = solve_min_norm(wg, target, s.rank_tolerance)
+            else:
+                free, rank = solve_min_norm(wg[:, red.keep], target, s.rank_tolerance)
+                plan = red.expand(free)
             qr = None
             info = 0
             figures["solver"] = "min_norm"
@@ -288,10 +367,12 @@ class GpcStrategy:
         if info != 0 or not np.all(np.isfinite(plan)):
             counts["unconstrained_failures"] += 1
             plan = np.tile(np.clip(u_prev, -self.torque_limit, self.torque_limit), n_steps)
-        lo, hi = self._bounds(n_steps, u_prev)
+            if red is not None:
+                plan[~np.isin(np.arange(n), red.keep)] = 0.0
+        lo, hi = self._bounds(n_steps, u_prev, red)
         if s.constrained and (s.always_solve_qp or not self._feasible(plan, lo, hi)):
             plan = self._constrained(ws, wg, target, lam, rho, u_ff, u_prev, plan, qr, lo, hi, sigma,
-                                     counts, figures)
+                                     counts, figures, red)
             ws.qp_previous_step = True
         else:
             counts["qp_skipped"] += 1
@@ -330,28 +411,43 @@ class GpcStrategy:
         self._ws = _Workspace(self, period)
         return self._ws
 
-    def _bounds(self, n_steps: int, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bounds of the QP's constraint rows: torques (with signs), then increments."""
+    def _reduced(self, ws: _Workspace, n_steps: int) -> _Reduced | None:
+        """The problem without the failed drives' efforts (None while every drive works)."""
+        failed = self.failed_drives
+        if failed is None:
+            return None
+        if ws.reduced is None or not np.array_equal(ws.reduced.failed, failed):
+            ws.reduced = _Reduced(self, failed, n_steps)
+        return ws.reduced
+
+    def _constant_bounds(self, n_steps: int, signs: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The constant parts of the bounds: torques (with signs), then increments."""
+        lo = np.tile(-self.torque_limit, n_steps)
+        hi = np.tile(self.torque_limit, n_steps)
+        if signs is not None:
+            m = self.settings.antibacklash_min
+            pos = np.tile(signs > 0, n_steps)
+            lo = np.where(pos, m, lo)
+            hi = np.where(pos, hi, -m)
+        if self.increment_limit is not None:
+            lo = np.concatenate([lo, np.tile(-self.increment_limit, n_steps)])
+            hi = np.concatenate([hi, np.tile(self.increment_limit, n_steps)])
+        return lo, hi
+
+    def _bounds(self, n_steps: int, u_prev: np.ndarray, red: _Reduced | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of the QP's constraint rows: torques (with signs), then increments (with a
+        failed drive: its torques at zero, no signs)."""
         ws = self._ws
         if ws.lo is None:
-            lo = np.tile(-self.torque_limit, n_steps)
-            hi = np.tile(self.torque_limit, n_steps)
-            if self.signs is not None:
-                m = self.settings.antibacklash_min
-                pos = np.tile(self.signs > 0, n_steps)
-                lo = np.where(pos, m, lo)
-                hi = np.where(pos, hi, -m)
-            if self.increment_limit is not None:
-                lo = np.concatenate([lo, np.tile(-self.increment_limit, n_steps)])
-                hi = np.concatenate([hi, np.tile(self.increment_limit, n_steps)])
-            ws.lo, ws.hi = lo, hi
+            ws.lo, ws.hi = self._constant_bounds(n_steps, self.signs)
+        base_lo, base_hi = (ws.lo, ws.hi) if red is None else (red.lo, red.hi)
         if self.increment_limit is None:
-            return ws.lo, ws.hi
+            return base_lo, base_hi
         # the first increment is taken from the previous command brought inside the box, so
         # that holding it is always feasible
         nd = self.num_drives
         n = nd * n_steps
-        lo, hi = ws.lo.copy(), ws.hi.copy()
+        lo, hi = base_lo.copy(), base_hi.copy()
         start = np.clip(u_prev, lo[:nd], hi[:nd])
         lo[n:n + nd] += start
         hi[n:n + nd] += start
@@ -368,15 +464,18 @@ class GpcStrategy:
                 return False
         return True
 
-    def _constrained(self, ws, wg, target, lam, rho, u_ff, u_prev, plan, qr, lo, hi, sigma, counts, figures):
+    def _constrained(self, ws, wg, target, lam, rho, u_ff, u_prev, plan, qr, lo, hi, sigma, counts, figures,
+                     red: _Reduced | None = None):
         s = self.settings
-        n = plan.size
+        full_plan, full_lo, full_hi = plan, lo, hi
+        qp = ws.qp if red is None else red.qp
+        n = plan.size if red is None else red.size
         floor = s.qp_penalty_floor * sigma * sigma
         if qr is None or lam < floor:
             fill_stacked(wg, target, max(lam, floor), rho, u_ff, s.feedforward, u_prev, ws.stacked)
-            _u, qr, info = solve_qr(ws.stacked, n)
+            _u, qr, info = solve_qr(ws.stacked if red is None else red.stacked(ws.stacked), n)
             if info != 0:
-                return self._fallback(plan, lo, hi, "qr failed", counts, figures)
+                return self._fallback(full_plan, full_lo, full_hi, "qr failed", counts, figures)
         r, c = triangular_factor(qr, n)
         guess = None
         if self._plan is not None:
@@ -384,29 +483,33 @@ class GpcStrategy:
             # QP, else zero (an interior optimum has no active constraint)
             nd = self.num_drives
             guess = np.concatenate([self._plan[nd:], self._plan[-nd:]])
+            if red is not None:
+                guess = guess[red.keep]
             if ws.qp_previous_step:
-                ws.qp.shift()
+                qp.shift()
             else:
-                ws.qp.clear()
-        if isinstance(ws.qp, BoxActiveSet) and not ws.qp_previous_step:
+                qp.clear()
+        if red is not None:
+            plan, lo, hi = plan[red.keep], lo[red.rows], hi[red.rows]
+        if isinstance(qp, BoxActiveSet) and not ws.qp_previous_step:
             # a fresh active set: guess the bounds the unconstrained optimum crosses
             guess = np.clip(plan, lo[:n], hi[:n])
-            ws.qp.state[:] = np.where(plan < lo[:n], -1, np.where(plan > hi[:n], 1, 0))
+            qp.state[:] = np.where(plan < lo[:n], -1, np.where(plan > hi[:n], 1, 0))
         counts["qp_solves"] += 1
         try:
-            res = ws.qp.solve(r, c, lo, hi, guess)
+            res = qp.solve(r, c, lo, hi, guess)
         except (ValueError, RuntimeError) as exc:   # OSQP refusing the data (e.g. l > u)
             counts["qp_failures"] += 1
-            return self._fallback(plan, lo, hi, f"osqp: {exc}", counts, figures)
+            return self._fallback(full_plan, full_lo, full_hi, f"osqp: {exc}", counts, figures)
         counts["qp_iterations"] += res.iterations
         figures["qp_last_iterations"] = res.iterations
         figures["qp_last_status"] = res.status
         if not res.ok or not np.all(np.isfinite(res.u)):
             counts["qp_failures"] += 1
-            return self._fallback(plan, lo, hi, res.status, counts, figures)
+            return self._fallback(full_plan, full_lo, full_hi, res.status, counts, figures)
         tol = 1e-6 * max(1.0, float(np.max(np.abs(hi))))
         figures["active_constraints"] = int(np.sum(np.abs(res.u - lo[:n]) < tol) + np.sum(np.abs(res.u - hi[:n]) < tol))
-        return res.u
+        return res.u if red is None else red.expand(res.u)
 
     def _fallback(self, plan, lo, hi, why, counts, figures) -> np.ndarray:
         """The unconstrained plan clipped into the effort (and sign) box, counted."""

@@ -13,7 +13,8 @@ node-only and ``geometry.*`` parameters their ranges.
 Names:
 - ``strategy``, ``redundancy``, ``period``, ``torque_limit`` (0: the robot file's),
   ``antibacklash_sign``, ``antibacklash_min``, ``preload``, ``bumpless_time``,
-  ``velocity_source``, ``velocity_filter_time``, ``workspace_lower``, ``workspace_upper``;
+  ``velocity_source``, ``velocity_filter_time``, ``workspace_lower``, ``workspace_upper``,
+  ``fault_detection``;
 - ``gains.<strategy>.<gain>`` for every strategy that declares ``GAINS`` (e.g.
   ``gains.idc.kp`` = [kx, ky, kpsi]);
 - ``geometry.<field>`` (DESIGN §3), the fields of the robot's mechanism, initialised from
@@ -48,7 +49,8 @@ GEOMETRY_LIMIT = 10.0
 
 def _field(name: str, mechanism: Mechanism) -> ParameterSpec:
     """The parameter of a ``ControllerSettings`` field: default, description and range of
-    ``settings.field_spec`` (lists carry no ROS range: ``check_value`` checks their entries)."""
+    ``settings.field_spec`` (lists carry no ROS range: ``check_value`` checks their entries;
+    a flag is a double, 0 or 1, as the strategies' flags are)."""
     spec = field_spec(name, mechanism)
     if isinstance(spec.default, tuple):
         return ParameterSpec(name, [float(v) for v in spec.default], spec.description)
@@ -60,7 +62,8 @@ def _field(name: str, mechanism: Mechanism) -> ParameterSpec:
 def _base_specs(mechanism: Mechanism) -> list[ParameterSpec]:
     fields = [_field(name, mechanism) for name in (
         "redundancy", "period", "torque_limit", "antibacklash_sign", "antibacklash_min", "preload",
-        "bumpless_time", "velocity_source", "velocity_filter_time", "workspace_lower", "workspace_upper")]
+        "bumpless_time", "velocity_source", "velocity_filter_time", "workspace_lower", "workspace_upper",
+        "fault_detection")]
     return [
         ParameterSpec("strategy", ControllerSettings().strategy,
                       f"control strategy, one of {', '.join(strategy_names())}"),
@@ -207,6 +210,7 @@ def settings_from_values(values: Mapping[str, Any]) -> ControllerSettings:
             velocity_filter_time=float(values["velocity_filter_time"]),
             workspace_lower=tuple(float(v) for v in values["workspace_lower"]),
             workspace_upper=tuple(float(v) for v in values["workspace_upper"]),
+            fault_detection=bool(values["fault_detection"]),
             gains=gains,
         )
     except KeyError as exc:

@@ -51,6 +51,9 @@ FIELD_SPECS: dict[str, GainSpec] = {
                                 "[x m, y m, psi rad]: references beyond are clamped", -10.0, 10.0),
     "workspace_upper": GainSpec(tuple(float(v) for v in DEFAULT_UPPER),
                                 "soft workspace limits, upper [x m, y m, psi rad]", -10.0, 10.0),
+    "fault_detection": GainSpec(True, "1: detect, isolate and accommodate one drive or encoder fault from what "
+                                "the drives report (crosshead_controller.fault_monitor); 0: off; 0 or 1", 0.0, 1.0,
+                                kind="flag"),
 }
 
 #: The settings every strategy receives besides its gains (``StrategySettings``); a flat
@@ -81,6 +84,9 @@ class ControllerSettings:
         velocity_source: "rates" (least squares on the drive rates) or "differenced".
         velocity_filter_time: low-pass time constant for differenced velocity [s].
         workspace_lower, workspace_upper: soft limits (3,) [m, m, rad].
+        fault_detection: run the fault monitor (``crosshead_controller.fault_monitor``):
+            a faulty encoder is left out of the estimate, a failed drive is commanded zero,
+            a fault beyond the redundancy stops the controller.
         gains: per strategy, gain name -> value (missing ones take the strategy's defaults).
 
     Nothing is checked on construction; ``validate`` (``validate_settings``) checks it all.
@@ -98,6 +104,7 @@ class ControllerSettings:
     velocity_filter_time: float = _default("velocity_filter_time")
     workspace_lower: tuple[float, ...] = _default("workspace_lower")
     workspace_upper: tuple[float, ...] = _default("workspace_upper")
+    fault_detection: bool = _default("fault_detection")
     gains: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     @classmethod
@@ -302,6 +309,7 @@ def validate_settings(settings: ControllerSettings, model) -> StrategySettings:
     check_value("velocity_filter_time", s.velocity_filter_time)
     lower = check_value("workspace_lower", s.workspace_lower, mech)
     upper = check_value("workspace_upper", s.workspace_upper, mech)
+    check_value("fault_detection", s.fault_detection)
     if not np.all(lower < upper):
         raise SettingsError(f"workspace_lower must be below workspace_upper on every axis, "
                             f"got {lower.tolist()} and {upper.tolist()}")

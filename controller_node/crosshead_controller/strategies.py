@@ -22,6 +22,13 @@ next command equals ``last_command`` as far as an integrator can hold it; the re
 offset that decays with time constant ``bumpless_time``. The same reset re-initialises the
 error states after a geometry swap.
 
+A failed drive (``set_failed_drives``, from the controller's fault monitor) is commanded zero
+and the platform force is distributed over the others: with one drive left beyond the
+degrees of freedom there is no null space any more, so the Crosshead's three remaining
+drives have the one solution of J_r^T u_r = F + J^T f (the failed drive's friction still
+acts); with more the minimum-norm one. The configured resolution (antibacklash, preload,
+min_peak) has nothing left to choose and is dropped, and saturation scales the command.
+
 Sign convention: errors are measured minus reference, e = x - x_ref.
 """
 from __future__ import annotations
@@ -80,6 +87,8 @@ class StrategyBase:
         self._n = mech.num_drives
         self._offset = np.zeros(self._n)
         self._resolution: Resolution | None = None
+        #: (n,) bool of drives commanded zero, None while every drive works
+        self.failed_drives: np.ndarray | None = None
         self._init_states()
 
     # -- hooks for subclasses -------------------------------------------------------------------
@@ -109,9 +118,20 @@ class StrategyBase:
         self._offset = np.zeros(self._n)
         self._offset = last - self._command(inp)
 
+    def set_failed_drives(self, failed: np.ndarray | None) -> None:
+        """Command the drives of ``failed`` (n,) bool zero from the next step on and
+        distribute the platform force over the others (None or none set: all work again)."""
+        mask = None if failed is None else np.asarray(failed, dtype=bool).reshape(self._n)
+        self.failed_drives = mask if mask is not None and mask.any() else None
+        if self.failed_drives is not None:
+            self._offset[self.failed_drives] = 0.0
+
     def step(self, inp: ControlInput) -> StrategyResult:
         """Efforts (n,) for this step, within the drive limits, and what came with them."""
         desired = self._command(inp) + self._offset
+        if self.failed_drives is not None:
+            # decentralized laws set every drive on its own: the failed one gets nothing
+            desired = np.where(self.failed_drives, 0.0, desired)
         applied, saturated, how = self._saturate(inp, desired)
         self._update(inp, desired, applied)
         self._offset *= self._decay
@@ -124,7 +144,7 @@ class StrategyBase:
         if not over.any():
             return desired, over, NONE
         # only on saturation: the rest of this method may allocate
-        if self.centralized and self.redundant:
+        if self.centralized and self.redundant and self.failed_drives is None:
             # first use the redundancy: the same platform force with a smaller peak
             n = oriented_null_direction(inp.jacobian, self.sign)
             t = min_peak_coordinate(desired / self.limit, n / self.limit)
@@ -141,6 +161,9 @@ class StrategyBase:
         """(resolution name, fell back, message) of this step (centralized laws)."""
         if not self.redundant:
             return "identity", False, ""
+        if self.failed_drives is not None:
+            # the remaining drives' one solution: the configured criterion had no say
+            return "identity", self.redundancy != "min_norm", ""
         res = self._resolution
         infeasible = res is not None and not res.feasible
         message = res.message if infeasible else ""
@@ -158,7 +181,9 @@ class StrategyBase:
         counts, figures = self._diagnostics(desired, applied)
         for kind in self.SATURATION:
             counts[f"{kind}_steps"] = int(how == kind)
-        if self.redundant:
+        if self.redundant and self.failed_drives is not None:
+            figures["internal_torque_Nm"] = 0.0     # the null space went with the failed drive
+        elif self.redundant:
             res = self._resolution
             n = res.direction if (self.centralized and res is not None) else oriented_null_direction(
                 inp.jacobian, self.sign)
@@ -168,6 +193,8 @@ class StrategyBase:
         return StrategyResult(applied, saturated, resolution, fell_back, message, counts, figures)
 
     def _distribute(self, inp: ControlInput, force: np.ndarray, offset: np.ndarray | None) -> np.ndarray:
+        if self.failed_drives is not None:
+            return remaining_drives_torques(inp.jacobian, force, offset, self.failed_drives)
         if self._resolver is None:
             # as many drives as degrees of freedom: J^T u = F has the one solution
             u = np.linalg.solve(inp.jacobian.T, force)
@@ -185,6 +212,28 @@ class StrategyBase:
 
     def _friction(self, inp: ControlInput) -> np.ndarray:
         return self.mechanism.friction(self.model, inp.drive_rates)
+
+
+def remaining_drives_torques(jac: np.ndarray, force: np.ndarray, offset: np.ndarray | None,
+                             failed: np.ndarray) -> np.ndarray:
+    """Torques (n,) [N m] that make the platform force F (m,) with the ``failed`` drives at zero.
+
+    The failed drives deliver nothing, their friction still acts: the others solve
+    J_r^T u_r = F + J^T offset (offset: each drive's own torque, e.g. friction, or None);
+    exactly when m drives remain, by minimum norm when more do.
+
+    Raises:
+        numpy.linalg.LinAlgError: fewer than m drives remain, or their J_r is singular.
+    """
+    u = np.zeros(jac.shape[0])
+    good = ~failed
+    rows = jac[good]
+    rhs = force if offset is None else force + jac.T @ offset
+    if rows.shape[0] == rows.shape[1]:
+        u[good] = np.linalg.solve(rows.T, rhs)
+    else:
+        u[good] = rows @ np.linalg.solve(rows.T @ rows, rhs)
+    return u
 
 
 # -- decentralized ---------------------------------------------------------------------------------
@@ -257,7 +306,11 @@ class PidJointProjectedStrategy(PidJointStrategy):
         return projector(inp.jacobian)
 
     def _command(self, inp: ControlInput) -> np.ndarray:
-        return self._projector(inp) @ (self._pd(inp) - self._z)
+        u = self._projector(inp) @ (self._pd(inp) - self._z)
+        if self.failed_drives is not None:
+            # the platform force of the projected torques, from the drives that still work
+            u = remaining_drives_torques(inp.jacobian, inp.jacobian.T @ u, None, self.failed_drives)
+        return u
 
     def _update(self, inp, desired, applied) -> None:
         super()._update(inp, desired, applied)
