@@ -2,6 +2,7 @@
 mechanism; the run's plant file (given or default, with the faults) lands in the run directory
 and reaches the drive node; a malformed option is refused with its syntax; end to end the
 drive with the fault reports its command and delivers nothing."""
+import json
 import os
 import subprocess
 import sys
@@ -146,3 +147,10 @@ def test_a_run_with_a_torque_loss_reports_the_command_and_the_plant_gets_nothing
     gap_faulty = np.abs(truth.values[idx[hit]] - faulty.pose[hit]).max()
     gap_healthy = np.abs(truth.values[idx[hit]] - healthy.pose[hit]).max()
     assert gap_faulty < 1e-9 < 1e-6 < gap_healthy
+
+    # the report names the fault, when it was injected and when the controller found it
+    report = json.loads((out / "report.json").read_text())
+    (fault,) = report["faults"]
+    assert (fault["kind"], fault["drive"], fault["time_injected"]) == ("torque_loss", 2, 0.5)
+    assert fault["detected_kind"] == "torque_loss" and 0.5 < fault["time_detected"] < 0.6
+    assert "fault     torque_loss on drive 2 injected at 0.500 s, detected as torque_loss at" in proc.stdout

@@ -200,7 +200,9 @@ def run(plant, reference=None, settings: ControllerSettings | None = None, *,
             applied.append(pending[0][0])
             pending.pop(0)[1](ctrl)
         readings = sim.read()
-        out = ctrl.step(stamp, readings.positions, readings.velocities)
+        # the efforts as the drives report them, as joint_states carries them to the node
+        reported = readings.efforts if readings.reported_efforts is None else readings.reported_efforts
+        out = ctrl.step(stamp, readings.positions, readings.velocities, reported)
         t[k] = stamp
         pose[k] = sim.pose
         positions[k] = readings.positions

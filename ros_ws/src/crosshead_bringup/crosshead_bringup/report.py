@@ -186,6 +186,11 @@ class Report:
                          f"{lp['latency_us_p99']:.0f} us / max {lp['latency_us_max']:.0f} us, deadline misses "
                          f"{lp.get('deadline_misses', 0)}, watchdog trips {lp.get('watchdog_trips', 0)}, "
                          f"overrun steps {lp.get('overrun_steps', 0)}")
+        for f in d.get("faults") or []:
+            injected = "" if f["time_injected"] is None else f" injected at {f['time_injected']:.3f} s"
+            seen = ("not detected" if f["time_detected"] is None
+                    else f"detected as {f['detected_kind']} at {f['time_detected']:.3f} s")
+            lines.append(f"  fault     {f['kind']} on drive {f['drive']}{injected}, {seen}")
         if d.get("partial"):
             lines.append(f"  partial   {d.get('partial_reason')}")
         skipped = d.get("skipped_messages", {}).get("total", 0)
@@ -232,6 +237,37 @@ def calibration_section(bag: SuiteBag, run: BagRun, settings: dict[str, Any], no
         plant = dataclasses.replace(plant, nominal=nominal)
     # held-out poses off the run's path (the calibration package's test set), DESIGN §7 keys
     out.update(report_section(bag.calibration.values[-1, :mech.num_parameters], plant, converged=out["converged"]))
+    return out
+
+
+def fault_section(bag: SuiteBag, settings: dict[str, Any], mech: Mechanism) -> list[dict[str, Any]]:
+    """The run's faults: each one injected (``run.yaml``'s ``faults``, from ``--fault`` or the
+    plant file) with the controller's detection of it on that drive, if any (its per-drive
+    status on /diagnostics), and each detection nothing injected explains (a false alarm, or a
+    fault of a real robot). Drives 1-based; times [s] of sim time; None where unknown."""
+    detected: dict[int, dict[str, str]] = {}
+    for _, name, values in bag.diagnostics:
+        node, _, what = name.partition(": ")
+        if "controller" in node and what in mech.drive_names and values.get("kind"):
+            detected[mech.drive_names.index(what) + 1] = values
+
+    def _time(values: dict[str, str]) -> float | None:
+        try:
+            return float(values.get("time_detected", ""))
+        except ValueError:
+            return None
+
+    out: list[dict[str, Any]] = []
+    for entry in settings.get("faults") or []:
+        drive = int(entry.get("drive", 0))
+        found = detected.pop(drive, None)
+        out.append({"kind": entry.get("kind", "torque_loss"), "drive": drive,
+                    "time_injected": float(entry.get("time", float("nan"))),
+                    "time_detected": None if found is None else _time(found),
+                    "detected_kind": None if found is None else found.get("kind")})
+    for drive, found in sorted(detected.items()):
+        out.append({"kind": found.get("kind"), "drive": drive, "time_injected": None,
+                    "time_detected": _time(found), "detected_kind": found.get("kind")})
     return out
 
 
@@ -301,7 +337,10 @@ def _report(bag_dir: Path, out_dir: Path, scenario: str | None, strategy: str | 
     run = bag_run(bag, nominal, float(end) if end is not None else None)
     kinematics = run_kinematics(nominal, run.positions, run.torques)   # for the metrics and the figures
     sim = _latest_diagnostics(bag, "sim")
+    faults = fault_section(bag, settings, mech)
     arrays = _figure_arrays(bag, run, kinematics, sim, mech)
+    arrays["fault_injected_t"] = np.array([f["time_injected"] for f in faults if f["time_injected"] is not None])
+    arrays["fault_detected_t"] = np.array([f["time_detected"] for f in faults if f["time_detected"] is not None])
     if helper is not None:
         helper.draw(arrays, out_dir)
     m = metrics(run, nominal, kinematics=kinematics)
@@ -319,7 +358,7 @@ def _report(bag_dir: Path, out_dir: Path, scenario: str | None, strategy: str | 
                 m["loop"][key] = int(v) if key in COUNT_KEYS else v
         if "deadline_misses" in m["loop"]:
             m["loop"]["missed_steps"] = m["loop"]["deadline_misses"]
-    ctrl = _latest_diagnostics(bag, "controller")
+    ctrl = _latest_diagnostics(bag, "controller_node: control")   # not its per-drive statuses
     for key, name in (("controller_step_us_p50", "compute_us_p50"), ("controller_step_us_p99", "compute_us_p99"),
                       ("controller_answer_us_p50", "answer_us_p50"), ("controller_answer_us_p99", "answer_us_p99"),
                       ("controller_answer_us_max", "answer_us_max"),
@@ -334,6 +373,7 @@ def _report(bag_dir: Path, out_dir: Path, scenario: str | None, strategy: str | 
             "mechanism": mech.name,
             "duration_s": float(run.t[-1] - run.t[0] + run.period) if run.t.size else 0.0,
             **m, "calibration": calibration_section(bag, run, settings, nominal),
+            "faults": faults,
             "bag": str(bag_dir), "topics": bag.topics,
             "partial": bool(reasons), "partial_reason": "; ".join(reasons) if reasons else None,
             "bag_complete": not bag.bag_problem,

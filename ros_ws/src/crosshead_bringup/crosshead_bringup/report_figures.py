@@ -37,6 +37,8 @@ FIGURE_ARRAYS = {
     "task_units": ("(3,)", "their units (optional; default m, m, rad)"),
     "effort_unit": ("()", "unit of the drive efforts (optional; default N m)"),
     "drive_names": ("(n,)", "names of the drives (optional; default drive 1..n)"),
+    "fault_injected_t": ("(F,)", "times faults were injected [s] (optional; drawn as red lines)"),
+    "fault_detected_t": ("(D,)", "times the controller detected a fault [s] (optional; dashed lines)"),
     "latency_counts": ("(B,)", "free-run: state-to-command latencies in LATENCY_BIN-wide bins from 0, the last "
                                "one open-ended (B may be 0)"),
 }
@@ -166,6 +168,10 @@ def draw_figures(arrays: Mapping[str, np.ndarray], out_dir: str | Path) -> list[
     _series(ax, t, np.hypot(diff[:, 0], diff[:, 1]) * 1e3, label="e_xy [mm]")
     _series(ax, t, np.abs(diff[:, 2]) * 1e3, label=f"e_{names[2]} [{third}]")
     _series(ax, t, arrays["floor"] * 1e3, ":", label="kinematic floor [mm]")
+    for k, when in enumerate(np.asarray(arrays.get("fault_injected_t", ()), dtype=float)):
+        ax.axvline(when, color="tab:red", lw=1, label="fault injected" if k == 0 else None)
+    for k, when in enumerate(np.asarray(arrays.get("fault_detected_t", ()), dtype=float)):
+        ax.axvline(when, color="tab:red", lw=1, ls="--", label="fault detected" if k == 0 else None)
     _titled(ax, "tracking errors", xlabel="t [s]")
     ax.legend()
     ax = axes[1, 0]
