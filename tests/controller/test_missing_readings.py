@@ -95,11 +95,11 @@ class Dropout(Controller):
         super().__init__(*args, **kwargs)
         self.drive = drive
 
-    def step(self, stamp, positions, velocities=None):
+    def step(self, stamp, positions, velocities=None, efforts=None):
         if WINDOW[0] <= stamp < WINDOW[1]:
             positions = _without(positions, [self.drive])
             velocities = None if velocities is None else _without(velocities, [self.drive])
-        return super().step(stamp, positions, velocities)
+        return super().step(stamp, positions, velocities, efforts)
 
 
 @pytest.fixture(scope="module")
