@@ -100,9 +100,10 @@ def test_no_false_alarm_on_healthy_plants(scenario, strategy):
 @pytest.mark.parametrize("strategy", ["idc", "gpc", "pid_joint", "pid_joint_projected", "pid_cartesian",
                                       "pd_computed_torque", "smc"])
 def test_no_false_alarm_over_seeds_scenarios_and_rates(strategy):
-    """The broader check (the report's sweep runs seeds 1-10 the same way)."""
+    """The broader check on seeds of its own (1 and 3 are the fast test's; the README's 420-run
+    figure is seeds 1-10 the same way)."""
     trajectories = {name: _trajectory(name) for name in ("stadium", "stadium_fast", "calibration")}
-    for seed in range(1, 6):
+    for seed in (2, 4, 5):
         for velocity in ("true", "differenced"):
             plant = load_plant(seed=seed, velocity_source=velocity)
             for name, trajectory in trajectories.items():
