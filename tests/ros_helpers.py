@@ -130,3 +130,16 @@ def spin_until(executor, predicate, timeout_sec=5.0, *, step_sec=0.01):
             return bool(predicate())
         executor.spin_once(timeout_sec=min(step_sec, remaining))
     return True
+
+
+def crosshead_cli(*args, timeout=300):
+    """Run the ``crosshead`` CLI of this venv (or its module) with the given arguments; the
+    completed process, output captured as text."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    exe = Path(sys.executable).parent / "crosshead"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "crosshead_bringup.cli"]
+    env = dict(os.environ)
+    env["AMENT_PREFIX_PATH"] = str(Path(sys.prefix))
+    return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=timeout, env=env)

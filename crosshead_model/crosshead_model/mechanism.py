@@ -366,7 +366,8 @@ class Mechanism(ABC):
 
     def jacobian(self, model: Any, pose) -> np.ndarray:
         data = self.create_data(model)
-        self._checked(model, self.kinematics_into(model, data, pose, np.zeros(self.num_task)), pose)
+        if not self.kinematics_into(model, data, pose):
+            self.raise_unreachable(model, pose)
         return data.jacobian.copy()
 
     def jacobian_dot(self, model: Any, pose, velocity, *, step: float = 1e-7) -> np.ndarray:
@@ -377,7 +378,8 @@ class Mechanism(ABC):
 
     def dynamics_terms(self, model: Any, pose, velocity) -> DynamicsTerms:
         data = self.create_data(model)
-        self._checked(model, self.dynamics_into(model, data, pose, velocity), pose)
+        if not self.dynamics_into(model, data, pose, velocity):
+            self.raise_unreachable(model, pose)
         return DynamicsTerms(data.mass.copy(), data.bias.copy(), data.gravity.copy(), data.jacobian.copy(),
                              data.drive_rates.copy(), data.jdot_qdot.copy())
 
@@ -419,10 +421,6 @@ class Mechanism(ABC):
             except UnreachablePoseError:
                 pass
         return out
-
-    def _checked(self, model: Any, ok: bool, pose) -> None:
-        if not ok:
-            self.raise_unreachable(model, pose)
 
     def raise_unreachable(self, model: Any, pose) -> None:
         """Raise UnreachablePoseError for a pose an in-place method found unreachable, with

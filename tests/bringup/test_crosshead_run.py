@@ -10,16 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ros_helpers import crosshead_cli as _crosshead
+
 VENV_BIN = Path(sys.executable).parent
 DURATION = 1.0
 
 
-def _crosshead(*args, timeout=240):
-    exe = VENV_BIN / "crosshead"
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "crosshead_bringup.cli"]
-    env = dict(os.environ)
-    env["AMENT_PREFIX_PATH"] = str(Path(sys.prefix))
-    return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=timeout, env=env)
 
 
 @pytest.fixture(scope="module")

@@ -2,26 +2,17 @@
 recorded and reported, equal to the in-process harness to 1e-9 m; `crosshead compare` on it;
 and the CLI's refusal of a scenario made for the other robot."""
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
-VENV_BIN = Path(sys.executable).parent
+from ros_helpers import crosshead_cli as _crosshead
+
 DURATION = 1.5
 SCENARIO, STRATEGY = "delta_helix", "pd_computed_torque"
 
 
-def _crosshead(*args, timeout=300):
-    exe = VENV_BIN / "crosshead"
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "crosshead_bringup.cli"]
-    env = dict(os.environ)
-    env["AMENT_PREFIX_PATH"] = str(Path(sys.prefix))
-    return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=timeout, env=env)
 
 
 def _harness():

@@ -3,10 +3,6 @@ mechanism; the run's plant file (given or default, with the faults) lands in the
 and reaches the drive node; a malformed option is refused with its syntax; end to end the
 drive with the fault reports its command and delivers nothing."""
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,16 +11,7 @@ import yaml
 from crosshead_bringup.run import listed_faults, parse_fault_options, write_fault_plant
 from crosshead_model.errors import GeometryError
 from crosshead_model.mechanism import get_mechanism, load_plant_file
-
-VENV_BIN = Path(sys.executable).parent
-
-
-def _crosshead(*args, timeout=240):
-    exe = VENV_BIN / "crosshead"
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "crosshead_bringup.cli"]
-    env = dict(os.environ)
-    env["AMENT_PREFIX_PATH"] = str(Path(sys.prefix))
-    return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=timeout, env=env)
+from ros_helpers import crosshead_cli as _crosshead
 
 
 def test_fault_options_become_checked_plant_file_entries():
