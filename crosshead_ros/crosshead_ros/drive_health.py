@@ -1,0 +1,72 @@
+"""What the controller's per-drive /diagnostics statuses say about each drive and encoder.
+
+The controller publishes one status per drive, ``<controller node>: <drive name>``, at once
+when it declares a fault (and with its other diagnostics): ERROR with the fault's kind and
+the time it was detected, and whether the drive and its encoder are still in use. Nodes that
+must follow the controller's accommodation (the planner re-times for the drives left, the
+calibration leaves a faulted encoder out) read it here, so the format has one reader.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from .diagnostics import values_of
+
+#: The controller's node name, the prefix of its per-drive statuses.
+CONTROLLER_NODE = "controller_node"
+
+
+@dataclass(frozen=True)
+class DriveHealth:
+    """One drive as the controller last reported it.
+
+    Attributes:
+        drive: the drive's index (0-based). name: its name (``drive_1``, ...).
+        encoder_in_use: the controller's pose uses this encoder.
+        drive_in_use: the controller commands this drive (False: commanded zero).
+        kind: the last declared fault's kind, '' when none.
+        time_detected: when that fault was declared [s] (sim time), NaN when none.
+    """
+
+    drive: int
+    name: str
+    encoder_in_use: bool
+    drive_in_use: bool
+    kind: str = ""
+    time_detected: float = math.nan
+
+    @property
+    def faulted(self) -> bool:
+        return bool(self.kind) or not (self.encoder_in_use and self.drive_in_use)
+
+
+def drive_health(msg, drive_names: Sequence[str], controller: str = CONTROLLER_NODE) -> list[DriveHealth] | None:
+    """The controller's per-drive statuses in ``msg`` (a DiagnosticArray), in drive order, or
+    None when the message does not carry all of them (another node's diagnostics)."""
+    by_name = {st.name: st for st in msg.status}
+    out = []
+    for i, name in enumerate(drive_names):
+        st = by_name.get(f"{controller}: {name}")
+        if st is None:
+            return None
+        values = values_of(st)
+        try:
+            detected = float(values.get("time_detected", "nan"))
+        except ValueError:
+            detected = math.nan
+        out.append(DriveHealth(drive=i, name=name, encoder_in_use=values.get("encoder", "in use") == "in use",
+                               drive_in_use=values.get("drive", "in use") == "in use",
+                               kind=values.get("kind", ""), time_detected=detected))
+    return out
+
+
+def faulted_drives(health: Sequence[DriveHealth]) -> list[int]:
+    """Indices of the drives the controller no longer commands."""
+    return [h.drive for h in health if not h.drive_in_use]
+
+
+def faulted_encoders(health: Sequence[DriveHealth]) -> list[int]:
+    """Indices of the encoders the controller's pose leaves out."""
+    return [h.drive for h in health if not h.encoder_in_use]
