@@ -178,8 +178,8 @@ class CrossheadMechanism(Mechanism):
     def inverse_kinematics_batch(self, model: RobotModel, poses) -> tuple[np.ndarray, np.ndarray]:
         return drive_angles_batch(model.geometry, poses)
 
-    def inverse_dynamics_batch(self, model: RobotModel, poses, velocities, accelerations) -> np.ndarray:
-        return inverse_dynamics_batch(model, poses, velocities, accelerations)
+    def inverse_dynamics_batch(self, model: RobotModel, poses, velocities, accelerations, in_use=None) -> np.ndarray:
+        return inverse_dynamics_batch(model, poses, velocities, accelerations, in_use=in_use)
 
     def margin_figures(self, model: RobotModel, pose) -> dict[str, MarginFigure]:
         """Leg margin (|sin| between outer and inner arm, the worst leg), platform margin

@@ -87,14 +87,30 @@ def inverse_dynamics(model: RobotModel, pose, velocity, acceleration, *,
 
 
 def inverse_dynamics_batch(model: RobotModel, poses, velocities, accelerations, *,
-                           with_friction: bool = True, packed: np.ndarray | None = None) -> np.ndarray:
-    """Minimum-norm torques for N samples (N, 3) each -> (N, 4); unreachable rows are NaN."""
+                           with_friction: bool = True, packed: np.ndarray | None = None,
+                           in_use=None) -> np.ndarray:
+    """Minimum-norm torques for N samples (N, 3) each -> (N, 4); unreachable rows are NaN.
+
+    ``in_use`` (4,) bool: the drives that carry the load (default all); the others are
+    commanded zero and their friction is carried by the rest (with three, the one solution).
+    """
     q = np.ascontiguousarray(poses, dtype=float)
     qd = np.ascontiguousarray(velocities, dtype=float)
     qdd = np.ascontiguousarray(accelerations, dtype=float)
+    use = _ALL_DRIVES if in_use is None else _drive_mask(in_use)
     out = np.empty((q.shape[0], 4))
-    k.inverse_dynamics_batch(_packed(model, packed), q, qd, qdd, with_friction, out)
+    k.inverse_dynamics_batch(_packed(model, packed), q, qd, qdd, with_friction, use, out)
     return out
+
+
+_ALL_DRIVES = np.ones(4)
+
+
+def _drive_mask(in_use) -> np.ndarray:
+    use = np.asarray(in_use, dtype=bool).reshape(-1)
+    if use.shape != (4,) or use.sum() < 3:
+        raise ValueError(f"in_use must name the 4 drives with at least three in use, got {use.tolist()}")
+    return use.astype(float)
 
 
 def kinetic_energy(model: RobotModel, pose, velocity) -> float:

@@ -365,11 +365,13 @@ def integrate_rk4(p, y, u, dt, substeps):
 
 
 @njit(cache=True, error_model="numpy")
-def inverse_dynamics_batch(p, q, qd, qdd, with_friction, out_u):
+def inverse_dynamics_batch(p, q, qd, qdd, with_friction, in_use, out_u):
     """Minimum-norm drive torques for N samples: q, qd, qdd (N, 3) -> out_u (N, 4).
 
-    u = J (J^T J)^-1 (M q_ddot + c - g) [+ friction(phid)]. Returns the count of samples with
-    an unreachable leg (their torques are NaN).
+    u = J (J^T J)^-1 (M q_ddot + c - g) [+ friction(phid)] over the drives in use (``in_use``
+    (4,): 1.0 or 0.0). A drive out of use is commanded zero: the others carry the force and
+    its friction, J_r^T (u_r - f_r) = F + J_i f_i (with three drives the one solution).
+    Returns the count of samples with an unreachable leg (their torques are NaN).
     """
     n = q.shape[0]
     table = np.empty((4, L_SIZE))
@@ -394,14 +396,21 @@ def inverse_dynamics_batch(p, q, qd, qdd, with_friction, out_u):
             acc = bias[r] - gen[r]
             for c in range(3):
                 acc += mass[r, c] * qdd[k, c]
+            if with_friction:
+                for i in range(4):
+                    if in_use[i] == 0.0:
+                        acc += jac[i, r] * friction_torque(p, i, phid[i])
             force[r] = acc
             for c in range(3):
                 s = 0.0
                 for i in range(4):
-                    s += jac[i, r] * jac[i, c]
+                    s += in_use[i] * jac[i, r] * jac[i, c]
                 jtj[r, c] = s
         solve3_spd(jtj, force, sol)
         for i in range(4):
+            if in_use[i] == 0.0:
+                out_u[k, i] = 0.0
+                continue
             ui = jac[i, 0] * sol[0] + jac[i, 1] * sol[1] + jac[i, 2] * sol[2]
             if with_friction:
                 ui += friction_torque(p, i, phid[i])

@@ -389,12 +389,33 @@ class Mechanism(ABC):
         u = np.asarray(efforts, dtype=float) - self.friction(model, t.drive_rates)
         return np.linalg.solve(t.mass, t.gravity - t.bias + t.jacobian.T @ u)
 
-    def inverse_dynamics(self, model: Any, pose, velocity, acceleration) -> np.ndarray:
-        """Minimum-norm drive efforts (n,) (friction included) for q_ddot (the unique ones when n = m)."""
+    def inverse_dynamics(self, model: Any, pose, velocity, acceleration, in_use=None) -> np.ndarray:
+        """Minimum-norm drive efforts (n,) (friction included) for q_ddot (the unique ones when n = m).
+
+        ``in_use`` (n,) bool: the drives that carry the load (default all); the others are
+        commanded zero, and the rest carry the force and those drives' friction.
+        """
         t = self.dynamics_terms(model, pose, velocity)
         force = t.mass @ np.asarray(acceleration, dtype=float) + t.bias - t.gravity
-        u, *_ = np.linalg.lstsq(t.jacobian.T, force, rcond=None)
-        return u + self.friction(model, t.drive_rates)
+        fric = self.friction(model, t.drive_rates)
+        if in_use is None:
+            u, *_ = np.linalg.lstsq(t.jacobian.T, force, rcond=None)
+            return u + fric
+        use = self._drive_mask(in_use)
+        force = force + t.jacobian[~use].T @ fric[~use]
+        out = np.zeros(self.num_drives)
+        u, *_ = np.linalg.lstsq(t.jacobian[use].T, force, rcond=None)
+        out[use] = u + fric[use]
+        return out
+
+    def _drive_mask(self, in_use) -> np.ndarray:
+        use = np.asarray(in_use, dtype=bool).reshape(-1)
+        if use.shape != (self.num_drives,):
+            raise ValueError(f"in_use must name the {self.num_drives} drives, got shape {use.shape}")
+        if use.sum() < self.num_task:
+            raise ValueError(f"at least {self.num_task} drives must carry the {self.num_task} task coordinates, "
+                             f"got {int(use.sum())}")
+        return use
 
     def inverse_kinematics_batch(self, model: Any, poses) -> tuple[np.ndarray, np.ndarray]:
         """Drive readings (N, n) for poses (N, m) and a reachable mask (N,); unreachable rows NaN."""
@@ -410,14 +431,14 @@ class Mechanism(ABC):
                 pass
         return out, ok
 
-    def inverse_dynamics_batch(self, model: Any, poses, velocities, accelerations) -> np.ndarray:
+    def inverse_dynamics_batch(self, model: Any, poses, velocities, accelerations, in_use=None) -> np.ndarray:
         """:meth:`inverse_dynamics` for N samples (N, m) each -> (N, n); unreachable rows NaN."""
         from .errors import UnreachablePoseError
         qs = np.asarray(poses, dtype=float)
         out = np.full((qs.shape[0], self.num_drives), np.nan)
         for row in range(qs.shape[0]):
             try:
-                out[row] = self.inverse_dynamics(model, qs[row], velocities[row], accelerations[row])
+                out[row] = self.inverse_dynamics(model, qs[row], velocities[row], accelerations[row], in_use)
             except UnreachablePoseError:
                 pass
         return out
