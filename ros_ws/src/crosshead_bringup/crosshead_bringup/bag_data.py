@@ -216,6 +216,33 @@ def diagnostic_statuses(msg) -> list[tuple[float, str, dict[str, str]]]:
     return out
 
 
+def encoder_faults(diagnostics: list[tuple[float, str, dict[str, str]]],
+                   drive_names) -> list[tuple[float, int]]:
+    """The encoders the controller left out, from its per-drive statuses (``<controller>:
+    <drive name>`` with ``encoder: left out``, the format ``crosshead_ros.drive_health``
+    reads): [(time declared [s], drive index 0-based)] in drive order. The time is the
+    status's ``time_detected``; a status that says "left out" before it carries the time (its
+    kind is still being told) counts from its own stamp when no later one has it.
+    """
+    names = list(drive_names)
+    found: dict[int, float] = {}
+    stamped: dict[int, float] = {}
+    for stamp, name, values in diagnostics:
+        node, _, what = name.partition(": ")
+        if "controller" not in node or what not in names or values.get("encoder") != "left out":
+            continue
+        i = names.index(what)
+        try:
+            detected = float(values.get("time_detected", "nan"))
+        except ValueError:
+            detected = float("nan")
+        if np.isfinite(detected):
+            found[i] = min(found.get(i, detected), detected)
+        else:
+            stamped[i] = min(stamped.get(i, stamp), stamp)
+    return [(found.get(i, stamped.get(i, 0.0)), i) for i in sorted(set(found) | set(stamped))]
+
+
 # ------------------------------------------------------------------ series
 
 @dataclass

@@ -14,7 +14,12 @@ on the Delta 3-PRS):
 - kinematic floor: max over the run of |FK_nominal(encoder readings) - true pose| in x, y
   (mm, beside e_xy) and ``kinematic_floor_<name>_<unit>`` the same for the third coordinate
   (psi, or the Delta's z, beside its error): what even a perfect controller using the same
-  model would make.
+  model would make. The FK is that of the encoders the controller uses at each step: all
+  of them until it declares an encoder fault, the ones still in use from the step of the
+  declaration on (``encoder_mask``, ``fk_in_use``). ``kinematic_floor_healthy_mm`` and
+  ``kinematic_floor_healthy_<name>_<unit>`` are the floors of the FK of every encoder
+  throughout, the floor of a controller that never leaves one out; without an encoder
+  fault both are the same numbers.
 - internal torque: |(I - J J^+) u| with the nominal J at the FK pose [N m] (zero on a robot
   without redundancy).
 - smoothness: total variation of u per second, sum_k sum_i |u_i(k+1) - u_i(k)| / duration.
@@ -22,6 +27,7 @@ on the Delta 3-PRS):
 """
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -48,6 +54,120 @@ def fk_poses(nominal, positions: np.ndarray) -> np.ndarray:
             continue
         out[k] = fk.pose
         guess = fk.pose
+    return out
+
+
+def encoder_mask(t: np.ndarray, num_drives: int,
+                 encoder_faults: Iterable[tuple[float, int]] = ()) -> np.ndarray:
+    """Which encoders the controller uses at each step (N, n) bool: every one, except an
+    encoder with a declared fault from the first step stamped at or after the declaration
+    (the controller leaves it out already at that step).
+
+    Args:
+        t: the steps' stamps (N,) [s].
+        encoder_faults: (time declared [s], drive index 0-based) per encoder fault.
+    """
+    t = np.asarray(t, dtype=float)
+    in_use = np.ones((t.size, int(num_drives)), dtype=bool)
+    for time, drive in encoder_faults:
+        if not 0 <= int(drive) < num_drives:
+            raise ValueError(f"encoder fault on drive index {drive}: the robot has {num_drives} drives (0-based)")
+        in_use[t >= float(time) - 1e-9, int(drive)] = False
+    return in_use
+
+
+def encoder_faults_of(faults: Iterable[Any]) -> list[tuple[float, int]]:
+    """(time declared [s], drive index) of each encoder fault among a controller's declared
+    faults (``Controller.faults``: anything with ``kind``, ``drive`` 0-based and ``time``);
+    drive faults and stops that name no encoder are left out."""
+    return [(float(f.time), int(f.drive)) for f in faults
+            if str(f.kind).startswith("encoder_") and int(f.drive) >= 0]
+
+
+#: Gauss-Newton of the FK of a subset of the encoders: iterations, and the step [m, or rad
+#: times the mechanism's task scale] below which it has converged.
+_SUBSET_ITERATIONS = 30
+_SUBSET_TOLERANCE = 1e-12
+
+
+def _subset_pose(mech: Mechanism, nominal, data, phi: np.ndarray, use: np.ndarray,
+                 start: np.ndarray) -> np.ndarray | None:
+    """The pose whose drive positions match the readings of the encoders ``use`` (least
+    squares when more than the task's degrees of freedom), from ``start``; None if it does
+    not converge."""
+    scale = np.asarray(mech.task_scale, dtype=float) if mech.task_scale else np.ones(mech.num_task)
+    rotary = mech.drive_kind == "rotary"
+    q = np.array(start, dtype=float)
+    for _ in range(_SUBSET_ITERATIONS):
+        if not mech.kinematics_into(nominal, data, q):
+            return None
+        diff = phi[use] - data.drive_positions[use]
+        if rotary:
+            diff = (diff + np.pi) % (2.0 * np.pi) - np.pi       # readings are continuous, IK may wrap
+        rows = data.jacobian[use]
+        try:
+            dq = (np.linalg.solve(rows, diff) if rows.shape[0] == rows.shape[1]
+                  else np.linalg.lstsq(rows, diff, rcond=None)[0])
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(dq)):
+            return None
+        q += dq
+        if np.linalg.norm(dq * scale) < _SUBSET_TOLERANCE:
+            return q
+    return None
+
+
+def fk_in_use(nominal, positions: np.ndarray, in_use: np.ndarray | None,
+              fk: np.ndarray | None = None) -> np.ndarray:
+    """FK of the encoders in use at each step (N, m) (NaN where it failed or fewer than the
+    task's degrees of freedom report).
+
+    Rows where every encoder is in use are ``fk`` (``fk_poses`` of the readings, computed
+    when not given) unchanged, NaN where a reading is missing as in the floor of every
+    encoder; the others are solved from the finite readings of the encoders in use, warm-started from the previous such row, else from the row's FK of
+    every encoder or the previous row's pose, else from the mechanism's cold starts.
+    """
+    positions = np.asarray(positions, dtype=float)
+    fk = fk_poses(nominal, positions) if fk is None else np.asarray(fk, dtype=float)
+    if in_use is None:
+        return fk
+    in_use = np.asarray(in_use, dtype=bool)
+    if in_use.shape != positions.shape:
+        raise ValueError(f"encoders in use must be ({positions.shape[0]}, {positions.shape[1]}) bool, "
+                         f"got {in_use.shape}")
+    use_all = in_use & np.isfinite(positions)
+    partial = ~in_use.all(axis=1)
+    out = fk.copy()
+    if not partial.any():
+        return out
+    mech = mechanism_of(nominal)
+    data = mech.create_data(nominal)
+    previous: tuple[int, np.ndarray] | None = None
+    for k in np.flatnonzero(partial):
+        use = use_all[k]
+        out[k] = np.nan
+        if use.sum() < mech.num_task:
+            previous = None
+            continue
+        starts = [] if previous is None or previous[0] != k - 1 else [previous[1]]
+        starts += [q for q in (fk[k], out[k - 1] if k else fk[k]) if np.all(np.isfinite(q))]
+        pose = None
+        for start in starts:
+            pose = _subset_pose(mech, nominal, data, positions[k], use, start)
+            if pose is not None:
+                break
+        if pose is None:       # no nearby pose: the assembly mode's solution nearest home
+            found = [q for q in (_subset_pose(mech, nominal, data, positions[k], use, s)
+                                 for s in mech.cold_start_poses(nominal)) if q is not None]
+            home = mech.home_pose(nominal)
+            lengths = np.array([c.unit == "m" for c in mech.task])
+            pose = min(found, key=lambda q: float(np.linalg.norm((q - home)[lengths]))) if found else None
+        if pose is None:
+            previous = None
+            continue
+        out[k] = pose
+        previous = (k, pose)
     return out
 
 
@@ -105,7 +225,10 @@ def _rms(x: np.ndarray) -> float:
 
 def metrics(result, nominal=None, *, start: float | None = None,
             end: float | None = None, preload: float | None = None,
-            kinematics: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, dict[str, Any]]:
+            kinematics: tuple[np.ndarray, np.ndarray] | None = None,
+            encoders_in_use: np.ndarray | None = None,
+            encoder_faults: Iterable[tuple[float, int]] | None = None,
+            used_poses: np.ndarray | None = None) -> dict[str, dict[str, Any]]:
     """The DESIGN §7 figures of a run (optionally over the window start <= t < end).
 
     Args:
@@ -117,6 +240,14 @@ def metrics(result, nominal=None, *, start: float | None = None,
         kinematics: ``run_kinematics(nominal, result.positions, result.torques)`` when the
             caller has it already (a report that also plots it); the whole run's, so only
             without ``start`` and ``end``.
+        encoders_in_use: (N, n) bool, the encoders the controller used at each step of the
+            whole run; default ``result.encoders_in_use`` when the series has it (a bag's),
+            else from ``encoder_faults``, else every encoder at every step.
+        encoder_faults: (time declared [s], drive index 0-based) of each encoder fault the
+            controller declared, e.g. ``encoder_faults_of(controller.faults)`` of a harness
+            run (``encoder_mask`` makes the mask of it).
+        used_poses: ``fk_in_use(nominal, result.positions, encoders_in_use, fk)`` of the
+            whole run when the caller has it already (with ``kinematics``).
 
     Returns:
         {"tracking": {...}, "torque": {...}, "loop": {...}} with DESIGN §7's keys.
@@ -145,7 +276,21 @@ def metrics(result, nominal=None, *, start: float | None = None,
         if fk.shape != (t.size, m) or internal.shape != (t.size,):
             raise ValueError(f"kinematics must be FK poses ({t.size}, {m}) and internal torques ({t.size},), "
                              f"got {fk.shape} and {internal.shape}")
-    floor = np.hypot(fk[:, 0] - pose[:, 0], fk[:, 1] - pose[:, 1])
+    if used_poses is not None:
+        if start is not None or end is not None:
+            raise ValueError("used_poses are the whole run's: pass them without start or end")
+        used = np.asarray(used_poses, dtype=float)
+        if used.shape != fk.shape:
+            raise ValueError(f"used_poses must be FK poses {fk.shape}, got {used.shape}")
+    else:
+        in_use = encoders_in_use
+        if in_use is None:
+            in_use = getattr(result, "encoders_in_use", None)
+        if in_use is None and encoder_faults is not None:
+            in_use = encoder_mask(t, mech.num_drives, encoder_faults)
+        used = fk if in_use is None else fk_in_use(nominal, positions, np.asarray(in_use, dtype=bool)[mask], fk)
+    healthy = np.hypot(fk[:, 0] - pose[:, 0], fk[:, 1] - pose[:, 1])
+    floor = np.hypot(used[:, 0] - pose[:, 0], used[:, 1] - pose[:, 1])
     name, unit, scale = third_axis(mech)
     duration = mask.sum() * period
     tv = float(np.abs(np.diff(u, axis=0)).sum() / duration) if u.shape[0] > 1 else 0.0
@@ -165,7 +310,9 @@ def metrics(result, nominal=None, *, start: float | None = None,
             f"e_{name}_max_{unit}": _max(e_psi) * scale,
             f"e_{name}_rms_{unit}": _rms(e_psi) * scale,
             "kinematic_floor_mm": _max(floor) * 1e3,
-            f"kinematic_floor_{name}_{unit}": _max(np.abs(fk[:, 2] - pose[:, 2])) * scale,
+            f"kinematic_floor_{name}_{unit}": _max(np.abs(used[:, 2] - pose[:, 2])) * scale,
+            "kinematic_floor_healthy_mm": _max(healthy) * 1e3,
+            f"kinematic_floor_healthy_{name}_{unit}": _max(np.abs(fk[:, 2] - pose[:, 2])) * scale,
         },
         "torque": {
             "peak_Nm": float(np.max(np.abs(u))) if u.size else float("nan"),

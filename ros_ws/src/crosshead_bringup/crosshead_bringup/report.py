@@ -36,8 +36,8 @@ from crosshead_model.mechanism import Mechanism, get_mechanism, load_plant_file,
 from crosshead_model.trajectory import Trajectory
 from crosshead_ros.processes import module_command
 
-from .bag_data import BagDataError, SuiteBag, read_suite_bag
-from .metrics import metrics, run_kinematics, third_axis
+from .bag_data import BagDataError, SuiteBag, encoder_faults, read_suite_bag
+from .metrics import encoder_mask, fk_in_use, metrics, run_kinematics, third_axis
 from .report_figures import figure_paths
 
 #: What a free-run drive node measures of its loop (its /diagnostics keys), for report.json's
@@ -67,6 +67,8 @@ class BagRun:
     period: float
     nominal: Any
     wall_time: float = float("nan")
+    #: (N, n) bool: the encoders the controller used at each step (its per-drive statuses)
+    encoders_in_use: np.ndarray | None = None
 
 
 def _reference_at(trajectories: list[Trajectory], t: np.ndarray) -> np.ndarray:
@@ -116,11 +118,13 @@ def bag_run(bag: SuiteBag, nominal, end_time: float | None = None) -> BagRun:
     torques = _at(bag.commands, t)
     positions = _at(bag.joint_positions, t)
     period = float(np.median(np.diff(t))) if t.size > 1 else 0.002
-    limit = mechanism_of(nominal).effort_limit(nominal)
+    mech = mechanism_of(nominal)
+    limit = mech.effort_limit(nominal)
+    in_use = encoder_mask(t, mech.num_drives, encoder_faults(bag.diagnostics, mech.drive_names))
     return BagRun(t=t, pose=pose, reference=_reference_at(bag.trajectories, t), torques=torques,
                   positions=positions, saturated=np.abs(torques) >= limit * (1 - 1e-9),
                   compute_time=np.full(t.size, np.nan), status=np.full(t.size, "ok"), period=period,
-                  nominal=nominal)
+                  nominal=nominal, encoders_in_use=in_use)
 
 
 def _skipped_note(bag: SuiteBag, topic_end: str) -> str:
@@ -174,7 +178,7 @@ class Report:
             f"scenario {d['scenario']}, strategy {d['strategy']}, {d['duration_s']:.2f} s",
             f"  tracking  e_xy max {tr['e_xy_max_mm']:.4f} mm, rms {tr['e_xy_rms_mm']:.4f} mm; "
             f"e_{name} max {tr[f'e_{name}_max_{unit}']:.4f} {unit}; "
-            f"kinematic floor {tr['kinematic_floor_mm']:.4f} mm",
+            f"kinematic floor {tr['kinematic_floor_mm']:.4f} mm{_healthy_floor(tr)}",
             f"  {'torque' if effort == 'N m' else 'force':<9} peak {tq['peak_Nm']:.2f} {effort}, "
             f"internal rms {tq['internal_rms_Nm']:.4f} {effort}, "
             f"saturated {100 * tq['saturated_fraction']:.1f} %, TV {tq['tv_per_s']:.1f} {effort}/s",
@@ -202,6 +206,14 @@ class Report:
                          f"{cal['fk_err_um_after']:.1f} um, accuracy 1:{cal['accuracy_ratio']:.1f}")
         lines.append(f"  report    {self.path}")
         return "\n".join(lines)
+
+
+def _healthy_floor(tracking: dict[str, Any]) -> str:
+    """The floor of every encoder beside the reported one when they differ (an encoder left out)."""
+    healthy = tracking.get("kinematic_floor_healthy_mm")
+    if healthy is None or healthy == tracking["kinematic_floor_mm"]:
+        return ""
+    return f" (of the encoders in use; of all {healthy:.4f} mm)"
 
 
 def _run_settings(bag_dir: Path) -> dict[str, Any]:
@@ -336,14 +348,15 @@ def _report(bag_dir: Path, out_dir: Path, scenario: str | None, strategy: str | 
     end = settings.get("duration_s")
     run = bag_run(bag, nominal, float(end) if end is not None else None)
     kinematics = run_kinematics(nominal, run.positions, run.torques)   # for the metrics and the figures
+    used = fk_in_use(nominal, run.positions, run.encoders_in_use, kinematics[0])
     sim = _latest_diagnostics(bag, "sim")
     faults = fault_section(bag, settings, mech)
-    arrays = _figure_arrays(bag, run, kinematics, sim, mech)
+    arrays = _figure_arrays(bag, run, kinematics, sim, mech, used)
     arrays["fault_injected_t"] = np.array([f["time_injected"] for f in faults if f["time_injected"] is not None])
     arrays["fault_detected_t"] = np.array([f["time_detected"] for f in faults if f["time_detected"] is not None])
     if helper is not None:
         helper.draw(arrays, out_dir)
-    m = metrics(run, nominal, kinematics=kinematics)
+    m = metrics(run, nominal, kinematics=kinematics, used_poses=used)
     rtf = _float(sim, "loop_rtf", "rtf")     # the whole run's, else the last status's
     if rtf is not None:
         m["loop"]["rtf"] = rtf
@@ -415,10 +428,13 @@ def _latency_histogram(sim: dict[str, str]) -> np.ndarray:
 
 
 def _figure_arrays(bag: SuiteBag, run: BagRun, kinematics: tuple[np.ndarray, np.ndarray],
-                   sim: dict[str, str], mech: Mechanism) -> dict[str, np.ndarray]:
+                   sim: dict[str, str], mech: Mechanism, used: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """What the figures show, as ``report_figures.FIGURE_ARRAYS`` (``sim``: the drive node's
-    last /diagnostics values, for a free run's latency histogram)."""
+    last /diagnostics values, for a free run's latency histogram; ``used``: the FK poses of
+    the encoders in use, ``metrics.fk_in_use``, whose error is the floor drawn; default the
+    FK of every encoder)."""
     fk, internal = kinematics
+    floor_fk = fk if used is None else used
     calibration = bag.calibration
     p, n = mech.num_parameters, mech.num_drives
     # the std devs of the lengths: every geometry field but the encoder offsets
@@ -427,7 +443,7 @@ def _figure_arrays(bag: SuiteBag, run: BagRun, kinematics: tuple[np.ndarray, np.
     std = (np.sqrt(np.mean(calibration.values[:, lengths] ** 2, axis=1)) if len(calibration)
            else np.zeros(0))
     return {"t": run.t, "pose": run.pose, "reference": run.reference,
-            "floor": np.hypot(fk[:, 0] - run.pose[:, 0], fk[:, 1] - run.pose[:, 1]),
+            "floor": np.hypot(floor_fk[:, 0] - run.pose[:, 0], floor_fk[:, 1] - run.pose[:, 1]),
             "torques": run.torques, "internal": internal,
             "calibration_t": calibration.t if len(calibration) else np.zeros(0), "calibration_std": std,
             "latency_counts": _latency_histogram(sim),
@@ -448,8 +464,9 @@ def write_figures(bag: SuiteBag, run: BagRun, nominal, out_dir: Path, *,
 
     if kinematics is None:
         kinematics = run_kinematics(nominal, run.positions, run.torques)
-    return draw_figures(_figure_arrays(bag, run, kinematics, _latest_diagnostics(bag, "sim"), mechanism_of(nominal)),
-                        out_dir)
+    used = fk_in_use(nominal, run.positions, run.encoders_in_use, kinematics[0])
+    return draw_figures(_figure_arrays(bag, run, kinematics, _latest_diagnostics(bag, "sim"), mechanism_of(nominal),
+                                       used), out_dir)
 
 
 class _FigureHelper:
