@@ -17,6 +17,10 @@ messages and the session's plain values:
   both reliable with the streams' deep queue so that no sample is lost; ``inputs`` checks
   every message, and a refused one goes to the session to be counted and warned about
   (throttled);
+- subscribes ``/diagnostics`` (reliable, as every node publishes it) for the controller's
+  per-drive statuses (``crosshead_ros.drive_health``): from an encoder the controller leaves
+  out the session stops collecting (see ``session.CalibrationSession.controller_health``);
+  a drive commanded zero is reported and changes nothing;
 - publishes every estimate on ``calibration/estimate`` (std_msgs/Float64MultiArray: the P
   parameters of the geometry vector, then their P standard deviations; the Crosshead's 28
   of DESIGN §3, the Delta's 18), the session's status on /diagnostics ("calibration_node:
@@ -56,7 +60,8 @@ from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from crosshead_model.errors import CrossheadError
 from crosshead_model.mechanism import load_robot_file
 from crosshead_ros import diagnostics, qos
-from crosshead_ros.conversions import set_stamp
+from crosshead_ros.conversions import set_stamp, stamp_ns
+from crosshead_ros.drive_health import drive_health
 from crosshead_ros.errors import InputError, StartupError
 from crosshead_ros.guard import CallbackGuard, failed_parameters
 from crosshead_ros.main import run_node
@@ -69,6 +74,8 @@ from .session import Actions, ApplyCall, CalibrationSession
 NODE_NAME = "calibration_node"
 #: Writer history of calibration/estimate (estimates handled in one go stay deliverable).
 ESTIMATE_DEPTH = 100
+#: Reader history of /diagnostics (every node's statuses; the controller's per-drive ones matter).
+DIAGNOSTICS_DEPTH = 50
 #: Longest wait at shutdown for the last estimate and status to be acknowledged [s].
 FLUSH_TIMEOUT = 3.0
 #: How often finished solves are taken up and unreachable targets retried [s wall] (a timer
@@ -118,6 +125,8 @@ class CalibrationNode(NamedRefusals, Node):
                                  event_callbacks=lost)
         if self.session.mode == "external":
             self.create_subscription(PoseStamped, "ground_truth/pose", self.guard.wrap(self._on_pose), qos.stream())
+        self.create_subscription(DiagnosticArray, "/diagnostics", self.guard.wrap(self._on_diagnostics),
+                                 qos.reliable(DIAGNOSTICS_DEPTH))
         self.estimate_pub = self.create_publisher(Float64MultiArray, "calibration/estimate",
                                                   qos.reliable(ESTIMATE_DEPTH))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", qos.reliable(10))
@@ -191,6 +200,16 @@ class CalibrationNode(NamedRefusals, Node):
             self.session.refused("ground_truth/pose", exc)
             return
         self._act(self.session.pose(t_ns, pose))
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        health = drive_health(msg, self.mechanism.drive_names)
+        if health is None:              # another node's statuses
+            return
+        try:
+            stamp = stamp_ns(msg.header.stamp)
+        except (InputError, ValueError):
+            stamp = 0
+        self._act(self.session.controller_health(health, stamp))
 
     def _on_lost(self, info) -> None:
         self.session.lost(int(getattr(info, "total_count_change", 1)))

@@ -18,9 +18,17 @@ everything here is decided by the stamps:
 - With ``final_time_ns`` > 0, the sample whose stamp reaches it closes the final batch, and
   every later input is ignored (``ignored_after_final``). ``close()`` makes the final batch
   early (at shutdown).
+- ``stop_from(t_ns)`` (an encoder fault: its readings are wrong from about then on): the
+  samples kept since the last batch and stamped at or after t_ns are dropped
+  (``dropped_at_fault``, moved out of ``kept``), and so is every later sample
+  (``after_fault``); the counts are ``fault_counters``. The batches still
+  close on their grid, so the solves and the final batch come as before, with the samples
+  from before t_ns only. Samples at or after t_ns that went into a batch closed before the
+  call are counted (``solved_before_stop``); they cannot be taken back.
 """
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +43,10 @@ MAX_UNMATCHED = 500
 
 COUNTERS = ("samples", "kept", "duplicates_skipped", "missing_readings", "repeated_stamps", "unmatched_dropped",
             "ignored_after_final")
+#: What ``stop_from`` counts (``fault_counters``).
+FAULT_COUNTERS = ("dropped_at_fault", "after_fault", "solved_before_stop")
+#: Closed batches whose stamps ``stop_from`` still looks at (the newest ones).
+RECENT_BATCHES = 16
 
 
 @dataclass(frozen=True)
@@ -73,7 +85,9 @@ class SampleCollector:
     Attributes:
         counters: samples (completed, stamped samples), kept, duplicates_skipped,
             missing_readings, repeated_stamps, unmatched_dropped, ignored_after_final.
+        fault_counters: dropped_at_fault, after_fault, solved_before_stop (``stop_from``).
         finished: the final batch was made; further input is ignored.
+        stop_ns: the stamp from which no sample is used (``stop_from``), None: none.
     """
 
     def __init__(self, *, estimate_period_ns: int, min_step: float, external: bool = False,
@@ -89,8 +103,11 @@ class SampleCollector:
         self.state_clock = StampClock("joint_states", max_stamp_jump_ns)
         self.pose_clock = StampClock("ground_truth/pose", max_stamp_jump_ns)
         self.counters = dict.fromkeys(COUNTERS, 0)
+        self.fault_counters = dict.fromkeys(FAULT_COUNTERS, 0)
         self.finished = False
         self.last_sample_ns: int | None = None
+        self.stop_ns: int | None = None
+        self._recent: collections.deque[np.ndarray] = collections.deque(maxlen=RECENT_BATCHES)
         self._next_due_ns: int | None = None
         self._batches = 0
         self._angles: list[np.ndarray] = []
@@ -150,6 +167,28 @@ class SampleCollector:
             return None
         return self._sample(t_ns, angles, pose)
 
+    def stop_from(self, t_ns: int) -> int:
+        """Use no sample stamped at or after t_ns (an earlier stop than one made before wins);
+        the pending samples from t_ns on are dropped. Returns how many were dropped now."""
+        t_ns = int(t_ns)
+        if self.stop_ns is not None and t_ns >= self.stop_ns:
+            return 0
+        previous, self.stop_ns = self.stop_ns, t_ns
+        # batches already closed: what of [t_ns, previous stop) went into a solve
+        upper = np.iinfo(np.int64).max if previous is None else previous
+        self.fault_counters["solved_before_stop"] += sum(int(np.count_nonzero((s >= t_ns) & (s < upper)))
+                                                   for s in self._recent)
+        keep = [k for k, stamp in enumerate(self._stamps) if stamp < t_ns]
+        dropped = len(self._stamps) - len(keep)
+        if dropped:
+            self._angles = [self._angles[k] for k in keep]
+            self._stamps = [self._stamps[k] for k in keep]
+            if self._poses:
+                self._poses = [self._poses[k] for k in keep]
+            self.counters["kept"] -= dropped
+            self.fault_counters["dropped_at_fault"] += dropped
+        return dropped
+
     def close(self) -> Batch | None:
         """The final batch now, with what is pending (None when the final batch was made already)."""
         if self.finished:
@@ -176,7 +215,9 @@ class SampleCollector:
             self._forget_older(t_ns)
         self.counters["samples"] += 1
         self.last_sample_ns = t_ns
-        if np.isnan(angles).any():
+        if self.stop_ns is not None and t_ns >= self.stop_ns:
+            self.fault_counters["after_fault"] += 1
+        elif np.isnan(angles).any():
             self.counters["missing_readings"] += 1
         elif self.filter.accept(angles):
             self.counters["kept"] += 1
@@ -204,6 +245,7 @@ class SampleCollector:
         batch = Batch(index=self._batches, angles=angles, poses=poses,
                       stamps=np.array(self._stamps, dtype=np.int64), close_ns=int(t_ns), final=final)
         self._batches += 1
+        self._recent.append(batch.stamps)
         self._angles, self._poses, self._stamps = [], [], []
         if final:
             self.finished = True

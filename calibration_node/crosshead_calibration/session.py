@@ -22,7 +22,16 @@ send, lockstep horizons to publish, whether to publish the status now). It owns:
 - the robot's mechanism: its sizes and names, and the mode in force (a robot without a
   redundant drive is calibrated in external mode, ``settings.effective_mode``). The
   Crosshead is estimated by ``CalibrationEstimator`` (self or external), any other
-  mechanism by ``MechanismEstimator`` (external).
+  mechanism by ``MechanismEstimator`` (external);
+- the controller's faults (``controller_health``, its per-drive statuses): an encoder the
+  controller leaves out has read wrong since about when it was detected, so no sample
+  stamped from ``FAULT_LOOKBACK`` before its ``time_detected`` on is used
+  (``SampleCollector.stop_from``). Every sample holds all the encoders' readings, and with
+  one left out a 3-DOF platform on 4 encoders has no redundant encoder: self-calibration
+  learns nothing more, so collection stops there for the rest of the session; the
+  estimates from the samples before go on as they would (solves, adoption, the final solve
+  and the YAML). A drive fault (the drive commanded zero) leaves its encoder good: counted
+  and reported, the calibration goes on.
 
 Threads: only ``submit`` of the runner and the ``on_solved`` callback run in the worker;
 every method of the session is called from one thread (the node's executor).
@@ -43,6 +52,7 @@ import numpy as np
 from crosshead_model.geometry import save_robot
 from crosshead_model.mechanism import mechanism_of
 from crosshead_ros.conversions import seconds_to_ns
+from crosshead_ros.drive_health import DriveHealth
 from crosshead_ros.errors import InputError
 from crosshead_ros.throttle import Throttle
 
@@ -65,6 +75,12 @@ from .solver_process import PipelineProcess
 HORIZON_NEVER_NS = (2**31 - 1) * 1_000_000_000 + 999_999_999
 #: Least wall time between two warnings of one kind [s].
 WARN_PERIOD = 5.0
+#: How long before an encoder fault's detection its readings may already be wrong [s]. The
+#: controller's monitor names the encoder at most 0.1 s after the loop-closure residual
+#: first exceeds its bound (else it stops the robot as unisolable), and a reading missing
+#: that long is declared a dropout after 0.05 s; before the residual's onset the reading's
+#: error is below the bound (5 encoder counts), which the Huber loss takes as noise.
+FAULT_LOOKBACK = 0.1
 
 COUNTERS = ("joint_states", "poses", "malformed_joint_states", "malformed_poses", "lost_joint_states", "solves",
             "solve_errors", "estimates_published", "adopted", "applied", "apply_refused")
@@ -249,6 +265,10 @@ class CalibrationSession:
         self._undecided: dict[int, set[str] | None] = {}
         self._horizon_ns: int | None = None
         self._set_targets(v["target_nodes"])
+        #: the controller's faults seen, by drive index: (kind, time detected [s]) of each
+        #: encoder left out and of each drive commanded zero
+        self.encoder_faults: dict[int, tuple[str, float]] = {}
+        self.drive_faults: dict[int, tuple[str, float]] = {}
 
     # -- what the node reads ---------------------------------------------------------------------
     @property
@@ -312,6 +332,54 @@ class CalibrationSession:
     def lost(self, count: int) -> None:
         """The middleware lost ``count`` joint_states before the node took them."""
         self._counts["lost_joint_states"] += int(count)
+
+    def controller_health(self, health: list[DriveHealth], stamp_ns: int = 0) -> Actions:
+        """The controller's per-drive statuses (``crosshead_ros.drive_health``), published at
+        ``stamp_ns`` [ns sim time; 0: unknown]. An encoder left out stops the collection from
+        ``FAULT_LOOKBACK`` before its detection (the status's ``time_detected``; the
+        message's stamp, else the last sample's, while the status has no time yet); a drive
+        commanded zero is counted and reported, and changes nothing else. Each is logged once.
+        """
+        changed = False
+        names = self.mechanism.drive_names
+        for h in health:
+            if not h.encoder_in_use:
+                detected = h.time_detected
+                if not np.isfinite(detected):        # its kind is still being told: no time yet
+                    detected = (stamp_ns if stamp_ns > 0 else self.collector.last_sample_ns or 0) * 1e-9
+                known = self.encoder_faults.get(h.drive)
+                entry = ((h.kind, detected) if known is None
+                         else (h.kind or known[0], min(detected, known[1])))
+                if entry == known:
+                    continue
+                self.encoder_faults[h.drive] = entry
+                changed = True
+                stop_s = max(entry[1] - FAULT_LOOKBACK, 0.0)
+                solved_before = self.collector.fault_counters["solved_before_stop"]
+                dropped = self.collector.stop_from(seconds_to_ns(stop_s))
+                if known is None:
+                    self.log.warning(
+                        f"the controller left out the encoder of {names[h.drive]} ({h.kind or 'encoder fault'} "
+                        f"detected at t = {detected:.3f} s): {self._no_information()}; no sample stamped from "
+                        f"t = {stop_s:.3f} s on is used ({dropped} pending dropped), the estimate from the "
+                        f"samples before stays")
+                leaked = self.collector.fault_counters["solved_before_stop"] - solved_before
+                if leaked:
+                    self.log.warning(f"{leaked} samples from t = {stop_s:.3f} s on were solved before the "
+                                     f"controller's fault status came; they stay in the estimate")
+            if not h.drive_in_use and h.drive not in self.drive_faults:
+                self.drive_faults[h.drive] = (h.kind, h.time_detected)
+                changed = True
+                self.log.info(f"the controller commands {names[h.drive]} zero ({h.kind or 'drive fault'} detected "
+                              f"at t = {h.time_detected:.3f} s); its encoder is still in use, calibration goes on")
+        return Actions(publish_status=changed)
+
+    def _no_information(self) -> str:
+        """What an encoder left out means for this calibration."""
+        if self.mode == "self" and self.mechanism.redundancy - len(self.encoder_faults) < 1:
+            return ("no redundant encoder is left, so self-calibration has no information from then on: "
+                    "collection stopped")
+        return "its readings are in every sample: collection stopped"
 
     # -- solves ----------------------------------------------------------------------------------
     def poll(self) -> Actions:
@@ -413,6 +481,13 @@ class CalibrationSession:
         elif counters["adopted"]:
             message += "; last estimate adopted (apply is false)"
         message += f"; {self.mode} mode" + (" (no redundant drive)" if self.mode_reason else "")
+        if self.encoder_faults:
+            level = "warn"
+            stop = self.collector.stop_ns
+            message += (f"; collection stopped at t = {(stop or 0) * 1e-9:.3f} s: the controller left out the "
+                        f"encoder of {self._fault_text(self.encoder_faults)}")
+        if self.drive_faults:
+            message += f"; drive fault on {self._fault_text(self.drive_faults)} (its encoder still used)"
         if counters["apply_refused"] or internal_errors:
             level = "warn"
         last = self.collector.last_sample_ns
@@ -446,7 +521,21 @@ class CalibrationSession:
             "solve_s": f"{self.last_solve_s:.3f}", "solve_errors": counters["solve_errors"],
             "internal_errors": internal_errors, "last_internal_error": last_internal_error,
         }
+        if self.encoder_faults or self.drive_faults:       # the keys of the controller's faults, once there are any
+            faults = self.collector.fault_counters
+            values.update({
+                "encoder_faults": self._fault_text(self.encoder_faults),
+                "collection_stopped_at": ("" if self.collector.stop_ns is None
+                                          else f"{self.collector.stop_ns * 1e-9:.6f}"),
+                "samples_dropped_at_fault": faults["dropped_at_fault"], "samples_after_fault": faults["after_fault"],
+                "samples_solved_before_stop": faults["solved_before_stop"],
+                "drive_faults": len(self.drive_faults), "drive_faults_seen": self._fault_text(self.drive_faults)})
         return SessionStatus(level, message, {k: str(v) for k, v in values.items()})
+
+    def _fault_text(self, faults: dict[int, tuple[str, float]]) -> str:
+        """The faults as text, e.g. ``drive_3 (encoder_jump at 1.004 s)``; '' when none."""
+        names = self.mechanism.drive_names
+        return ", ".join(f"{names[i]} ({kind or 'fault'} at {t:.3f} s)" for i, (kind, t) in sorted(faults.items()))
 
     def write_calibration(self, path: Path, result: CalibrationResult, holdout: tuple[float, float]) -> None:
         """Write the calibrated robot YAML: ``load_robot_file`` reads it; its ``calibration``
