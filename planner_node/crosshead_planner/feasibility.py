@@ -226,9 +226,10 @@ def sample_times(trajectory: Trajectory, period: float) -> np.ndarray:
     return trajectory.start_time + period * np.arange(n + 1)
 
 
-def torque_check(model: Any, trajectory: Trajectory, period: float) -> TorqueReport:
+def torque_check(model: Any, trajectory: Trajectory, period: float, in_use=None) -> TorqueReport:
     """Nominal inverse dynamics efforts of the reference at every control period, against
-    the mechanism's effort limits.
+    the mechanism's effort limits; ``in_use`` (n,) bool: the drives that carry the load
+    (default all; the others are commanded zero).
 
     Raises:
         PlanningError: a sample is unreachable (the efforts are undefined there).
@@ -236,7 +237,7 @@ def torque_check(model: Any, trajectory: Trajectory, period: float) -> TorqueRep
     mech = mechanism_of(model)
     times = sample_times(trajectory, period)
     q, qd, qdd = trajectory.sample_many(times)
-    u = mech.inverse_dynamics_batch(model, q, qd, qdd)
+    u = mech.inverse_dynamics_batch(model, q, qd, qdd, in_use=in_use)
     bad = ~np.all(np.isfinite(u), axis=1)
     if np.any(bad):
         n = int(np.argmax(bad))

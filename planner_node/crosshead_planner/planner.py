@@ -66,6 +66,8 @@ class PlannerSettings:
             allowance (so it touches the limit rather than crawling).
         max_iterations: time-scaling iterations before giving up.
         margins: reachability thresholds. time_law: grid and limit split.
+        in_use: the drives that carry the platform (None: all); the others are commanded
+            zero after a drive fault, and the effort check counts without them.
     """
 
     period: float = 0.002
@@ -75,6 +77,7 @@ class PlannerSettings:
     max_iterations: int = 40
     margins: MarginSettings = field(default_factory=MarginSettings)
     time_law: TimeLawSettings = field(default_factory=TimeLawSettings)
+    in_use: tuple[bool, ...] | None = None
 
     def __post_init__(self):
         if not (math.isfinite(self.period) and self.period > 0):
@@ -241,7 +244,7 @@ def _plan_reachable(path: Path, limits: Limits, model: Any, settings: PlannerSet
         law = base.timed(scale, h)
         _check_knots(law, hold_for(law), max_knots)
         traj, rest = _trajectory(path, law, start_time, hold_for(law))
-        return law, traj, rest, torque_check(model, traj, settings.period)
+        return law, traj, rest, torque_check(model, traj, settings.period, in_use=settings.in_use)
 
     if duration is None:
         def hold_for(law: TimeLaw) -> float:

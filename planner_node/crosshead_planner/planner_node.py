@@ -31,6 +31,14 @@ Subscribes
     continuous. A refused request (empty, NaN, outside the workspace, infeasible) leaves
     the running trajectory untouched and says why in the log and on /diagnostics. A plan
     longer than ``max_knots`` is refused too.
+    ``/diagnostics``: the controller's per-drive statuses (``controller_name``: drive_i,
+    ``crosshead_ros.drive_health``). When a drive torque fault (torque_loss, torque_gain)
+    leaves the controller commanding a drive zero, the rest of the running trajectory is
+    re-timed for the drives left (``retime``: the same path, slowed until their efforts fit
+    ``fault_torque_fraction`` of the limits; or a stop on the path when nothing fits) from
+    its first knot ``fault_lead`` seconds after the planner learnt of it, and published;
+    later path requests are checked on those drives. ``retime_on_fault`` false leaves the
+    trajectory as it is.
 Parameters
     See ``parameters.py``; ``geometry.*`` (DESIGN §3, the mechanism's fields) default to
     the robot file and may be changed at runtime (validated; used for plans made after the
@@ -51,9 +59,11 @@ logged with its traceback, counted (``internal_errors``) and never ends the node
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path as PathMsg
@@ -67,6 +77,7 @@ from crosshead_model.errors import CrossheadError, GeometryError
 from crosshead_model.mechanism import DEFAULT_MECHANISM, Mechanism, get_mechanism, load_robot_file, mechanism_of
 from crosshead_ros import diagnostics, qos
 from crosshead_ros.conversions import set_task_pose, time_msg, trajectory_to_msg
+from crosshead_ros.drive_health import drive_health
 from crosshead_ros.errors import StartupError
 from crosshead_ros.guard import CallbackGuard, failed_parameters
 from crosshead_ros.main import run_node
@@ -84,7 +95,8 @@ from .parameters import (
     settings_from_values,
 )
 from .path_file import load_path_file
-from .planner import PlanResult, plan_continuation, plan_path, waypoint_path
+from .planner import PlannerSettings, PlanResult, plan_continuation, plan_path, waypoint_path
+from .retime import RETIMED_KINDS, RetimeResult, new_time, retime_after_fault
 from .scenarios import Scenario, check_mechanism, default_scenario, get_scenario
 from .segments import Path
 
@@ -164,6 +176,8 @@ class PlannerNode(NamedRefusals, Node):
         self.last_refusal = ""
         self.last_plan_ms = 0.0
         self.result: PlanResult | None = None
+        self.in_use: np.ndarray | None = None      # drives the controller commands (None: all)
+        self.retimed: RetimeResult | None = None
         self.scenario: Scenario | None = None
         self.throttle = Throttle(1.0)
         self.guard = CallbackGuard(self.get_logger().error)
@@ -185,6 +199,7 @@ class PlannerNode(NamedRefusals, Node):
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", qos.reliable())
         wrap = self.guard.wrap
         self.create_subscription(PathMsg, "path_request", wrap(self._on_path_request), qos.reliable())
+        self.create_subscription(DiagnosticArray, "/diagnostics", wrap(self._on_diagnostics), qos.reliable())
         self.add_pre_set_parameters_callback(wrap(self._precheck_parameters, lambda exc, params: params))
         self.add_on_set_parameters_callback(wrap(self._on_set_parameters, failed_parameters))
         # steady clock: with use_sim_time the node clock stands still until the first /clock
@@ -322,7 +337,7 @@ class PlannerNode(NamedRefusals, Node):
                 self.result, now,
                 lambda start: waypoint_path(start, waypoints, float(values["blend_radius"]), mechanism=self.mechanism),
                 limits_from_values(values, self.scenario), self.model,
-                settings=settings_from_values(values, self.scenario, self.mechanism),
+                settings=self._request_settings(values),
                 hold=float(values["request_hold"]),
                 max_knots=int(values["max_knots"]))
         except PlannerError as exc:
@@ -335,6 +350,60 @@ class PlannerNode(NamedRefusals, Node):
         self._take(result, time.perf_counter() - t0)
         self._publish(f"path_request with {len(waypoints)} waypoints")
 
+    def _request_settings(self, values: dict[str, Any]) -> PlannerSettings:
+        """The settings of a path_request's plan: after a drive fault, its efforts are
+        checked on the drives left."""
+        settings = settings_from_values(values, self.scenario, self.mechanism)
+        if self.in_use is None or self.in_use.all():
+            return settings
+        return dataclasses.replace(settings, in_use=tuple(bool(u) for u in self.in_use))
+
+    # -- drive faults ---------------------------------------------------------------------------
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        """Follow the controller's per-drive statuses: when a drive torque fault leaves fewer
+        drives in use, re-time the rest of the running trajectory for the drives left."""
+        health = drive_health(msg, self.mechanism.drive_names, self.values["controller_name"])
+        if health is None:
+            return
+        in_use = np.array([h.drive_in_use for h in health])
+        if self.in_use is not None and np.array_equal(in_use, self.in_use):
+            return
+        if self.in_use is None and in_use.all():
+            return
+        self.in_use = in_use
+        failed = [h for h in health if not h.drive_in_use]
+        if not failed or not any(h.kind in RETIMED_KINDS for h in failed):
+            return
+        names = ", ".join(f"{h.name} ({h.kind or 'commanded zero'})" for h in failed)
+        if not self.values["retime_on_fault"]:
+            self.get_logger().warning(f"the controller commands {names} zero; retime_on_fault is off: the running "
+                                      "trajectory stays")
+            return
+        if int(in_use.sum()) < self.mechanism.num_task or self.result is None:
+            return
+        now = self.get_clock().now().nanoseconds * 1e-9
+        t0 = time.perf_counter()
+        try:
+            retimed = retime_after_fault(self.result.trajectory, self.model, in_use, now,
+                                         period=float(self.values["period"]), lead=float(self.values["fault_lead"]),
+                                         torque_fraction=float(self.values["fault_torque_fraction"]))
+        except PlannerError as exc:
+            self.status_level, self.status_message = "error", f"cannot re-time after the fault of {names}: {exc}"
+            self.get_logger().error(self.status_message)
+            self._publish_diagnostics()
+            return
+        if retimed is None:
+            self.get_logger().warning(f"the controller commands {names} zero; the trajectory has ended: nothing "
+                                      "to re-time")
+            return
+        old = self.result
+        rest_times = np.array([new_time(float(t), retimed.switch_time, retimed.time_scale, retimed.transition)
+                               for t in old.rest_times])
+        self.retimed = retimed
+        self._take(dataclasses.replace(old, trajectory=retimed.trajectory, duration=retimed.trajectory.duration,
+                                       rest_times=rest_times), time.perf_counter() - t0)
+        self._publish(f"after the fault of {names}, {retimed.summary()}")
+
     # -- diagnostics ---------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
         values: dict[str, Any] = {**self.counters, "internal_errors": self.guard.count,
@@ -342,6 +411,14 @@ class PlannerNode(NamedRefusals, Node):
         r, scenario = self.result, self.scenario
         if r is not None and scenario is not None:
             values.update(self._plan_values(r, scenario))
+        if self.in_use is not None:
+            values["drives_in_use"] = ", ".join(self.mechanism.drive_names[i] for i in np.flatnonzero(self.in_use))
+        if self.retimed is not None:
+            values.update({"retimed_switch_time": f"{self.retimed.switch_time:.6f}",
+                           "retimed_time_scale": self.retimed.time_scale,
+                           "retimed_stopped": str(self.retimed.stopped).lower(),
+                           "retimed_peak_fraction": self.retimed.peak_fraction,
+                           "retimed_transition_fraction": self.retimed.transition_fraction})
         status = diagnostics.status(self.get_name(), "planner", self.status_level, self.status_message[:1000],
                                     values)
         self.pub_diagnostics.publish(diagnostics.array(self.get_clock().now().to_msg(), [status]))

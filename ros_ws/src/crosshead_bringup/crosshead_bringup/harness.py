@@ -54,6 +54,7 @@ class RunResult:
         wall_time: total wall time of the loop [s].
         error: why the run stopped early (the platform left the workspace), else None.
         events: the event times that were applied.
+        retimed: the re-timings after drive faults (``crosshead_planner.retime.RetimeResult``).
     """
 
     t: np.ndarray
@@ -75,6 +76,7 @@ class RunResult:
     wall_time: float
     error: str | None = None
     events: list[float] = field(default_factory=list)
+    retimed: list[Any] = field(default_factory=list)
 
     @property
     def steps(self) -> int:
@@ -131,7 +133,7 @@ def run(plant, reference=None, settings: ControllerSettings | None = None, *,
         duration: float | None = None, period: float | None = None, nominal=None,
         initial_pose=None, initial_velocity=None, start_time: float = 0.0,
         events: Iterable[Event] = (), controller: Controller | None = None,
-        substeps: int | None = None) -> RunResult:
+        substeps: int | None = None, retime_on_fault: bool = True) -> RunResult:
     """Run the closed loop for ``duration`` seconds of sim time.
 
     Args:
@@ -152,6 +154,9 @@ def run(plant, reference=None, settings: ControllerSettings | None = None, *,
         events: (time, action) pairs, e.g. ``(1.0, lambda c: c.configure(...))``.
         controller: an existing controller to drive instead of building one.
         substeps: plant RK4 substeps (default: the stable count).
+        retime_on_fault: do what the planner node does when the controller declares a drive
+            torque fault: re-time the rest of the running trajectory for the drives left
+            (``crosshead_planner.retime``, its default lead and allowance).
 
     Returns:
         A :class:`RunResult` (``error`` set if the plant left its workspace; the series then
@@ -169,8 +174,9 @@ def run(plant, reference=None, settings: ControllerSettings | None = None, *,
         initial_pose = trajs[0].positions[0] if trajs else mech.home_pose(nominal)
     if initial_velocity is None:
         initial_velocity = np.zeros(m)
+    until_end = duration is None
     if duration is None:
-        duration = (max(tr.end_time for tr in trajs) - start_time + 0.2) if trajs else 0.5
+        duration = (max(tr.end_time for tr in trajs) - start_time + END_MARGIN) if trajs else 0.5
     steps = int(round(duration / period))
     ctrl = Controller(nominal, settings) if controller is None else controller
     for tr in trajs:
@@ -180,21 +186,15 @@ def run(plant, reference=None, settings: ControllerSettings | None = None, *,
     sim.reset(initial_pose, initial_velocity, time=start_time)
     pending: list[Event] = sorted(events, key=lambda ev: ev[0])
     applied: list[float] = []
+    retimer = FaultRetimer(nominal, trajs, period) if retime_on_fault else None
 
-    t = np.empty(steps)
-    pose = np.empty((steps, m))
-    ref = np.full((steps, m), np.nan)
-    torques = np.empty((steps, n))
-    est = np.full((steps, m), np.nan)
-    positions = np.empty((steps, n))
-    resid = np.full(steps, np.nan)
-    sat = np.zeros((steps, n), dtype=bool)
-    ctime = np.empty(steps)
-    status = np.empty(steps, dtype=object)
+    series = _Series(steps, n, m)
+    t, pose, ref, torques, est = series.t, series.pose, series.ref, series.torques, series.est
+    positions, resid, sat, ctime, status = series.positions, series.resid, series.sat, series.ctime, series.status
     error = None
     wall0 = _time.perf_counter()
     k = 0
-    for k in range(steps):
+    while k < steps:
         stamp = start_time + k * period
         while pending and pending[0][0] <= stamp + 1e-12:
             applied.append(pending[0][0])
@@ -215,14 +215,20 @@ def run(plant, reference=None, settings: ControllerSettings | None = None, *,
         if out.estimate is not None:
             est[k] = out.estimate.pose
             resid[k] = out.estimate.residual_norm
+        if retimer is not None and retimer.after_step(ctrl, stamp) and until_end:
+            # a re-timed rest ends later: run to its end as to the planned one's
+            steps = max(steps, int(round((trajs[-1].end_time - start_time + END_MARGIN) / period)))
+            if steps > series.size:
+                series.grow(steps)
+                t, pose, ref, torques, est = series.t, series.pose, series.ref, series.torques, series.est
+                positions, resid, sat, ctime, status = (series.positions, series.resid, series.sat, series.ctime,
+                                                        series.status)
+        k += 1
         try:
             sim.step(out.torques)
         except PlantError as exc:
             error = str(exc)
-            k += 1
             break
-    else:
-        k = steps
     wall = _time.perf_counter() - wall0
     done = k
     planner = ReferenceFollower(*mech.soft_limits)
@@ -232,7 +238,74 @@ def run(plant, reference=None, settings: ControllerSettings | None = None, *,
     planned = planner.sample_many(t[:done], clamp=False)[0]
     return RunResult(t[:done], pose[:done], ref[:done], planned, torques[:done], est[:done], positions[:done],
                      resid[:done], sat[:done], ctime[:done], status[:done], period, settings.strategy, settings,
-                     nominal, plant, wall, error, applied)
+                     nominal, plant, wall, error, applied, [] if retimer is None else retimer.results)
+
+
+#: A run without a duration lasts until the last trajectory's end plus this [s].
+END_MARGIN = 0.2
+
+
+class _Series:
+    """The per-step arrays of a run, grown when a re-timed trajectory makes it longer."""
+
+    def __init__(self, steps: int, n: int, m: int):
+        self.size = steps
+        self.t = np.empty(steps)
+        self.pose = np.empty((steps, m))
+        self.ref = np.full((steps, m), np.nan)
+        self.torques = np.empty((steps, n))
+        self.est = np.full((steps, m), np.nan)
+        self.positions = np.empty((steps, n))
+        self.resid = np.full(steps, np.nan)
+        self.sat = np.zeros((steps, n), dtype=bool)
+        self.ctime = np.empty(steps)
+        self.status = np.empty(steps, dtype=object)
+
+    def grow(self, steps: int) -> None:
+        for name, fill in (("t", 0.0), ("pose", 0.0), ("ref", np.nan), ("torques", 0.0), ("est", np.nan),
+                           ("positions", 0.0), ("resid", np.nan), ("sat", False), ("ctime", 0.0), ("status", None)):
+            old = getattr(self, name)
+            new = np.full((steps, *old.shape[1:]), fill, dtype=old.dtype)
+            new[:self.size] = old
+            setattr(self, name, new)
+        self.size = steps
+
+
+class FaultRetimer:
+    """The planner node's answer to a drive torque fault, in process: when the controller
+    declares one, the rest of the trajectory in force is re-timed for the drives left and
+    handed to the controller (it takes over at its start, the first knot ``DEFAULT_LEAD``
+    after the step that reported the fault).
+    The new trajectories are appended to ``trajectories`` (so that the planned reference
+    of the run includes them)."""
+
+    def __init__(self, model, trajectories: list[Trajectory], period: float):
+        self.model, self.trajectories, self.period = model, trajectories, period
+        self.seen = 0
+        self.results: list[Any] = []
+
+    def after_step(self, ctrl: Controller, stamp: float) -> bool:
+        """React to the faults the step declared; True when a re-timed trajectory was handed over."""
+        faults = ctrl.faults
+        if len(faults) == self.seen:
+            return False
+        from crosshead_planner.retime import RETIMED_KINDS, retime_after_fault
+        new, self.seen = faults[self.seen:], len(faults)
+        monitor = ctrl.monitor
+        if monitor is None or not self.trajectories or not any(f.kind in RETIMED_KINDS for f in new):
+            return False
+        in_use = ~np.asarray(monitor.failed_drives, dtype=bool)
+        if in_use.sum() < mechanism_of(self.model).num_task:
+            return False
+        running = max((tr for tr in self.trajectories if tr.start_time <= stamp + 1e-12),
+                      key=lambda tr: tr.start_time, default=self.trajectories[0])
+        result = retime_after_fault(running, self.model, in_use, stamp, period=self.period)
+        if result is None:
+            return False
+        self.results.append(result)
+        self.trajectories.append(result.trajectory)
+        ctrl.set_trajectory(result.trajectory)
+        return True
 
 
 def run_many(plant, reference, strategies: Sequence[str], settings: ControllerSettings | None = None,
