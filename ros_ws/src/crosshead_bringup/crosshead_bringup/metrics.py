@@ -125,8 +125,9 @@ def fk_in_use(nominal, positions: np.ndarray, in_use: np.ndarray | None,
 
     Rows where every encoder is in use are ``fk`` (``fk_poses`` of the readings, computed
     when not given) unchanged, NaN where a reading is missing as in the floor of every
-    encoder; the others are solved from the finite readings of the encoders in use, warm-started from the previous such row, else from the row's FK of
-    every encoder or the previous row's pose, else from the mechanism's cold starts.
+    encoder; the others are solved from the finite readings of the encoders in use,
+    warm-started from the previous such row, else from the row's FK of every encoder or the
+    previous row's pose, else from the mechanism's cold starts.
     """
     positions = np.asarray(positions, dtype=float)
     fk = fk_poses(nominal, positions) if fk is None else np.asarray(fk, dtype=float)
