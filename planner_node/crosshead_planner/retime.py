@@ -13,9 +13,9 @@ as the planner's own time scaling. The efforts are those of the drives still in 
 failed ones commanded zero; with three drives on three coordinates, the one solution).
 
 g is the largest scale at which the drives in use stay within ``torque_fraction`` of their
-limits after the transition; T is the one of ``TRANSITIONS`` with the smallest peak during
-it (the first instants still need what the old timing needed: a fault does not wait for a
-slow section). When no scale down to ``MIN_SCALE`` fits, the same law with g = 0 stops the
+limits after the transition; T is the one of ``TRANSITIONS`` that asks the least beyond
+the limits during it, then the lowest peak (its first instants still need what the old
+timing needed: a fault does not wait for a slow section). When no scale down to ``MIN_SCALE`` fits, the same law with g = 0 stops the
 platform on its path and holds there (the re-timing is refused, the robot stays put).
 """
 from __future__ import annotations
@@ -32,9 +32,9 @@ from crosshead_model.trajectory import Trajectory
 from .errors import PlanningError
 from .feasibility import torque_check
 
-#: Transition lengths tried [s]: short enough to slow down before the fast sections, long
-#: enough that the slowing itself needs little force.
-TRANSITIONS = (0.05, 0.1, 0.2)
+#: Transition lengths tried [s]: a short one slows down before the fast sections, a long one
+#: needs little force for the slowing itself.
+TRANSITIONS = (0.02, 0.035, 0.05, 0.1, 0.2)
 #: Below this scale the re-timing is refused and the platform stops on its path.
 MIN_SCALE = 0.05
 #: Scale search: relative width at which the bisection stops.
@@ -165,11 +165,17 @@ def retime(old: Trajectory, model: Any, in_use, switch_time: float, *, period: f
     for big_t in TRANSITIONS:
         traj = warp(old, switch_time, g, big_t)
         n = min(int(math.ceil(big_t / h - 1e-9)) + 1, traj.num_knots)
-        peak = fraction(part(traj, 0, n))
-        if best is None or peak < best[0] - 1e-3:
-            best = (peak, big_t, traj, n)
+        # the first instants need what the old timing needed; the transition that asks the
+        # least beyond the limits (then the lowest peak) slows down best
+        frac = np.abs(mech.inverse_dynamics_batch(model, traj.positions[:n], traj.velocities[:n],
+                                                  traj.accelerations[:n], in_use=use)) / mech.effort_limit(model)
+        if not np.all(np.isfinite(frac)):
+            raise PlanningError("a pose of the rest of the trajectory is unreachable")
+        score = (float(np.maximum(frac.max(axis=1) - 1.0, 0.0).sum()), float(frac.max()))
+        if best is None or score < best[0]:
+            best = (score, big_t, traj, n)
     assert best is not None
-    peak_during, big_t, traj, n = best
+    (_, peak_during), big_t, traj, n = best
     after = 0.0 if stopped or n >= traj.num_knots else fraction(part(traj, n - 1))
     for _ in range(REFINE):
         # the search's samples can miss a peak between them: the efforts grow about like g^2

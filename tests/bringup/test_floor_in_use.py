@@ -115,10 +115,12 @@ def test_an_encoder_jump_leaves_the_floor_in_use_far_below_the_healthy_one(jump_
     assert tr["kinematic_floor_psi_mrad"] < 0.5 * tr["kinematic_floor_healthy_psi_mrad"]
     # the controller tracks to the floor of what it uses
     assert tr["e_xy_max_mm"] < tr["kinematic_floor_mm"] + 0.05
-    # the same from a mask, and without the faults the floor of every encoder
+    # the same from a mask, and from the faults the harness result carries; with every
+    # encoder in use the floor of every encoder
     mask = encoder_mask(result.t, 4, faults)
     assert metrics(result, encoders_in_use=mask)["tracking"] == tr
-    plain = metrics(result)["tracking"]
+    assert metrics(result)["tracking"] == tr
+    plain = metrics(result, encoders_in_use=np.ones_like(mask))["tracking"]
     assert plain["kinematic_floor_mm"] == plain["kinematic_floor_healthy_mm"] == tr["kinematic_floor_healthy_mm"]
 
 

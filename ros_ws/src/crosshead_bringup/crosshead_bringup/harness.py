@@ -27,6 +27,8 @@ from crosshead_model.mechanism import mechanism_of
 from crosshead_model.plant_simulator import PlantError
 from crosshead_model.trajectory import Trajectory
 
+from .metrics import encoder_faults_of, encoder_mask
+
 #: (time [s], action(controller)) applied before the step stamped at or after ``time``.
 Event = tuple[float, Callable[[Controller], Any]]
 
@@ -55,6 +57,9 @@ class RunResult:
         error: why the run stopped early (the platform left the workspace), else None.
         events: the event times that were applied.
         retimed: the re-timings after drive faults (``crosshead_planner.retime.RetimeResult``).
+        faults: the faults the controller declared (``fault_monitor.Fault``), in order.
+        encoders_in_use: (N, n) bool, the encoders the controller used at each step (every one
+            until it declared an encoder fault); the kinematic floor of ``metrics`` uses them.
     """
 
     t: np.ndarray
@@ -77,6 +82,11 @@ class RunResult:
     error: str | None = None
     events: list[float] = field(default_factory=list)
     retimed: list[Any] = field(default_factory=list)
+    faults: list[Any] = field(default_factory=list)
+
+    @property
+    def encoders_in_use(self) -> np.ndarray:
+        return encoder_mask(self.t, self.positions.shape[1], encoder_faults_of(self.faults))
 
     @property
     def steps(self) -> int:
@@ -238,7 +248,8 @@ def run(plant, reference=None, settings: ControllerSettings | None = None, *,
     planned = planner.sample_many(t[:done], clamp=False)[0]
     return RunResult(t[:done], pose[:done], ref[:done], planned, torques[:done], est[:done], positions[:done],
                      resid[:done], sat[:done], ctime[:done], status[:done], period, settings.strategy, settings,
-                     nominal, plant, wall, error, applied, [] if retimer is None else retimer.results)
+                     nominal, plant, wall, error, applied, [] if retimer is None else retimer.results,
+                     list(ctrl.faults))
 
 
 #: A run without a duration lasts until the last trajectory's end plus this [s].
