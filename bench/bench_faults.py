@@ -9,13 +9,20 @@ monitor (``fault_detection`` on) and without it, for comparison. Columns:
   |u| >= ``DRIVE_VISIBLE`` (a drive with no command loses nothing yet); for an encoder fault
   it is the fault time. Negative: declared before it (a false alarm).
 - isolation: the first declared fault's drive and kind against the injected ones: right,
-  wrong (what was declared) or none. ``locked`` counts as right when declared a
-  torque_loss (its motor delivers nothing; the monitor has no separate kind for the brake).
+  wrong (what was declared) or none. A ``locked`` drive is right when its drive is the first
+  named and is declared ``locked`` (first as a torque loss or gain and then locked counts).
 - e_xy max, the kinematic floor of metrics() (FK of all four encoders, so for an encoder fault
   it carries the fault), floor3 (encoder faults: FK of the three good encoders with the
   nominal model), e_xy max minus each floor [mm], peak torque [N m], how the run ended (the
   controller's last status, or ``stopped``: the platform left the workspace) and every fault
   the monitor declared.
+
+A second table for the locked drives (with the monitor): the delay to the ``locked``
+declaration, how far the platform went after it (the largest xy distance from its true pose
+at the declaration [mm], and psi [mrad]), the peak torque after it [N m], the final hold
+error (true pose minus the held pose, xy [mm] and psi [mrad]; the estimate's part of it, the
+estimated minus the held pose, after the slash) and whether the platform stayed within the
+soft workspace.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_faults.py [--quick] [--strategies idc gpc]
 """
@@ -57,8 +64,6 @@ KINDS: dict[str, dict] = {
 DRIVE_FAULTS = ("torque_loss", "torque_gain", "locked")
 #: A drive fault only shows once the drive is asked for torque [N m].
 DRIVE_VISIBLE = 0.3
-#: Kinds the monitor may declare for an injected kind and still be right.
-ACCEPTED = {"locked": ("locked", "torque_loss")}
 
 
 def fault_start(result, kind: str, drive: int, time: float) -> float:
@@ -91,9 +96,34 @@ def isolation(faults, kind: str, drive: int) -> str:
     if not faults:
         return "none"
     f = faults[0].as_dict()
-    if f["drive"] == drive and f["kind"] in ACCEPTED.get(kind, (kind,)):
+    if kind == "locked" and f["drive"] == drive:
+        kinds = [x.kind for x in faults if x.drive == drive - 1]
+        return "right" if "locked" in kinds else f"wrong: {'+'.join(kinds)} d{drive}"
+    if f["drive"] == drive and f["kind"] == kind:
         return "right"
     return f"wrong: {f['kind']} d{f['drive']}"
+
+
+def locked_figures(result, ctrl, start: float) -> dict:
+    """The stop after a ``locked`` declaration (empty when there was none)."""
+    lock = next((f for f in ctrl.faults if f.kind == "locked"), None)
+    if lock is None or ctrl.locked_stop is None:
+        return {}
+    k = int(np.searchsorted(result.t, lock.time - 1e-9))
+    after = result.pose[k:]
+    held = ctrl.locked_stop.positions[-1]
+    lower, upper = ctrl.settings.workspace_lower, ctrl.settings.workspace_upper
+    return {
+        "delay": (lock.time - start) * 1e3 if np.isfinite(start) else math.nan,
+        "moved": float(np.max(np.hypot(*(after[:, :2] - after[0, :2]).T))) * 1e3,
+        "turned": float(np.max(np.abs(after[:, 2] - after[0, 2]))) * 1e3,
+        "peak": float(np.max(np.abs(result.torques[k:]))),
+        "hold_xy": math.hypot(*(result.pose[-1, :2] - held[:2])) * 1e3,
+        "hold_psi": abs(result.pose[-1, 2] - held[2]) * 1e3,
+        "est_xy": math.hypot(*(result.estimated_pose[-1, :2] - held[:2])) * 1e3,
+        "est_psi": abs(result.estimated_pose[-1, 2] - held[2]) * 1e3,
+        "inside": bool(np.all((result.pose >= lower) & (result.pose <= upper))) and result.error is None,
+    }
 
 
 def declared(faults) -> str:
@@ -124,6 +154,7 @@ def one_case(traj, seed, strategy, kind, drive, time, duration) -> list[dict]:
             "excess3": None if floor3 is None else e_xy - floor3, "declared": declared(faults),
             "peak": met["torque"]["peak_Nm"], "error": result.error,
             "status": "stopped" if result.error else str(result.status[-1]),
+            "locked": locked_figures(result, ctrl, start) if monitor and kind == "locked" else {},
         })
     return rows
 
@@ -156,17 +187,34 @@ def main(argv=None) -> int:
     print("| strategy | fault | drive | t [s] | monitor | delay [ms] | isolation | e_xy max [mm] | floor [mm] "
           "| floor3 [mm] | e_xy - floor [mm] | e_xy - floor3 [mm] | peak [N m] | end | declared |")
     print("|---|---|---:|---:|---|---:|---|---:|---:|---:|---:|---:|---:|---|---|")
+    locked = []
     for strategy in args.strategies:
         for kind in args.kinds:
             for drive in args.drives:
                 for time in args.times:
                     for r in one_case(traj, args.seed, strategy, kind, drive, time, args.duration):
+                        if kind == "locked" and r["monitor"]:
+                            locked.append(r)
                         print(f"| {r['strategy']} | {r['kind']} | {r['drive']} | {r['time']:.1f} "
                               f"| {'on' if r['monitor'] else 'off'} | {fmt(r['delay'], '.0f', 1)} "
                               f"| {r['isolation']} | {fmt(r['e_xy'], '.3f', 1)} | {fmt(r['floor'], '.3f', 1)} "
                               f"| {fmt(r['floor3'], '.3f', 1)} | {fmt(r['excess'], '+.3f', 1)} "
                               f"| {fmt(r['excess3'], '+.3f', 1)} | {fmt(r['peak'], '.3f', 1)} | {r['status']} "
                               f"| {r['declared'] if r['monitor'] else '-'} |", flush=True)
+    if locked:
+        print()
+        print("| strategy | drive | t [s] | declared | delay to locked [ms] | moved after [mm] | turned after [mrad] "
+              "| peak after [N m] | hold error xy [mm] (estimate) | hold error psi [mrad] (estimate) | in workspace |")
+        print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---|")
+        for r in locked:
+            f = r["locked"]
+            if not f:
+                print(f"| {r['strategy']} | {r['drive']} | {r['time']:.1f} | {r['declared']} | no stop "
+                      "|  |  |  |  |  |  |")
+                continue
+            print(f"| {r['strategy']} | {r['drive']} | {r['time']:.1f} | {r['declared']} | {fmt(f['delay'], '.0f', 1)} "
+                  f"| {f['moved']:.2f} | {f['turned']:.1f} | {f['peak']:.2f} | {f['hold_xy']:.3f} ({f['est_xy']:.3f}) "
+                  f"| {f['hold_psi']:.2f} ({f['est_psi']:.2f}) | {'yes' if f['inside'] else 'no'} |", flush=True)
     return 0
 
 

@@ -21,7 +21,11 @@ estimate before the law (a drive it names is commanded zero from that step on an
 strategy distributes the platform force over the others, ``set_failed_drives``); it never
 changes a step before it names a fault. A fault beyond the redundancy, or one it cannot
 isolate, gives zero torque with status ``fault`` until ``clear_faults``. ``faults`` lists
-what was declared.
+what was declared. A locked drive (its arm held by a brake) leaves the platform two degrees
+of freedom, so no path of three can be followed: the controller stops it (``locked_stop``),
+decelerating from the estimated pose and velocity along the direction it was moving (which
+the locked leg allows) within a share of the torque limits, and holds the pose it stops at
+with the other three drives; trajectories are not followed until ``clear_faults``.
 
 Settings are checked in one place, ``crosshead_controller.settings`` (``ControllerSettings``
 lives there and is re-exported here).
@@ -54,6 +58,13 @@ NO_POSE, NONFINITE = "no_pose", "nonfinite_torque"
 #: A fault the redundancy does not cover, or one that cannot be isolated: zero torque until
 #: ``clear_faults`` (the node takes it through error processing).
 FAULT = "fault"
+#: A stop for a locked drive: the peak of its deceleration asks at most this share of the
+#: torque limit of the remaining drives (the rest is the feedback's), and lasts at least
+#: ``STOP_MIN_TIME`` [s] (a slow platform is not jerked to rest).
+STOP_TORQUE_SHARE, STOP_MIN_TIME = 0.4, 0.02
+#: The stop's velocity falls as the quintic Hermite between (v0, a = 0) and (0, 0) with the
+#: travel v0 T / 2: its peak deceleration is this times v0 / T.
+STOP_PEAK = 1.5
 #: Stamps are whole nanoseconds, and sec + nanosec * 1e-9 may land just below the decimal
 #: time it stands for: an apply time is reached within half a nanosecond.
 STAMP_TOLERANCE = 0.5e-9
@@ -137,6 +148,8 @@ class Controller:
         self._failed_applied = np.zeros(self._n, dtype=bool)
         self._drive_faults = 0          # failed drives handed to the strategy
         self._masked_strategy = None
+        self.locked_stop: Trajectory | None = None    # the stop after a locked drive, until clear_faults
+        self._stop_data = None
 
     # -- requests (applied between two steps) -------------------------------------------------------
     def configure(self, settings: ControllerSettings) -> None:
@@ -190,8 +203,14 @@ class Controller:
         """Queue a trajectory; it takes over at its absolute start time.
 
         Raises:
-            InputError: the queue is full of trajectories that start later (nothing changes).
+            InputError: the queue is full of trajectories that start later, or the controller
+                holds after a locked drive until ``clear_faults`` (nothing changes; counted in
+                ``counters["trajectories_not_followed"]``).
         """
+        if self.locked_stop is not None:
+            self.counters["trajectories_not_followed"] = self.counters.get("trajectories_not_followed", 0) + 1
+            raise InputError(f"trajectory starting at {trajectory.start_time:.6f} s not followed: holding after a "
+                             "locked drive until the faults are cleared (configure the controller again)")
         if not self.follower.add(trajectory):
             raise InputError(f"trajectory starting at {trajectory.start_time:.6f} s not queued: "
                              f"{self.follower.keep} trajectories that start earlier are waiting")
@@ -366,6 +385,8 @@ class Controller:
             monitor.check_drives(stamp, est, _efforts(efforts, n))
             if monitor.fatal:
                 return self._stopped(self._refuse(FAULT, "", start, est))
+            if self.locked_stop is None and monitor.locked_drives.any():
+                self._stop_for_lock(stamp, est, phi)
         self.last_residual = est.residual_norm
         self._last_stamp = stamp
         if self.follower.holding_pose is None or self._reset_hold:
@@ -465,7 +486,7 @@ class Controller:
         self.counters["steps"] += 1
         self.last_command = u
         if monitor is not None:
-            monitor.record_command(u, est)
+            monitor.record_command(u, est, ref_angles)
         elapsed = _time.perf_counter() - start
         self.compute_times.append(elapsed)
         out = StepOutput(u.copy(), OK, sat, est, ref, elapsed, "; ".join(messages), result)
@@ -489,6 +510,64 @@ class Controller:
             self._drive_faults = 0
             self._set_strategy_drives()
             self._needs_reset = True
+        if self.locked_stop is not None:
+            # the stop is over: hold the pose of the next step, then follow what comes
+            self.locked_stop = None
+            self._reset_hold = True
+
+    def _stop_for_lock(self, stamp: float, est: Estimate, readings: np.ndarray) -> None:
+        """Replace the reference by a stop from the estimated pose and velocity: the velocity
+        falls to zero along the direction of motion, its peak deceleration within
+        ``STOP_TORQUE_SHARE`` of the limit of the remaining drives, then the pose it reached is
+        held. The velocity and the end pose are projected on the set the locked legs allow
+        (their IK at the angles they read; the smallest change in ``task_scale`` units), so
+        neither the stop nor the hold pushes against a brake. Queued trajectories are
+        dropped."""
+        mech = self.mechanism
+        pose, velocity = np.asarray(est.pose, dtype=float), np.asarray(est.velocity, dtype=float)
+        if self._stop_data is None:
+            self._stop_data = mech.create_data(self.model)
+        d = self._stop_data
+        locked = self.monitor.locked_drives & np.isfinite(readings)
+        weight = 1.0 / np.asarray(mech.task_scale, dtype=float) ** 2
+
+        def onto_lock(x: np.ndarray, rows: np.ndarray, miss: np.ndarray) -> np.ndarray:
+            """x - W^-1 A^T (A W^-1 A^T)^-1 miss for the locked rows A of the Jacobian."""
+            a = rows[locked]
+            if not a.size:
+                return x
+            return x - weight * (a.T @ np.linalg.solve((a * weight) @ a.T, miss[locked]))
+
+        duration = STOP_MIN_TIME
+        working = ~self.monitor.failed_drives
+        if mech.dynamics_into(self.model, d, pose, velocity):
+            velocity = onto_lock(velocity, d.jacobian, d.jacobian @ velocity)
+        if mech.dynamics_into(self.model, d, pose, velocity) and int(working.sum()) == pose.size:
+            # the remaining drives' torques for a deceleration of v0 per second: J_r^T u_r = M v0
+            try:
+                per_second = np.linalg.solve(d.jacobian[working].T, d.mass @ velocity)
+            except np.linalg.LinAlgError:
+                per_second = np.full(pose.size, np.inf)
+            limit = self.strategy_limit()[working]
+            need = float(np.max(np.abs(per_second) / limit)) * STOP_PEAK / STOP_TORQUE_SHARE
+            duration = max(STOP_MIN_TIME, need) if np.isfinite(need) else 10.0 * STOP_MIN_TIME
+        end = pose + 0.5 * duration * velocity
+        for _ in range(3):
+            if not mech.kinematics_into(self.model, d, end):
+                break
+            end = onto_lock(end, d.jacobian, d.drive_positions - readings)
+        zeros = np.zeros_like(pose)
+        stop = Trajectory(stamp, duration, np.stack([pose, end]), np.stack([velocity, zeros]),
+                          np.stack([zeros, zeros]))
+        self.follower.hold(end, drop_before=np.inf)
+        self.follower.add(stop)
+        self.locked_stop = stop
+        self.counters["locked_stops"] = self.counters.get("locked_stops", 0) + 1
+        names = self.mechanism.drive_names
+        locked = ", ".join(names[i] for i in np.flatnonzero(self.monitor.locked_drives))
+        self._note = (f"{locked} locked at t = {stamp:.3f} s: controlled stop in {duration * 1e3:.0f} ms to "
+                      f"{np.round(end, 5).tolist()}, holding; trajectories are not followed until the faults are "
+                      "cleared")
 
     def _stopped(self, out: StepOutput) -> StepOutput:
         """Zero torque for a fault the redundancy does not cover (or that cannot be isolated)."""

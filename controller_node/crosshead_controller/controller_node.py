@@ -454,6 +454,11 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             level, message = "error", self.last_message
         elif self.answered == 0:
             level, message = "warn", "waiting for joint_states"
+        elif c.locked_stop is not None:
+            locked = ", ".join(self.mechanism.drive_names[f.drive] for f in c.faults if f.kind == "locked")
+            level, message = "error", (f"{locked} locked: controlled stop, holding the pose "
+                                       f"{np.round(c.locked_stop.positions[-1], 5).tolist()}; trajectories are not "
+                                       "followed until the node is configured again")
         elif c.faults:
             kinds = ", ".join(f"{f.kind} on {self.mechanism.drive_names[f.drive]}" for f in c.faults if f.drive >= 0)
             level, message = "warn", f"running {c.settings.strategy} with {kinds}: accommodated"
@@ -487,6 +492,8 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             "internal_errors": self.guard.count,
             "estop": c.estopped, "last_message": self.last_message,
             "fault_detection": c.monitor is not None, "faults": len(c.faults),
+            "locked_stop": c.locked_stop is not None,
+            "trajectories_not_followed": c.counters.get("trajectories_not_followed", 0),
             # the strategies' own tallies (QP solves, fallbacks, ...), "<strategy>.<name>"
             **c.strategy_diagnostics(),
         }

@@ -49,6 +49,19 @@ estimate is corrected by its known response to the deficit, and the next
 the drives report their efforts, an effort that differs from the command is a direct sign
 of the same fault (used, never needed).
 
+Locked drives. A drive whose arm a brake holds fails the drive test like a loss (its motor
+delivers nothing, and the brake opposes the motion besides), but it also takes a degree of
+freedom from the platform: the other three drives cannot follow a path with three. What
+tells it from a loss is its reading: from the declaration on the other drives carry the
+platform along the path, so a drive that only lost torque is carried too and its reading
+follows the reference's drive angle, while a braked arm stands still (its brake's
+deflection and slip aside). So from ``LOCK_SETTLE`` steps after the fault's onset the
+reading of the failed drive is compared with the reference's IK angle (``record_command``
+takes it); when it has stayed within ``LOCK_SHARE`` of the way the reference asked, the
+drive is declared ``locked`` (``locked_drives``), at its declaration as a rule, or while its
+kind is told, or later (then after the loss it was recorded as). The controller then stops
+the platform and holds it.
+
 Thresholds follow from the encoder resolution and the model's uncertainty (see the
 constants): the quantization noise of every residual from ``encoder_resolution``; the
 model's share from the nominal geometry's error, which makes the filter see forces the
@@ -74,7 +87,7 @@ from crosshead_model.mechanism import mechanism_of
 
 #: Fault kinds the monitor declares (DESIGN §10 names), and the two that stop the controller.
 ENCODER_KINDS = ("encoder_freeze", "encoder_jump", "encoder_noise", "encoder_dropout")
-DRIVE_KINDS = ("torque_loss", "torque_gain")
+DRIVE_KINDS = ("torque_loss", "torque_gain", "locked")
 UNISOLABLE, BEYOND = "unisolable", "beyond_redundancy"
 
 #: A reading missing this long is an encoder dropout [s] (shorter gaps are only missing).
@@ -155,6 +168,19 @@ DRIVE_SETTLE = 15
 #: two steps in a row, is the drive's own sign of a fault.
 EFFORT_TOLERANCE = 0.05
 EFFORT_STEPS = 2
+#: A locked drive (a brake holds its arm). Once a drive is declared failed, its reading is
+#: watched from ``LOCK_SETTLE`` steps after the fault's onset on (the brake's ringing): it is
+#: locked when, over at least ``LOCK_STEPS`` steps, it stayed within ``LOCK_SHARE`` of the
+#: farthest the reference asked it to go from there, and that was at least ``LOCK_COUNTS``
+#: encoder counts. A drive that only lost torque is carried along the path by the other
+#: three: its reading follows the reference to the tracking error (measured on stadium, at
+#: the declaration: 0.98-1.03 of the way with the centralized laws and GPC, 0.90-1.35 with
+#: drive PIDs that do not redistribute); a braked arm stands still but for its brake's
+#: deflection as the forces on it change, and its slip where the other drives overpower it
+#: (0.02-0.40 of the way). The watch ends when the reading has gone ``MOVED_SHARE`` of it.
+LOCK_SETTLE, LOCK_STEPS, LOCK_SHARE, MOVED_SHARE, LOCK_COUNTS = 5, 5, 0.5, 0.75, 25.0
+#: Readings and reference angles kept: back to the earliest onset the drive test finds.
+LOCK_HISTORY = COMMAND_HISTORY + 1
 
 
 @dataclass
@@ -162,18 +188,21 @@ class Fault:
     """One declared fault.
 
     Attributes:
-        kind: one of ``ENCODER_KINDS`` or ``DRIVE_KINDS``; ``unisolable`` or
+        kind: one of ``ENCODER_KINDS`` or ``DRIVE_KINDS`` (``locked``: a brake holds the
+            drive, the controller stops and holds); ``unisolable`` or
             ``beyond_redundancy`` when the controller stopped.
         drive: the drive's index (0-based), -1 when none could be named.
         time: stamp of the step that declared it [s] (that step is already accommodated).
         onset: stamp from which the residual shows it [s] (an estimate).
         residual: what showed it: the consistency deviation [rad] of an encoder fault, the
-            missing time [s] of a dropout, the deficit [N m, or N] of a drive fault.
+            missing time [s] of a dropout, the deficit [N m, or N] of a drive fault, how far
+            a locked drive's reading moved while watched [rad].
         unit: the residual's unit. threshold: the bound it crossed, same unit.
         value: what was estimated of the fault: the jump [rad], the noise RMS [rad], the
-            frozen reading [rad], the delivered fraction of a torque_gain; NaN otherwise.
-        source: the residual that named it: ``consistency``, ``dropout``, ``observer`` or
-            ``effort``.
+            frozen reading [rad], the delivered fraction of a torque_gain, the locked
+            drive's reading where the watch began [rad]; NaN otherwise.
+        source: the residual that named it: ``consistency``, ``dropout``, ``observer``,
+            ``effort`` or ``stillness`` (a locked drive's reading against the reference).
         message: one line for the log and /diagnostics.
     """
 
@@ -252,6 +281,8 @@ class FaultMonitor:
         faults: the declared faults, in order.
         excluded_encoders: (n,) bool, encoders the estimate leaves out.
         failed_drives: (n,) bool, drives commanded zero.
+        locked_drives: (n,) bool, failed drives whose arm is held by a brake (the platform
+            must stop: it can no longer follow a path with three DOF).
         fatal: why the controller must stop ("" while it may run).
         trace: None, or a list that receives each step's residuals (for studies).
     """
@@ -262,8 +293,10 @@ class FaultMonitor:
         self.faults: list[Fault] = []
         self.excluded_encoders = np.zeros(self._n, dtype=bool)
         self.failed_drives = np.zeros(self._n, dtype=bool)
+        self.locked_drives = np.zeros(self._n, dtype=bool)
         self.fatal = ""
         self.trace: list | None = None
+        self._reading = np.full(self._n, np.nan)
         self._missing_since = np.full(self._n, np.nan)
         self._missing = False
         self._dropout_declared = np.zeros(self._n, dtype=bool)
@@ -326,6 +359,10 @@ class FaultMonitor:
         self._ev_jac = np.zeros((RECENT, n, m))
         self._ev_null = np.zeros((RECENT, n))
         self._ev_scalars = np.zeros((RECENT, 4))        # stamp, s, has_second, has_first
+        # the readings and the reference's drive angles of the last steps (newest last)
+        self._lock_hist = np.full((LOCK_HISTORY, 2, n), np.nan)
+        self._lock_stamps = np.full(LOCK_HISTORY, np.nan)
+        self._lock_watch: dict | None = None               # a failed drive watched for a lock
         self.reset()
 
     def reset(self) -> None:
@@ -358,12 +395,15 @@ class FaultMonitor:
         self._partial: list[tuple[int, float]] = []      # consecutive partial-loss estimates
         self._candidate: tuple[int, float] | None = None  # last step's (drive, onset) of a loss
         self._drive_classify: dict | None = None           # a declared drive fault being told
+        self._lock_count = 0
 
     def clear(self) -> None:
         """Forget the latched faults too: a fresh monitor (after the operator's restart)."""
         self.faults.clear()
         self.excluded_encoders[:] = False
         self.failed_drives[:] = False
+        self.locked_drives[:] = False
+        self._lock_watch = None
         self.fatal = ""
         self._missing_since[:] = np.nan
         self._missing = False
@@ -414,6 +454,7 @@ class FaultMonitor:
         """
         if self.fatal:
             return
+        self._reading = positions
         if self._last_stamp is not None and abs(stamp - self._last_stamp - self.period) > 0.25 * self.period:
             self.reset()            # the differences below need evenly spaced samples
         self._last_stamp = stamp
@@ -628,6 +669,8 @@ class FaultMonitor:
         """
         if self.fatal:
             return
+        if self._lock_watch is not None:
+            self._watch_locked(stamp)
         vel = estimate.velocity * self._scale
         self._speed2 = float(vel @ vel)
         # the encoders the pose came from, as bits
@@ -748,10 +791,12 @@ class FaultMonitor:
                    "deficit": self._cmds[-steps:, i].copy(), "corr": 0.0, "energy": 0.0,
                    "direction": np.linalg.solve(self._mass, -self._jac[i]),
                    "info": (self._jac.T @ self._jac) * self._info_scale}
-        if source == "effort":
+        self._drive_classify = pending
+        self._start_lock_watch(i, onset)
+        self._watch_locked(stamp)
+        if source == "effort" and self._drive_classify is not None:
+            self._drive_classify = None
             self._record_drive_fault(pending)
-        else:
-            self._drive_classify = pending
         # the deficit stops now; what the observer made of it so far is known (it is linear):
         # its estimate becomes what it would be had it known the fault from the onset
         _correct_observer(self._x, self._pulse_error, self._cmds, steps, self._jac, self._mass, i, lost)
@@ -785,10 +830,85 @@ class FaultMonitor:
                                  c["source"], f"{name}: {c['what']}{share}: commanded zero from now on, the "
                                  "other drives carry the platform"))
 
-    def record_command(self, torques: np.ndarray, estimate) -> None:
-        """The torques sent at this step and the model's acceleration under them."""
+    def _start_lock_watch(self, i: int, onset: float) -> None:
+        """Watch drive i's reading from ``LOCK_SETTLE`` steps after ``onset`` on (the steps
+        already kept count at once)."""
+        watch = {"drive": i, "from": onset + (LOCK_SETTLE - 0.5) * self.period, "anchor": None, "span": 0.0,
+                 "asked": 0.0, "steps": 0}
+        self._lock_watch = watch
+        hist, stamps = self._lock_hist, self._lock_stamps
+        for k in range(LOCK_HISTORY - self._lock_count, LOCK_HISTORY):
+            self._lock_fold(watch, stamps[k], hist[k, 0, i], hist[k, 1, i])
+
+    @staticmethod
+    def _lock_fold(watch: dict, stamp: float, reading: float, reference: float) -> None:
+        """One step's reading and reference angle into the watch (from its anchor on)."""
+        if not (stamp >= watch["from"] and math.isfinite(reading) and math.isfinite(reference)):
+            return
+        if watch["anchor"] is None:
+            watch["anchor"] = (reading, reference)
+            return
+        watch["span"] = max(watch["span"], abs(reading - watch["anchor"][0]))
+        watch["asked"] = max(watch["asked"], abs(reference - watch["anchor"][1]))
+        watch["steps"] += 1
+
+    def _watch_locked(self, stamp: float) -> None:
+        """The watched drive is locked when its reading stood still where the reference moved
+        it; the watch ends when it moved."""
+        watch = self._lock_watch
+        i = watch["drive"]
+        if self.excluded_encoders[i]:
+            self._lock_watch = None          # its reading tells nothing
+            return
+        asked, span = watch["asked"], watch["span"]
+        if watch["steps"] < LOCK_STEPS or asked < LOCK_COUNTS * self._res:
+            return
+        if span <= LOCK_SHARE * asked:
+            self._declare_locked(stamp, i, watch)
+        elif span >= MOVED_SHARE * asked:
+            self._lock_watch = None
+
+    def _declare_locked(self, stamp: float, i: int, watch: dict) -> None:
+        """Record drive i (already commanded zero) as locked; the controller stops and holds."""
+        c = self._drive_classify
+        if c is not None and c["drive"] == i:
+            self._drive_classify = None           # a lock, not a loss of some fraction
+            onset = c["onset"]
+        else:
+            earlier = [f.onset for f in self.faults if f.drive == i]
+            onset = earlier[-1] if earlier else stamp
+        self.locked_drives[i] = True
+        self._lock_watch = None
+        res, name = self._res, self.mechanism.drive_names[i]
+        span, asked = watch["span"], watch["asked"]
+        self.faults.append(Fault(
+            "locked", i, stamp, onset, span, "rad", LOCK_SHARE * asked, float(watch["anchor"][0]), "stillness",
+            f"{name} locked at t = {stamp:.3f} s: controlled stop, holding (its reading stayed within "
+            f"{span / res:.0f} counts over {watch['steps'] * self.period * 1e3:.0f} ms where the reference asked "
+            f"up to {asked / res:.0f}; commanded zero)"))
+
+    def record_command(self, torques: np.ndarray, estimate, reference_angles: np.ndarray | None = None) -> None:
+        """The torques sent at this step and the model's acceleration under them.
+
+        Args:
+            torques: (n,) the efforts sent [N m or N].
+            estimate: this step's state estimate.
+            reference_angles: (n,) the drive angles of this step's reference (its IK), None
+                when the step ran no law.
+        """
         if self.fatal:
             return
+        hist, stamps = self._lock_hist, self._lock_stamps
+        hist[:-1] = hist[1:]
+        stamps[:-1] = stamps[1:]
+        hist[-1, 0] = self._reading
+        hist[-1, 1] = math.nan if reference_angles is None else reference_angles
+        stamps[-1] = math.nan if self._last_stamp is None else self._last_stamp
+        self._lock_count = min(self._lock_count + 1, LOCK_HISTORY)
+        watch = self._lock_watch
+        if watch is not None:
+            i = watch["drive"]
+            self._lock_fold(watch, stamps[-1], hist[-1, 0, i], hist[-1, 1, i])
         mech, d = self.mechanism, self._dyn
         if not mech.dynamics_into(self.model, d, estimate.pose, estimate.velocity):
             self._accel_ok = self._null_ok = self._pred_ok = False
