@@ -392,9 +392,10 @@ class PlannerNode(NamedRefusals, Node):
             self.get_logger().error(self.status_message)
             self._publish_diagnostics()
             return
-        if retimed is None:
-            self.get_logger().warning(f"the controller commands {names} zero; the trajectory has ended: nothing "
-                                      "to re-time")
+        if retimed is None or retimed.time_scale == 1.0:
+            why = ("the trajectory has ended" if retimed is None else
+                   f"the drives left carry the rest as planned ({100 * retimed.old_fraction:.0f}% of their limits)")
+            self.get_logger().warning(f"the controller commands {names} zero; {why}: nothing to re-time")
             return
         old = self.result
         rest_times = np.array([new_time(float(t), retimed.switch_time, retimed.time_scale, retimed.transition)

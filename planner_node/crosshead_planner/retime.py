@@ -15,8 +15,9 @@ failed ones commanded zero; with three drives on three coordinates, the one solu
 g is the largest scale at which the drives in use stay within ``torque_fraction`` of their
 limits after the transition; T is the one of ``TRANSITIONS`` that asks the least beyond
 the limits during it, then the lowest peak (its first instants still need what the old
-timing needed: a fault does not wait for a slow section). When no scale down to ``MIN_SCALE`` fits, the same law with g = 0 stops the
-platform on its path and holds there (the re-timing is refused, the robot stays put).
+timing needed: a fault does not wait for a slow section). When no scale down to
+``MIN_SCALE`` fits, the same law with g = 0 stops the platform on its path and holds there
+(the re-timing is refused, the robot stays put).
 """
 from __future__ import annotations
 

@@ -141,3 +141,32 @@ def test_a_run_with_a_torque_loss_reports_the_command_and_the_plant_gets_nothing
     assert (fault["kind"], fault["drive"], fault["time_injected"]) == ("torque_loss", 2, 0.5)
     assert fault["detected_kind"] == "torque_loss" and 0.5 < fault["time_detected"] < 0.6
     assert "fault     torque_loss on drive 2 injected at 0.500 s, detected as torque_loss at" in proc.stdout
+
+
+@pytest.mark.slow
+def test_a_torque_loss_on_stadium_fast_has_the_planner_retime_the_rest(tmp_path):
+    from crosshead_bringup.bag_data import read_suite_bag
+    from crosshead_planner.scenarios import plan_scenario
+
+    out = tmp_path / "fast"
+    proc = _crosshead("run", "--scenario", "stadium_fast", "--fault", "torque_loss:1@1.0", "--no-calibration",
+                      "--out", str(out))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    planned = plan_scenario("stadium_fast", period=0.002, start_time=0.2).trajectory
+    settings = yaml.safe_load((out / "run.yaml").read_text())
+    assert settings["duration_s"] > planned.end_time + 0.3         # long enough for the slower rest
+    report = json.loads((out / "report.json").read_text())
+    (fault,) = report["faults"]
+    assert (fault["detected_kind"], fault["drive"]) == ("torque_loss", 1)
+    bag = read_suite_bag(out / "bag")
+    first, second = bag.trajectories
+    assert first.start_time == pytest.approx(planned.start_time)
+    # the re-timed rest takes over within 50 ms of the detection and ends later, at the same pose
+    assert 0.0 < second.start_time - fault["time_detected"] <= 0.050
+    assert second.end_time > first.end_time + 0.2
+    np.testing.assert_allclose(second.positions[-1], first.positions[-1], atol=1e-12)
+    tracking = report["tracking"]
+    # measured in process: 0.1 mm above the floor (8.3 mm without the re-timing)
+    assert tracking["e_xy_max_mm"] - tracking["kinematic_floor_mm"] < 1.0
+    planner_log = (out / "logs" / "planner_node.log").read_text()
+    assert "re-timed from t =" in planner_log and "for drives 2, 3, 4" in planner_log

@@ -311,7 +311,7 @@ class FaultRetimer:
         running = max((tr for tr in self.trajectories if tr.start_time <= stamp + 1e-12),
                       key=lambda tr: tr.start_time, default=self.trajectories[0])
         result = retime_after_fault(running, self.model, in_use, stamp, period=self.period)
-        if result is None:
+        if result is None or result.time_scale == 1.0:      # ended, or the drives left suffice
             return False
         self.results.append(result)
         self.trajectories.append(result.trajectory)

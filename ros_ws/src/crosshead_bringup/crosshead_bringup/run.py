@@ -62,6 +62,34 @@ def planned_duration(settings: ScenarioSettings, mode: str = "lockstep") -> floa
     return round(plan.trajectory.end_time + 0.1, 6)
 
 
+def faulted_duration(settings: ScenarioSettings, faults: list, mode: str = "lockstep") -> float:
+    """Sim time a run needs when a drive torque fault makes the planner re-time the rest of
+    the trajectory: the end of the re-timed trajectory (the fault taken as reported 50 ms
+    after it starts) and a margin; without such a fault, the planned duration."""
+    import numpy as np
+
+    from crosshead_model.mechanism import get_mechanism
+    from crosshead_planner.retime import RETIMED_KINDS, retime_after_fault
+    from crosshead_planner.scenarios import plan_scenario
+    duration = planned_duration(settings, mode)
+    mech = get_mechanism(settings.mechanism)
+    plan = plan_scenario(settings.planner_scenario, period=settings.period, start_time=start_time(settings, mode),
+                         **settings.planner)
+    for fault in faults:
+        if not isinstance(fault, dict) or fault.get("kind", "torque_loss") not in RETIMED_KINDS:
+            continue
+        in_use = np.ones(mech.num_drives, dtype=bool)
+        in_use[int(fault["drive"]) - 1] = False
+        if in_use.sum() < mech.num_task:
+            continue
+        retimed = retime_after_fault(plan.trajectory, mech.default_robot(), in_use, float(fault["time"]) + 0.05,
+                                     period=settings.period)
+        if retimed is not None:
+            # the live re-timing starts from when the planner hears of it, and may slow more
+            duration = max(duration, round(retimed.trajectory.end_time + 0.3, 6))
+    return duration
+
+
 def parse_fault_options(specs, mechanism: str) -> list[dict]:
     """The plant-file entries of ``--fault`` options (``KIND:DRIVE@TIME[+DURATION][=VALUE]``),
     each checked against the mechanism's drives.
@@ -314,6 +342,9 @@ def run_suite(args) -> int:
             return EXIT_USAGE
     else:
         faults = listed_faults(args.plant, settings.mechanism)
+    if args.duration is None and faults:
+        # a drive fault makes the planner slow the rest down: run until it ends
+        duration = faulted_duration(settings, faults, args.mode)
     params = node_parameters(settings, strategy=strategy, seed=args.seed, duration=duration,
                              bag_dir=str(bag_dir), plant_file=plant_file, robot_file=args.robot,
                              calibration_output=str(out / "calibrated_robot.yaml"),
