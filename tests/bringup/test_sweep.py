@@ -254,5 +254,12 @@ def test_a_fault_reaches_every_case_and_equals_the_same_plant_run_directly(tmp_p
     from crosshead_bringup.metrics import metrics
     assert got == pytest.approx(metrics(faulty)["tracking"]["e_xy_max_mm"], rel=1e-12)
     assert not (faulty.pose == healthy.pose).all()          # the fault does move the platform
+    # the case records what the controller declared, and the outputs show it
+    (declared,) = record["declared_faults"]
+    assert (declared["kind"], declared["drive"]) == ("torque_loss", 2) and 1.0 < declared["time"] < 1.02
+    row = sw.flat_row(record)
+    assert row["declared_faults"].startswith("torque_loss:2@1.0")
+    healthy_record = sw.run_case(sw.build_cases(["stadium"], ["idc"], [1], duration=1.2)[0])
+    assert healthy_record["declared_faults"] == [] and sw.flat_row(healthy_record)["declared_faults"] == ""
     with pytest.raises(sw.SweepError, match="--fault torque_loss:5@1.0"):
         sw.build_cases(["stadium"], ["idc"], [1], faults=["torque_loss:5@1.0"])

@@ -388,7 +388,9 @@ def run_case(case: Case, code: str | None = None) -> dict[str, Any]:
                              **scenario.planner)
         result = run(plant, plan.trajectory, controller_settings(scenario, mech, case.strategy),
                      duration=case.duration)
-        record.update(metrics=_json_safe(metrics(result)), steps=result.steps, sim_s=float(result.duration))
+        record.update(metrics=_json_safe(metrics(result)), steps=result.steps, sim_s=float(result.duration),
+                      declared_faults=[{"kind": f.kind, "drive": f.drive + 1, "time": float(f.time)}
+                                       for f in result.faults])
         if result.error is not None:
             record.update(status="plant_error", error=result.error)
     except Exception as exc:        # one case's failure is its record, not the sweep's end
@@ -655,7 +657,12 @@ def _run_on(client, todo: list[Case], code: str, store: CaseStore, bar: Progress
 
 # -- outputs -------------------------------------------------------------------------------
 INPUT_COLUMNS = ("key", "scenario", "mechanism", "strategy", "seed", "plant", "plant_sha256", "duration", "faults")
-RUN_COLUMNS = ("status", "error", "steps", "sim_s", "wall_s", "cpu_s", "e_xy_over_floor_mm")
+RUN_COLUMNS = ("status", "error", "steps", "sim_s", "wall_s", "cpu_s", "e_xy_over_floor_mm", "declared_faults")
+
+
+def declared_text(record: dict[str, Any]) -> str:
+    """The faults the controller declared in a case, ``KIND:DRIVE@TIME`` (the --fault syntax)."""
+    return " ".join(f"{f['kind']}:{f['drive']}@{f['time']:.3f}" for f in record.get("declared_faults") or [])
 
 
 def e_xy_over_floor(record: dict[str, Any]) -> float:
@@ -678,7 +685,7 @@ def flat_row(record: dict[str, Any]) -> dict[str, Any]:
     row["faults"] = " ".join(inputs.get("faults") or [])
     row.update(status=record["status"], error=record.get("error", ""), steps=record.get("steps", 0),
                sim_s=record.get("sim_s", 0.0), wall_s=record.get("wall_s", 0.0), cpu_s=record.get("cpu_s", 0.0),
-               e_xy_over_floor_mm=e_xy_over_floor(record))
+               e_xy_over_floor_mm=e_xy_over_floor(record), declared_faults=declared_text(record))
     for section, values in (record.get("metrics") or {}).items():
         for key, value in values.items():
             row[f"{section}.{key}"] = value
@@ -741,17 +748,27 @@ def summary_markdown(result: SweepResult) -> str:
         mech = get_mechanism(SCENARIOS[scenario].mechanism)
         effort = mech.drive_units[2]
         lines += [f"## {label} ({mech.name})", "",
-                  f"| strategy | ok / cases | e_xy max - floor [mm] | peak [{effort}] | saturated [%] "
-                  f"| internal rms [{effort}] |", "|---|---|---|---|---|---|"]
+                  f"| strategy | ok / cases | faults declared | e_xy max - floor [mm] | peak [{effort}] "
+                  f"| saturated [%] | internal rms [{effort}] |", "|---|---|---|---|---|---|---|"]
         for strategy, recs in by_strategy.items():
             ok = [r for r in recs if r["status"] == "ok"]
             torque = [r["metrics"]["torque"] for r in ok]
+            declared = sum(1 for r in ok if r.get("declared_faults"))
             lines.append("| " + " | ".join([
-                strategy, f"{len(ok)} / {len(recs)}",
+                strategy, f"{len(ok)} / {len(recs)}", f"{declared} case(s)",
                 _fmt(_stats([e_xy_over_floor(r) for r in ok]), ".4f"),
                 _fmt(_stats([t["peak_Nm"] for t in torque]), ".2f"),
                 _fmt(_stats([100.0 * t["saturated_fraction"] for t in torque]), ".1f"),
                 _fmt(_stats([t["internal_rms_Nm"] for t in torque]), ".3g")]) + " |")
+        lines.append("")
+    declared = [r for r in result.records if r.get("declared_faults")]
+    if declared:
+        lines += [f"## Faults declared: {len(declared)} case(s)", "", "| case | injected | declared |", "|---|---|---|"]
+        for r in declared[:50]:
+            lines.append(f"| {_label(r['inputs'])} | {' '.join(r['inputs'].get('faults') or []) or '-'} "
+                         f"| {declared_text(r)} |")
+        if len(declared) > 50:
+            lines.append(f"| ... {len(declared) - 50} more in sweep.csv | | |")
         lines.append("")
     bad = [r for r in result.records if r["status"] != "ok"]
     if bad:
