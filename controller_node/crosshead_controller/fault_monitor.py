@@ -777,6 +777,16 @@ class FaultMonitor:
         when the drive reported its effort, after ``DRIVE_CLASSIFY_STEPS`` otherwise)."""
         names = self.mechanism.drive_names
         unit = self.mechanism.drive_units[2]
+        if source == "observer" and self._innov_count > 0:
+            # the drive test weighs only a few onsets before its window; one between them
+            # leaves out deficits (or takes in commands before the fault), which the fraction
+            # makes up for: now that the drive is named, its onset and fraction from every
+            # onset the commands kept
+            fit = np.empty(3)
+            _onset_fit(self._pulse, self._cmds, self._cmd_count, self._innov, self._innov_count, self._jac,
+                       self._mass, self._info_scale, self._used, i, fit)
+            if fit[0] >= self._glr_out[0]:
+                steps, delivered = int(fit[1]), 1.0 - float(fit[2])
         onset = stamp - steps * self.period
         if self.spare_drives <= 0:
             self._stop(BEYOND, i, stamp, onset, residual, unit, threshold, source,
@@ -1200,6 +1210,62 @@ def _after_command(mass, bias, gravity, jac, ik, jdqd, u, fric, h, accel_ok, nul
             cmds[k, i] = cmds[k + 1, i]
     for i in range(n):
         cmds[-1, i] = u[i]
+
+
+@njit(cache=True)
+def _onset_fit(pulse, cmds, cmd_count, innov, size, jac, mass, info_scale, unused, drive,
+               out):  # pragma: no cover - compiled
+    """For one drive, twice the log-likelihood ratio of 'it delivers (1 - g) of its commands
+    from command r0 on' at every onset r0 the kept commands allow (``_drive_glr``'s terms,
+    one drive, the fresh fault only). Writes out = (lr, commands since the onset, g) of the
+    best with 0 < g <= MAX_LOSS; out[0] = -inf when none."""
+    c_rows = cmds.shape[0]
+    w, m = innov.shape
+    lo = w - size
+    first = c_rows - size
+    out[0], out[1], out[2] = -np.inf, 0.0, 0.0
+    info = np.zeros((m, m))
+    for r in range(m):
+        for c in range(m):
+            acc = 0.0
+            for i in range(jac.shape[0]):
+                if not (unused >> i) & 1:
+                    acc += jac[i, r] * jac[i, c]
+            info[r, c] = info_scale * acc
+    rhs = np.empty((m, 1))
+    for r in range(m):
+        rhs[r, 0] = -jac[drive, r]
+    direction = np.empty((m, 1))                        # -M^-1 J^T e_drive
+    _solve_small(mass, rhs, direction)
+    pull = np.zeros(m)                                  # info d
+    weight = 0.0
+    for r in range(m):
+        for c in range(m):
+            pull[r] += info[r, c] * direction[c, 0]
+        weight += direction[r, 0] * pull[r]
+    proj = np.zeros(size)
+    for a in range(size):
+        for r in range(m):
+            proj[a] += innov[lo + a, r] * pull[r]
+    for r0 in range(c_rows - cmd_count, c_rows):
+        corr = 0.0
+        energy = 0.0
+        for a in range(size):
+            last = first + a
+            if last < r0:
+                continue
+            e = 0.0
+            for b in range(r0, last + 1):
+                e += pulse[last - b] * cmds[b, drive]
+            corr += e * proj[a]
+            energy += e * e
+        if energy <= 0.0:
+            continue
+        en = energy * weight + 1e-300
+        lr = corr * corr / en
+        g = corr / en
+        if lr > out[0] and 0.0 < g <= MAX_LOSS:
+            out[0], out[1], out[2] = lr, float(c_rows - r0), g
 
 
 @njit(cache=True)
