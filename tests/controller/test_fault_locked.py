@@ -10,12 +10,21 @@ torque loss.
 """
 import numpy as np
 import pytest
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticStatus
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
 
 from crosshead_bringup.harness import run
 from crosshead_controller.controller import Controller, ControllerSettings
+from crosshead_controller.controller_node import ControllerNode
 from crosshead_controller.errors import InputError
+from crosshead_model.geometry import DRIVE_NAMES
+from crosshead_model.mechanism import get_mechanism
 from crosshead_model.plant import load_plant
 from crosshead_planner.scenarios import plan_scenario
+from crosshead_ros.conversions import trajectory_to_msg
+from ros_helpers import next_domain_id, ros_context
 
 LIMIT = 15.0                # the robot file's effort limit [N m]
 
@@ -87,3 +96,55 @@ def test_a_torque_loss_is_not_declared_locked(stadium, strategy):
     assert (fault.kind, fault.drive) == ("torque_loss", 1)
     assert ctrl.locked_stop is None
     assert not ctrl.monitor.locked_drives.any()
+
+
+# -- the node ---------------------------------------------------------------------------------------
+@pytest.fixture
+def ctx():
+    with ros_context(next_domain_id()) as context:
+        yield context
+
+
+def _state_msg(stamp, reading):
+    msg = JointState()
+    ns = int(round(stamp * 1e9))
+    msg.header.stamp = Time(sec=ns // 10 ** 9, nanosec=ns % 10 ** 9)
+    msg.name = list(DRIVE_NAMES)
+    msg.position = [float(v) for v in reading.positions]
+    msg.velocity = [float(v) for v in reading.velocities]
+    msg.effort = [float(v) for v in reading.reported_efforts]
+    return msg
+
+
+def test_the_node_reports_the_lock_holds_and_refuses_trajectories_until_configured(ctx, stadium):
+    node = ControllerNode(context=ctx, parameter_overrides=[Parameter("diagnostics_period", value=10.0)])
+    try:
+        node.controller.set_trajectory(stadium)
+        plant = load_plant(faults=[{"kind": "locked", "drive": 2, "time": 1.0}])
+        sim = get_mechanism("crosshead").create_plant_simulator(plant, period=0.002,
+                                                                initial_pose=stadium.positions[0])
+        for k in range(650):
+            reading = sim.read()
+            node._on_joint_state(_state_msg(k * 0.002, reading))
+            sim.step(np.array(node._command.effort))
+        statuses = node.drive_statuses()
+        assert [s.level for s in statuses] == [DiagnosticStatus.OK, DiagnosticStatus.ERROR,
+                                               DiagnosticStatus.OK, DiagnosticStatus.OK]
+        values = {kv.key: kv.value for kv in statuses[1].values}
+        assert values["kind"] == "locked" and values["drive"] == "commanded zero"
+        assert statuses[1].message.startswith("drive_2 locked at t = 1.0")
+        assert "controlled stop, holding" in statuses[1].message
+        main = node.diagnostics_status()
+        assert main.level == DiagnosticStatus.ERROR and "controlled stop, holding" in main.message
+        assert node.lifecycle_state == "active"
+        # a trajectory now is dropped, counted and warned about
+        node._on_trajectory(trajectory_to_msg(stadium))
+        assert node.refused["trajectory"] == 1
+        assert node.controller.counters["trajectories_not_followed"] == 1
+        # configuring again clears the faults and the hold
+        node.trigger_deactivate()
+        node.trigger_cleanup()
+        node.trigger_configure()
+        assert node.controller.faults == [] and node.controller.locked_stop is None
+    finally:
+        node.destroy_node()
