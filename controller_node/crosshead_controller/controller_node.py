@@ -144,6 +144,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         self._refusal: str | None = None
         self._fault_pending = False
         self._faults_reported = 0
+        self._health: np.ndarray | None = None
 
         self.pub_command = self.create_publisher(JointState, "drive_commands", qos.stream())
         self.pub_effort = (self.create_publisher(Float64MultiArray, "effort_controller/commands", qos.reliable())
@@ -321,9 +322,25 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             self.pub_pose.publish(p)
         if len(self.controller.faults) != self._faults_reported:
             self._report_faults()
+        elif self._health_changed():
+            # a drive commanded zero or an encoder left out before its fault is recorded (its
+            # kind is told over the next steps): the planner and the calibration hear of it now
+            self.publish_diagnostics()
         if out.status == FAULT:
             # zero torque went out above; the fault takes the node through error processing
             self._fault(out.message)
+
+    def _health_changed(self) -> bool:
+        """Whether the drives or encoders in use changed since the last check."""
+        monitor = self.controller.monitor
+        if monitor is None:
+            return False
+        health = np.concatenate([monitor.failed_drives, monitor.excluded_encoders])
+        if self._health is not None and np.array_equal(health, self._health):
+            return False
+        changed = self._health is not None or bool(health.any())
+        self._health = health.copy()
+        return changed
 
     def _report_faults(self) -> None:
         """Log each newly declared fault once and publish the per-drive statuses at once."""
@@ -331,6 +348,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         for fault in faults[self._faults_reported:]:
             self.get_logger().error(f"fault at t = {fault.time:.3f} s ({fault.kind}): {fault.message}")
         self._faults_reported = len(faults)
+        self._health_changed()
         self.publish_diagnostics()
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:

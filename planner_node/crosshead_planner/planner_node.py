@@ -372,7 +372,9 @@ class PlannerNode(NamedRefusals, Node):
             return
         self.in_use = in_use
         failed = [h for h in health if not h.drive_in_use]
-        if not failed or not any(h.kind in RETIMED_KINDS for h in failed):
+        # a drive commanded zero whose kind is not told yet is a torque fault too (a locked
+        # drive is told apart later, and then the controller stops whatever the plan)
+        if not failed or not any(h.kind in RETIMED_KINDS or not h.kind for h in failed):
             return
         names = ", ".join(f"{h.name} ({h.kind or 'commanded zero'})" for h in failed)
         if not self.values["retime_on_fault"]:

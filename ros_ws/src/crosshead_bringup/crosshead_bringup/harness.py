@@ -284,33 +284,34 @@ class _Series:
 
 class FaultRetimer:
     """The planner node's answer to a drive torque fault, in process: when the controller
-    declares one, the rest of the trajectory in force is re-timed for the drives left and
-    handed to the controller (it takes over at its start, the first knot ``DEFAULT_LEAD``
-    after the step that reported the fault).
-    The new trajectories are appended to ``trajectories`` (so that the planned reference
-    of the run includes them)."""
+    starts commanding a drive zero (it reports that at once, before it told the fault's
+    kind), the rest of the trajectory in force is re-timed for the drives left and handed to
+    the controller (it takes over at its start, the first knot ``DEFAULT_LEAD`` after that
+    step). The new trajectories are appended to ``trajectories`` (so that the planned
+    reference of the run includes them)."""
 
     def __init__(self, model, trajectories: list[Trajectory], period: float):
         self.model, self.trajectories, self.period = model, trajectories, period
-        self.seen = 0
+        self.failed: np.ndarray | None = None
         self.results: list[Any] = []
 
     def after_step(self, ctrl: Controller, stamp: float) -> bool:
-        """React to the faults the step declared; True when a re-timed trajectory was handed over."""
-        faults = ctrl.faults
-        if len(faults) == self.seen:
-            return False
-        from crosshead_planner.retime import RETIMED_KINDS, retime_after_fault
-        new, self.seen = faults[self.seen:], len(faults)
+        """React to the drives the step stopped using; True when a re-timed trajectory was handed over."""
         monitor = ctrl.monitor
-        if monitor is None or not self.trajectories or not any(f.kind in RETIMED_KINDS for f in new):
+        if monitor is None or not self.trajectories:
             return False
-        in_use = ~np.asarray(monitor.failed_drives, dtype=bool)
-        if in_use.sum() < mechanism_of(self.model).num_task:
+        failed = np.asarray(monitor.failed_drives, dtype=bool)
+        if self.failed is not None and np.array_equal(failed, self.failed):
             return False
+        newly = failed if self.failed is None else failed & ~self.failed
+        self.failed = failed.copy()
+        locked = np.asarray(getattr(monitor, "locked_drives", np.zeros_like(failed)), dtype=bool)
+        if not (newly & ~locked).any() or (~failed).sum() < mechanism_of(self.model).num_task:
+            return False
+        from crosshead_planner.retime import retime_after_fault
         running = max((tr for tr in self.trajectories if tr.start_time <= stamp + 1e-12),
                       key=lambda tr: tr.start_time, default=self.trajectories[0])
-        result = retime_after_fault(running, self.model, in_use, stamp, period=self.period)
+        result = retime_after_fault(running, self.model, ~failed, stamp, period=self.period)
         if result is None or result.time_scale == 1.0:      # ended, or the drives left suffice
             return False
         self.results.append(result)
