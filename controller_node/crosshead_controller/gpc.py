@@ -319,8 +319,10 @@ class GpcStrategy:
                 poses, vels, accs = (np.asarray(a, dtype=float) for a in inp.preview(2 * n_steps, 0.5 * h))
                 w = poses[1::2]
                 if self.compiled:
+                    # without a failed drive's share: the others' feedforward makes the force
+                    in_use = None if self.failed_drives is None else ~self.failed_drives
                     u_ff = inverse_dynamics_batch(self.model, poses[0::2], vels[0::2], accs[0::2],
-                                                  packed=self._packed).reshape(-1)
+                                                  packed=self._packed, in_use=in_use).reshape(-1)
                 else:
                     u_ff = ws.model.dynamics.inverse_dynamics(poses[0::2], vels[0::2], accs[0::2]).reshape(-1)
                 if u_ff.shape != (n,) or not np.all(np.isfinite(u_ff)):
