@@ -358,8 +358,9 @@ class Controller:
             self.counters["missing_readings"] += 1
         monitor = self.monitor
         excluded = None
+        reported = _efforts(efforts, n)
         if monitor is not None:
-            monitor.check_encoders(stamp, phi, rates)
+            monitor.check_encoders(stamp, phi, rates, reported)
             if monitor.encoder_faults:
                 # a faulty encoder is a missing reading from its isolation on
                 excluded = monitor.excluded_encoders
@@ -382,7 +383,7 @@ class Controller:
                 monitor.reset()
             return self._refuse(FK_FAILED, f"{exc}: zero torque", start)
         if monitor is not None:
-            monitor.check_drives(stamp, est, _efforts(efforts, n))
+            monitor.check_drives(stamp, est, reported)
             if monitor.fatal:
                 return self._stopped(self._refuse(FAULT, "", start, est))
             if self.locked_stop is None and monitor.locked_drives.any():

@@ -168,6 +168,10 @@ DRIVE_SETTLE = 15
 #: two steps in a row, is the drive's own sign of a fault.
 EFFORT_TOLERANCE = 0.05
 EFFORT_STEPS = 2
+#: Efforts that are, within the same tolerance, a command sent up to this many steps before
+#: the last (answers that came late: the drives held the last one that arrived) are taken
+#: as the command applied, not as a fault.
+LATE_DEPTH = 4
 #: A locked drive (a brake holds its arm). Once a drive is declared failed, its reading is
 #: watched from ``LOCK_SETTLE`` steps after the fault's onset on (the brake's ringing): it is
 #: locked when, over at least ``LOCK_STEPS`` steps, it stayed within ``LOCK_SHARE`` of the
@@ -296,6 +300,7 @@ class FaultMonitor:
         self.locked_drives = np.zeros(self._n, dtype=bool)
         self.fatal = ""
         self.trace: list | None = None
+        self.late_answers = 0
         self._reading = np.full(self._n, np.nan)
         self._missing_since = np.full(self._n, np.nan)
         self._missing = False
@@ -363,6 +368,10 @@ class FaultMonitor:
         self._lock_hist = np.full((LOCK_HISTORY, 2, n), np.nan)
         self._lock_stamps = np.full(LOCK_HISTORY, np.nan)
         self._lock_watch: dict | None = None               # a failed drive watched for a lock
+        self._sent = np.zeros((LATE_DEPTH + 1, n))       # the last commands sent, newest last
+        self._accel_before = np.zeros(m)                 # the model acceleration before the last command
+        self._accel_before_ok = False
+        self._fric = np.zeros(n)                         # the friction the last prediction took
         self.reset()
 
     def reset(self) -> None:
@@ -396,6 +405,8 @@ class FaultMonitor:
         self._candidate: tuple[int, float] | None = None  # last step's (drive, onset) of a loss
         self._drive_classify: dict | None = None           # a declared drive fault being told
         self._lock_count = 0
+        self._sent_count = 0
+        self._late = False                                  # this step's efforts are the earlier command
 
     def clear(self) -> None:
         """Forget the latched faults too: a fresh monitor (after the operator's restart)."""
@@ -445,15 +456,22 @@ class FaultMonitor:
         self.fatal = message
 
     # -- encoders -----------------------------------------------------------------------------------
-    def check_encoders(self, stamp: float, positions: np.ndarray, rates: np.ndarray | None) -> None:
+    def check_encoders(self, stamp: float, positions: np.ndarray, rates: np.ndarray | None,
+                       efforts: np.ndarray | None = None) -> None:
         """The consistency test on a raw sample, before the estimate; may exclude an encoder.
 
         Args:
             stamp: the sample's stamp [s]. positions: the readings (n,), NaN = none.
             rates: the drive rates (n,) or None.
+            efforts: the efforts the drives report for the last period (n,), or None: when
+                they are the command sent a step earlier (the answer came late and the drives
+                held it), the model's prediction takes that command.
         """
         if self.fatal:
             return
+        self._late = False
+        if efforts is not None:
+            self._held_command(efforts)
         self._reading = positions
         if self._last_stamp is not None and abs(stamp - self._last_stamp - self.period) > 0.25 * self.period:
             self.reset()            # the differences below need evenly spaced samples
@@ -707,9 +725,36 @@ class FaultMonitor:
             self._partial = []
             self._candidate = None
 
+    def _held_command(self, efforts: np.ndarray) -> None:
+        """Drives whose reported efforts are a command sent earlier (up to ``LATE_DEPTH``
+        steps) held it over the last period (late answers): the model's acceleration and
+        prediction of that period and the command history take it instead of the one sent."""
+        if self._sent_count < 2 or not self._accel_ok:
+            return
+        sent = self._sent[-1]
+        working = ~self.failed_drives
+        if not (working & (np.abs(efforts - sent) > EFFORT_TOLERANCE + 0.05 * np.abs(sent))).any():
+            return
+        for k in range(2, self._sent_count + 1):
+            before = self._sent[-k]
+            if (np.abs(efforts - before) <= EFFORT_TOLERANCE + 0.05 * np.abs(before))[working].all():
+                break
+        else:
+            return
+        self._late = True
+        self.late_answers += 1
+        d, h = self._dyn, self.period
+        accel = np.linalg.solve(d.mass, d.gravity - d.bias + d.jacobian.T @ (before - self._fric))
+        prev = self._accel_before if self._accel_before_ok else accel
+        self._pred_second[:] = h * h * (d.jacobian @ (0.5 * (prev + accel)) + d.jdot_qdot)
+        self._accel[:] = accel
+        self._cmds[-1] = before
+
     def _effort_test(self, stamp: float, efforts: np.ndarray) -> bool:
-        """The drives' own report: an effort that differs from the command sent."""
-        if self._cmd_count == 0:
+        """The drives' own report: an effort that differs from the command sent (and from
+        the one before it: a late answer)."""
+        if self._cmd_count == 0 or self._late:
+            self._effort_steps[:] = 0
             return False
         sent = self._cmds[-1]
         # a drive at its limit reports the limit: that is no fault
@@ -930,6 +975,12 @@ class FaultMonitor:
             rates = _mid_rates(rates, d.jacobian, self._accel, d.jdot_qdot, self.period)
         fric = mech.friction(self.model, rates)
         u = np.asarray(torques, dtype=float)
+        self._accel_before[:] = self._accel
+        self._accel_before_ok = self._accel_ok
+        self._fric = fric
+        self._sent[:-1] = self._sent[1:]
+        self._sent[-1] = u
+        self._sent_count = min(self._sent_count + 1, LATE_DEPTH + 1)
         _after_command(d.mass, d.bias, d.gravity, d.jacobian, d.drive_positions, d.jdot_qdot, u, fric, self.period,
                        self._accel_ok, self._null_ok, self.mechanism.redundancy == 1, self._accel, self._jac,
                        self._mass, self._ik, self._jdqd, self._null, self._pred_second, self._cmds)

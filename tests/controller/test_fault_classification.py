@@ -6,7 +6,12 @@ while the drive's command was large and that is declared when the command is sma
 fault) was fitted at an onset that left the first deficits out, and the fraction made up for
 them (1.3 of the command: a torque loss). At the declaration the onset and the fraction now
 come from every onset the kept commands allow.
+
+Late answers (free-run: the drives hold the last command that arrived) are no fault: the
+reported efforts are then an earlier command, which the monitor takes as the one applied.
 """
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -55,3 +60,42 @@ def test_the_onset_fit_finds_the_onset_and_the_fraction_of_a_synthetic_deficit()
     fm._onset_fit(monitor._pulse, cmds, rows, innov, size, jac, mass, 1e6, 0, 1, out)
     assert int(out[1]) == onset
     assert out[2] == pytest.approx(lost, rel=1e-9)
+
+
+class LateAnswers(Controller):
+    """At a share of the steps the answer comes late: the drives hold what they held."""
+
+    def __init__(self, *args, share, seed, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.rng = np.random.default_rng(seed)
+        self.share = share
+        self.held = None
+        self.late = 0
+
+    def step(self, stamp, positions, velocities=None, efforts=None):
+        out = super().step(stamp, positions, velocities, efforts)
+        held, self.held = self.held, out.torques.copy()
+        if held is not None and self.rng.random() < self.share:
+            self.late += 1
+            self.held = held
+            return dataclasses.replace(out, torques=held)
+        return out
+
+
+@pytest.mark.parametrize("strategy", ["idc", "pid_joint"])
+def test_late_answers_are_no_fault_and_a_loss_still_is_one(strategy):
+    # measured without taking the efforts as applied: 5 % late answers on stadium_fast gave
+    # a false torque_gain (from the effort test) in 4 of 9 runs, 20 % in all of them
+    trajectory = plan_scenario("stadium_fast", period=0.002, start_time=0.2).trajectory
+    settings = ControllerSettings(strategy=strategy)
+    plant = load_plant(seed=2)
+    ctrl = LateAnswers(plant.nominal, settings, share=0.2, seed=2)
+    run(plant, trajectory, settings, controller=ctrl)
+    assert ctrl.late > 100 and ctrl.monitor.late_answers > 0
+    assert ctrl.faults == [], [f.message for f in ctrl.faults]
+    plant = load_plant(faults=[{"drive": 2, "time": 1.0}])
+    ctrl = LateAnswers(plant.nominal, settings, share=0.2, seed=2)
+    run(plant, plan_scenario("stadium", period=0.002, start_time=0.2).trajectory, settings, controller=ctrl,
+        duration=1.3)
+    assert [(f.kind, f.drive) for f in ctrl.faults] == [("torque_loss", 1)]
+    assert ctrl.faults[0].time <= 1.012
