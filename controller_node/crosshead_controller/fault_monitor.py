@@ -365,8 +365,9 @@ class FaultMonitor:
         self._ev_null = np.zeros((RECENT, n))
         self._ev_scalars = np.zeros((RECENT, 4))        # stamp, s, has_second, has_first
         # the readings and the reference's drive angles of the last steps (newest last)
-        self._lock_hist = np.full((LOCK_HISTORY, 2, n), np.nan)
+        self._lock_hist = np.full((LOCK_HISTORY, 2, n), np.nan)     # a ring: row _lock_next is the oldest
         self._lock_stamps = np.full(LOCK_HISTORY, np.nan)
+        self._lock_next = 0
         self._lock_watch: dict | None = None               # a failed drive watched for a lock
         self._sent = np.zeros((LATE_DEPTH + 1, n))       # the last commands sent, newest last
         self._accel_before = np.zeros(m)                 # the model acceleration before the last command
@@ -731,16 +732,10 @@ class FaultMonitor:
         prediction of that period and the command history take it instead of the one sent."""
         if self._sent_count < 2 or not self._accel_ok:
             return
-        sent = self._sent[-1]
-        working = ~self.failed_drives
-        if not (working & (np.abs(efforts - sent) > EFFORT_TOLERANCE + 0.05 * np.abs(sent))).any():
+        row = _held_row(efforts, self._sent, self._sent_count, self.failed_drives, EFFORT_TOLERANCE)
+        if row < 0:
             return
-        for k in range(2, self._sent_count + 1):
-            before = self._sent[-k]
-            if (np.abs(efforts - before) <= EFFORT_TOLERANCE + 0.05 * np.abs(before))[working].all():
-                break
-        else:
-            return
+        before = self._sent[row]
         self._late = True
         self.late_answers += 1
         d, h = self._dyn, self.period
@@ -892,7 +887,8 @@ class FaultMonitor:
                  "asked": 0.0, "steps": 0}
         self._lock_watch = watch
         hist, stamps = self._lock_hist, self._lock_stamps
-        for k in range(LOCK_HISTORY - self._lock_count, LOCK_HISTORY):
+        for j in range(self._lock_count, 0, -1):
+            k = (self._lock_next - j) % LOCK_HISTORY
             self._lock_fold(watch, stamps[k], hist[k, 0, i], hist[k, 1, i])
 
     @staticmethod
@@ -953,17 +949,17 @@ class FaultMonitor:
         """
         if self.fatal:
             return
-        hist, stamps = self._lock_hist, self._lock_stamps
-        hist[:-1] = hist[1:]
-        stamps[:-1] = stamps[1:]
-        hist[-1, 0] = self._reading
-        hist[-1, 1] = math.nan if reference_angles is None else reference_angles
-        stamps[-1] = math.nan if self._last_stamp is None else self._last_stamp
+        k = self._lock_next
+        stamp = math.nan if self._last_stamp is None else self._last_stamp
+        _keep_row(self._lock_hist, self._lock_stamps, k, self._reading,
+                  self._reading if reference_angles is None else reference_angles, reference_angles is not None, stamp)
+        row = self._lock_hist[k]
+        self._lock_next = (k + 1) % LOCK_HISTORY
         self._lock_count = min(self._lock_count + 1, LOCK_HISTORY)
         watch = self._lock_watch
         if watch is not None:
             i = watch["drive"]
-            self._lock_fold(watch, stamps[-1], hist[-1, 0, i], hist[-1, 1, i])
+            self._lock_fold(watch, stamp, row[0, i], row[1, i])
         mech, d = self.mechanism, self._dyn
         if not mech.dynamics_into(self.model, d, estimate.pose, estimate.velocity):
             self._accel_ok = self._null_ok = self._pred_ok = False
@@ -975,11 +971,9 @@ class FaultMonitor:
             rates = _mid_rates(rates, d.jacobian, self._accel, d.jdot_qdot, self.period)
         fric = mech.friction(self.model, rates)
         u = np.asarray(torques, dtype=float)
-        self._accel_before[:] = self._accel
         self._accel_before_ok = self._accel_ok
         self._fric = fric
-        self._sent[:-1] = self._sent[1:]
-        self._sent[-1] = u
+        _keep_sent(self._sent, u, self._accel_before, self._accel)
         self._sent_count = min(self._sent_count + 1, LATE_DEPTH + 1)
         _after_command(d.mass, d.bias, d.gravity, d.jacobian, d.drive_positions, d.jdot_qdot, u, fric, self.period,
                        self._accel_ok, self._null_ok, self.mechanism.redundancy == 1, self._accel, self._jac,
@@ -990,6 +984,45 @@ class FaultMonitor:
 
 
 # -- compiled kernels -------------------------------------------------------------------------------
+@njit(cache=True)
+def _keep_row(hist, stamps, k, reading, reference, has_reference, stamp):  # pragma: no cover - compiled
+    """Row k of the lock watch's ring: the readings, the reference's angles (NaN without)."""
+    for i in range(reading.size):
+        hist[k, 0, i] = reading[i]
+        hist[k, 1, i] = reference[i] if has_reference else np.nan
+    stamps[k] = stamp
+
+
+@njit(cache=True)
+def _keep_sent(sent, u, accel_before, accel):  # pragma: no cover - compiled
+    """The command sent joins ``sent`` (newest last); the model acceleration before it is kept."""
+    for k in range(sent.shape[0] - 1):
+        for i in range(u.size):
+            sent[k, i] = sent[k + 1, i]
+    for i in range(u.size):
+        sent[-1, i] = u[i]
+    for r in range(accel.size):
+        accel_before[r] = accel[r]
+
+
+@njit(cache=True)
+def _held_row(efforts, sent, count, failed, tolerance):  # pragma: no cover - compiled
+    """The row of ``sent`` (commands, newest last, ``count`` valid) that the efforts are, on
+    every working drive, within ``tolerance`` plus 5 % of; -1 when it is the newest (the
+    answer came in time) or none is."""
+    rows, n = sent.shape
+    for k in range(1, count + 1):
+        row = rows - k
+        match = True
+        for i in range(n):
+            if not failed[i] and abs(efforts[i] - sent[row, i]) > tolerance + 0.05 * abs(sent[row, i]):
+                match = False
+                break
+        if match:
+            return row if k > 1 else -1
+    return -1
+
+
 @njit(cache=True)
 def _push(buf, value):  # pragma: no cover - compiled
     """Shift the rows (or entries) of buf one up and put value last."""
