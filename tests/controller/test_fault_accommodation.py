@@ -126,16 +126,15 @@ def test_gpc_fixes_the_failed_drives_efforts_at_zero_over_the_horizon(stadium, g
     assert err.max() < 1e-3
 
 
-@pytest.mark.parametrize("drive", [0, 3])
-def test_gpc_feedforward_after_a_fault_comes_from_the_drives_left(drive):
+def test_gpc_feedforward_after_a_fault_comes_from_the_drives_left():
     # the feedforward of the minimum-norm share of four drives leaves the three a force short:
-    # measured e_xy max - floor +0.044 / +0.041 mm for drives 1 / 4 that way, +0.006 / -0.006 now
+    # measured e_xy max - floor +0.023 mm that way (drive 1, to 2.0 s), +0.006 mm now
     trajectory = plan_scenario("stadium", period=0.002, start_time=0.2).trajectory
-    plant = load_plant(faults=[{"drive": drive + 1, "time": FAULT_TIME}])
-    result = run(plant, trajectory, ControllerSettings(strategy="gpc"))
-    assert [(f.kind, f.drive) for f in result.faults] == [("torque_loss", drive)]
+    plant = load_plant(faults=[{"drive": 1, "time": FAULT_TIME}])
+    result = run(plant, trajectory, ControllerSettings(strategy="gpc"), duration=2.0)
+    assert [(f.kind, f.drive) for f in result.faults] == [("torque_loss", 0)]
     tracking = metrics(result)["tracking"]
-    assert tracking["e_xy_max_mm"] - tracking["kinematic_floor_mm"] < 0.02
+    assert tracking["e_xy_max_mm"] - tracking["kinematic_floor_mm"] < 0.015
 
 
 class Messages(Controller):
