@@ -168,8 +168,8 @@ def test_ctrl_c_stops_every_child(tmp_path):
 def test_free_run_at_real_time_tracks_from_the_first_step_and_reports_its_loop(tmp_path):
     """`--mode free_run`: sim time follows the wall clock; the drives are enabled with the
     controller holding the pose before the reference moves, so the platform tracks within
-    the kinematic floor + 0.05 mm over the whole run without saturating; the loop's latency,
-    deadline misses and watchdog trips reach report.json."""
+    the kinematic floor + 0.05 mm over the whole run without saturating, and the fault monitor
+    declares nothing; the loop's latency, deadline misses and watchdog trips reach report.json."""
     import yaml
     out = tmp_path / "free"
     proc = _crosshead("run", "--mode", "free_run", "--no-calibration", "--out", str(out))
@@ -192,6 +192,10 @@ def test_free_run_at_real_time_tracks_from_the_first_step_and_reports_its_loop(t
     assert params["/crosshead/planner_node"]["ros__parameters"]["start_time"] == 2.0
     assert "free run  state -> command" in proc.stdout
     assert (out / "report.png").stat().st_size > 10_000
+    # the fault monitor watches a free run too (late answers taken as the commands the drives
+    # held) and finds nothing wrong with the healthy plant
+    assert params["/crosshead/controller_node"]["ros__parameters"].get("fault_detection", 1.0) == 1.0
+    assert report["faults"] == []
 
 
 @pytest.mark.slow

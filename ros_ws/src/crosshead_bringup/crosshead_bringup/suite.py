@@ -176,9 +176,6 @@ def node_parameters(settings: ScenarioSettings, *, strategy: str, seed: int, dur
     if mode == "free_run":          # nothing holds a free-running loop
         sim["real_time_factor"] = 1.0
         controller["state_queue_depth"] = qos.FREE_RUN_DEPTH
-        # the fault monitor takes each command as applied over the next period; a late answer
-        # in free-run leaves the drives on the previous one, which it would take for a fault
-        controller["fault_detection"] = 0.0
         return params
     sim["horizon_nodes"] = ["recorder_node"]
     if calibration and settings.calibration_apply:
