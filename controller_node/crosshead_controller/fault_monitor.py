@@ -52,15 +52,19 @@ of the same fault (used, never needed).
 Locked drives. A drive whose arm a brake holds fails the drive test like a loss (its motor
 delivers nothing, and the brake opposes the motion besides), but it also takes a degree of
 freedom from the platform: the other three drives cannot follow a path with three. What
-tells it from a loss is its reading: from the declaration on the other drives carry the
-platform along the path, so a drive that only lost torque is carried too and its reading
-follows the reference's drive angle, while a braked arm stands still (its brake's
-deflection and slip aside). So from ``LOCK_SETTLE`` steps after the fault's onset the
-reading of the failed drive is compared with the reference's IK angle (``record_command``
-takes it); when it has stayed within ``LOCK_SHARE`` of the way the reference asked, the
-drive is declared ``locked`` (``locked_drives``), at its declaration as a rule, or while its
-kind is told, or later (then after the loss it was recorded as). The controller then stops
-the platform and holds it.
+tells it from a loss is its reading. A drive that only lost torque moves as the model moves
+a free drive: its commands zero (as the observer's input has them from the declaration on),
+the others' as sent, from its angle and rate at the fault's onset; a braked arm stands still
+(its brake's deflection and slip aside) whatever the other drives do. So from
+``LOCK_SETTLE`` steps after the onset the reading of the failed drive is compared with the
+reference's IK angle (``record_command`` takes it) and with the model's free drive (the
+second difference the model predicts for each reading, the drive's own commands taken out):
+when it stayed within ``LOCK_SHARE`` of the way both asked, the drive is declared ``locked``
+(``locked_drives``), at its declaration as a rule, or while its kind is told, or later (then
+after the loss it was recorded as). Where the drives left cannot follow the reference (they
+saturate), the platform lags it and a free drive's reading moves far less than the
+reference asks, but as the model's free drive: no lock. The controller stops the platform
+and holds it after a lock.
 
 Thresholds follow from the encoder resolution and the model's uncertainty (see the
 constants): the quantization noise of every residual from ``encoder_resolution``; the
@@ -175,13 +179,18 @@ LATE_DEPTH = 4
 #: A locked drive (a brake holds its arm). Once a drive is declared failed, its reading is
 #: watched from ``LOCK_SETTLE`` steps after the fault's onset on (the brake's ringing): it is
 #: locked when, over at least ``LOCK_STEPS`` steps, it stayed within ``LOCK_SHARE`` of the
-#: farthest the reference asked it to go from there, and that was at least ``LOCK_COUNTS``
-#: encoder counts. A drive that only lost torque is carried along the path by the other
-#: three: its reading follows the reference to the tracking error (measured on stadium, at
-#: the declaration: 0.98-1.03 of the way with the centralized laws and GPC, 0.90-1.35 with
-#: drive PIDs that do not redistribute); a braked arm stands still but for its brake's
-#: deflection as the forces on it change, and its slip where the other drives overpower it
-#: (0.02-0.40 of the way). The watch ends when the reading has gone ``MOVED_SHARE`` of it.
+#: farthest the reference asked it to go from there, and of the farthest the model's free
+#: drive went (predicted from the onset with the others' commands as sent, less the model's
+#: acceleration error ``ACCEL_SIGMA`` over the prediction and one count), and both were at
+#: least ``LOCK_COUNTS`` encoder counts. A drive that only lost torque is carried by the other
+#: three: its reading follows the reference to the tracking error where they can follow it
+#: (measured on stadium, at the declaration: 0.98-1.03 of the way with the centralized laws
+#: and GPC, 0.90-1.35 with drive PIDs that do not redistribute), and the model's free drive
+#: always (idc and GPC on stadium and stadium_fast: 0.96-1.01 of its way; where the three
+#: saturate on stadium_fast, 0.17-0.22 of the reference's); a braked arm stands still but for
+#: its brake's deflection as the forces on it change, and its slip where the other drives
+#: overpower it (0.01-0.40 of the reference's way, 0.01-0.20 of the free drive's). The watch
+#: ends when the reading has gone ``MOVED_SHARE`` of either way.
 LOCK_SETTLE, LOCK_STEPS, LOCK_SHARE, MOVED_SHARE, LOCK_COUNTS = 5, 5, 0.5, 0.75, 25.0
 #: Readings and reference angles kept: back to the earliest onset the drive test finds.
 LOCK_HISTORY = COMMAND_HISTORY + 1
@@ -206,7 +215,8 @@ class Fault:
             frozen reading [rad], the delivered fraction of a torque_gain, the locked
             drive's reading where the watch began [rad]; NaN otherwise.
         source: the residual that named it: ``consistency``, ``dropout``, ``observer``,
-            ``effort`` or ``stillness`` (a locked drive's reading against the reference).
+            ``effort`` or ``stillness`` (a locked drive's reading against the reference and
+            the model's free drive).
         message: one line for the log and /diagnostics.
     """
 
@@ -365,7 +375,8 @@ class FaultMonitor:
         self._ev_null = np.zeros((RECENT, n))
         self._ev_scalars = np.zeros((RECENT, 4))        # stamp, s, has_second, has_first
         # the readings and the reference's drive angles of the last steps (newest last)
-        self._lock_hist = np.full((LOCK_HISTORY, 2, n), np.nan)     # a ring: row _lock_next is the oldest
+        # and the model's free-drive second difference of each reading and the estimate's drive rates
+        self._lock_hist = np.full((LOCK_HISTORY, 4, n), np.nan)     # a ring: row _lock_next is the oldest
         self._lock_stamps = np.full(LOCK_HISTORY, np.nan)
         self._lock_next = 0
         self._lock_watch: dict | None = None               # a failed drive watched for a lock
@@ -373,6 +384,8 @@ class FaultMonitor:
         self._accel_before = np.zeros(m)                 # the model acceleration before the last command
         self._accel_before_ok = False
         self._fric = np.zeros(n)                         # the friction the last prediction took
+        self._own = np.zeros(n)                          # a drive's own command's share of its second difference
+        self._pred_mid = False                           # the prediction averaged two commands
         self.reset()
 
     def reset(self) -> None:
@@ -882,30 +895,65 @@ class FaultMonitor:
 
     def _start_lock_watch(self, i: int, onset: float) -> None:
         """Watch drive i's reading from ``LOCK_SETTLE`` steps after ``onset`` on (the steps
-        already kept count at once)."""
-        watch = {"drive": i, "from": onset + (LOCK_SETTLE - 0.5) * self.period, "anchor": None, "span": 0.0,
-                 "asked": 0.0, "steps": 0}
+        already kept count at once), against the model's free drive from ``onset`` on."""
+        h = self.period
+        # the model's acceleration error on this drive's reading, in its second difference
+        sigma = ACCEL_SIGMA * float(np.linalg.norm(self._jac[i] / self._scale)) * h * h
+        watch = {"drive": i, "onset": onset - 0.5 * h, "from": onset + (LOCK_SETTLE - 0.5) * h, "anchor": None,
+                 "span": 0.0, "asked": 0.0, "steps": 0, "h": h, "sigma": sigma, "free": None, "free_asked": 0.0}
         self._lock_watch = watch
         hist, stamps = self._lock_hist, self._lock_stamps
         for j in range(self._lock_count, 0, -1):
             k = (self._lock_next - j) % LOCK_HISTORY
-            self._lock_fold(watch, stamps[k], hist[k, 0, i], hist[k, 1, i])
+            self._lock_fold(watch, stamps[k], hist[k, 0, i], hist[k, 1, i], hist[k, 2, i], hist[k, 3, i])
 
     @staticmethod
-    def _lock_fold(watch: dict, stamp: float, reading: float, reference: float) -> None:
-        """One step's reading and reference angle into the watch (from its anchor on)."""
-        if not (stamp >= watch["from"] and math.isfinite(reading) and math.isfinite(reference)):
+    def _lock_fold(watch: dict, stamp: float, reading: float, reference: float, free: float, rate: float) -> None:
+        """One step's reading, reference angle and free-drive prediction into the watch.
+
+        The free drive's prediction starts at the fault's onset, at the reading and the
+        estimate's drive rate there, and adds the model's second differences of a free
+        drive (its commands zero, the others' as sent); a step without one (the model's
+        prediction restarted) goes on from the predicted angle at that step's rate. The
+        reading, the reference and the prediction are compared from the watch's anchor on."""
+        if not (stamp >= watch["onset"] and math.isfinite(reading)):
             return
+        h, f = watch["h"], watch["free"]
+        if f is None or not math.isfinite(free):
+            watch["free"] = f = [reading if f is None else f[0], h * rate, 0] if math.isfinite(rate) else None
+        else:
+            # angle, increment over the next period, steps predicted (the first increment
+            # carries half the period's second difference: the rate is the one at its start)
+            f[1] += free if f[2] else 0.5 * free
+            f[0] += f[1]
+            f[2] += 1
+        if not (stamp >= watch["from"] and math.isfinite(reference)):
+            return
+        predicted = math.nan if f is None else f[0]
         if watch["anchor"] is None:
-            watch["anchor"] = (reading, reference)
+            watch["anchor"] = (reading, reference, predicted)
             return
         watch["span"] = max(watch["span"], abs(reading - watch["anchor"][0]))
         watch["asked"] = max(watch["asked"], abs(reference - watch["anchor"][1]))
         watch["steps"] += 1
+        if math.isfinite(predicted) and not math.isfinite(watch["anchor"][2]):
+            watch["anchor"] = (*watch["anchor"][:2], predicted)       # a prediction from here on
+        if math.isfinite(predicted):
+            watch["free_asked"] = max(watch["free_asked"], abs(predicted - watch["anchor"][2]))
+
+    def _free_way(self, watch: dict) -> float:
+        """How far the model's free drive went from the anchor on, less what the model's
+        error and the encoder's resolution make of the prediction (0 without one)."""
+        f = watch["free"]
+        if f is None:
+            return 0.0
+        return max(0.0, watch["free_asked"] - self._res - 0.5 * watch["sigma"] * f[2] ** 2)
 
     def _watch_locked(self, stamp: float) -> None:
         """The watched drive is locked when its reading stood still where the reference moved
-        it; the watch ends when it moved."""
+        it and where the model would have moved it had it been free (its commands zero, the
+        others' as sent: a drive that only lost torque moves so, a braked one does not); the
+        watch ends when it moved."""
         watch = self._lock_watch
         i = watch["drive"]
         if self.excluded_encoders[i]:
@@ -914,10 +962,13 @@ class FaultMonitor:
         asked, span = watch["asked"], watch["span"]
         if watch["steps"] < LOCK_STEPS or asked < LOCK_COUNTS * self._res:
             return
-        if span <= LOCK_SHARE * asked:
-            self._declare_locked(stamp, i, watch)
-        elif span >= MOVED_SHARE * asked:
+        free = self._free_way(watch)
+        if self.trace is not None:
+            self.trace.append(("lock_watch", stamp, i, span, asked, free, watch["steps"], watch["free_asked"]))
+        if span >= MOVED_SHARE * asked or (free >= LOCK_COUNTS * self._res and span >= MOVED_SHARE * free):
             self._lock_watch = None
+        elif free >= LOCK_COUNTS * self._res and span <= LOCK_SHARE * min(asked, free):
+            self._declare_locked(stamp, i, watch)
 
     def _declare_locked(self, stamp: float, i: int, watch: dict) -> None:
         """Record drive i (already commanded zero) as locked; the controller stops and holds."""
@@ -931,12 +982,13 @@ class FaultMonitor:
         self.locked_drives[i] = True
         self._lock_watch = None
         res, name = self._res, self.mechanism.drive_names[i]
-        span, asked = watch["span"], watch["asked"]
+        span, asked, free = watch["span"], watch["asked"], self._free_way(watch)
         self.faults.append(Fault(
-            "locked", i, stamp, onset, span, "rad", LOCK_SHARE * asked, float(watch["anchor"][0]), "stillness",
+            "locked", i, stamp, onset, span, "rad", LOCK_SHARE * min(asked, free), float(watch["anchor"][0]),
+            "stillness",
             f"{name} locked at t = {stamp:.3f} s: controlled stop, holding (its reading stayed within "
             f"{span / res:.0f} counts over {watch['steps'] * self.period * 1e3:.0f} ms where the reference asked "
-            f"up to {asked / res:.0f}; commanded zero)"))
+            f"up to {asked / res:.0f} and a free drive would have gone {free / res:.0f}; commanded zero)"))
 
     def record_command(self, torques: np.ndarray, estimate, reference_angles: np.ndarray | None = None) -> None:
         """The torques sent at this step and the model's acceleration under them.
@@ -949,19 +1001,22 @@ class FaultMonitor:
         """
         if self.fatal:
             return
+        mech, d = self.mechanism, self._dyn
+        dynamics_ok = mech.dynamics_into(self.model, d, estimate.pose, estimate.velocity)
         k = self._lock_next
         stamp = math.nan if self._last_stamp is None else self._last_stamp
         _keep_row(self._lock_hist, self._lock_stamps, k, self._reading,
-                  self._reading if reference_angles is None else reference_angles, reference_angles is not None, stamp)
+                  self._reading if reference_angles is None else reference_angles, reference_angles is not None, stamp,
+                  self._pred_second, self._pred_ok, self._own, self._cmds, self._cmd_count, self._pred_mid)
         row = self._lock_hist[k]
+        row[3] = d.drive_rates if dynamics_ok else np.nan
         self._lock_next = (k + 1) % LOCK_HISTORY
         self._lock_count = min(self._lock_count + 1, LOCK_HISTORY)
         watch = self._lock_watch
         if watch is not None:
             i = watch["drive"]
-            self._lock_fold(watch, stamp, row[0, i], row[1, i])
-        mech, d = self.mechanism, self._dyn
-        if not mech.dynamics_into(self.model, d, estimate.pose, estimate.velocity):
+            self._lock_fold(watch, stamp, row[0, i], row[1, i], row[2, i], row[3, i])
+        if not dynamics_ok:
             self._accel_ok = self._null_ok = self._pred_ok = False
             return
         rates = d.drive_rates
@@ -975,6 +1030,8 @@ class FaultMonitor:
         self._fric = fric
         _keep_sent(self._sent, u, self._accel_before, self._accel)
         self._sent_count = min(self._sent_count + 1, LATE_DEPTH + 1)
+        self._pred_mid = self._accel_ok
+        _free_gain(d.mass, d.jacobian, self.period, self._own)
         _after_command(d.mass, d.bias, d.gravity, d.jacobian, d.drive_positions, d.jdot_qdot, u, fric, self.period,
                        self._accel_ok, self._null_ok, self.mechanism.redundancy == 1, self._accel, self._jac,
                        self._mass, self._ik, self._jdqd, self._null, self._pred_second, self._cmds)
@@ -985,12 +1042,36 @@ class FaultMonitor:
 
 # -- compiled kernels -------------------------------------------------------------------------------
 @njit(cache=True)
-def _keep_row(hist, stamps, k, reading, reference, has_reference, stamp):  # pragma: no cover - compiled
-    """Row k of the lock watch's ring: the readings, the reference's angles (NaN without)."""
+def _keep_row(hist, stamps, k, reading, reference, has_reference, stamp, pred, pred_ok, gain, cmds, cmd_count,
+              mid):  # pragma: no cover - compiled
+    """Row k of the lock watch's ring: the readings, the reference's angles (NaN without),
+    and the second difference the model predicts for each drive's reading had its own
+    commands been zero (a free drive: ``pred`` less the drive's commands times ``gain``,
+    the diagonal of J M^-1 J^T h^2; NaN without a prediction)."""
     for i in range(reading.size):
         hist[k, 0, i] = reading[i]
         hist[k, 1, i] = reference[i] if has_reference else np.nan
+        if pred_ok and cmd_count >= 1:
+            last = cmds[cmds.shape[0] - 1, i]
+            before = cmds[cmds.shape[0] - 2, i] if mid and cmd_count >= 2 else last
+            hist[k, 2, i] = pred[i] - gain[i] * 0.5 * (before + last)
+        else:
+            hist[k, 2, i] = np.nan
     stamps[k] = stamp
+
+
+@njit(cache=True)
+def _free_gain(mass, jac, h, out):  # pragma: no cover - compiled
+    """h^2 times the diagonal of J M^-1 J^T: a drive's own command's share of its second
+    difference over a period."""
+    n, m = jac.shape
+    sol = np.empty((m, n))
+    _solve_small(mass, np.ascontiguousarray(jac.T), sol)
+    for i in range(n):
+        acc = 0.0
+        for r in range(m):
+            acc += jac[i, r] * sol[r, i]
+        out[i] = h * h * acc
 
 
 @njit(cache=True)

@@ -6,7 +6,8 @@ stands still where the reference moves it, once the drive test has named the dri
 controller stops: the reference becomes a stop from the estimated pose and velocity within
 a share of the torque limit, the locked drive commanded zero, the other three hold the pose
 it reaches; trajectories are refused until the faults are cleared. A torque loss stays a
-torque loss.
+torque loss, also where the drives left cannot follow the reference (the reading then
+follows the model's free drive, not the reference).
 """
 import numpy as np
 import pytest
@@ -96,6 +97,27 @@ def test_a_torque_loss_is_not_declared_locked(stadium, strategy):
     assert (fault.kind, fault.drive) == ("torque_loss", 1)
     assert ctrl.locked_stop is None
     assert not ctrl.monitor.locked_drives.any()
+
+
+@pytest.fixture(scope="module")
+def stadium_fast():
+    return plan_scenario("stadium_fast", period=0.002, start_time=0.2).trajectory
+
+
+@pytest.mark.parametrize(("drive", "time", "strategy"), [(3, 0.8, "idc"), (3, 0.8, "gpc"), (1, 1.0, "idc"),
+                                                         (2, 1.2, "gpc"), (0, 0.8, "gpc")])
+def test_a_torque_loss_while_the_drives_left_saturate_is_not_declared_locked(stadium_fast, drive, time, strategy):
+    # stadium_fast asks more than three drives give: after the loss the platform lags the
+    # reference, so the free drive's reading moves far less than the reference's angle, but
+    # as the model moves a free drive under the commands sent; a braked arm would not move
+    ctrl, result = _run(stadium_fast, "torque_loss", drive, time, strategy, time + 0.3)
+    assert result.error is None
+    (fault,) = ctrl.faults
+    assert (fault.kind, fault.drive) == ("torque_loss", drive)
+    assert time < fault.time <= time + 0.02
+    assert ctrl.locked_stop is None
+    assert not ctrl.monitor.locked_drives.any()
+    assert ctrl.monitor._lock_watch is None            # the reading followed the free drive: watch over
 
 
 # -- the node ---------------------------------------------------------------------------------------
