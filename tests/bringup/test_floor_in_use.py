@@ -51,11 +51,13 @@ def test_fk_of_the_encoders_in_use_does_without_a_jumped_encoder():
     np.testing.assert_array_equal(used[:125], every[:125])
     np.testing.assert_allclose(used[125:], poses[125:], atol=1e-9)
     assert np.max(np.abs(every[125:, :2] - poses[125:, :2])) > 1e-3
-    # a missing reading: before the declaration no pose (as the floor of every encoder); the
-    # one left out may read or not; another one missing leaves too few for the pose
+    # a missing reading: the pose from the others, as the controller does without it (the
+    # FK of every encoder has none there); the one left out may read or not; another one
+    # missing leaves too few for the pose
     phi[10, 3] = phi[150, 1] = phi[160, 3] = np.nan
     used = fk_in_use(NOMINAL, phi, in_use)
-    assert np.isnan(used[10]).all() and np.isnan(fk_poses(NOMINAL, phi)[10]).all()
+    np.testing.assert_allclose(used[10], poses[10], atol=1e-9)
+    assert np.isnan(fk_poses(NOMINAL, phi)[10]).all()
     np.testing.assert_allclose(used[150], poses[150], atol=1e-9)
     assert np.isnan(fk_in_use(NOMINAL, phi, in_use)[160]).all()
 

@@ -354,8 +354,15 @@ def test_nan_readings_are_no_reading_and_the_floor_comes_from_the_others(message
     report = report_json(write_bag(tmp_path / 'nan', with_nan, messages), tmp_path / 'a')
     reference = report_json(write_bag(tmp_path / 'absent', without, messages), tmp_path / 'b')
     assert report['skipped_messages']['total'] == 0  # NaN readings are valid messages
-    assert np.isfinite(report['tracking']['kinematic_floor_mm'])
-    assert report['tracking'] == reference['tracking']
+    tracking, plain = report['tracking'], reference['tracking']
+    assert np.isfinite(tracking['kinematic_floor_mm'])
+    # tracking as without those steps; the floor of every encoder leaves them out, the floor
+    # of the encoders in use has the pose of the three that read there
+    floors = {k for k in tracking if k.startswith('kinematic_floor_') and 'healthy' not in k}
+    assert {k: v for k, v in tracking.items() if k not in floors} == \
+        {k: v for k, v in plain.items() if k not in floors}
+    assert tracking['kinematic_floor_healthy_mm'] == plain['kinematic_floor_mm']
+    assert tracking['kinematic_floor_mm'] >= plain['kinematic_floor_mm']
     assert report['topics'][f'{NS}/joint_states'] == STEPS
 
 

@@ -16,10 +16,11 @@ on the Delta 3-PRS):
   (psi, or the Delta's z, beside its error): what even a perfect controller using the same
   model would make. The FK is that of the encoders the controller uses at each step: all
   of them until it declares an encoder fault, the ones still in use from the step of the
-  declaration on (``encoder_mask``, ``fk_in_use``). ``kinematic_floor_healthy_mm`` and
+  declaration on (``encoder_mask``, ``fk_in_use``), and of those the ones that read (a
+  missing reading, NaN, is done without). ``kinematic_floor_healthy_mm`` and
   ``kinematic_floor_healthy_<name>_<unit>`` are the floors of the FK of every encoder
-  throughout, the floor of a controller that never leaves one out; without an encoder
-  fault both are the same numbers.
+  throughout (steps with a missing reading left out), the floor of a controller that never
+  leaves one out; with every reading there and no encoder fault both are the same numbers.
 - internal torque: |(I - J J^+) u| with the nominal J at the FK pose [N m] (zero on a robot
   without redundancy).
 - smoothness: total variation of u per second, sum_k sum_i |u_i(k+1) - u_i(k)| / duration.
@@ -123,9 +124,10 @@ def fk_in_use(nominal, positions: np.ndarray, in_use: np.ndarray | None,
     """FK of the encoders in use at each step (N, m) (NaN where it failed or fewer than the
     task's degrees of freedom report).
 
-    Rows where every encoder is in use are ``fk`` (``fk_poses`` of the readings, computed
-    when not given) unchanged, NaN where a reading is missing as in the floor of every
-    encoder; the others are solved from the finite readings of the encoders in use,
+    Rows where every encoder is in use and reads are ``fk`` (``fk_poses`` of the readings,
+    computed when not given) unchanged; the others, a reading missing (NaN: the controller
+    does without it) or an encoder left out, are solved from the finite readings of the
+    encoders in use,
     warm-started from the previous such row, else from the row's FK of every encoder or the
     previous row's pose, else from the mechanism's cold starts.
     """
@@ -138,7 +140,7 @@ def fk_in_use(nominal, positions: np.ndarray, in_use: np.ndarray | None,
         raise ValueError(f"encoders in use must be ({positions.shape[0]}, {positions.shape[1]}) bool, "
                          f"got {in_use.shape}")
     use_all = in_use & np.isfinite(positions)
-    partial = ~in_use.all(axis=1)
+    partial = ~use_all.all(axis=1)
     out = fk.copy()
     if not partial.any():
         return out
@@ -289,6 +291,8 @@ def metrics(result, nominal=None, *, start: float | None = None,
             in_use = getattr(result, "encoders_in_use", None)
         if in_use is None and encoder_faults is not None:
             in_use = encoder_mask(t, mech.num_drives, encoder_faults)
+        if in_use is None and not np.all(np.isfinite(positions)):
+            in_use = np.ones(np.asarray(result.positions).shape, dtype=bool)      # the readings there are
         used = fk if in_use is None else fk_in_use(nominal, positions, np.asarray(in_use, dtype=bool)[mask], fk)
     healthy = np.hypot(fk[:, 0] - pose[:, 0], fk[:, 1] - pose[:, 1])
     floor = np.hypot(used[:, 0] - pose[:, 0], used[:, 1] - pose[:, 1])
