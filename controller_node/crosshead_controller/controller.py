@@ -55,6 +55,11 @@ __all__ = ["Controller", "ControllerSettings", "StepOutput"]
 #: Step statuses.
 OK, REPEATED, ESTOP, INVALID, STALE, FK_FAILED = "ok", "repeated", "estop", "invalid", "stale", "fk_failed"
 NO_POSE, NONFINITE = "no_pose", "nonfinite_torque"
+#: When the set of encoders the pose comes from changes (one left out after a fault, a reading
+#: missing or back), the step between the two sets' FK decays over this time [s] (see
+#: ``StateEstimator``): long against the laws' time constants (idc and GPC settle within
+#: about 20 ms), so they follow it without a transient, short against the trajectory.
+ENCODER_SWITCH_TIME = 0.1
 #: A fault the redundancy does not cover, or one that cannot be isolated: zero torque until
 #: ``clear_faults`` (the node takes it through error processing).
 FAULT = "fault"
@@ -122,7 +127,8 @@ class Controller:
         self._n = mech.num_drives
         self.strategy = self.settings.validate(model)
         self.estimator = StateEstimator(model, velocity_source=self.settings.velocity_source,
-                                        filter_time_constant=self.settings.velocity_filter_time)
+                                        filter_time_constant=self.settings.velocity_filter_time,
+                                        switch_time=ENCODER_SWITCH_TIME)
         self.follower = ReferenceFollower(self.settings.workspace_lower, self.settings.workspace_upper)
         self._pending_settings: tuple[ControllerSettings, Strategy] | None = None
         self._pending_model = None

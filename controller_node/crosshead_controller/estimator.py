@@ -16,6 +16,20 @@ dropout). As long as as many encoders as degrees of freedom report, they fix the
 Gauss-Newton solution of the drive equations phi_i = IK_i(q) of the reporting drives,
 warm-started like the full solve, and the velocity comes from the remaining rates. With
 fewer there is no pose (``MissingReadingsError``).
+
+Switching encoders (``switch_time`` > 0): the FK of another set of encoders differs from the
+last one by the model's geometry error seen through them (up to a few tenths of a millimetre
+on the Crosshead's nominal model), so when the set of reporting encoders changes (an encoder
+left out or missing, or back) the pose would step by that much, and a control law answers a
+step in its measured pose with a transient. Instead the estimate carries the offset between
+the last estimate and the new set's FK at the last readings (the geometric difference alone,
+none of the motion), and lets it decay to zero over ``switch_time`` along the quintic
+1 - 10 s^3 + 15 s^4 - 6 s^5 (s the elapsed share of ``switch_time``): its rate and
+acceleration start and end at zero, so the estimate's position, velocity and acceleration
+stay continuous, and a law with a bandwidth well above 1 / switch_time follows it without
+overshoot. The velocity carries the offset's rate (with rates: added to their least squares;
+differenced: the differences are of the blended poses). After ``switch_time`` the estimate is
+the new set's FK again. ``Estimate.measured`` keeps the readings' own FK meanwhile.
 """
 from __future__ import annotations
 
@@ -65,6 +79,8 @@ class Estimate:
         drive_angles: the encoder readings (n,) with a missing one replaced by the model's
             drive position at ``pose``; None when all reported.
         missing: (n,) bool, the drives whose position reading was missing (None: none was).
+        measured: while an encoder switch is blended in, the FK of the readings alone (``pose``
+            carries the decaying offset); None otherwise (it is ``pose``).
     """
 
     pose: np.ndarray
@@ -75,6 +91,7 @@ class Estimate:
     velocity_from_rates: bool
     drive_angles: np.ndarray | None = None
     missing: np.ndarray | None = None
+    measured: np.ndarray | None = None
 
     @property
     def residual_norm(self) -> float:
@@ -90,17 +107,23 @@ class StateEstimator:
         velocity_source: "rates" (least squares on the drive rates, falling back to
             differences when a rate is NaN) or "differenced".
         filter_time_constant: of the low-pass filter on differenced poses [s] (0: none).
+        switch_time: over this time [s] the step of the pose between two sets of encoders
+            decays to zero when the set of reporting encoders changes (0: the new set's FK at
+            once).
     """
 
     def __init__(self, model, *, velocity_source: str = "rates",
-                 filter_time_constant: float = 0.004):
+                 filter_time_constant: float = 0.004, switch_time: float = 0.0):
         if velocity_source not in VELOCITY_SOURCES:
             raise ValueError(f"velocity_source must be one of {', '.join(VELOCITY_SOURCES)}, "
                              f"got {velocity_source!r}")
         if not np.isfinite(filter_time_constant) or filter_time_constant < 0:
             raise ValueError(f"filter_time_constant must be >= 0 [s], got {filter_time_constant}")
         self.velocity_source = velocity_source
+        if not np.isfinite(switch_time) or switch_time < 0:
+            raise ValueError(f"switch_time must be >= 0 [s], got {switch_time}")
         self.filter_time_constant = float(filter_time_constant)
+        self.switch_time = float(switch_time)
         self.cold_starts = 0
         self.set_model(model)
         mech = self.mechanism
@@ -116,6 +139,10 @@ class StateEstimator:
         self._pose: np.ndarray | None = None
         self._time: float | None = None
         self._velocity = np.zeros(self.mechanism.num_task)
+        self._published: np.ndarray | None = None   # the last estimate (the blended pose)
+        self._readings: np.ndarray | None = None    # the last readings (NaN: missing)
+        self._offset: np.ndarray | None = None      # the offset at the switch ...
+        self._offset_time = 0.0                     # ... measured at this stamp
 
     def set_model(self, model) -> None:
         """Use another geometry from the next update on (the warm start stays valid)."""
@@ -126,7 +153,7 @@ class StateEstimator:
     @property
     def pose(self) -> np.ndarray | None:
         """The last estimated pose (m,), None before the first update."""
-        return None if self._pose is None else self._pose.copy()
+        return None if self._published is None else self._published.copy()
 
     def update(self, time: float, positions: np.ndarray, velocities: np.ndarray | None = None) -> Estimate:
         """Estimate the state from one sample.
@@ -154,6 +181,14 @@ class StateEstimator:
                                        f"({missing} missing): the pose cannot be estimated")
         if cold:
             self.cold_starts += 1
+            self._offset = None
+        elif self.switch_time > 0 and self._readings is not None and not np.array_equal(
+                present, np.isfinite(self._readings)):
+            self._start_blend(time, present, pose)
+        offset, offset_rate = self._blend(time)
+        measured = pose
+        if offset is not None:
+            pose = pose + offset
         data = self._data
         if not mech.kinematics_into(self.model, data, pose):
             raise ForwardKinematicsError(f"forward kinematics gave an unreachable pose {pose.tolist()}")
@@ -169,20 +204,59 @@ class StateEstimator:
             rows = jac[rate_ok]
             vel = np.empty(dof)
             _solve_spd(rows.T @ rows, rows.T @ np.asarray(velocities, dtype=float)[rate_ok], vel)
-        elif self._pose is None or self._time is None or time <= self._time:
+        elif self._published is None or self._time is None or time <= self._time:
             vel = np.zeros(dof) if cold else self._velocity
         else:
             dt = time - self._time
-            raw = (pose - self._pose) / dt
+            raw = (pose - self._published) / dt
             alpha = dt / (dt + self.filter_time_constant)
             vel = self._velocity + alpha * (raw - self._velocity)
-        self._pose = pose
+        if offset_rate is not None and use_rates:
+            vel = vel + offset_rate
+        self._pose = measured
+        self._published = pose
+        self._readings = phi.copy() if self.switch_time > 0 else None
         self._time = float(time)
         self._velocity = vel
+        fk = None if offset is None else measured.copy()
         if present.all():
-            return Estimate(pose.copy(), vel.copy(), jac, resid, cold, bool(use_rates))
+            return Estimate(pose.copy(), vel.copy(), jac, resid, cold, bool(use_rates), measured=fk)
         filled = np.where(present, phi, data.drive_positions)
-        return Estimate(pose.copy(), vel.copy(), jac, resid, cold, bool(use_rates), filled, ~present)
+        return Estimate(pose.copy(), vel.copy(), jac, resid, cold, bool(use_rates), filled, ~present, fk)
+
+    def _start_blend(self, time: float, present: np.ndarray, pose: np.ndarray) -> None:
+        """The set of reporting encoders changed: the offset of the last estimate from the new
+        set's FK, both at the last readings where they allow it (else the new FK now against
+        the last estimate moved on by its velocity)."""
+        assert self._readings is not None and self._published is not None and self._pose is not None
+        before = self._readings
+        fk = None
+        if np.isfinite(before[present]).all():
+            if present.all():
+                ok = self.mechanism.forward_kinematics_warm(self.model, before, self._pose, self._fk_pose,
+                                                            self._fk_resid)
+                fk = self._fk_pose.copy() if ok else None
+            else:
+                fk = self._solve_reporting(before, present, self._pose)
+        assert self._time is not None
+        if fk is not None and (np.abs(fk - self._pose) < self._small_step).all():
+            self._offset, self._offset_time = self._published - fk, self._time
+        else:
+            self._offset = self._published + self._velocity * max(0.0, time - self._time) - pose
+            self._offset_time = float(time)
+
+    def _blend(self, time: float) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The switch offset at ``time`` and its rate; (None, None) when none is left."""
+        if self._offset is None:
+            return None, None
+        s = (time - self._offset_time) / self.switch_time
+        if s >= 1.0:
+            self._offset = None
+            return None, None
+        s = max(s, 0.0)
+        weight = 1.0 - s ** 3 * (10.0 - 15.0 * s + 6.0 * s * s)
+        rate = -30.0 * s * s * (1.0 - s) ** 2 / self.switch_time
+        return self._offset * weight, self._offset * rate
 
     def _jumped(self, pose: np.ndarray) -> bool:
         """The position moved more than a sample can move it: another solution branch."""

@@ -708,8 +708,11 @@ class FaultMonitor:
         # the encoders the pose came from, as bits
         missing = estimate.missing
         used = self._excluded_bits if missing is None else self._excluded_bits | _bits(missing)
+        # the readings' own pose (an estimate blending an encoder switch in carries an offset
+        # the commands do not move)
+        pose = estimate.pose if getattr(estimate, "measured", None) is None else estimate.measured
         if not (self._x_ok and self._accel_ok):
-            _start_observer(self._x, estimate.pose, estimate.velocity)
+            _start_observer(self._x, pose, estimate.velocity)
             self._x_ok, self._innov_count = True, 0
             self._used, self._settle = used, DRIVE_SETTLE
             return
@@ -717,7 +720,7 @@ class FaultMonitor:
         reseed = self._suspect is not None or used != self._used
         settled = self._settle == 0
         out = self._glr_out
-        self._innov_count = _observer(self._x, self._accel, estimate.pose, self._gains, self.period, self._innov,
+        self._innov_count = _observer(self._x, self._accel, pose, self._gains, self.period, self._innov,
                                       self._innov_count, reseed, self._suspect is None, settled and not reseed,
                                       self._pulse, self._early, self._cmds, self._cmd_count, self._jac, self._mass,
                                       self._info_scale, used, self.failed_drives, out)
