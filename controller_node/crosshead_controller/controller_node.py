@@ -136,6 +136,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         self._watchdog_active = False
         self.watchdog_events = 0
         self.trajectories_taken = 0
+        self.late_trajectories = 0
         # state received -> command published, over the last compute_window states [s]
         self.answer_times: collections.deque[float] = collections.deque(maxlen=int(self.values["compute_window"]))
         self.answer_max = 0.0
@@ -321,11 +322,12 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             set_task_pose(p.pose, self.mechanism, out.estimate.pose)
             self.pub_pose.publish(p)
         if len(self.controller.faults) != self._faults_reported:
-            self._report_faults()
+            self._report_faults(stamp)
         elif self._health_changed():
             # a drive commanded zero or an encoder left out before its fault is recorded (its
-            # kind is told over the next steps): the planner and the calibration hear of it now
-            self.publish_diagnostics()
+            # kind is told over the next steps): the planner and the calibration hear of it now,
+            # stamped with the state that showed it (their decisions then follow the loop's time)
+            self.publish_diagnostics(stamp)
         if out.status == FAULT:
             # zero torque went out above; the fault takes the node through error processing
             self._fault(out.message)
@@ -342,14 +344,15 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         self._health = health.copy()
         return changed
 
-    def _report_faults(self) -> None:
-        """Log each newly declared fault once and publish the per-drive statuses at once."""
+    def _report_faults(self, stamp) -> None:
+        """Log each newly declared fault once and publish the per-drive statuses at once,
+        stamped with the state of the step that recorded it."""
         faults = self.controller.faults
         for fault in faults[self._faults_reported:]:
             self.get_logger().error(f"fault at t = {fault.time:.3f} s ({fault.kind}): {fault.message}")
         self._faults_reported = len(faults)
         self._health_changed()
-        self.publish_diagnostics()
+        self.publish_diagnostics(stamp)
 
     def _on_trajectory(self, msg: JointTrajectory) -> None:
         try:
@@ -362,8 +365,13 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             self._warn("trajectory", f"dropped trajectory (the running one stays): {exc}")
             return
         self.trajectories_taken += 1
+        now = self.controller.last_stamp
+        late = now is not None and traj.start_time < now - 1e-9
+        if late:
+            # it takes over at once, where its reference may differ from the one followed
+            self.late_trajectories += 1
         self.get_logger().info(f"trajectory of {traj.num_knots} knots from t = {traj.start_time:.3f} s "
-                               f"to {traj.end_time:.3f} s")
+                               f"to {traj.end_time:.3f} s" + (f", received late at t = {now:.3f} s" if late else ""))
         self.publish_diagnostics()      # a bringup waiting for the reference to be in place learns it now
 
     def _on_watchdog(self) -> None:
@@ -497,6 +505,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             "refused_inputs": refused,
             "refused_joint_states": self.refused["joint_states"] + c.counters["invalid"],
             "refused_trajectories": self.refused["trajectory"], "trajectories_taken": self.trajectories_taken,
+            "late_trajectories": self.late_trajectories,
             "refused_parameters": self.refused["parameters"],
             "stale_states": c.counters["stale"], "repeated_states": c.counters["repeated"],
             "fk_failures": c.counters["fk_failed"], "watchdog_events": self.watchdog_events,
@@ -541,8 +550,9 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             out.append(diag.status(self.get_name(), name, level, message, values))
         return out
 
-    def publish_diagnostics(self) -> None:
-        self.pub_diagnostics.publish(diag.array(self.get_clock().now().to_msg(),
+    def publish_diagnostics(self, stamp=None) -> None:
+        """The statuses, stamped ``stamp`` (a state's builtin_interfaces/Time) or the node clock's now."""
+        self.pub_diagnostics.publish(diag.array(self.get_clock().now().to_msg() if stamp is None else stamp,
                                                 [self.diagnostics_status(), *self.drive_statuses()]))
 
 

@@ -62,6 +62,14 @@ def drive_health(msg, drive_names: Sequence[str], controller: str = CONTROLLER_N
     return out
 
 
+def status_time(msg) -> float | None:
+    """The stamp of a DiagnosticArray [s]: the controller stamps its per-drive statuses with
+    the state that showed the change, so a reader can act on the loop's time; None when unset."""
+    stamp = msg.header.stamp
+    t = stamp.sec + 1e-9 * stamp.nanosec
+    return t if t > 0.0 else None
+
+
 def faulted_drives(health: Sequence[DriveHealth]) -> list[int]:
     """Indices of the drives the controller no longer commands."""
     return [h.drive for h in health if not h.drive_in_use]

@@ -23,7 +23,7 @@ planner_node:
     max_waypoints: 100         # most poses of a path_request
     max_knots: 200000          # most knots of a plan (400 s at 2 ms)
     retime_on_fault: true      # after a drive torque fault, re-time the rest for the drives left
-    fault_lead: 0.025          # from hearing of the fault to the re-timed start [s]
+    fault_lead: 0.04           # from the state that showed the fault to the re-timed start [s]
     fault_torque_fraction: 0.8 # share of the limits the re-timed rest may use
     controller_name: controller_node
     geometry_apply_time: 0.0   # given by the calibration node with a geometry; plans use a new geometry at once

@@ -67,8 +67,8 @@ PARAMETERS = (
                   "planner uses a new geometry for the plans made after it, whatever this says", 0.0, 1e9),
     ParameterSpec("retime_on_fault", True, "when the controller reports a drive torque fault, re-time the rest of "
                   "the running trajectory for the drives left (a stop on the path when none fits)"),
-    ParameterSpec("fault_lead", 0.025, "time from learning of a drive fault to the re-timed trajectory's start [s] "
-                  "(it must reach the controller before)", 0.0, 1.0),
+    ParameterSpec("fault_lead", 0.04, "time from the state that showed a drive fault to the re-timed trajectory's "
+                  "start [s] (it must reach the controller before)", 0.0, 1.0),
     ParameterSpec("fault_torque_fraction", 0.8, "share of the drive limits the re-timed rest may use", 0.05, 1.0),
     ParameterSpec("controller_name", "controller_node", "node name of the controller whose per-drive /diagnostics "
                   "statuses report drive faults", read_only=True),

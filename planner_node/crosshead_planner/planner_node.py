@@ -36,7 +36,8 @@ Subscribes
     leaves the controller commanding a drive zero, the rest of the running trajectory is
     re-timed for the drives left (``retime``: the same path, slowed until their efforts fit
     ``fault_torque_fraction`` of the limits; or a stop on the path when nothing fits) from
-    its first knot ``fault_lead`` seconds after the planner learnt of it, and published;
+    its first knot ``fault_lead`` seconds after the stamp of the statuses that showed it (the
+    state at which the controller commanded the drive zero), and published;
     later path requests are checked on those drives. ``retime_on_fault`` false leaves the
     trajectory as it is.
 Parameters
@@ -77,7 +78,7 @@ from crosshead_model.errors import CrossheadError, GeometryError
 from crosshead_model.mechanism import DEFAULT_MECHANISM, Mechanism, get_mechanism, load_robot_file, mechanism_of
 from crosshead_ros import diagnostics, qos
 from crosshead_ros.conversions import set_task_pose, time_msg, trajectory_to_msg
-from crosshead_ros.drive_health import drive_health
+from crosshead_ros.drive_health import drive_health, status_time
 from crosshead_ros.errors import StartupError
 from crosshead_ros.guard import CallbackGuard, failed_parameters
 from crosshead_ros.main import run_node
@@ -383,7 +384,10 @@ class PlannerNode(NamedRefusals, Node):
             return
         if int(in_use.sum()) < self.mechanism.num_task or self.result is None:
             return
-        now = self.get_clock().now().nanoseconds * 1e-9
+        # the statuses carry the stamp of the state that showed the fault: the switch then
+        # follows the loop's time, not when this node heard of it
+        stamped = status_time(msg)
+        now = stamped if stamped is not None else self.get_clock().now().nanoseconds * 1e-9
         t0 = time.perf_counter()
         try:
             retimed = retime_after_fault(self.result.trajectory, self.model, in_use, now,

@@ -249,11 +249,11 @@ def switch_knot(old: Trajectory, earliest: float) -> float:
 #: Drive fault kinds after which the rest is re-timed (the drive is commanded zero and the
 #: platform still moves freely; a locked drive stops it instead).
 RETIMED_KINDS = ("torque_loss", "torque_gain")
-#: Default time from learning of a fault to the switch [s]: the new trajectory must reach
-#: the controller before it (the switch lands on the next knot). The controller reports a
-#: drive fault ten steps after it commanded the drive zero, once it told its kind: the
-#: switch comes at most about 50 ms after the detection.
-DEFAULT_LEAD = 0.025
+#: Default time from the state that showed a drive fault to the switch [s]: the new
+#: trajectory must reach the controller before it (the switch lands on the next knot). The
+#: controller reports a drive at the step it commands it zero: the switch comes at most
+#: 42 ms after the detection.
+DEFAULT_LEAD = 0.04
 #: Default share of the drive limits the re-timed rest may use.
 DEFAULT_FRACTION = 0.8
 

@@ -73,13 +73,18 @@ def test_a_drive_fault_retimes_the_rest_and_other_news_does_not(context):
         spin_until(executor, lambda: len(trajectories) > 1, timeout_sec=0.5)
         assert len(trajectories) == 1
 
-        diagnostics.publish(_statuses("controller_node", failed=1))
+        # stamped with the state that showed it, 10 ms before the planner's clock: the switch
+        # follows that stamp
+        shown = NOW - 0.01
+        fault = _statuses("controller_node", failed=1)
+        fault.header.stamp.sec, fault.header.stamp.nanosec = int(shown), int(round((shown % 1) * 1e9))
+        diagnostics.publish(fault)
         assert spin_until(executor, lambda: len(trajectories) == 2, timeout_sec=10.0)
         msg = trajectories[1]
-        expected = retime_after_fault(old, load_robot(), np.array([True, False, True, True]), NOW, period=0.002)
+        expected = retime_after_fault(old, load_robot(), np.array([True, False, True, True]), shown, period=0.002)
         assert expected is not None
         assert abs(_stamp(msg) - expected.switch_time) < 1e-9
-        assert NOW + 0.025 <= _stamp(msg) < NOW + 0.025 + old.knot_period
+        assert shown + 0.04 - 1e-9 <= _stamp(msg) < shown + 0.04 + old.knot_period
         np.testing.assert_allclose(np.array([p.positions for p in msg.points]), expected.trajectory.positions,
                                    atol=1e-12)
         np.testing.assert_allclose(np.array([p.velocities for p in msg.points]), expected.trajectory.velocities,

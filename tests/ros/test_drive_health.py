@@ -4,7 +4,7 @@ from __future__ import annotations
 import math
 
 from crosshead_ros import diagnostics as diag
-from crosshead_ros.drive_health import drive_health, faulted_drives, faulted_encoders
+from crosshead_ros.drive_health import drive_health, faulted_drives, faulted_encoders, status_time
 
 NAMES = ("drive_1", "drive_2", "drive_3", "drive_4")
 
@@ -41,3 +41,10 @@ def test_reads_faulted_drives_and_encoders():
 def test_other_nodes_diagnostics_are_not_read():
     assert drive_health(_array(node="sim_node"), NAMES) is None
     assert drive_health(_plain([]), NAMES) is None
+
+
+def test_the_statuses_stamp_is_the_loops_time():
+    msg = _array()
+    assert status_time(msg) is None                 # unset: the reader uses its own clock
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 1, 250_000_000
+    assert status_time(msg) == 1.25
