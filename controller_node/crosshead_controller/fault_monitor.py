@@ -42,8 +42,10 @@ g (u_i - u_i(r0 - 1)) since r0"), maximised over the onsets r0 and the drives, n
 drive, the onset and g: the n directions M^-1 J^T e_i are distinct with four drives on three
 DOF. A fault is declared when the ratio is decisive against the runner-up drive, the
 drive's direction explains the evidence, the deficit exceeds what the model's error can
-make (below) and g is a whole loss confirmed by the next step at the same onset (a partial
-loss must hold for ``GAIN_STEPS``). The drive is commanded zero at once; the filter's
+make (below: the model's share of the commands' change smaller for a whole loss, which the
+model's error does not mimic) and g is a whole loss confirmed by the next step at the same
+onset (its fraction, or the mean of the two, a loss; a partial loss must hold for
+``GAIN_STEPS``). The drive is commanded zero at once; the filter's
 estimate is corrected by its known response to the deficit, and the next
 ``DRIVE_CLASSIFY_STEPS`` innovations refine g, which tells torque_loss from torque_gain. When
 the drives report their efforts, an effort that differs from the command is a direct sign
@@ -145,6 +147,16 @@ DRIVE_MIN_DEFICIT = 0.1
 #: (< 0.75 % in torque terms) act on all the torques, and projected on one drive with a small
 #: command they can reach a few per cent of the others' change ...
 DRIVE_MODEL_ERROR = 0.1
+#: For a whole loss (a fraction of at least ``LOSS_FRACTION``) the share is this instead,
+#: still above the Jacobian's and the pose error's (0.85 % + 0.75 %): the model's error is
+#: linear in all the torques, and while they change together it looks like a fraction of one
+#: drive's command, not like all of it (on healthy plants, stadium, stadium_fast and
+#: calibration with idc, GPC and drive PIDs, true and differenced rates, no candidate for a
+#: whole loss had a deficit beyond the minimum and the speed's share). So a whole loss of a
+#: small command just after a large change of the others' (a step of the path's
+#: acceleration) is named within 10 ms, where 0.1 of that change held it back until the
+#: drive's command had grown past it.
+LOSS_MODEL_ERROR = 0.03
 #: ... plus this times |v|^2 [N m / (m/s)^2]: the nominal model's pose error (up to 0.4 mm)
 #: bends over a few centimetres, so the measured pose carries an acceleration of about its
 #: curvature (~0.2 1/m) times v^2 that no model term predicts ...
@@ -416,7 +428,7 @@ class FaultMonitor:
         self._settle = DRIVE_SETTLE
         self._effort_steps = np.zeros(self._n, dtype=int)
         self._partial: list[tuple[int, float]] = []      # consecutive partial-loss estimates
-        self._candidate: tuple[int, float] | None = None  # last step's (drive, onset) of a loss
+        self._candidate: tuple[int, float, float] | None = None  # last step's (drive, onset, fraction)
         self._drive_classify: dict | None = None           # a declared drive fault being told
         self._lock_count = 0
         self._sent_count = 0
@@ -793,10 +805,11 @@ class FaultMonitor:
         steps, i = int(steps), int(i)
         deficit = lost * command
         # the model's share grows with every torque, internal torque included, and with speed
-        bound = DRIVE_MIN_DEFICIT + DRIVE_MODEL_ERROR * change + DRIVE_SPEED_ERROR * self._speed2
+        share = LOSS_MODEL_ERROR if lost >= LOSS_FRACTION else DRIVE_MODEL_ERROR
+        bound = DRIVE_MIN_DEFICIT + share * change + DRIVE_SPEED_ERROR * self._speed2
         if self.trace is not None:
             self.trace.append(("drive_glr", stamp, best, runner, i, steps, deficit, command, bound, lost,
-                               unexplained))
+                               unexplained, change, self._speed2))
         # a loss of up to all of the command (a little more for the estimate's noise)
         previous, self._candidate = self._candidate, None
         if not (best >= DRIVE_LR and best - runner >= DRIVE_ISOLATION and abs(deficit) >= bound
@@ -804,10 +817,15 @@ class FaultMonitor:
             self._partial = []
             return
         onset = stamp - steps * self.period
-        self._candidate = (i, onset)
-        if lost >= LOSS_FRACTION and (previous is None or previous[0] != i
-                                      or abs(previous[1] - onset) > 1.5 * self.period):
-            # a loss is confirmed by the next step's agreeing on the drive and the onset
+        self._candidate = (i, onset, lost)
+        # a loss is confirmed by the next step's agreeing on the drive and the onset, with this
+        # step's fraction or the mean of the two a loss (the first estimates scatter with the
+        # onset, which they hardly tell by a step yet)
+        agree = previous is not None and previous[0] == i and abs(previous[1] - onset) <= 1.5 * self.period
+        mean = 0.5 * (previous[2] + lost) if agree else lost
+        if agree and lost < LOSS_FRACTION <= mean:
+            lost = mean
+        elif lost >= LOSS_FRACTION and not agree:
             return
         if lost < LOSS_FRACTION:
             partial = self._partial
@@ -1452,7 +1470,7 @@ def _drive_glr(pulse, early, seen, cmds, cmd_count, innov, size, jac, mass, info
     -M^-1 J^T e_i. Only losses 0 < g <= MAX_LOSS count.
 
     Writes out = (lr, runner-up lr at that onset, commands since the onset, i, g, g of the
-    onset one later, drive i's command ``seen`` steps ago (or at the onset if later; its
+    onset one later, the largest of drive i's commands from the onset to ``seen`` steps ago (its
     change since the command before the onset for an older fault), the largest change of the
     commands since the one before the onset (sum of |u_j(b) - u_j(r0 - 1)|), and what drive
     i's direction leaves unexplained: the ratio of the same history in any direction minus
@@ -1557,11 +1575,15 @@ def _drive_glr(pulse, early, seen, cmds, cmd_count, innov, size, jac, mass, info
         if i != bi and lr[bo, i] > runner:
             runner = lr[bo, i]
     r0 = onsets[bo % count]
-    # the command the innovations have seen well: ``seen`` steps back (the newest hardly show
-    # yet), not before the onset; of an older fault only its change since the onset shows
-    command = cmds[max(r0, c_rows - 1 - seen), bi]
-    if bo >= count:
-        command -= cmds[r0 - 1, bi]
+    # the commands the innovations have seen well: from the onset to ``seen`` steps back (the
+    # newest hardly show yet); the largest of them, as the deficit is held against what the
+    # model's error can make at any one step; of an older fault only its change since the
+    # onset shows
+    command = 0.0
+    for b in range(r0, max(r0, c_rows - 1 - seen) + 1):
+        value = cmds[b, bi] - (cmds[r0 - 1, bi] if bo >= count else 0.0)
+        if abs(value) > abs(command):
+            command = value
     change = 0.0
     ref = r0 - 1 if r0 > c_rows - cmd_count else r0
     for b in range(r0, c_rows):
