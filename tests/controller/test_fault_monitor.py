@@ -100,15 +100,15 @@ def test_no_false_alarm_on_healthy_plants(scenario, strategy):
 @pytest.mark.parametrize("strategy", ["idc", "gpc", "pid_joint", "pid_joint_projected", "pid_cartesian",
                                       "pd_computed_torque", "smc"])
 def test_no_false_alarm_over_seeds_scenarios_and_rates(strategy):
-    """The broader check on seeds of its own (1 and 3 are the fast test's; the README's 420-run
-    figure is seeds 1-10 the same way)."""
+    """The broader check on seeds of its own (1 and 3 are the fast test's) with differenced
+    rates; the true rates of the default plant are the sweep's (`crosshead sweep --scenarios
+    stadium stadium_fast calibration --seeds 1-20`, the README's figure)."""
     trajectories = {name: _trajectory(name) for name in ("stadium", "stadium_fast", "calibration")}
     for seed in (2, 4, 5):
-        for velocity in ("true", "differenced"):
-            plant = load_plant(seed=seed, velocity_source=velocity)
-            for name, trajectory in trajectories.items():
-                _, faults = _alarms(plant, trajectory, strategy)
-                assert faults == [], (seed, velocity, name, [f.message for f in faults])
+        plant = load_plant(seed=seed, velocity_source="differenced")
+        for name, trajectory in trajectories.items():
+            _, faults = _alarms(plant, trajectory, strategy)
+            assert faults == [], (seed, name, [f.message for f in faults])
 
 
 # -- dropouts --------------------------------------------------------------------------------------
