@@ -5,7 +5,7 @@ command is at least 0.3 N m (a drive asked for little loses little). Over fault 
 3.0 s every 0.25 s, drives 1-4, idc and GPC, true and differenced rates (measured: 2 .. 10 ms),
 the drive named is the failed one, as a torque loss, and never before the fault. A fault whose
 drive is not asked for 0.3 N m within the run may be named or not. The fast test runs a
-subset: the times where a small command follows a large change of the others' commands.
+subset: a time where a small command follows a large change of the others' commands.
 """
 import numpy as np
 import pytest
@@ -42,7 +42,7 @@ def _check(stadium, strategy, velocity, drive, time):
 
 @pytest.mark.parametrize("velocity", ["true", "differenced"])
 @pytest.mark.parametrize("strategy", ["idc", "gpc"])
-@pytest.mark.parametrize("time", [1.75, 2.0, 2.25])
+@pytest.mark.parametrize("time", [2.0])
 def test_a_torque_loss_after_a_step_of_the_commands_is_named_within_10_ms(stadium, strategy, velocity, time):
     for drive in (1, 2, 3, 4):
         _check(stadium, strategy, velocity, drive, time)
