@@ -39,7 +39,7 @@ import numpy as np
 
 from crosshead_model import kernels
 from crosshead_model.errors import ForwardKinematicsError
-from crosshead_model.mechanism import mechanism_of
+from crosshead_model.mechanism import mechanism_of, subset_pose
 
 VELOCITY_SOURCES = ("rates", "differenced")
 
@@ -50,8 +50,6 @@ _SMALL_STEP = 2e-3
 #: A warm start whose position jumped more than this in one sample found another solution
 #: branch [m, over the task coordinates that are lengths].
 _BRANCH_JUMP = 0.05
-_FK_TOLERANCE = 1e-12
-_FK_ITERATIONS = 30
 
 
 def _solve_spd(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
@@ -129,7 +127,6 @@ class StateEstimator:
         mech = self.mechanism
         self._small_step = _SMALL_STEP / np.asarray(mech.task_scale)
         self._lengths = np.array([c.unit == "m" for c in mech.task])
-        self._rotary = mech.drive_kind == "rotary"
         self._fk_pose = np.empty(mech.num_task)
         self._fk_resid = np.empty(mech.num_drives)
         self.reset()
@@ -302,24 +299,4 @@ class StateEstimator:
 
     def _solve_reporting(self, phi: np.ndarray, present: np.ndarray, start: np.ndarray) -> np.ndarray | None:
         """Gauss-Newton on phi_i = IK_i(q) over the reporting drives; None if it does not converge."""
-        mech, data = self.mechanism, self._data
-        scale = np.asarray(mech.task_scale)
-        q = np.array(start, dtype=float)
-        for _ in range(_FK_ITERATIONS):
-            if not mech.kinematics_into(self.model, data, q):
-                return None
-            diff = phi[present] - data.drive_positions[present]
-            if self._rotary:
-                diff = (diff + np.pi) % (2.0 * np.pi) - np.pi      # readings are continuous, IK may wrap
-            rows = data.jacobian[present]
-            try:
-                dq = (np.linalg.solve(rows, diff) if rows.shape[0] == rows.shape[1]
-                      else np.linalg.lstsq(rows, diff, rcond=None)[0])
-            except np.linalg.LinAlgError:
-                return None
-            if not np.all(np.isfinite(dq)):
-                return None
-            q += dq
-            if np.linalg.norm(dq * scale) < _FK_TOLERANCE:
-                return q
-        return None
+        return subset_pose(self.mechanism, self.model, self._data, phi, present, start)

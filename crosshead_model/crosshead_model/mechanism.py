@@ -451,6 +451,40 @@ class Mechanism(ABC):
         raise UnreachablePoseError(f"pose {np.asarray(pose).tolist()} is unreachable")
 
 
+#: Gauss-Newton of the FK of a subset of the drives: iterations, and the step [m, or rad
+#: times the mechanism's task scale] below which it has converged.
+SUBSET_FK_ITERATIONS = 30
+SUBSET_FK_TOLERANCE = 1e-12
+
+
+def subset_pose(mech: Mechanism, model: Any, data: MechanismData, readings: np.ndarray, use: np.ndarray,
+                start: np.ndarray) -> np.ndarray | None:
+    """The pose whose drive positions match the readings of the drives ``use`` (least squares
+    when more than the task's degrees of freedom), by Gauss-Newton from ``start``; None if it
+    does not converge (or leaves the workspace)."""
+    scale = np.asarray(mech.task_scale, dtype=float) if mech.task_scale else np.ones(mech.num_task)
+    rotary = mech.drive_kind == "rotary"
+    q = np.array(start, dtype=float)
+    for _ in range(SUBSET_FK_ITERATIONS):
+        if not mech.kinematics_into(model, data, q):
+            return None
+        diff = readings[use] - data.drive_positions[use]
+        if rotary:
+            diff = (diff + np.pi) % (2.0 * np.pi) - np.pi       # readings are continuous, IK may wrap
+        rows = data.jacobian[use]
+        try:
+            dq = (np.linalg.solve(rows, diff) if rows.shape[0] == rows.shape[1]
+                  else np.linalg.lstsq(rows, diff, rcond=None)[0])
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(dq)):
+            return None
+        q += dq
+        if np.linalg.norm(dq * scale) < SUBSET_FK_TOLERANCE:
+            return q
+    return None
+
+
 # -- registry -----------------------------------------------------------------------------------
 def mechanism_names() -> tuple[str, ...]:
     return tuple(sorted(_REGISTRY))

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from crosshead_model.errors import CrossheadError
-from crosshead_model.mechanism import Mechanism, mechanism_of
+from crosshead_model.mechanism import Mechanism, mechanism_of, subset_pose
 from crosshead_model.redundancy import internal_torque
 
 
@@ -85,40 +85,6 @@ def encoder_faults_of(faults: Iterable[Any]) -> list[tuple[float, int]]:
             if str(f.kind).startswith("encoder_") and int(f.drive) >= 0]
 
 
-#: Gauss-Newton of the FK of a subset of the encoders: iterations, and the step [m, or rad
-#: times the mechanism's task scale] below which it has converged.
-_SUBSET_ITERATIONS = 30
-_SUBSET_TOLERANCE = 1e-12
-
-
-def _subset_pose(mech: Mechanism, nominal, data, phi: np.ndarray, use: np.ndarray,
-                 start: np.ndarray) -> np.ndarray | None:
-    """The pose whose drive positions match the readings of the encoders ``use`` (least
-    squares when more than the task's degrees of freedom), from ``start``; None if it does
-    not converge."""
-    scale = np.asarray(mech.task_scale, dtype=float) if mech.task_scale else np.ones(mech.num_task)
-    rotary = mech.drive_kind == "rotary"
-    q = np.array(start, dtype=float)
-    for _ in range(_SUBSET_ITERATIONS):
-        if not mech.kinematics_into(nominal, data, q):
-            return None
-        diff = phi[use] - data.drive_positions[use]
-        if rotary:
-            diff = (diff + np.pi) % (2.0 * np.pi) - np.pi       # readings are continuous, IK may wrap
-        rows = data.jacobian[use]
-        try:
-            dq = (np.linalg.solve(rows, diff) if rows.shape[0] == rows.shape[1]
-                  else np.linalg.lstsq(rows, diff, rcond=None)[0])
-        except np.linalg.LinAlgError:
-            return None
-        if not np.all(np.isfinite(dq)):
-            return None
-        q += dq
-        if np.linalg.norm(dq * scale) < _SUBSET_TOLERANCE:
-            return q
-    return None
-
-
 def fk_in_use(nominal, positions: np.ndarray, in_use: np.ndarray | None,
               fk: np.ndarray | None = None) -> np.ndarray:
     """FK of the encoders in use at each step (N, m) (NaN where it failed or fewer than the
@@ -157,11 +123,11 @@ def fk_in_use(nominal, positions: np.ndarray, in_use: np.ndarray | None,
         starts += [q for q in (fk[k], out[k - 1] if k else fk[k]) if np.all(np.isfinite(q))]
         pose = None
         for start in starts:
-            pose = _subset_pose(mech, nominal, data, positions[k], use, start)
+            pose = subset_pose(mech, nominal, data, positions[k], use, start)
             if pose is not None:
                 break
         if pose is None:       # no nearby pose: the assembly mode's solution nearest home
-            found = [q for q in (_subset_pose(mech, nominal, data, positions[k], use, s)
+            found = [q for q in (subset_pose(mech, nominal, data, positions[k], use, s)
                                  for s in mech.cold_start_poses(nominal)) if q is not None]
             home = mech.home_pose(nominal)
             lengths = np.array([c.unit == "m" for c in mech.task])
