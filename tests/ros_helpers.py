@@ -143,3 +143,19 @@ def crosshead_cli(*args, timeout=300):
     env = dict(os.environ)
     env["AMENT_PREFIX_PATH"] = str(Path(sys.prefix))
     return subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def joint_state_msg(stamp, reading, names=None):
+    """A joint_states message of a plant simulator's reading (``DriveReadings``) stamped
+    ``stamp`` [s], efforts as the drives report them: what the drive node publishes."""
+    from sensor_msgs.msg import JointState
+
+    from crosshead_model.geometry import DRIVE_NAMES
+    from crosshead_ros.conversions import time_msg
+    msg = JointState()
+    msg.header.stamp = time_msg(stamp)
+    msg.name = list(DRIVE_NAMES if names is None else names)
+    msg.position = [float(v) for v in reading.positions]
+    msg.velocity = [float(v) for v in reading.velocities]
+    msg.effort = [float(v) for v in reading.reported_efforts]
+    return msg

@@ -146,7 +146,8 @@ class Controller:
         self.counters = {"steps": 0, "invalid": 0, "stale": 0, "repeated": 0, "fk_failed": 0,
                          "saturated_steps": 0, "clamped": 0, "unreachable_reference": 0,
                          "resolution_infeasible": 0, "estop_steps": 0, "missing_readings": 0, "no_pose": 0,
-                         "nonfinite_torque": 0, "late_geometry_applies": 0}
+                         "nonfinite_torque": 0, "late_geometry_applies": 0, "locked_stops": 0,
+                         "trajectories_not_followed": 0}
         self.tallies: dict[str, StrategyTally] = {}
         self.last_residual = np.nan
         self._note = ""
@@ -214,7 +215,7 @@ class Controller:
                 ``counters["trajectories_not_followed"]``).
         """
         if self.locked_stop is not None:
-            self.counters["trajectories_not_followed"] = self.counters.get("trajectories_not_followed", 0) + 1
+            self.counters["trajectories_not_followed"] += 1
             raise InputError(f"trajectory starting at {trajectory.start_time:.6f} s not followed: holding after a "
                              "locked drive until the faults are cleared (configure the controller again)")
         if not self.follower.add(trajectory):
@@ -547,9 +548,11 @@ class Controller:
 
         duration = STOP_MIN_TIME
         working = ~self.monitor.failed_drives
-        if mech.dynamics_into(self.model, d, pose, velocity):
+        # J and M depend on the pose alone: one evaluation serves the projected velocity too
+        known = mech.dynamics_into(self.model, d, pose, velocity)
+        if known:
             velocity = onto_lock(velocity, d.jacobian, d.jacobian @ velocity)
-        if mech.dynamics_into(self.model, d, pose, velocity) and int(working.sum()) == pose.size:
+        if known and int(working.sum()) == pose.size:
             # the remaining drives' torques for a deceleration of v0 per second: J_r^T u_r = M v0
             try:
                 per_second = np.linalg.solve(d.jacobian[working].T, d.mass @ velocity)
@@ -569,7 +572,7 @@ class Controller:
         self.follower.hold(end, drop_before=np.inf)
         self.follower.add(stop)
         self.locked_stop = stop
-        self.counters["locked_stops"] = self.counters.get("locked_stops", 0) + 1
+        self.counters["locked_stops"] += 1
         names = self.mechanism.drive_names
         locked = ", ".join(names[i] for i in np.flatnonzero(self.monitor.locked_drives))
         self._note = (f"{locked} locked at t = {stamp:.3f} s: controlled stop in {duration * 1e3:.0f} ms to "

@@ -145,7 +145,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         self._refusal: str | None = None
         self._fault_pending = False
         self._faults_reported = 0
-        self._health: np.ndarray | None = None
+        self._health = (0, 0)          # the monitor's in_use_key last reported
 
         self.pub_command = self.create_publisher(JointState, "drive_commands", qos.stream())
         self.pub_effort = (self.create_publisher(Float64MultiArray, "effort_controller/commands", qos.reliable())
@@ -335,14 +335,11 @@ class ControllerNode(NamedRefusals, LifecycleNode):
     def _health_changed(self) -> bool:
         """Whether the drives or encoders in use changed since the last check."""
         monitor = self.controller.monitor
-        if monitor is None:
+        key = (0, 0) if monitor is None else monitor.in_use_key
+        if key == self._health:
             return False
-        health = np.concatenate([monitor.failed_drives, monitor.excluded_encoders])
-        if self._health is not None and np.array_equal(health, self._health):
-            return False
-        changed = self._health is not None or bool(health.any())
-        self._health = health.copy()
-        return changed
+        self._health = key
+        return True
 
     def _report_faults(self, stamp) -> None:
         """Log each newly declared fault once and publish the per-drive statuses at once,
@@ -520,7 +517,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             "estop": c.estopped, "last_message": self.last_message,
             "fault_detection": c.monitor is not None, "faults": len(c.faults),
             "locked_stop": c.locked_stop is not None,
-            "trajectories_not_followed": c.counters.get("trajectories_not_followed", 0),
+            "trajectories_not_followed": c.counters["trajectories_not_followed"],
             # the strategies' own tallies (QP solves, fallbacks, ...), "<strategy>.<name>"
             **c.strategy_diagnostics(),
         }

@@ -466,6 +466,12 @@ class FaultMonitor:
         return self._failed_count
 
     @property
+    def in_use_key(self) -> tuple[int, int]:
+        """Changes exactly when the encoders left out or the drives commanded zero change
+        (drives are only added until ``clear``), for a caller that checks it every step."""
+        return self._excluded_bits, self._failed_count
+
+    @property
     def spare_encoders(self) -> int:
         """Encoders in use beyond the task's degrees of freedom."""
         return self.mechanism.redundancy - int(self.excluded_encoders.sum())

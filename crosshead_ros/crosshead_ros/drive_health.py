@@ -9,7 +9,7 @@ calibration leaves a faulted encoder out) read it here, so the format has one re
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from .diagnostics import values_of
@@ -42,6 +42,18 @@ class DriveHealth:
         return bool(self.kind) or not (self.encoder_in_use and self.drive_in_use)
 
 
+def health_of(drive: int, name: str, values: Mapping[str, str]) -> DriveHealth:
+    """One drive's health from the key-value pairs of its status (what is missing or does not
+    read counts as in use, no fault, no time)."""
+    try:
+        detected = float(values.get("time_detected", "nan"))
+    except ValueError:
+        detected = math.nan
+    return DriveHealth(drive=drive, name=name, encoder_in_use=values.get("encoder", "in use") == "in use",
+                       drive_in_use=values.get("drive", "in use") == "in use",
+                       kind=values.get("kind", ""), time_detected=detected)
+
+
 def drive_health(msg, drive_names: Sequence[str], controller: str = CONTROLLER_NODE) -> list[DriveHealth] | None:
     """The controller's per-drive statuses in ``msg`` (a DiagnosticArray), in drive order, or
     None when the message does not carry all of them (another node's diagnostics)."""
@@ -51,14 +63,7 @@ def drive_health(msg, drive_names: Sequence[str], controller: str = CONTROLLER_N
         st = by_name.get(f"{controller}: {name}")
         if st is None:
             return None
-        values = values_of(st)
-        try:
-            detected = float(values.get("time_detected", "nan"))
-        except ValueError:
-            detected = math.nan
-        out.append(DriveHealth(drive=i, name=name, encoder_in_use=values.get("encoder", "in use") == "in use",
-                               drive_in_use=values.get("drive", "in use") == "in use",
-                               kind=values.get("kind", ""), time_detected=detected))
+        out.append(health_of(i, name, values_of(st)))
     return out
 
 

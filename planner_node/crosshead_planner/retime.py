@@ -83,13 +83,23 @@ class RetimeResult:
                 f"{100 * self.old_fraction:.0f}%), ends at {self.trajectory.end_time:.3f} s")
 
 
+def _transition_span(g: float, big_t: float) -> float:
+    """Old time that passes over the transition [s]."""
+    return g * big_t + 0.5 * (1.0 - g) * big_t
+
+
+def _old_elapsed(u, g: float, big_t: float):
+    """Old time passed ``u`` seconds into the transition (the integral of its rate)."""
+    return g * u + (1.0 - g) * (0.5 * u + big_t / (2.0 * math.pi) * np.sin(math.pi * u / big_t))
+
+
 def warp(old: Trajectory, switch_time: float, scale: float, transition: float) -> Trajectory:
     """The old trajectory from ``switch_time`` on, on the clock of the module docstring."""
     h = old.knot_period
     g, big_t = float(scale), float(transition)
     # path time left from the switch; after the transition the clock runs at g
     left = max(old.end_time - switch_time, 0.0)
-    during = g * big_t + 0.5 * (1.0 - g) * big_t        # old time passed over the transition
+    during = _transition_span(g, big_t)
     if g > 0.0:
         total = big_t + max(left - during, 0.0) / g
     else:
@@ -100,8 +110,7 @@ def warp(old: Trajectory, switch_time: float, scale: float, transition: float) -
     phase = np.where(inside, math.pi * u / big_t, math.pi)
     rate = g + (1.0 - g) * 0.5 * (1.0 + np.cos(phase))
     rate_dot = np.where(inside, -(1.0 - g) * math.pi / (2.0 * big_t) * np.sin(phase), 0.0)
-    elapsed = np.where(inside, g * u + (1.0 - g) * (0.5 * u + big_t / (2.0 * math.pi) * np.sin(phase)),
-                       during + g * (u - big_t))
+    elapsed = np.where(inside, _old_elapsed(u, g, big_t), during + g * (u - big_t))
     q, qd, qdd = old.sample_many(switch_time + elapsed)
     vel = qd * rate[:, None]
     acc = qdd * (rate ** 2)[:, None] + qd * rate_dot[:, None]
@@ -115,14 +124,13 @@ def new_time(old_time: float, switch_time: float, scale: float, transition: floa
     if passed <= 0.0:
         return old_time
     g, big_t = float(scale), float(transition)
-    during = g * big_t + 0.5 * (1.0 - g) * big_t
+    during = _transition_span(g, big_t)
     if passed >= during:
         return switch_time + big_t + ((passed - during) / g if g > 0.0 else 0.0)
     lo, hi = 0.0, big_t       # tau - t_s grows monotonically over the transition
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        phase = math.pi * mid / big_t
-        if g * mid + (1.0 - g) * (0.5 * mid + big_t / (2.0 * math.pi) * math.sin(phase)) < passed:
+        if _old_elapsed(mid, g, big_t) < passed:
             lo = mid
         else:
             hi = mid

@@ -13,10 +13,8 @@ redundancy) are checked too.
 """
 import numpy as np
 import pytest
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import JointState
 
 from crosshead_bringup.harness import run
 from crosshead_bringup.metrics import metrics
@@ -24,11 +22,10 @@ from crosshead_controller.controller import FAULT, Controller, ControllerSetting
 from crosshead_controller.controller_node import ControllerNode
 from crosshead_controller.estimator import StateEstimator
 from crosshead_controller.strategies import remaining_drives_torques
-from crosshead_model.geometry import DRIVE_NAMES
 from crosshead_model.mechanism import get_mechanism
 from crosshead_model.plant import load_plant
 from crosshead_planner.scenarios import plan_scenario
-from ros_helpers import next_domain_id, ros_context
+from ros_helpers import joint_state_msg, next_domain_id, ros_context
 
 FAULT_TIME = 1.0
 CLOCK_TORQUE = 0.3          # the delay counts from the first step the failed drive is asked this
@@ -250,17 +247,6 @@ def ctx():
         yield context
 
 
-def _state_msg(stamp, reading):
-    msg = JointState()
-    ns = int(round(stamp * 1e9))
-    msg.header.stamp = Time(sec=ns // 10 ** 9, nanosec=ns % 10 ** 9)
-    msg.name = list(DRIVE_NAMES)
-    msg.position = [float(v) for v in reading.positions]
-    msg.velocity = [float(v) for v in reading.velocities]
-    msg.effort = [float(v) for v in reading.reported_efforts]
-    return msg
-
-
 def test_the_node_reports_each_drive_and_stops_beyond_the_redundancy(ctx, stadium):
     node = ControllerNode(context=ctx, parameter_overrides=[Parameter("diagnostics_period", value=10.0)])
     try:
@@ -271,7 +257,7 @@ def test_the_node_reports_each_drive_and_stops_beyond_the_redundancy(ctx, stadiu
         sent = []
         for k in range(700):
             reading = sim.read()
-            node._on_joint_state(_state_msg(k * 0.002, reading))
+            node._on_joint_state(joint_state_msg(k * 0.002, reading))
             torques = np.array(node._command.effort)
             sent.append(torques)
             sim.step(torques)

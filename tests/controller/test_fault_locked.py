@@ -11,21 +11,18 @@ follows the model's free drive, not the reference).
 """
 import numpy as np
 import pytest
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import JointState
 
 from crosshead_bringup.harness import run
 from crosshead_controller.controller import Controller, ControllerSettings
 from crosshead_controller.controller_node import ControllerNode
 from crosshead_controller.errors import InputError
-from crosshead_model.geometry import DRIVE_NAMES
 from crosshead_model.mechanism import get_mechanism
 from crosshead_model.plant import load_plant
 from crosshead_planner.scenarios import plan_scenario
 from crosshead_ros.conversions import trajectory_to_msg
-from ros_helpers import next_domain_id, ros_context
+from ros_helpers import joint_state_msg, next_domain_id, ros_context
 
 LIMIT = 15.0                # the robot file's effort limit [N m]
 
@@ -127,17 +124,6 @@ def ctx():
         yield context
 
 
-def _state_msg(stamp, reading):
-    msg = JointState()
-    ns = int(round(stamp * 1e9))
-    msg.header.stamp = Time(sec=ns // 10 ** 9, nanosec=ns % 10 ** 9)
-    msg.name = list(DRIVE_NAMES)
-    msg.position = [float(v) for v in reading.positions]
-    msg.velocity = [float(v) for v in reading.velocities]
-    msg.effort = [float(v) for v in reading.reported_efforts]
-    return msg
-
-
 def test_the_node_reports_the_lock_holds_and_refuses_trajectories_until_configured(ctx, stadium):
     node = ControllerNode(context=ctx, parameter_overrides=[Parameter("diagnostics_period", value=10.0)])
     try:
@@ -147,7 +133,7 @@ def test_the_node_reports_the_lock_holds_and_refuses_trajectories_until_configur
                                                                 initial_pose=stadium.positions[0])
         for k in range(650):
             reading = sim.read()
-            node._on_joint_state(_state_msg(k * 0.002, reading))
+            node._on_joint_state(joint_state_msg(k * 0.002, reading))
             sim.step(np.array(node._command.effort))
         statuses = node.drive_statuses()
         assert [s.level for s in statuses] == [DiagnosticStatus.OK, DiagnosticStatus.ERROR,

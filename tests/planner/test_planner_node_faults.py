@@ -16,6 +16,7 @@ from crosshead_model import load_robot
 from crosshead_planner.planner_node import PlannerNode
 from crosshead_planner.retime import retime_after_fault
 from crosshead_ros import diagnostics as diag
+from crosshead_ros.conversions import time_msg
 from ros_helpers import executor_for, next_domain_id, ros_context, spin_until
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -46,25 +47,29 @@ def _stamp(msg):
     return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
 
 
+def _probe(context, executor):
+    """A node beside the planner that keeps its trajectories and publishes on /diagnostics."""
+    probe = rclpy.create_node("probe", context=context)
+    executor.add_node(probe)
+    trajectories = []
+    probe.create_subscription(JointTrajectory, "trajectory", trajectories.append, LATCHED)
+    diagnostics = probe.create_publisher(DiagnosticArray, "/diagnostics", 10)
+    assert spin_until(executor, lambda: trajectories, timeout_sec=10.0)
+    return probe, trajectories, diagnostics
+
+
 def test_a_drive_fault_retimes_the_rest_and_other_news_does_not(context):
     planner = PlannerNode(context=context, parameter_overrides=[
         Parameter("scenario", value="stadium_fast"), Parameter("use_sim_time", value=True)])
     with executor_for(context, planner) as executor:
-        probe = rclpy.create_node("probe", context=context)
-        executor.add_node(probe)
-        trajectories = []
-        probe.create_subscription(JointTrajectory, "trajectory", trajectories.append, LATCHED)
+        probe, trajectories, diagnostics = _probe(context, executor)
         clock = probe.create_publisher(Clock, "/clock", 10)
-        diagnostics = probe.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        assert spin_until(executor, lambda: trajectories, timeout_sec=10.0)
         old = planner.result.trajectory
-        ns = int(round(NOW * 1e9))
-        tick = Clock()
-        tick.clock.sec, tick.clock.nanosec = ns // 10 ** 9, ns % 10 ** 9
+        tick = Clock(clock=time_msg(NOW))
 
         def clock_is_set():
             clock.publish(tick)
-            return planner.get_clock().now().nanoseconds == ns
+            return planner.get_clock().now().nanoseconds == int(round(NOW * 1e9))
         assert spin_until(executor, clock_is_set, timeout_sec=10.0)
 
         # news that is no drive torque fault: another node's statuses, an encoder fault
@@ -77,7 +82,7 @@ def test_a_drive_fault_retimes_the_rest_and_other_news_does_not(context):
         # follows that stamp
         shown = NOW - 0.01
         fault = _statuses("controller_node", failed=1)
-        fault.header.stamp.sec, fault.header.stamp.nanosec = int(shown), int(round((shown % 1) * 1e9))
+        fault.header.stamp = time_msg(shown)
         diagnostics.publish(fault)
         assert spin_until(executor, lambda: len(trajectories) == 2, timeout_sec=10.0)
         msg = trajectories[1]
@@ -102,12 +107,7 @@ def test_retime_on_fault_off_leaves_the_trajectory(context):
     planner = PlannerNode(context=context, parameter_overrides=[
         Parameter("scenario", value="stadium_fast"), Parameter("retime_on_fault", value=False)])
     with executor_for(context, planner) as executor:
-        probe = rclpy.create_node("probe", context=context)
-        executor.add_node(probe)
-        trajectories = []
-        probe.create_subscription(JointTrajectory, "trajectory", trajectories.append, LATCHED)
-        diagnostics = probe.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        assert spin_until(executor, lambda: trajectories, timeout_sec=10.0)
+        probe, trajectories, diagnostics = _probe(context, executor)
         diagnostics.publish(_statuses("controller_node", failed=0))
         spin_until(executor, lambda: planner.in_use is not None, timeout_sec=5.0)
         assert planner.in_use is not None and not planner.in_use[0]

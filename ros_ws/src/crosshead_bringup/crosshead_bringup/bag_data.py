@@ -39,6 +39,7 @@ import numpy as np
 from crosshead_model.trajectory import Trajectory
 from crosshead_ros import conversions
 from crosshead_ros.conversions import MAX_TRAJECTORY_POINTS, preview
+from crosshead_ros.drive_health import health_of
 from crosshead_ros.errors import InputError
 
 NAMESPACE = "/crosshead"
@@ -229,13 +230,13 @@ def encoder_faults(diagnostics: list[tuple[float, str, dict[str, str]]],
     stamped: dict[int, float] = {}
     for stamp, name, values in diagnostics:
         node, _, what = name.partition(": ")
-        if "controller" not in node or what not in names or values.get("encoder") != "left out":
+        if "controller" not in node or what not in names:
             continue
         i = names.index(what)
-        try:
-            detected = float(values.get("time_detected", "nan"))
-        except ValueError:
-            detected = float("nan")
+        health = health_of(i, what, values)
+        if health.encoder_in_use:
+            continue
+        detected = health.time_detected
         if np.isfinite(detected):
             found[i] = min(found.get(i, detected), detected)
         else:

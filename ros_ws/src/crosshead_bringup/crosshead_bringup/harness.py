@@ -198,9 +198,7 @@ def run(plant, reference=None, settings: ControllerSettings | None = None, *,
     applied: list[float] = []
     retimer = FaultRetimer(nominal, trajs, period) if retime_on_fault else None
 
-    series = _Series(steps, n, m)
-    t, pose, ref, torques, est = series.t, series.pose, series.ref, series.torques, series.est
-    positions, resid, sat, ctime, status = series.positions, series.resid, series.sat, series.ctime, series.status
+    rows = _Series(steps, n, m)
     error = None
     wall0 = _time.perf_counter()
     k = 0
@@ -213,26 +211,23 @@ def run(plant, reference=None, settings: ControllerSettings | None = None, *,
         # the efforts as the drives report them, as joint_states carries them to the node
         reported = readings.efforts if readings.reported_efforts is None else readings.reported_efforts
         out = ctrl.step(stamp, readings.positions, readings.velocities, reported)
-        t[k] = stamp
-        pose[k] = sim.pose
-        positions[k] = readings.positions
-        torques[k] = out.torques
-        sat[k] = out.saturated
-        ctime[k] = out.compute_time
-        status[k] = out.status
+        rows.t[k] = stamp
+        rows.pose[k] = sim.pose
+        rows.positions[k] = readings.positions
+        rows.torques[k] = out.torques
+        rows.sat[k] = out.saturated
+        rows.ctime[k] = out.compute_time
+        rows.status[k] = out.status
         if out.reference is not None:
-            ref[k] = out.reference.pose
+            rows.ref[k] = out.reference.pose
         if out.estimate is not None:
-            est[k] = out.estimate.pose
-            resid[k] = out.estimate.residual_norm
+            rows.est[k] = out.estimate.pose
+            rows.resid[k] = out.estimate.residual_norm
         if retimer is not None and retimer.after_step(ctrl, stamp) and until_end:
             # a re-timed rest ends later: run to its end as to the planned one's
             steps = max(steps, int(round((trajs[-1].end_time - start_time + END_MARGIN) / period)))
-            if steps > series.size:
-                series.grow(steps)
-                t, pose, ref, torques, est = series.t, series.pose, series.ref, series.torques, series.est
-                positions, resid, sat, ctime, status = (series.positions, series.resid, series.sat, series.ctime,
-                                                        series.status)
+            if steps > rows.size:
+                rows.grow(steps)
         k += 1
         try:
             sim.step(out.torques)
@@ -245,9 +240,11 @@ def run(plant, reference=None, settings: ControllerSettings | None = None, *,
     planner.hold(initial_pose)
     for tr in trajs:
         planner.add(tr)
-    planned = planner.sample_many(t[:done], clamp=False)[0]
-    return RunResult(t[:done], pose[:done], ref[:done], planned, torques[:done], est[:done], positions[:done],
-                     resid[:done], sat[:done], ctime[:done], status[:done], period, settings.strategy, settings,
+    r = rows
+    planned = planner.sample_many(r.t[:done], clamp=False)[0]
+    return RunResult(r.t[:done], r.pose[:done], r.ref[:done], planned, r.torques[:done], r.est[:done],
+                     r.positions[:done], r.resid[:done], r.sat[:done], r.ctime[:done], r.status[:done], period,
+                     settings.strategy, settings,
                      nominal, plant, wall, error, applied, [] if retimer is None else retimer.results,
                      list(ctrl.faults))
 
@@ -257,27 +254,24 @@ END_MARGIN = 0.2
 
 
 class _Series:
-    """The per-step arrays of a run, grown when a re-timed trajectory makes it longer."""
+    """The per-step arrays of a run (rows as ``RunResult``'s), grown when a re-timed
+    trajectory makes the run longer; rows not written keep their fill (NaN: no reference or
+    estimate at that step)."""
 
     def __init__(self, steps: int, n: int, m: int):
-        self.size = steps
-        self.t = np.empty(steps)
-        self.pose = np.empty((steps, m))
-        self.ref = np.full((steps, m), np.nan)
-        self.torques = np.empty((steps, n))
-        self.est = np.full((steps, m), np.nan)
-        self.positions = np.empty((steps, n))
-        self.resid = np.full(steps, np.nan)
-        self.sat = np.zeros((steps, n), dtype=bool)
-        self.ctime = np.empty(steps)
-        self.status = np.empty(steps, dtype=object)
+        # name: (row shape, fill, dtype)
+        self._layout = {"t": ((), 0.0, float), "pose": ((m,), 0.0, float), "ref": ((m,), np.nan, float),
+                        "torques": ((n,), 0.0, float), "est": ((m,), np.nan, float),
+                        "positions": ((n,), 0.0, float), "resid": ((), np.nan, float),
+                        "sat": ((n,), False, bool), "ctime": ((), 0.0, float), "status": ((), None, object)}
+        self.size = 0
+        self.grow(steps)
 
     def grow(self, steps: int) -> None:
-        for name, fill in (("t", 0.0), ("pose", 0.0), ("ref", np.nan), ("torques", 0.0), ("est", np.nan),
-                           ("positions", 0.0), ("resid", np.nan), ("sat", False), ("ctime", 0.0), ("status", None)):
-            old = getattr(self, name)
-            new = np.full((steps, *old.shape[1:]), fill, dtype=old.dtype)
-            new[:self.size] = old
+        for name, (shape, fill, dtype) in self._layout.items():
+            new = np.full((steps, *shape), fill, dtype=dtype)
+            if self.size:
+                new[:self.size] = getattr(self, name)
             setattr(self, name, new)
         self.size = steps
 
@@ -292,21 +286,19 @@ class FaultRetimer:
 
     def __init__(self, model, trajectories: list[Trajectory], period: float):
         self.model, self.trajectories, self.period = model, trajectories, period
-        self.failed: np.ndarray | None = None
+        self.failed = np.zeros(mechanism_of(model).num_drives, dtype=bool)
+        self.failed_count = 0           # the monitor's drive_faults last seen
         self.results: list[Any] = []
 
     def after_step(self, ctrl: Controller, stamp: float) -> bool:
         """React to the drives the step stopped using; True when a re-timed trajectory was handed over."""
         monitor = ctrl.monitor
-        if monitor is None or not self.trajectories:
+        if monitor is None or not self.trajectories or monitor.drive_faults == self.failed_count:
             return False
-        failed = np.asarray(monitor.failed_drives, dtype=bool)
-        if self.failed is not None and np.array_equal(failed, self.failed):
-            return False
-        newly = failed if self.failed is None else failed & ~self.failed
-        self.failed = failed.copy()
-        locked = np.asarray(getattr(monitor, "locked_drives", np.zeros_like(failed)), dtype=bool)
-        if not (newly & ~locked).any() or (~failed).sum() < mechanism_of(self.model).num_task:
+        failed = monitor.failed_drives.copy()
+        newly = failed & ~self.failed
+        self.failed, self.failed_count = failed, monitor.drive_faults
+        if not (newly & ~monitor.locked_drives).any() or (~failed).sum() < mechanism_of(self.model).num_task:
             return False
         from crosshead_planner.retime import retime_after_fault
         running = max((tr for tr in self.trajectories if tr.start_time <= stamp + 1e-12),
