@@ -63,6 +63,15 @@ ENCODER_SWITCH_TIME = 0.1
 #: A fault the redundancy does not cover, or one that cannot be isolated: zero torque until
 #: ``clear_faults`` (the node takes it through error processing).
 FAULT = "fault"
+#: Before that zero torque, while a pose is known, the drives still working brake the platform
+#: (``braking``): damping on their rates, which fall with the time constant ``BRAKE_TAU`` [s],
+#: each torque within ``STOP_TORQUE_SHARE`` of its limit, until every drive is slower than
+#: ``BRAKE_REST_SHARE`` of the fastest one's rate when braking began (the platform is at rest)
+#: or ``BRAKE_TIME`` [s] has passed.
+#: Damping on the drives' own rates only takes energy out, whatever the lost drives do, so it
+#: needs no path the platform may no longer be able to follow.
+BRAKING = "braking"
+BRAKE_TAU, BRAKE_REST_SHARE, BRAKE_TIME = 0.02, 0.02, 0.5
 #: A stop for a locked drive: the peak of its deceleration asks at most this share of the
 #: torque limit of the remaining drives (the rest is the feedback's), and lasts at least
 #: ``STOP_MIN_TIME`` [s] (a slow platform is not jerked to rest).
@@ -84,8 +93,9 @@ class StepOutput:
         status: one of ok, repeated (same stamp as the last step: the last command again),
             estop, invalid, stale (stamp older than the last), fk_failed, no_pose (fewer
             than three encoders report), nonfinite_torque (the law gave NaN or inf: zero
-            torque instead), fault (a fault beyond the redundancy or not isolable: zero
-            torque until ``clear_faults``).
+            torque instead), braking (a fault beyond the redundancy or not isolable: the
+            working drives damp the motion), fault (after braking: zero torque until
+            ``clear_faults``).
         saturated: (n,) bool, drives at the limit in this step.
         estimate: the state estimate (None when the input was refused).
         reference: the reference used (None when the step did not run the law).
@@ -146,8 +156,8 @@ class Controller:
         self.counters = {"steps": 0, "invalid": 0, "stale": 0, "repeated": 0, "fk_failed": 0,
                          "saturated_steps": 0, "clamped": 0, "unreachable_reference": 0,
                          "resolution_infeasible": 0, "estop_steps": 0, "missing_readings": 0, "no_pose": 0,
-                         "nonfinite_torque": 0, "late_geometry_applies": 0, "locked_stops": 0,
-                         "trajectories_not_followed": 0}
+                         "nonfinite_torque": 0, "late_geometry_applies": 0, "locked_stops": 0, "brakes": 0,
+                         "brake_steps": 0, "trajectories_not_followed": 0}
         self.tallies: dict[str, StrategyTally] = {}
         self.last_residual = np.nan
         self._note = ""
@@ -155,6 +165,7 @@ class Controller:
         self._failed_applied = np.zeros(self._n, dtype=bool)
         self._drive_faults = 0          # failed drives handed to the strategy
         self._masked_strategy = None
+        self._braking: tuple | None = None            # the brake after a fatal fault, until clear_faults
         self.locked_stop: Trajectory | None = None    # the stop after a locked drive, until clear_faults
         self._stop_data = None
 
@@ -382,7 +393,12 @@ class Controller:
             if monitor is not None:
                 monitor.reset()
             out = self._refuse(NO_POSE, f"{exc}: zero torque until they return", start)
-            return self._stopped(out) if monitor is not None and monitor.fatal else out
+            if monitor is None or not monitor.fatal:
+                return out
+            if self._braking is None:
+                # no pose when the fault came: nothing to brake with, now or when readings return
+                self._braking = (stamp, np.zeros(n, dtype=bool), np.inf)
+            return self._stopped(out)
         except ForwardKinematicsError as exc:
             self.estimator.reset()
             self._needs_reset = True
@@ -392,7 +408,7 @@ class Controller:
         if monitor is not None:
             monitor.check_drives(stamp, est, reported)
             if monitor.fatal:
-                return self._stopped(self._refuse(FAULT, "", start, est))
+                return self._brake(stamp, est, start)
             if self.locked_stop is None and monitor.locked_drives.any():
                 self._stop_for_lock(stamp, est, phi)
         self.last_residual = est.residual_norm
@@ -518,6 +534,7 @@ class Controller:
             self._drive_faults = 0
             self._set_strategy_drives()
             self._needs_reset = True
+        self._braking = None
         if self.locked_stop is not None:
             # the stop is over: hold the pose of the next step, then follow what comes
             self.locked_stop = None
@@ -578,6 +595,47 @@ class Controller:
         self._note = (f"{locked} locked at t = {stamp:.3f} s: controlled stop in {duration * 1e3:.0f} ms to "
                       f"{np.round(end, 5).tolist()}, holding; trajectories are not followed until the faults are "
                       "cleared")
+
+    def _brake(self, stamp: float, est: Estimate, start: float) -> StepOutput:
+        """Damp the motion with the drives still working (``BRAKING``), then zero torque
+        (``FAULT``): u_w = -pinv(J_w M^-1 J_w^T) J_w v / BRAKE_TAU, the working drives' own
+        inertia times their rates over the time constant, so each of their rates falls with
+        ``BRAKE_TAU``, and u_w . J_w v <= 0 (energy only goes out). The matrix is symmetric
+        positive semidefinite, so scaling u down as a whole to the limit keeps that; u lies in
+        the range of J_w, so the drives do not fight."""
+        monitor, n = self.monitor, self._n
+        rates = est.jacobian @ est.velocity
+        if self._braking is None:
+            working = ~monitor.failed_drives
+            last = monitor.faults[-1] if monitor.faults else None
+            if last is not None and last.drive >= 0:
+                working[last.drive] = False       # the drive the redundancy could not spare
+            self._braking = (stamp, working, BRAKE_REST_SHARE * float(np.max(np.abs(rates))))
+            self.counters["brakes"] += 1
+            self._note = (f"{monitor.fatal} after braking with {int(working.sum())} drives"
+                          if working.any() else "")
+        began, working, rest = self._braking
+        if self._stop_data is None:
+            self._stop_data = self.mechanism.create_data(self.model)
+        d = self._stop_data
+        known = working.any() and self.mechanism.dynamics_into(self.model, d, est.pose, est.velocity)
+        if not known or np.all(np.abs(rates) <= rest) or stamp - began >= BRAKE_TIME - 1e-9:
+            return self._stopped(self._refuse(FAULT, "", start, est))
+        rows = d.jacobian[working]
+        inertia = np.linalg.pinv(rows @ np.linalg.solve(d.mass, rows.T), hermitian=True)
+        u = np.zeros(n)
+        u[working] = -(inertia @ rates[working]) / BRAKE_TAU
+        limit = STOP_TORQUE_SHARE * self.strategy_limit()
+        scale = float(np.max(np.abs(u) / limit))
+        if scale > 1.0:
+            u /= scale
+        self.counters["brake_steps"] += 1
+        self.last_command = u
+        message, self._note = self._note, ""
+        out = StepOutput(u, BRAKING, np.abs(u) >= limit * (1.0 - 1e-12), est, None,
+                         _time.perf_counter() - start, message)
+        self._last_output = out
+        return out
 
     def _stopped(self, out: StepOutput) -> StepOutput:
         """Zero torque for a fault the redundancy does not cover (or that cannot be isolated)."""

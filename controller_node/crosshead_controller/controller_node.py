@@ -72,7 +72,7 @@ from crosshead_ros.main import run_node
 from crosshead_ros.parameters import NamedRefusals, declare
 from crosshead_ros.throttle import Throttle
 
-from .controller import FAULT, FK_FAILED, INVALID, NO_POSE, NONFINITE, Controller
+from .controller import BRAKING, FAULT, FK_FAILED, INVALID, NO_POSE, NONFINITE, Controller
 from .errors import SettingsError
 from .messages import check_state_stamp, check_trajectory_timing
 from .parameters import (
@@ -475,6 +475,8 @@ class ControllerNode(NamedRefusals, LifecycleNode):
             level, message = "warn", f"no joint_states for more than {self.values['state_timeout']} s: zero torque"
         elif self.last_status in (FK_FAILED, INVALID, NO_POSE, NONFINITE, FAULT):
             level, message = "error", self.last_message
+        elif self.last_status == BRAKING:
+            level, message = "error", f"{c.monitor.fatal}; braking with the drives left first"
         elif self.answered == 0:
             level, message = "warn", "waiting for joint_states"
         elif c.locked_stop is not None:

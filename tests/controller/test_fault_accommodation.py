@@ -255,7 +255,7 @@ def test_the_node_reports_each_drive_and_stops_beyond_the_redundancy(ctx, stadiu
         sim = get_mechanism("crosshead").create_plant_simulator(plant, period=0.002,
                                                                 initial_pose=stadium.positions[0])
         sent = []
-        for k in range(700):
+        for k in range(950):
             reading = sim.read()
             node._on_joint_state(joint_state_msg(k * 0.002, reading))
             torques = np.array(node._command.effort)
@@ -271,11 +271,14 @@ def test_the_node_reports_each_drive_and_stops_beyond_the_redundancy(ctx, stadiu
                 assert 1.0 < float(values["time_detected"]) <= 1.02
                 assert node.diagnostics_status().level == DiagnosticStatus.WARN
                 assert node.lifecycle_state == "active"
-        # the second drive fault is beyond the redundancy: zero torque and error processing
+        # the second drive fault is beyond the redundancy: the two left brake, then zero
+        # torque and error processing
         assert node.controller.faults[-1].kind == "beyond_redundancy"
         assert node.lifecycle_state == "unconfigured"
         stop = node.controller.faults[-1].time
-        assert np.all(np.array(sent)[int(round(stop / 0.002)):] == 0.0)
+        sent = np.array(sent)[int(round(stop / 0.002)):]
+        braked = int(np.flatnonzero(np.all(sent == 0.0, axis=1))[0])
+        assert 10 < braked <= 251 and np.all(sent[braked:] == 0.0) and np.all(sent[:, [1, 3]] == 0.0)
         assert node.diagnostics_status().level == DiagnosticStatus.ERROR
         assert node.last_status in (FAULT, "unconfigured")
         # configuring again is the restart: the faults are cleared

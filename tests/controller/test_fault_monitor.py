@@ -5,7 +5,8 @@ never the plant's ground truth. Checked here: the thresholds follow the encoder 
 a healthy robot raises no alarm and, with no alarm, the torques are those of a controller
 without the monitor; dropouts are declared only when they last; what the redundancy does
 not cover (two drives, two silent encoders, a drive of the Delta 3-PRS, encoders that
-disagree in a way no single one explains) stops the controller with zero torque; a drive
+disagree in a way no single one explains) stops the controller: the working drives brake
+the platform (taking energy out only), then zero torque; a drive
 that reports the effort it did not deliver is named at once.
 """
 import math
@@ -14,8 +15,9 @@ import numpy as np
 import pytest
 
 from crosshead_bringup.harness import run
+from crosshead_controller import controller as core
 from crosshead_controller import fault_monitor as fm
-from crosshead_controller.controller import FAULT, Controller, ControllerSettings
+from crosshead_controller.controller import BRAKING, FAULT, Controller, ControllerSettings
 from crosshead_controller.fault_monitor import Fault, FaultMonitor
 from crosshead_model.mechanism import get_mechanism
 from crosshead_model.plant import load_plant
@@ -156,18 +158,6 @@ def test_two_silent_encoders_stop_the_controller_until_the_faults_are_cleared(st
 
 
 # -- beyond the redundancy -------------------------------------------------------------------------
-def test_a_second_drive_fault_stops_the_controller(stadium):
-    plant = load_plant(faults=[{"drive": 2, "time": 1.0}, {"drive": 4, "time": 1.3}])
-    ctrl = Controller(plant.nominal, ControllerSettings())
-    result = run(plant, stadium, ControllerSettings(), controller=ctrl, duration=1.6)
-    kinds = [(f.kind, f.drive) for f in ctrl.faults]
-    assert kinds[0] == ("torque_loss", 1) and kinds[-1] == (fm.BEYOND, 3), kinds
-    stop = ctrl.faults[-1].time
-    assert 1.3 < stop <= 1.32
-    assert set(result.status[result.t >= stop - 1e-9]) == {FAULT}
-    assert np.all(result.torques[result.t >= stop - 1e-9] == 0.0)
-
-
 def test_the_delta_has_no_spare_drive():
     delta = get_mechanism("delta_3prs")
     plant = delta.load_plant(None, seed=1, faults=[{"drive": 2, "time": 1.0}])
@@ -176,10 +166,27 @@ def test_the_delta_has_no_spare_drive():
     result = run(plant, _trajectory("delta_helix", plant.nominal), settings, controller=ctrl, duration=1.2)
     assert [(f.kind, f.drive) for f in ctrl.faults] == [(fm.BEYOND, 1)]
     assert ctrl.faults[0].time - 1.0 <= 0.01 and ctrl.faults[0].unit == "N"
-    assert set(result.status[result.t >= ctrl.faults[0].time - 1e-9]) == {FAULT}
+    after = result.t >= ctrl.faults[0].time - 1e-9
+    # the two drives left brake (gravity pulls the platform down meanwhile), the lost one is off
+    assert set(result.status[after]) <= {BRAKING, FAULT}
+    assert np.all(result.torques[after, 1] == 0.0) and np.abs(result.torques[after][:, [0, 2]]).max() > 1.0
 
 
-def test_encoders_no_single_one_explains_stop_the_controller(stadium):
+def _kinetic_energy(plant, result):
+    """0.5 v^T M(x) v of the true platform along a run (velocity by central differences)."""
+    mech = get_mechanism("crosshead")
+    data = mech.create_data(plant.model)
+    velocity = np.gradient(result.pose, result.t, axis=0)
+    energy = np.empty(result.t.size)
+    for k, (x, v) in enumerate(zip(result.pose, velocity)):
+        assert mech.dynamics_into(plant.model, data, x, v)
+        energy[k] = 0.5 * v @ data.mass @ v
+    return energy
+
+
+def test_encoders_no_single_one_explains_brake_then_zero_torque(stadium):
+    """All drives still work: they bring the platform to rest on the four-encoder pose, within
+    the stop's share of the limits, and only then does the torque go to zero."""
     rng = np.random.default_rng(5)
 
     def two_noisy(stamp, phi, rates):
@@ -187,11 +194,49 @@ def test_encoders_no_single_one_explains_stop_the_controller(stadium):
             phi[[0, 2]] += rng.normal(0.0, 1e-3, 2)
     plant = load_plant()
     ctrl = Corrupted(plant.nominal, ControllerSettings(), corrupt=two_noisy)
-    result = run(plant, stadium, ControllerSettings(), controller=ctrl, duration=1.2)
+    result = run(plant, stadium, ControllerSettings(), controller=ctrl, duration=1.5)
     assert [f.kind for f in ctrl.faults] == [fm.UNISOLABLE], [f.message for f in ctrl.faults]
     stop = ctrl.faults[-1].time
     assert stop <= 1.0 + fm.ISOLATION_TIME + 1e-9
-    assert np.all(result.torques[result.t >= stop - 1e-9] == 0.0)
+    after = result.t >= stop - 1e-9
+    braking = after & (result.status == BRAKING)
+    zero = int(np.flatnonzero(after & (result.status == FAULT))[0])
+    assert braking.sum() >= 5 and np.all(result.status[after][:braking.sum()] == BRAKING)
+    assert result.t[zero] - stop < core.BRAKE_TIME
+    assert np.all(np.abs(result.torques[braking]) <= core.STOP_TORQUE_SHARE * 15.0 + 1e-12)
+    assert np.all(result.torques[zero:] == 0.0)
+    speed = np.linalg.norm(np.gradient(result.pose[:, :2], result.t, axis=0), axis=1)
+    k_stop = int(np.flatnonzero(after)[0])
+    assert speed[k_stop] > 0.2 and speed[zero] < 0.02, (speed[k_stop], speed[zero])
+
+
+def test_two_lost_drives_brake_with_the_two_left(stadium, monkeypatch):
+    """A second drive fault is beyond the redundancy. Two drives left cannot hold a 3-DOF
+    path, but damping their own rates takes energy out:
+    the platform's kinetic energy falls at every step of the brake, and faster than when the
+    torque goes to zero at once."""
+    faults = [{"drive": 2, "time": 1.0}, {"drive": 4, "time": 1.3}]
+
+    def energy_after(brake_time):
+        monkeypatch.setattr(core, "BRAKE_TIME", brake_time)
+        plant = load_plant(faults=faults)
+        ctrl = Controller(plant.nominal, ControllerSettings())
+        result = run(plant, stadium, ControllerSettings(), controller=ctrl, duration=1.5)
+        kinds = [(f.kind, f.drive) for f in ctrl.faults]
+        assert kinds[0] == ("torque_loss", 1) and kinds[-1] == (fm.BEYOND, 3), kinds
+        return result, _kinetic_energy(plant, result), ctrl.faults[-1].time
+    braked, energy, stop = energy_after(core.BRAKE_TIME)
+    assert 1.3 < stop <= 1.32
+    after = braked.t >= stop - 1e-9
+    assert set(braked.status[after]) <= {BRAKING, FAULT} and braked.status[after][0] == BRAKING
+    window = (braked.t >= stop + 0.004) & (braked.status == BRAKING)
+    assert window.sum() > 50
+    assert np.all(braked.torques[window][:, [1, 3]] == 0.0)
+    assert np.all(np.diff(energy[window]) < 0.0)
+    coasted, energy_coast, _ = energy_after(0.0)
+    assert set(coasted.status[coasted.t >= stop - 1e-9]) == {FAULT}
+    later = int(np.flatnonzero(braked.t >= stop + 0.1)[0])
+    assert energy[later] < 0.9 * energy_coast[later], (energy[later], energy_coast[later])
 
 
 # -- the drive's own report ------------------------------------------------------------------------
