@@ -786,14 +786,10 @@ class FaultMonitor:
             self._effort_steps[:] = 0
             return False
         sent = self._cmds[-1]
-        # a drive at its limit reports the limit: that is no fault
-        clipped = (np.abs(efforts) >= np.minimum(np.abs(sent), self._limit) - EFFORT_TOLERANCE) & (efforts * sent >= 0)
-        off = (np.abs(sent - efforts) > EFFORT_TOLERANCE + 0.05 * np.abs(sent)) & ~clipped & ~self.failed_drives
-        self._effort_steps = np.where(off, self._effort_steps + 1, 0)
-        named = np.flatnonzero(self._effort_steps >= EFFORT_STEPS)
-        if named.size != 1:
+        i = _effort_count(efforts, sent, self._limit, self.failed_drives, self._effort_steps, EFFORT_TOLERANCE,
+                          EFFORT_STEPS)
+        if i < 0:
             return False
-        i = int(named[0])
         delivered = float(efforts[i] / sent[i]) if abs(sent[i]) > 1e-9 else 0.0
         unit = self.mechanism.drive_units[2]
         self._drive_fault(stamp, i, EFFORT_STEPS, float(sent[i] - efforts[i]),
@@ -1129,6 +1125,22 @@ def _held_row(efforts, sent, count, failed, tolerance):  # pragma: no cover - co
         if match:
             return row if k > 1 else -1
     return -1
+
+
+@njit(cache=True)
+def _effort_count(efforts, sent, limit, failed, steps, tolerance, needed):  # pragma: no cover - compiled
+    """Count, per working drive, the steps in a row whose reported effort is off the command
+    sent (beyond ``tolerance`` plus 5 %; a drive at its limit reports the limit, which is no
+    fault); the drive whose count reached ``needed``, when it is the only one, else -1."""
+    named, count = -1, 0
+    for i in range(sent.size):
+        e, u = efforts[i], sent[i]
+        clipped = abs(e) >= min(abs(u), limit[i]) - tolerance and e * u >= 0
+        off = abs(u - e) > tolerance + 0.05 * abs(u) and not clipped and not failed[i]
+        steps[i] = steps[i] + 1 if off else 0
+        if steps[i] >= needed:
+            named, count = i, count + 1
+    return named if count == 1 else -1
 
 
 @njit(cache=True)

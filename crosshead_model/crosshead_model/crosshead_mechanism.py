@@ -110,10 +110,10 @@ class CrossheadMechanism(Mechanism):
     def kinematics_into(self, model: RobotModel, data: MechanismData, pose, velocity=None) -> bool:
         assert isinstance(data, CrossheadData)
         t = data.table
-        if k.leg_table(data.packed, np.asarray(pose, dtype=float), t) or np.any(np.abs(t[:, k.L_COSG]) >= SINGULAR_COS):
+        if k.leg_table(data.packed, np.asarray(pose, dtype=float), t) or k.singular_or_drives(t, SINGULAR_COS,
+                                                                                          data.drive_positions):
             return False
         k.jacobian_from_table(t, data.jacobian)
-        data.drive_positions[:] = t[:, k.L_DRIVE]
         if velocity is not None:
             k.jdot_qdot_from_table(data.packed, t, data.jacobian, np.asarray(velocity, dtype=float),
                                    data.drive_rates, data.jdot_qdot)
@@ -146,10 +146,7 @@ class CrossheadMechanism(Mechanism):
         qd = np.asarray(velocity, dtype=float)
         bad = k.dynamics_terms(data.packed, q, qd, data.table, data.jacobian, data.drive_rates, data.jdot_qdot,
                                data.mass, data.bias, data.gravity)
-        if bad or np.any(np.abs(data.table[:, k.L_COSG]) >= SINGULAR_COS):
-            return False
-        data.drive_positions[:] = data.table[:, k.L_DRIVE]
-        return True
+        return not (bad or k.singular_or_drives(data.table, SINGULAR_COS, data.drive_positions))
 
     def friction(self, model: RobotModel, drive_rates) -> np.ndarray:
         return friction(model, drive_rates)

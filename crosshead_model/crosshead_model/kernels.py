@@ -141,6 +141,18 @@ def leg_table(p, q, table):
 
 
 @njit(cache=True, error_model="numpy")
+def singular_or_drives(table, limit, drives):
+    """Whether a leg of the table is at a singularity (|cos gamma| >= limit); if not, its
+    drive angles into ``drives``."""
+    for i in range(table.shape[0]):
+        if abs(table[i, L_COSG]) >= limit:
+            return True
+    for i in range(table.shape[0]):
+        drives[i] = table[i, L_DRIVE]
+    return False
+
+
+@njit(cache=True, error_model="numpy")
 def jacobian_from_table(table, jac):
     """J (4, 3) with phi_dot = J q_dot, from a leg table."""
     for i in range(4):
