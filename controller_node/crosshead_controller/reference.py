@@ -113,18 +113,27 @@ class ReferenceFollower:
 
     # -- sampling ------------------------------------------------------------------------------
     def _raw(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        n, m = times.size, self.lower.size
-        pos = np.empty((n, m))
-        vel = np.zeros((n, m))
-        acc = np.zeros((n, m))
-        pos[:] = np.zeros(m) if self._hold is None else self._hold
+        pos = vel = acc = None
         # later-starting trajectories overwrite earlier ones from their start on
         for tr in self._trajectories:
             mask = times >= tr.start_time - 1e-12
-            if mask.any():
+            if mask.all():
+                pos, vel, acc = tr.sample_many(times)      # nothing before it is left
+            elif mask.any():
+                if pos is None:
+                    pos, vel, acc = self._held(times.size)
                 p, v, a = tr.sample_many(times[mask])
                 pos[mask], vel[mask], acc[mask] = p, v, a
+        if pos is None:
+            return self._held(times.size)
         return pos, vel, acc
+
+    def _held(self, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The hold pose (zero before the first) at rest, ``count`` times."""
+        m = self.lower.size
+        pos = np.empty((count, m))
+        pos[:] = np.zeros(m) if self._hold is None else self._hold
+        return pos, np.zeros((count, m)), np.zeros((count, m))
 
     def sample(self, time: float) -> Reference:
         """The (clamped) reference at ``time``; counts a clamp."""
@@ -146,6 +155,8 @@ class ReferenceFollower:
         pos, vel, acc = self._raw(np.asarray(times, dtype=float))
         if clamp:
             out = (pos < self.lower) | (pos > self.upper)
+            if not out.any():
+                return pos, vel, acc
             np.clip(pos, self.lower, self.upper, out=pos)
             vel[out] = 0.0
             acc[out] = 0.0
