@@ -166,11 +166,17 @@ def drive_readings(msg, names: Sequence[str] = DRIVE_NAMES, what: str = "joint_s
     Raises:
         InputError: wrong_names, wrong_length, not_finite or out_of_range.
     """
-    order = name_order(msg.name, names, what)
+    try:
+        in_order = list(msg.name) == list(names)       # the usual case: nothing to reorder
+    except TypeError:
+        in_order = False
+    order = None if in_order else name_order(msg.name, names, what)
     n = len(names)
     pos = _drive_field(msg.position, "position", n, MAX_DRIVE_ANGLE, "rad", optional=False, what=what)
     vel = _drive_field(msg.velocity, "velocity", n, MAX_DRIVE_RATE, "rad/s", optional=True, what=what)
     eff = _drive_field(msg.effort, "effort", n, MAX_EFFORT, "N m", optional=True, what=what)
+    if order is None:
+        return pos, vel, eff
     return pos[order], (None if vel is None else vel[order]), (None if eff is None else eff[order])
 
 
