@@ -13,7 +13,8 @@ Each step:
    prediction y_hat = G u + f over N steps (``gpc_model``).
 2. Minimise |W (G u + f - w)|^2 + lambda |u - u_ff|^2 + rho |D u - e|^2 over the stacked
    efforts u = (u_0 .. u_(N-1)) (nN,), with w the previewed reference at t + h .. t + N h,
-   u_ff the nominal inverse-dynamics efforts (zero unless ``feedforward``) and D u - e the
+   u_ff the nominal inverse-dynamics efforts at the intervals' midpoints, the first at the
+   middle of the control period u_0 is applied over (zero unless ``feedforward``), D u - e the
    increments (u_0 - u_prev, u_1 - u_0, ...). By QR of the stacked problem, or for lambda
    below the rank cut-off by the minimum-norm complete orthogonal decomposition
    (``gpc_qp``).
@@ -313,18 +314,24 @@ class GpcStrategy:
         n_steps = s.horizon
         n = nd * n_steps
         h = ws.step
-        # reference w at t + h .. t + N h; feedforward torques at the interval midpoints
+        # reference w at t + h .. t + N h; feedforward torques at the interval midpoints, the
+        # first at the middle of the control period: u_0 is applied over Ts only, then the
+        # plan is made again (with h > Ts the first interval's midpoint would lead it)
         try:
             if s.feedforward:
                 poses, vels, accs = (np.asarray(a, dtype=float) for a in inp.preview(2 * n_steps, 0.5 * h))
                 w = poses[1::2]
+                qs, qds, qdds = poses[0::2].copy(), vels[0::2].copy(), accs[0::2].copy()
+                if h > inp.period:
+                    first = inp.preview(1, 0.5 * float(inp.period))
+                    qs[0], qds[0], qdds[0] = (np.asarray(a, dtype=float)[0] for a in first)
                 if self.compiled:
                     # without a failed drive's share: the others' feedforward makes the force
                     in_use = None if self.failed_drives is None else ~self.failed_drives
-                    u_ff = inverse_dynamics_batch(self.model, poses[0::2], vels[0::2], accs[0::2],
-                                                  packed=self._packed, in_use=in_use).reshape(-1)
+                    u_ff = inverse_dynamics_batch(self.model, qs, qds, qdds, packed=self._packed,
+                                                  in_use=in_use).reshape(-1)
                 else:
-                    u_ff = ws.model.dynamics.inverse_dynamics(poses[0::2], vels[0::2], accs[0::2]).reshape(-1)
+                    u_ff = ws.model.dynamics.inverse_dynamics(qs, qds, qdds).reshape(-1)
                 if u_ff.shape != (n,) or not np.all(np.isfinite(u_ff)):
                     counts["feedforward_invalid"] += 1
                     u_ff = ws.u_ff

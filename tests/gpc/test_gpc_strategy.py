@@ -119,8 +119,12 @@ class Criterion:
         self.sigma_max = float(np.linalg.norm(self.W[:, None] * self.G, 2))
         self.lam = penalty if paper_units else penalty * self.sigma_max ** 2
         if feedforward:
-            poses, vels, accs = inp.preview(2 * n, 0.5 * h)
-            self.u_ff = inverse_dynamics_batch(MODEL, poses[0::2], vels[0::2], accs[0::2]).reshape(-1)
+            # the efforts at the intervals' midpoints; the first move acts over one control
+            # period, so its feedforward is the middle of that
+            later = [np.asarray(a, float)[2::2] for a in inp.preview(2 * n, 0.5 * h)]
+            first = [np.asarray(a, float) for a in inp.preview(1, 0.5 * inp.period)]
+            poses, vels, accs = (np.vstack([f, a]) for f, a in zip(first, later))
+            self.u_ff = inverse_dynamics_batch(MODEL, poses, vels, accs).reshape(-1)
         else:
             self.u_ff = np.zeros(4 * n)
 
