@@ -135,6 +135,10 @@ SEEN_STEPS = 3
 #: they refine the fraction lost, which tells a loss from a gain fault, before the fault is
 #: recorded (the first samples hardly tell the onset by a step, which biases the fraction).
 DRIVE_CLASSIFY_STEPS = 10
+#: Two successive candidates agree on the onset within this many periods, or this share of
+#: the steps since the onset when that is more (with a small command at the onset, the
+#: estimates of a whole loss scatter by a quarter of their age: 8, 12, 10 steps ago).
+ONSET_AGREEMENT, ONSET_AGREEMENT_SHARE = 1.5, 0.25
 #: Drive fault: twice the log-likelihood ratio of the best (onset, drive) at least this ...
 DRIVE_LR = 25.0
 #: ... a deficit of at least this [N m]: twice the Coulomb friction (0.05 N m) the model can
@@ -822,8 +826,10 @@ class FaultMonitor:
         self._candidate = (i, onset, lost)
         # a loss is confirmed by the next step's agreeing on the drive and the onset, with this
         # step's fraction or the mean of the two a loss (the first estimates scatter with the
-        # onset, which they hardly tell by a step yet)
-        agree = previous is not None and previous[0] == i and abs(previous[1] - onset) <= 1.5 * self.period
+        # onset, which they hardly tell by a step yet; on a small command, by about a quarter
+        # of the steps since it)
+        tolerance = max(ONSET_AGREEMENT, ONSET_AGREEMENT_SHARE * steps) * self.period
+        agree = previous is not None and previous[0] == i and abs(previous[1] - onset) <= tolerance + 1e-9
         mean = 0.5 * (previous[2] + lost) if agree else lost
         if agree and lost < LOSS_FRACTION <= mean:
             lost = mean

@@ -37,7 +37,9 @@ def test_the_mask_leaves_an_encoder_out_from_the_step_of_its_declaration():
         encoder_mask(t, 4, [(0.0, 4)])
     faults = [SimpleNamespace(kind="torque_loss", drive=1, time=0.5),
               SimpleNamespace(kind="encoder_freeze", drive=3, time=0.7),
+              SimpleNamespace(kind="encoder_dropout", drive=0, time=0.8),
               SimpleNamespace(kind="unisolable", drive=-1, time=0.9)]
+    # a dropout leaves its encoder in use: the controller takes the readings when they return
     assert encoder_faults_of(faults) == [(0.7, 3)]
 
 

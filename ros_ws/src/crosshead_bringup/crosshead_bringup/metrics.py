@@ -79,10 +79,12 @@ def encoder_mask(t: np.ndarray, num_drives: int,
 
 def encoder_faults_of(faults: Iterable[Any]) -> list[tuple[float, int]]:
     """(time declared [s], drive index) of each encoder fault among a controller's declared
-    faults (``Controller.faults``: anything with ``kind``, ``drive`` 0-based and ``time``);
-    drive faults and stops that name no encoder are left out."""
+    faults (``Controller.faults``: anything with ``kind``, ``drive`` 0-based and ``time``)
+    that leaves the encoder out; drive faults, stops that name no encoder and dropouts are
+    left out (the controller uses a dropped-out encoder again when its readings return;
+    while they are missing, the NaN readings tell)."""
     return [(float(f.time), int(f.drive)) for f in faults
-            if str(f.kind).startswith("encoder_") and int(f.drive) >= 0]
+            if str(f.kind).startswith("encoder_") and f.kind != "encoder_dropout" and int(f.drive) >= 0]
 
 
 def fk_in_use(nominal, positions: np.ndarray, in_use: np.ndarray | None,
