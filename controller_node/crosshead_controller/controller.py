@@ -612,8 +612,7 @@ class Controller:
                 working[last.drive] = False       # the drive the redundancy could not spare
             self._braking = (stamp, working, BRAKE_REST_SHARE * float(np.max(np.abs(rates))))
             self.counters["brakes"] += 1
-            self._note = (f"{monitor.fatal} after braking with {int(working.sum())} drives"
-                          if working.any() else "")
+            self._note = f"braking with {int(working.sum())} drives" if working.any() else ""
         began, working, rest = self._braking
         if self._stop_data is None:
             self._stop_data = self.mechanism.create_data(self.model)

@@ -476,7 +476,7 @@ class ControllerNode(NamedRefusals, LifecycleNode):
         elif self.last_status in (FK_FAILED, INVALID, NO_POSE, NONFINITE, FAULT):
             level, message = "error", self.last_message
         elif self.last_status == BRAKING:
-            level, message = "error", f"{c.monitor.fatal}; braking with the drives left first"
+            level, message = "error", c.monitor.fatal
         elif self.answered == 0:
             level, message = "warn", "waiting for joint_states"
         elif c.locked_stop is not None:

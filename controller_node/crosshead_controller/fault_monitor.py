@@ -648,7 +648,7 @@ class FaultMonitor:
             last = sus["samples"][-1][5]
             self._stop(UNISOLABLE, -1, stamp, sus["start"], float(last), "rad", self._threshold, "consistency",
                        f"the encoders disagree and no single encoder explains it within "
-                       f"{ISOLATION_TIME * 1e3:.0f} ms: zero torque")
+                       f"{ISOLATION_TIME * 1e3:.0f} ms: the drives brake, then zero torque")
 
     def _name_encoder(self, stamp: float, i: int) -> None:
         """Leave encoder i out from now on; its kind is told over the next samples."""
@@ -872,7 +872,7 @@ class FaultMonitor:
         onset = stamp - steps * self.period
         if self.spare_drives <= 0:
             self._stop(BEYOND, i, stamp, onset, residual, unit, threshold, source,
-                       f"{names[i]}: {what}; no spare drive left: zero torque")
+                       f"{names[i]}: {what}; no spare drive left: the drives left brake, then zero torque")
             return
         self.failed_drives[i] = True
         self._failed_count += 1
