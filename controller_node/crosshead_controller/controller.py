@@ -20,7 +20,8 @@ before the estimate (an encoder it names is a missing reading from that step on)
 estimate before the law (a drive it names is commanded zero from that step on and the
 strategy distributes the platform force over the others, ``set_failed_drives``); it never
 changes a step before it names a fault. A fault beyond the redundancy, or one it cannot
-isolate, gives zero torque with status ``fault`` until ``clear_faults``. ``faults`` lists
+isolate, has the working drives brake the platform (status ``braking``), then gives zero
+torque with status ``fault`` until ``clear_faults``. ``faults`` lists
 what was declared. A locked drive (its arm held by a brake) leaves the platform two degrees
 of freedom, so no path of three can be followed: the controller stops it (``locked_stop``),
 decelerating from the estimated pose and velocity along the direction it was moving (which

@@ -32,8 +32,9 @@ reports for a failed encoder or drive (the efforts of ``joint_states`` go to it 
 message has them). An isolated fault is accommodated (the encoder left out of the pose, the
 drive commanded zero), logged once and reported in ``/diagnostics`` with one status per drive,
 ``<node>: drive_i``, ERROR with the fault's kind, time and residual; a fault beyond the
-redundancy, or one that cannot be isolated, answers that state with zero torque and takes the
-node through error processing. Configuring the node again clears the faults.
+redundancy, or one that cannot be isolated, has the working drives brake the platform first
+(the states answered with damping torques, status ``braking``), then answers with zero
+torque and takes the node through error processing. Configuring the node again clears the faults.
 
 Bad input (crosshead_ros.conversions and ``messages.py`` hold the rules) is refused with the
 reason, counted in /diagnostics and warned about (throttled); the node keeps everything it
