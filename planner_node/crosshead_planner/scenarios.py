@@ -126,6 +126,48 @@ def calibration() -> Scenario:
                     torque_fraction=0.8, laps=1, hold=0.5)
 
 
+#: The poses the designed calibration tour visits, in order from home: the 30 that carry most
+#: of the weight of the D-optimal design over 0.95 of the soft limits (the extremes of x, y
+#: and psi together; ``crosshead_calibration.design``, printed by bench/calibration_design.py).
+CALIBRATION_TOUR = (
+    (0.0, 0.0, -0.114), (0.0, 0.0, 0.570), (-0.016, 0.114, 0.570), (-0.114, 0.114, 0.570),
+    (-0.114, 0.065, 0.114), (-0.114, 0.114, -0.114), (-0.114, 0.114, -0.570), (-0.114, 0.065, -0.570),
+    (-0.049, 0.114, -0.570), (0.065, 0.114, -0.570), (0.114, 0.114, -0.570), (0.114, 0.049, -0.570),
+    (0.114, 0.114, -0.114), (0.065, 0.114, 0.114), (0.114, 0.114, 0.570), (0.114, 0.016, 0.570),
+    (0.114, -0.065, 0.114), (0.114, -0.114, -0.114), (0.114, -0.114, -0.570), (0.114, -0.065, -0.570),
+    (0.049, -0.114, -0.570), (-0.065, -0.114, -0.570), (-0.114, -0.114, -0.570), (-0.114, -0.049, -0.570),
+    (-0.114, -0.114, -0.114), (-0.065, -0.114, 0.114), (-0.114, -0.114, 0.570), (-0.114, -0.016, 0.570),
+    (0.016, -0.114, 0.570), (0.114, -0.114, 0.570),
+)
+#: Passes of the tour in one lap: every other pass in reverse, and each after the first with
+#: its poses moved towards the centre by up to these amounts [m, m, rad] (a fixed seed), so
+#: that no pass reads what another read (a repeated pass gives almost the same counts again).
+CALIBRATION_PASSES, CALIBRATION_SHIFT = 4, (0.008, 0.008, 0.05)
+
+
+def calibration_designed() -> Scenario:
+    """The tour of ``CALIBRATION_TOUR``: straight lines, psi ramping to each pose's, stopping
+    at every pose, ``CALIBRATION_PASSES`` passes that differ, back to home."""
+    rng = np.random.default_rng(7)
+    shift = np.asarray(CALIBRATION_SHIFT)
+    b = PathBuilder(HOME)
+    here = np.zeros(3)
+    for k in range(CALIBRATION_PASSES):
+        poses = np.array(CALIBRATION_TOUR[::-1] if k % 2 else CALIBRATION_TOUR)
+        if k:
+            poses -= np.sign(poses) * rng.uniform(0.0, 1.0, poses.shape) * shift
+        for q in poses:
+            if math.hypot(q[0] - here[0], q[1] - here[1]) < 1e-4:
+                q[0] += 2e-3 if q[0] <= 0.0 else -2e-3      # a turn on the spot: a short line with it
+            b.line_to(float(q[0]), float(q[1]), RampTo(float(q[2])))
+            here = q
+    b.line_to(0.0, 0.0, RampTo(0.0))
+    return Scenario("calibration_designed",
+                    "a tour of the poses that tell the most about the geometry (D-optimal, 0.95 of the soft "
+                    "limits), four passes that differ", HOME, (), tuple(b.segments),
+                    Limits(0.25, 3.0, 100.0, 3.0, 30.0), torque_fraction=0.8, laps=1, hold=0.5)
+
+
 def circle() -> Scenario:
     b = PathBuilder(HOME).line_to(0.05, 0.0)
     n = len(b.segments)
@@ -196,6 +238,7 @@ def delta_helix() -> Scenario:
 
 SCENARIOS: dict[str, Callable[[], Scenario]] = {
     "stadium": stadium, "stadium_fast": stadium_fast, "paper": paper, "calibration": calibration,
+    "calibration_designed": calibration_designed,
     "circle": circle, "square": square, "figure_eight": figure_eight, "hold": hold,
     "delta_square": delta_square, "delta_helix": delta_helix,
 }

@@ -195,7 +195,8 @@ def test_the_executable_refuses_a_bad_parameter_with_exit_code_2(ros_domain_id):
     assert "Traceback" not in proc.stderr
 
 
-PRESETS = ["stadium", "stadium_fast", "paper", "calibration", "circle", "square", "figure_eight", "hold"]
+PRESETS = ["stadium", "stadium_fast", "paper", "calibration", "calibration_designed", "circle", "square",
+           "figure_eight", "hold"]
 
 
 @pytest.mark.parametrize("name", PRESETS)

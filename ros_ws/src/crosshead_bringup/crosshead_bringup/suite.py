@@ -80,6 +80,8 @@ SCENARIOS: dict[str, ScenarioSettings] = {s.name: s for s in (
     # two laps: one solve more than a single lap allows before the estimate converges
     ScenarioSettings("calibration", "calibration", calibration_apply=True, planner={"laps": 2},
                      description="motion that excites every identifiable parameter; online calibration"),
+    ScenarioSettings("calibration_designed", "calibration_designed", calibration_apply=True,
+                     description="a tour of the poses that tell the most about the geometry; online calibration"),
     ScenarioSettings("circle", "circle"),
     ScenarioSettings("square", "square"),
     ScenarioSettings("figure_eight", "figure_eight"),
