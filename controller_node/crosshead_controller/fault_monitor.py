@@ -182,6 +182,10 @@ LOSS_FRACTION = 0.7
 #: The largest loss estimate taken for a loss: all of the command and the estimate's noise.
 MAX_LOSS = 1.5
 GAIN_STEPS, GAIN_SPREAD = 10, 0.15
+#: A partial loss smaller than this share of the command is no fault: a motor's torque
+#: constant is known to a few per cent, and a drive held at its limit while the others fight
+#: it (a law without a redundancy resolution) showed 3 % for tens of steps on a healthy plant.
+MIN_GAIN_LOSS = 0.1
 #: Steps without drive decisions after the observer (re)starts or its measurement changes.
 DRIVE_SETTLE = 15
 #: A reported effort off the command by more than this [N m] plus 5 % of the command, for
@@ -834,6 +838,9 @@ class FaultMonitor:
         if agree and lost < LOSS_FRACTION <= mean:
             lost = mean
         elif lost >= LOSS_FRACTION and not agree:
+            return
+        if lost < MIN_GAIN_LOSS:
+            self._partial = []
             return
         if lost < LOSS_FRACTION:
             partial = self._partial
