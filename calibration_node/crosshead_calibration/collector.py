@@ -88,6 +88,7 @@ class SampleCollector:
         fault_counters: dropped_at_fault, after_fault, solved_before_stop (``stop_from``).
         finished: the final batch was made; further input is ignored.
         stop_ns: the stamp from which no sample is used (``stop_from``), None: none.
+        gaps: [start, end) stamp ranges of stops that ended (``resume_from``).
     """
 
     def __init__(self, *, estimate_period_ns: int, min_step: float, external: bool = False,
@@ -107,6 +108,7 @@ class SampleCollector:
         self.finished = False
         self.last_sample_ns: int | None = None
         self.stop_ns: int | None = None
+        self.gaps: list[tuple[int, int]] = []
         self._recent: collections.deque[np.ndarray] = collections.deque(maxlen=RECENT_BATCHES)
         self._next_due_ns: int | None = None
         self._batches = 0
@@ -189,6 +191,15 @@ class SampleCollector:
             self.fault_counters["dropped_at_fault"] += dropped
         return dropped
 
+    def resume_from(self, t_ns: int) -> bool:
+        """Use samples again from t_ns on (the controller trusts every encoder again); those
+        from the stop up to t_ns stay unused. False when nothing was stopped."""
+        if self.stop_ns is None:
+            return False
+        self.gaps.append((self.stop_ns, max(int(t_ns), self.stop_ns)))
+        self.stop_ns = None
+        return True
+
     def close(self) -> Batch | None:
         """The final batch now, with what is pending (None when the final batch was made already)."""
         if self.finished:
@@ -215,7 +226,7 @@ class SampleCollector:
             self._forget_older(t_ns)
         self.counters["samples"] += 1
         self.last_sample_ns = t_ns
-        if self.stop_ns is not None and t_ns >= self.stop_ns:
+        if (self.stop_ns is not None and t_ns >= self.stop_ns) or any(a <= t_ns < b for a, b in self.gaps):
             self.fault_counters["after_fault"] += 1
         elif np.isnan(angles).any():
             self.counters["missing_readings"] += 1

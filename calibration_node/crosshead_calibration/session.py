@@ -337,8 +337,10 @@ class CalibrationSession:
         """The controller's per-drive statuses (``crosshead_ros.drive_health``), published at
         ``stamp_ns`` [ns sim time; 0: unknown]. An encoder left out stops the collection from
         ``FAULT_LOOKBACK`` before its detection (the status's ``time_detected``; the
-        message's stamp, else the last sample's, while the status has no time yet); a drive
-        commanded zero is counted and reported, and changes nothing else. Each is logged once.
+        message's stamp, else the last sample's, while the status has no time yet), and it
+        resumes from the stamp of statuses with every encoder in use again (the controller's
+        faults cleared); a drive commanded zero is counted and reported, and changes nothing
+        else. Each is logged once.
         """
         changed = False
         names = self.mechanism.drive_names
@@ -372,6 +374,14 @@ class CalibrationSession:
                 changed = True
                 self.log.info(f"the controller commands {names[h.drive]} zero ({h.kind or 'drive fault'} detected "
                               f"at t = {h.time_detected:.3f} s); its encoder is still in use, calibration goes on")
+        if self.encoder_faults and len(health) == len(names) and all(h.encoder_in_use for h in health):
+            # the controller's faults were cleared: it trusts every encoder again
+            resume_ns = stamp_ns if stamp_ns > 0 else self.collector.last_sample_ns or 0
+            if self.collector.resume_from(resume_ns):
+                self.log.info(f"the controller uses every encoder again: collection resumes from "
+                              f"t = {resume_ns * 1e-9:.3f} s")
+            self.encoder_faults.clear()
+            changed = True
         return Actions(publish_status=changed)
 
     def _no_information(self) -> str:

@@ -154,6 +154,30 @@ def test_a_status_without_its_time_yet_counts_from_its_stamp_then_from_the_time_
     assert len([line for line in log.lines if line[0] == "warning"]) == 1
 
 
+def test_the_collection_resumes_when_the_controller_trusts_every_encoder_again():
+    """The controller's faults cleared (its statuses say every encoder is in use): samples
+    are used again from the stamp of those statuses; the stop's gap stays out."""
+    log = Log()
+    session = make_session(0.0, log)
+    for k in range(100):                                   # 0 .. 198 ms
+        session.joint_state(k * TS_NS, moving(k))
+    session.controller_health(health(encoder_out=(0,), detected=0.150), 200 * MS)
+    assert session.collector.stop_ns == 50 * MS and session.collector.pending == 25
+    for k in range(100, 200):                              # 200 .. 398 ms: not used
+        session.joint_state(k * TS_NS, moving(k))
+    assert session.collector.pending == 25 and session.status().level == "warn"
+    assert session.controller_health(health(), 400 * MS).publish_status
+    assert session.collector.stop_ns is None and session.collector.gaps == [(50 * MS, 400 * MS)]
+    assert session.encoder_faults == {} and "resumes from t = 0.400 s" in log.lines[-1][1]
+    for k in range(200, 300):                              # 400 .. 598 ms: used again
+        session.joint_state(k * TS_NS, moving(k))
+    assert session.collector.pending == 125
+    assert session.collector.fault_counters["after_fault"] == 100
+    assert "collection stopped" not in session.status().message
+    # statuses that stay healthy change nothing more
+    assert not session.controller_health(health(), 600 * MS).publish_status
+
+
 def test_a_drive_fault_is_reported_once_and_the_calibration_goes_on():
     log = Log()
     session = make_session(0.0, log)
