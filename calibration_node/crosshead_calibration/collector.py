@@ -226,7 +226,8 @@ class SampleCollector:
             self._forget_older(t_ns)
         self.counters["samples"] += 1
         self.last_sample_ns = t_ns
-        if (self.stop_ns is not None and t_ns >= self.stop_ns) or any(a <= t_ns < b for a, b in self.gaps):
+        # stamps only grow: a new sample can lie in the last gap only
+        if (self.stop_ns is not None and t_ns >= self.stop_ns) or (self.gaps and t_ns < self.gaps[-1][1]):
             self.fault_counters["after_fault"] += 1
         elif np.isnan(angles).any():
             self.counters["missing_readings"] += 1

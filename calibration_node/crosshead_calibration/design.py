@@ -26,7 +26,7 @@ import numpy as np
 
 from crosshead_model.geometry import RobotModel, datum_indices
 
-from .identification import OFFSET_INDICES, evaluate_legs, reduced_system
+from .identification import evaluate_legs, parameter_scale, reduced_system
 
 
 def _free() -> np.ndarray:
@@ -60,8 +60,7 @@ def pose_rows(model: RobotModel, poses: np.ndarray, encoder_sigma: float) -> np.
     q = np.asarray(poses, dtype=float).reshape(-1, 3)
     angles = evaluate_legs(p, g.elbow, q, want_parameter_jacobian=False).drive_angles
     system = reduced_system(p, g.elbow, angles, q, encoder_sigma=encoder_sigma)
-    scale = np.ones(28)
-    scale[OFFSET_INDICES] = g.outer_length
+    scale = parameter_scale(g)
     free = _free()
     return system.jacobian[system.valid][:, 0, :][:, free] / scale[free]
 

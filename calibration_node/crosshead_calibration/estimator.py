@@ -59,7 +59,7 @@ from crosshead_model.geometry import NUM_DRIVES, Geometry, datum_indices
 from crosshead_model.kinematics import forward_kinematics
 from crosshead_model.mechanism import mechanism_of
 
-from .identification import NUM_PARAMETERS, OFFSET_INDICES, ReducedSystem, reduced_system
+from .identification import ReducedSystem, parameter_scale, reduced_system
 from .mechanism_identification import LegIdentification, Linearisation
 
 #: Move of the estimate [m, scaled units] beyond which MechanismEstimator recomputes the
@@ -263,9 +263,7 @@ class CalibrationEstimator:
         self.nominal = nominal
         self.elbow = nominal.elbow
         # Scaled units: offsets become arc lengths (x nominal outer arm length).
-        scale = np.ones(NUM_PARAMETERS)
-        scale[OFFSET_INDICES] = nominal.outer_length
-        self._setup(nominal.to_vector(), datum_indices(), scale, num_drives=NUM_DRIVES, pose_size=3,
+        self._setup(nominal.to_vector(), datum_indices(), parameter_scale(nominal), num_drives=NUM_DRIVES, pose_size=3,
                     encoder_resolution=encoder_resolution, settings=settings, external=external)
         self._last_pose: np.ndarray | None = None
 

@@ -38,6 +38,14 @@ def wrap(angle: np.ndarray) -> np.ndarray:
     return np.arctan2(np.sin(angle), np.cos(angle))
 
 
+def parameter_scale(geometry: Geometry) -> np.ndarray:
+    """The length [m] one unit of each of the 28 parameters stands for: 1 for the lengths,
+    the outer arm's length for an encoder offset (its arc at the arm tip)."""
+    scale = np.ones(NUM_PARAMETERS)
+    scale[OFFSET_INDICES] = geometry.outer_length
+    return scale
+
+
 def parameter_names() -> list[str]:
     """Names of the 28 parameters, e.g. ``base_x[1]`` (drive 1 is index 1, 1-based)."""
     return [f"{f}[{i + 1}]" for f in GEOMETRY_FIELDS for i in range(NUM_DRIVES)]

@@ -39,7 +39,7 @@ from crosshead_model.geometry import Geometry
 from crosshead_model.kinematics import forward_kinematics, inverse_kinematics
 from crosshead_model.mechanism import Mechanism, mechanism_of
 
-from .identification import NUM_PARAMETERS, OFFSET_INDICES
+from .identification import NUM_PARAMETERS, parameter_scale
 from .mechanism_identification import LegIdentification, gauge_directions
 from .sampling import plant_readings
 
@@ -64,12 +64,6 @@ def gauge_transform(parameters: np.ndarray, theta: np.ndarray) -> np.ndarray:
     return out
 
 
-def _weights(nominal: Geometry) -> np.ndarray:
-    w = np.ones(NUM_PARAMETERS)
-    w[OFFSET_INDICES] = nominal.outer_length
-    return w
-
-
 @dataclass(frozen=True)
 class Alignment:
     """Result of aligning an estimate to the truth.
@@ -89,7 +83,7 @@ class Alignment:
 
 def align(estimate: np.ndarray, truth: np.ndarray, nominal: Geometry) -> Alignment:
     """Align ``estimate`` to ``truth`` over the 7 gauge freedoms, least squares in metres."""
-    w = _weights(nominal)
+    w = parameter_scale(nominal)
     est, tru = np.asarray(estimate, dtype=float), np.asarray(truth, dtype=float)
 
     def resid(theta):

@@ -348,7 +348,7 @@ class CalibrationSession:
             if not h.encoder_in_use:
                 detected = h.time_detected
                 if not np.isfinite(detected):        # its kind is still being told: no time yet
-                    detected = (stamp_ns if stamp_ns > 0 else self.collector.last_sample_ns or 0) * 1e-9
+                    detected = self._status_stamp_ns(stamp_ns) * 1e-9
                 known = self.encoder_faults.get(h.drive)
                 entry = ((h.kind, detected) if known is None
                          else (h.kind or known[0], min(detected, known[1])))
@@ -376,13 +376,18 @@ class CalibrationSession:
                               f"at t = {h.time_detected:.3f} s); its encoder is still in use, calibration goes on")
         if self.encoder_faults and len(health) == len(names) and all(h.encoder_in_use for h in health):
             # the controller's faults were cleared: it trusts every encoder again
-            resume_ns = stamp_ns if stamp_ns > 0 else self.collector.last_sample_ns or 0
+            resume_ns = self._status_stamp_ns(stamp_ns)
             if self.collector.resume_from(resume_ns):
                 self.log.info(f"the controller uses every encoder again: collection resumes from "
                               f"t = {resume_ns * 1e-9:.3f} s")
             self.encoder_faults.clear()
             changed = True
         return Actions(publish_status=changed)
+
+    def _status_stamp_ns(self, stamp_ns: int) -> int:
+        """When statuses stamped ``stamp_ns`` (0: unknown) were published: the stamp, else
+        the last sample's [ns]."""
+        return stamp_ns if stamp_ns > 0 else self.collector.last_sample_ns or 0
 
     def _no_information(self) -> str:
         """What an encoder left out means for this calibration."""

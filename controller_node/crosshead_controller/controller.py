@@ -292,6 +292,7 @@ class Controller:
                 self.model = model
                 self.estimator.set_model(model)
                 self._ref_data = self.mechanism.create_data(model)
+                self._stop_data = None          # it packs the geometry too
                 if self.monitor is not None:
                     self.monitor.set_model(model)       # the latched faults stay
         if self._pending_settings is not None:
@@ -551,9 +552,7 @@ class Controller:
         dropped."""
         mech = self.mechanism
         pose, velocity = np.asarray(est.pose, dtype=float), np.asarray(est.velocity, dtype=float)
-        if self._stop_data is None:
-            self._stop_data = mech.create_data(self.model)
-        d = self._stop_data
+        d = self._stop_dynamics()
         locked = self.monitor.locked_drives & np.isfinite(readings)
         weight = 1.0 / np.asarray(mech.task_scale, dtype=float) ** 2
 
@@ -615,9 +614,7 @@ class Controller:
             self.counters["brakes"] += 1
             self._note = f"braking with {int(working.sum())} drives" if working.any() else ""
         began, working, rest = self._braking
-        if self._stop_data is None:
-            self._stop_data = self.mechanism.create_data(self.model)
-        d = self._stop_data
+        d = self._stop_dynamics()
         known = working.any() and self.mechanism.dynamics_into(self.model, d, est.pose, est.velocity)
         if not known or np.all(np.abs(rates) <= rest) or stamp - began >= BRAKE_TIME - 1e-9:
             return self._stopped(self._refuse(FAULT, "", start, est))
@@ -636,6 +633,12 @@ class Controller:
                          _time.perf_counter() - start, message)
         self._last_output = out
         return out
+
+    def _stop_dynamics(self):
+        """The mechanism data the stops evaluate the model into (made at the first stop)."""
+        if self._stop_data is None:
+            self._stop_data = self.mechanism.create_data(self.model)
+        return self._stop_data
 
     def _stopped(self, out: StepOutput) -> StepOutput:
         """Zero torque for a fault the redundancy does not cover (or that cannot be isolated)."""

@@ -321,7 +321,8 @@ class GpcStrategy:
             if s.feedforward:
                 poses, vels, accs = (np.asarray(a, dtype=float) for a in inp.preview(2 * n_steps, 0.5 * h))
                 w = poses[1::2]
-                qs, qds, qdds = poses[0::2].copy(), vels[0::2].copy(), accs[0::2].copy()
+                # views; their first rows only are replaced, and w holds the other samples
+                qs, qds, qdds = poses[0::2], vels[0::2], accs[0::2]
                 if h > inp.period:
                     first = inp.preview(1, 0.5 * float(inp.period))
                     qs[0], qds[0], qdds[0] = (np.asarray(a, dtype=float)[0] for a in first)

@@ -123,8 +123,10 @@ def stamp_seconds(stamp, what: str = "header.stamp") -> float:
 
 
 # -- names ------------------------------------------------------------------------------------
-def name_order(names, expected: Sequence[str], what: str) -> np.ndarray:
-    """Indices that put ``names`` into the order of ``expected`` (each name exactly once).
+def name_order(names, expected: Sequence[str], what: str) -> np.ndarray | slice:
+    """Indices that put ``names`` into the order of ``expected`` (each name exactly once);
+    ``slice(None)`` when they are in that order already (the usual case: indexing with it
+    copies nothing).
 
     Raises:
         InputError (wrong_names): missing, unknown or duplicate names.
@@ -133,6 +135,8 @@ def name_order(names, expected: Sequence[str], what: str) -> np.ndarray:
         names = list(names)
     except TypeError:
         raise InputError("wrong_names", f"{what} names must be a list, got {_clip(repr(names))}") from None
+    if names == list(expected):
+        return slice(None)
     if len(names) != len(expected) or sorted(names) != sorted(expected):
         raise InputError("wrong_names", f"{what} names must be {', '.join(expected)} once each (any order), "
                                         f"got {preview(names)}")
@@ -166,17 +170,11 @@ def drive_readings(msg, names: Sequence[str] = DRIVE_NAMES, what: str = "joint_s
     Raises:
         InputError: wrong_names, wrong_length, not_finite or out_of_range.
     """
-    try:
-        in_order = list(msg.name) == list(names)       # the usual case: nothing to reorder
-    except TypeError:
-        in_order = False
-    order = None if in_order else name_order(msg.name, names, what)
+    order = name_order(msg.name, names, what)
     n = len(names)
     pos = _drive_field(msg.position, "position", n, MAX_DRIVE_ANGLE, "rad", optional=False, what=what)
     vel = _drive_field(msg.velocity, "velocity", n, MAX_DRIVE_RATE, "rad/s", optional=True, what=what)
     eff = _drive_field(msg.effort, "effort", n, MAX_EFFORT, "N m", optional=True, what=what)
-    if order is None:
-        return pos, vel, eff
     return pos[order], (None if vel is None else vel[order]), (None if eff is None else eff[order])
 
 
@@ -206,7 +204,7 @@ def _point_times_ns(points) -> np.ndarray:
     return sec * NS_PER_S + nsec
 
 
-def _knot_field(points, field: str, order: np.ndarray, axes: Sequence[str]) -> np.ndarray:
+def _knot_field(points, field: str, order: np.ndarray | slice, axes: Sequence[str]) -> np.ndarray:
     n, m = len(points), len(axes)
     sizes = np.fromiter((len(getattr(p, field)) for p in points), np.int64, n)
     if np.any(sizes != m):
