@@ -2,11 +2,12 @@
 online schedule on sim time.
 
 Prints markdown tables; asserts nothing. Samples are the plants' quantized encoder readings
-at 500 Hz along the planner's `calibration` scenario (the Lissajous excitation when the
-planner is missing), near-duplicates skipped as the node does; the closed-loop table runs
-the in-process harness when crosshead_bringup is importable. The schedule table feeds the
-stamped readings of the bringup's two laps through the node's own session (what the node
-estimates and adopts, solve by solve; it depends on the stamps only).
+at 500 Hz along the planner's `calibration_legacy` scenario (the Lissajous excitation when
+the planner is missing), near-duplicates skipped as the node does; the closed-loop table
+runs the in-process harness when crosshead_bringup is importable, on the `calibration`
+tour. The schedule table feeds the stamped readings of the bringup's two laps of
+`calibration_legacy` through the node's own session (what the node estimates and adopts,
+solve by solve; it depends on the stamps only).
 
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_calibration.py [--quick]
 """
@@ -50,7 +51,7 @@ def scenario_poses(laps=None):
     except ImportError:
         print("(planner not importable: Lissajous excitation instead of the calibration scenario)")
         return excitation_poses(30000 * (laps or 1))
-    sc = get_scenario("calibration")
+    sc = get_scenario("calibration_legacy")
     plan = plan_path(sc.path(laps), sc.limits, load_robot(), hold=sc.hold)
     return poses_from_trajectory(plan.trajectory, int(round(plan.trajectory.duration * 500)) + 1)
 
@@ -109,7 +110,7 @@ def main() -> None:
     seeds = [1, 2, 3] if args.quick else list(range(1, 9))
     poses = scenario_poses()
 
-    print("\n## Default plant (seed 1, 0.3 mm, 1 mrad, quantized), calibration scenario\n")
+    print("\n## Default plant (seed 1, 0.3 mm, 1 mrad, quantized), calibration_legacy scenario\n")
     plant = load_plant()
     readings, kept = distinct(plant, poses)
     est, result, rep = calibrate(plant, readings)
@@ -182,7 +183,7 @@ def main() -> None:
     print(f"| encoders + measured pose | {rp_e['param_rms_um_after']:.1f} | {rp_e['param_abs_rms_um_after']:.1f} | "
           f"{rp_e['accuracy_ratio']:.2f} |")
 
-    print("\n## Online schedule on sim time: the bringup's two laps of `calibration` (kinematic readings; "
+    print("\n## Online schedule on sim time: the bringup's two laps of `calibration_legacy` (kinematic readings; "
           "at home until the trajectory starts at 0.2 s)\n")
     laps = encoder_samples(plant, scenario_poses(laps=2))
     online_schedule(plant, np.vstack([np.repeat(laps[:1], 100, axis=0), laps]))

@@ -3,8 +3,8 @@
 1. The D-optimal design over 0.95 of the soft limits (``crosshead_calibration.design``): the
    information of uniform and optimal shares, and the 30 heaviest poses in tour order (the
    planner's ``CALIBRATION_TOUR``).
-2. The information of the first 20 s of the ``calibration`` scenario (two laps, as the suite
-   runs it) and of ``calibration_designed``, at the nominal model.
+2. The information of the first 20 s of the ``calibration`` scenario (the designed tour) and
+   of ``calibration_legacy`` (two laps, as the suite runs it), at the nominal model.
 3. Accuracy 1:N (DESIGN §7) after 20 s of each, for plant seeds the tests do not use: the
    plants' quantized encoder readings along the plan (open loop, 500 Hz) through the
    calibration node's own session (its default settings, nothing applied), the final estimate.
@@ -37,8 +37,8 @@ from crosshead_model.plant import generate_plant  # noqa: E402
 from crosshead_planner.scenarios import plan_scenario  # noqa: E402
 
 PERIOD, SECONDS = 0.002, 20.0
-#: The runs as the suite plans them: the legacy scenario twice, the designed one once.
-LAPS = {"calibration": 2, "calibration_designed": 1}
+#: The runs as the suite plans them: the designed tour once, the legacy scenario twice.
+LAPS = {"calibration": 1, "calibration_legacy": 2}
 
 
 def _seeds(text: str) -> list[int]:

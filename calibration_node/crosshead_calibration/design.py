@@ -15,7 +15,7 @@ so an excitation is a choice of poses and of the share of the samples spent at e
 - ``information_figures``: the smallest singular value and log det of a set of rows;
 - ``tour``: the poses carrying most of the weight in nearest-neighbour order from home.
 
-``bench/calibration_design.py`` prints the design the planner's ``calibration_designed``
+``bench/calibration_design.py`` prints the design the planner's ``calibration``
 scenario visits, and the information of both calibration scenarios.
 """
 from __future__ import annotations

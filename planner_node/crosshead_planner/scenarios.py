@@ -3,14 +3,15 @@
 Each preset is a function returning a :class:`Scenario`; :func:`get_scenario` finds one by
 name. A scenario belongs to one mechanism (``crosshead_model.mechanism``): the Crosshead's
 are those of DESIGN §9 (stadium, stadium_fast, paper, calibration, circle, square,
-figure_eight, hold), the Delta 3-PRS has delta_square and delta_helix. The control period
+figure_eight, hold; ``calibration`` is a tour designed for identification, the first
+calibration motion is ``calibration_legacy``), the Delta 3-PRS has delta_square and delta_helix. The control period
 (e.g. the paper's Ts = 10 ms) is a run setting, not part of a scenario's path.
 """
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -41,6 +42,8 @@ class Scenario:
         limits: time-law limits. torque_fraction: the planner's effort allowance.
         laps: how many times the lap runs. hold: rest at the end [s].
         mechanism: the registered mechanism the scenario is made for.
+        varied_laps: when laps differ from each other, makes the segments of the first n
+            laps (``segments`` is then the first lap); None: every lap is ``segments``.
     """
 
     name: str
@@ -53,6 +56,7 @@ class Scenario:
     laps: int = 1
     hold: float = 0.5
     mechanism: str = DEFAULT_MECHANISM
+    varied_laps: Callable[[int], tuple[Segment, ...]] | None = field(default=None, compare=False, repr=False)
 
     def path(self, laps: int | None = None) -> Path:
         """The full path: approach then the lap ``laps`` times (default: the scenario's).
@@ -63,8 +67,13 @@ class Scenario:
         n = self.laps if laps is None else int(laps)
         if self.segments and n < 1:
             raise PathError(f"laps must be at least 1, got {n}")
-        return Path(self.start, tuple(self.approach) + tuple(self.segments) * (n if self.segments else 0),
-                    third=get_mechanism(self.mechanism).task[2])
+        if not self.segments:
+            laps_ = ()
+        elif self.varied_laps is not None:
+            laps_ = tuple(self.varied_laps(n))
+        else:
+            laps_ = tuple(self.segments) * n
+        return Path(self.start, tuple(self.approach) + laps_, third=get_mechanism(self.mechanism).task[2])
 
     def with_overrides(self, *, laps: int | None = None, hold: float | None = None,
                        torque_fraction: float | None = None, limits: Limits | None = None) -> Scenario:
@@ -109,9 +118,10 @@ def paper() -> Scenario:
                    description="the stadium path for the source paper's GPC setting (Ts = 10 ms is a run setting)")
 
 
-def calibration() -> Scenario:
-    """Covers |x|, |y| <= 0.1 m and |psi| <= 0.5 rad: a circle with psi waves, the square's
-    edges with psi swinging end to end, and a small circle turning the other way."""
+def calibration_legacy() -> Scenario:
+    """The first calibration motion, kept for comparison with the designed tour: it covers
+    |x|, |y| <= 0.1 m and |psi| <= 0.5 rad with a circle with psi waves, the square's edges
+    with psi swinging end to end, and a small circle turning the other way."""
     b = PathBuilder(HOME)
     b.line_to(0.1, 0.0, 0.5).mark()
     big = 2 * math.pi * 0.1
@@ -121,7 +131,8 @@ def calibration() -> Scenario:
     small = 2 * math.pi * 0.05
     b.arc((0.0, 0.0), -2 * math.pi, Sine(0.5, small / 2))
     b.line_to(0.0, 0.0, 0.0)
-    return Scenario("calibration", "excites every identifiable parameter over |x|, |y| <= 0.1 m, |psi| <= 0.5 rad",
+    return Scenario("calibration_legacy",
+                    "the first calibration motion: a circle and a square within |x|, |y| <= 0.1 m, |psi| <= 0.5 rad",
                     HOME, (), tuple(b.segments), Limits(0.25, 3.0, 100.0, 3.0, 30.0),
                     torque_fraction=0.8, laps=1, hold=0.5)
 
@@ -142,17 +153,19 @@ CALIBRATION_TOUR = (
 #: Passes of the tour in one lap: every other pass in reverse, and each after the first with
 #: its poses moved towards the centre by up to these amounts [m, m, rad] (a fixed seed), so
 #: that no pass reads what another read (a repeated pass gives almost the same counts again).
+#: Further laps go on drawing new moves: no lap repeats another.
 CALIBRATION_PASSES, CALIBRATION_SHIFT = 4, (0.008, 0.008, 0.05)
 
 
-def calibration_designed() -> Scenario:
-    """The tour of ``CALIBRATION_TOUR``: straight lines, psi ramping to each pose's, stopping
-    at every pose, ``CALIBRATION_PASSES`` passes that differ, back to home."""
+def calibration_laps(laps: int) -> tuple[Segment, ...]:
+    """The segments of ``laps`` laps of the calibration tour from home: straight lines, psi
+    ramping to each pose's, stopping at every pose; each lap ``CALIBRATION_PASSES`` passes
+    of ``CALIBRATION_TOUR`` that differ, then back to home."""
     rng = np.random.default_rng(7)
     shift = np.asarray(CALIBRATION_SHIFT)
     b = PathBuilder(HOME)
     here = np.zeros(3)
-    for k in range(CALIBRATION_PASSES):
+    for k in range(CALIBRATION_PASSES * int(laps)):
         poses = np.array(CALIBRATION_TOUR[::-1] if k % 2 else CALIBRATION_TOUR)
         if k:
             poses -= np.sign(poses) * rng.uniform(0.0, 1.0, poses.shape) * shift
@@ -161,11 +174,20 @@ def calibration_designed() -> Scenario:
                 q[0] += 2e-3 if q[0] <= 0.0 else -2e-3      # a turn on the spot: a short line with it
             b.line_to(float(q[0]), float(q[1]), RampTo(float(q[2])))
             here = q
-    b.line_to(0.0, 0.0, RampTo(0.0))
-    return Scenario("calibration_designed",
+        if k % CALIBRATION_PASSES == CALIBRATION_PASSES - 1:
+            b.line_to(0.0, 0.0, RampTo(0.0))
+            here = np.zeros(3)
+    return tuple(b.segments)
+
+
+def calibration() -> Scenario:
+    """The tour of ``CALIBRATION_TOUR`` (see :func:`calibration_laps`); more laps go on to
+    new poses near the same extremes."""
+    return Scenario("calibration",
                     "a tour of the poses that tell the most about the geometry (D-optimal, 0.95 of the soft "
-                    "limits), four passes that differ", HOME, (), tuple(b.segments),
-                    Limits(0.25, 3.0, 100.0, 3.0, 30.0), torque_fraction=0.8, laps=1, hold=0.5)
+                    "limits), four passes that differ; further laps differ too", HOME, (), calibration_laps(1),
+                    Limits(0.25, 3.0, 100.0, 3.0, 30.0), torque_fraction=0.8, laps=1, hold=0.5,
+                    varied_laps=calibration_laps)
 
 
 def circle() -> Scenario:
@@ -238,7 +260,7 @@ def delta_helix() -> Scenario:
 
 SCENARIOS: dict[str, Callable[[], Scenario]] = {
     "stadium": stadium, "stadium_fast": stadium_fast, "paper": paper, "calibration": calibration,
-    "calibration_designed": calibration_designed,
+    "calibration_legacy": calibration_legacy,
     "circle": circle, "square": square, "figure_eight": figure_eight, "hold": hold,
     "delta_square": delta_square, "delta_helix": delta_helix,
 }

@@ -1,4 +1,4 @@
-"""Same inputs, same run: two `crosshead run`s of the calibration scenario with the
+"""Same inputs, same run: two `crosshead run`s of the calibration_legacy scenario with the
 calibration applied during the run give the same report.json, tracking and calibration,
 bit for bit; in processes (once with the machine loaded by another process) and in a single
 process. Everything that acts on the loop acts on sim time: the calibration solves every so
@@ -20,7 +20,7 @@ DURATION = "18"
 
 
 def _run(out: Path, *extra: str) -> dict:
-    cmd = [str(VENV_BIN / "crosshead"), "run", "--scenario", "calibration", "--duration", DURATION,
+    cmd = [str(VENV_BIN / "crosshead"), "run", "--scenario", "calibration_legacy", "--duration", DURATION,
            "--seed", "1", "--out", str(out), *extra]
     env = dict(os.environ, AMENT_PREFIX_PATH=str(Path(sys.prefix)))
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=400, env=env)

@@ -22,7 +22,7 @@ SAMPLE_RATE = 500.0
 
 
 def calibration_scenario_poses() -> np.ndarray:
-    """Poses (N, 3) at 500 Hz along the planner's `calibration` scenario, as planned for the
+    """Poses (N, 3) at 500 Hz along the planner's `calibration_legacy` scenario, as planned for the
     nominal robot; the Lissajous excitation of crosshead_calibration.sampling (60 s) if the
     planner is not importable."""
     from crosshead_calibration.sampling import excitation_poses, poses_from_trajectory
@@ -32,7 +32,7 @@ def calibration_scenario_poses() -> np.ndarray:
         from crosshead_planner.scenarios import get_scenario
     except ImportError:
         return excitation_poses(int(60 * SAMPLE_RATE))
-    scenario = get_scenario("calibration")
+    scenario = get_scenario("calibration_legacy")
     plan = plan_path(scenario.path(), scenario.limits, load_robot(), hold=scenario.hold)
     count = int(round(plan.trajectory.duration * SAMPLE_RATE)) + 1
     return poses_from_trajectory(plan.trajectory, count)

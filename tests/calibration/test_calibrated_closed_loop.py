@@ -1,5 +1,7 @@
 """Closed loop: calibrate from the encoders of an `idc` run of the `calibration` scenario, then
-track the `stadium` with the nominal and with the calibrated geometry (DESIGN §7 figures).
+track the `stadium` with the nominal, the calibrated and the plant's true geometry (DESIGN §7
+figures). The true geometry is the best any calibration can do: what is left with it is the
+controller's own error.
 
 Uses the in-process harness of crosshead_bringup (plant simulator + controller, lockstep
 without messages); the samples are what the drives reported during that run.
@@ -36,10 +38,11 @@ def test_calibrated_geometry_cuts_tracking_error_and_kinematic_floor_on_the_stad
     result = est.solve()
     report = parameter_report(result.parameters, plant.model.geometry.to_vector(), nominal.geometry,
                               nominal.encoder_resolution)
-    assert result.sufficient_excitation and report["accuracy_ratio"] <= 10.0
+    assert result.sufficient_excitation and report["accuracy_ratio"] <= 1.0
     calibrated = nominal.with_geometry(result.geometry(nominal.geometry.elbow))
     rows = {}
-    for label, model in (("nominal", nominal), ("calibrated", calibrated)):
+    exact = nominal.with_geometry(plant.model.geometry)
+    for label, model in (("nominal", nominal), ("calibrated", calibrated), ("true geometry", exact)):
         run = harness.run(plant, plan("stadium", model), ControllerSettings(strategy="idc"), nominal=model)
         assert run.error is None
         rows[label] = metrics(run, model)["tracking"]
@@ -50,8 +53,11 @@ def test_calibrated_geometry_cuts_tracking_error_and_kinematic_floor_on_the_stad
     for label, m in rows.items():
         print(f"| {label} | {m['e_xy_max_mm']:.4f} | {m['e_xy_rms_mm']:.4f} | {m['e_psi_max_mrad']:.4f} "
               f"| {m['kinematic_floor_mm']:.4f} |")
-    nom, cal = rows["nominal"], rows["calibrated"]
-    assert cal["kinematic_floor_mm"] < 0.3 * nom["kinematic_floor_mm"]
-    assert cal["e_xy_max_mm"] < 0.3 * nom["e_xy_max_mm"]
-    assert cal["e_psi_max_mrad"] < 0.3 * nom["e_psi_max_mrad"]
+    nom, cal, best = rows["nominal"], rows["calibrated"], rows["true geometry"]
+    assert cal["kinematic_floor_mm"] < 0.03 * nom["kinematic_floor_mm"]
+    assert cal["e_xy_max_mm"] < 0.1 * nom["e_xy_max_mm"]
+    assert cal["e_psi_max_mrad"] < 0.05 * nom["e_psi_max_mrad"]
+    # the calibration leaves less than 5 um of the error: the rest is the controller's
+    assert cal["e_xy_max_mm"] < best["e_xy_max_mm"] + 0.005
+    assert cal["kinematic_floor_mm"] < 0.02
     assert np.isfinite(cal["e_xy_rms_mm"])

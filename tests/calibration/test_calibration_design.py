@@ -2,8 +2,8 @@
 
 Checked: the D-optimal shares meet the equivalence theorem's condition (no candidate pose's
 variance r^T M^-1 r above the number of parameters, which holds only at the optimum) and
-carry more information than uniform shares; the planner's ``calibration_designed`` tour
-tells more about the geometry in 20 s than the ``calibration`` scenario in the same time
+carry more information than uniform shares; the planner's ``calibration`` tour
+tells more about the geometry in 20 s than the ``calibration_legacy`` scenario in the same time
 (smallest singular value and log det of the identification rows along both plans).
 """
 import numpy as np
@@ -55,9 +55,9 @@ def _rows_over(name, seconds=20.0, every=0.02):
     return design.pose_rows(MODEL, poses, SIGMA)
 
 
-def test_the_designed_tour_tells_more_in_20_s_than_the_calibration_scenario():
-    designed = design.information_figures(_rows_over("calibration_designed"))
-    legacy = design.information_figures(_rows_over("calibration"))
+def test_the_designed_tour_tells_more_in_20_s_than_the_legacy_scenario():
+    designed = design.information_figures(_rows_over("calibration"))
+    legacy = design.information_figures(_rows_over("calibration_legacy"))
     assert designed.smallest_singular_value > 2.0 * legacy.smallest_singular_value
     assert designed.log_det > legacy.log_det + 20.0
 

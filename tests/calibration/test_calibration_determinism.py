@@ -3,7 +3,7 @@ apply calls however their arrival is timed and however long a solve takes; the f
 every sample and is reported at once.
 
 Each run has its own Context, calibration node, fake controller and planner. The readings are
-the default plant's along the first 10 s of the `calibration` scenario, with malformed
+the default plant's along the first 10 s of the `calibration_legacy` scenario, with malformed
 messages, missing readings (NaN) and re-published states mixed in at fixed places.
 """
 import random

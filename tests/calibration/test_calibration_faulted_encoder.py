@@ -81,7 +81,7 @@ def make_session(final_s, log):
 
 @pytest.fixture(scope="module")
 def readings(scenario_poses):
-    """The default plant's readings along 12 s of the `calibration` scenario, every 2 ms."""
+    """The default plant's readings along 12 s of the `calibration_legacy` scenario, every 2 ms."""
     return encoder_samples(load_plant(), scenario_poses[:6000])
 
 

@@ -1,7 +1,7 @@
 """The calibration session on its own (no ROS): batches by stamps, solves handled in order,
 adoption and the apply queues, the lockstep horizon, the final solve and the YAML it writes.
 
-The readings are the default plant's along the first 10 s of the `calibration` scenario,
+The readings are the default plant's along the first 10 s of the `calibration_legacy` scenario,
 stamped every 2 ms; ``Lockstep`` drives a session as the suite does: a state goes in only
 while its stamp is below the session's horizon (the sim holds the others), and the targets
 answer their calls later, in order.

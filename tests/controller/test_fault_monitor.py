@@ -82,9 +82,15 @@ def test_without_an_alarm_the_torques_are_those_without_the_monitor(stadium, str
     assert np.array_equal(on.estimated_pose, off.estimated_pose)
 
 
-def _alarms(plant, trajectory, strategy):
+#: Sim time the false-alarm checks run of each scenario [s]: the calibration tour's first
+#: 20 s visit every kind of its extreme poses (the whole tour lasts 51 s).
+ALARM_DURATIONS = {"calibration": 20.0}
+
+
+def _alarms(plant, trajectory, strategy, scenario=""):
     ctrl = Controller(plant.nominal, ControllerSettings(strategy=strategy))
-    result = run(plant, trajectory, ControllerSettings(strategy=strategy), controller=ctrl)
+    result = run(plant, trajectory, ControllerSettings(strategy=strategy), controller=ctrl,
+                 duration=ALARM_DURATIONS.get(scenario))
     return result, ctrl.faults
 
 
@@ -93,7 +99,7 @@ def _alarms(plant, trajectory, strategy):
 def test_no_false_alarm_on_healthy_plants(scenario, strategy):
     trajectory = _trajectory(scenario)
     for seed, velocity in ((1, "true"), (3, "differenced")):
-        result, faults = _alarms(load_plant(seed=seed, velocity_source=velocity), trajectory, strategy)
+        result, faults = _alarms(load_plant(seed=seed, velocity_source=velocity), trajectory, strategy, scenario)
         assert faults == [], (seed, velocity, [f.message for f in faults])
         assert set(result.status) == {"ok"}
 
@@ -109,7 +115,7 @@ def test_no_false_alarm_over_seeds_scenarios_and_rates(strategy):
     for seed in (2, 4, 5):
         plant = load_plant(seed=seed, velocity_source="differenced")
         for name, trajectory in trajectories.items():
-            _, faults = _alarms(plant, trajectory, strategy)
+            _, faults = _alarms(plant, trajectory, strategy, name)
             assert faults == [], (seed, name, [f.message for f in faults])
 
 

@@ -71,7 +71,7 @@ def test_the_delta_presets_belong_to_the_delta():
     assert default_scenario("delta_3prs") == "delta_square"
     # the Crosshead's presets are untouched and listed by default
     assert scenario_names() == scenario_names("crosshead") == (
-        "stadium", "stadium_fast", "paper", "calibration", "calibration_designed", "circle", "square",
+        "stadium", "stadium_fast", "paper", "calibration", "calibration_legacy", "circle", "square",
         "figure_eight", "hold")
     for name in SCENARIOS:
         assert get_scenario(name).mechanism == PRESET_MECHANISMS.get(name, "crosshead"), name

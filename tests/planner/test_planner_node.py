@@ -195,7 +195,7 @@ def test_the_executable_refuses_a_bad_parameter_with_exit_code_2(ros_domain_id):
     assert "Traceback" not in proc.stderr
 
 
-PRESETS = ["stadium", "stadium_fast", "paper", "calibration", "calibration_designed", "circle", "square",
+PRESETS = ["stadium", "stadium_fast", "paper", "calibration", "calibration_legacy", "circle", "square",
            "figure_eight", "hold"]
 
 

@@ -211,8 +211,8 @@ def test_square_stops_at_each_corner(model):
         assert np.all(traj.velocities[k] == 0.0) and np.all(traj.accelerations[k] == 0.0)
 
 
-def test_calibration_covers_the_region(model):
-    sc, res = planned("calibration", model)
+def test_calibration_legacy_covers_the_region(model):
+    sc, res = planned("calibration_legacy", model)
     q = res.trajectory.positions
     assert np.abs(q[:, 0]).max() == pytest.approx(0.1, abs=1e-9)
     assert np.abs(q[:, 1]).max() == pytest.approx(0.1, abs=1e-9)
@@ -220,6 +220,37 @@ def test_calibration_covers_the_region(model):
     assert q[:, 0].min() < -0.099 and q[:, 1].min() < -0.099 and q[:, 2].min() < -0.49
     assert 10.0 <= res.duration <= 20.0
     assert res.margins.inverse_condition > 0.3
+
+
+def test_calibration_goes_to_the_extremes_within_the_margins(model):
+    """The designed tour reaches 0.95 of the soft limits in x, y and psi together, further
+    than the legacy motion, and stays clear of singular poses."""
+    sc, res = planned("calibration", model)
+    q = res.trajectory.positions
+    assert np.abs(q[:, :2]).max() == pytest.approx(0.114, abs=1e-9)
+    assert np.abs(q[:, 2]).max() == pytest.approx(0.570, abs=1e-9)
+    corner = (np.abs(q[:, 0]) > 0.11) & (np.abs(q[:, 1]) > 0.11) & (np.abs(q[:, 2]) > 0.55)
+    assert corner.any()
+    assert res.margins.inverse_condition > 0.2 and res.peak_torque_fraction < 0.3
+    assert np.allclose(q[-1], 0.0) and np.all(res.trajectory.velocities[-1] == 0.0)
+
+
+def test_laps_of_the_calibration_differ_and_the_first_is_the_scenario():
+    """More laps go on to poses no earlier lap visited (so that repeated laps add
+    information); the first lap of a longer run is the one-lap scenario itself."""
+    sc = get_scenario("calibration")
+    one, three = sc.path(1), sc.path(3)
+    per_lap = len(one.segments)
+    assert len(three.segments) == 3 * per_lap
+    assert repr(three.segments[:per_lap]) == repr(one.segments)
+    stops = three.evaluate(np.cumsum([seg.length for seg in three.segments]) - 1e-12)[0]
+    laps = [stops[k * per_lap:(k + 1) * per_lap] for k in range(3)]
+    for a in range(3):
+        for b in range(a + 1, 3):
+            # no stop of a later lap is a stop of an earlier one (home excepted)
+            dist = np.abs(laps[b][:, None, :] - laps[a][None, :, :]).max(axis=2).min(axis=1)
+            assert np.mean(dist < 1e-6) < 0.05
+    assert np.allclose(three.end, 0.0)
 
 
 def test_hold_holds(model):

@@ -77,11 +77,11 @@ SCENARIOS: dict[str, ScenarioSettings] = {s.name: s for s in (
                                  "gains.gpc.penalty": 1e-10, "gains.gpc.paper_units": 1.0,
                                  "gains.gpc.feedforward": 0.0},
                      description="the GPC setting of the source paper: Ts 10 ms, N 10, lambda 1e-10"),
-    # two laps: one solve more than a single lap allows before the estimate converges
-    ScenarioSettings("calibration", "calibration", calibration_apply=True, planner={"laps": 2},
-                     description="motion that excites every identifiable parameter; online calibration"),
-    ScenarioSettings("calibration_designed", "calibration_designed", calibration_apply=True,
+    ScenarioSettings("calibration", "calibration", calibration_apply=True,
                      description="a tour of the poses that tell the most about the geometry; online calibration"),
+    # two laps: one solve more than a single lap allows before the estimate converges
+    ScenarioSettings("calibration_legacy", "calibration_legacy", calibration_apply=True, planner={"laps": 2},
+                     description="the first calibration motion, for comparison; online calibration"),
     ScenarioSettings("circle", "circle"),
     ScenarioSettings("square", "square"),
     ScenarioSettings("figure_eight", "figure_eight"),
