@@ -10,7 +10,10 @@ everything here is decided by the stamps:
 - A sample with a missing reading (NaN) cannot enter the redundant encoder equation: it is
   counted (``missing_readings``) and skipped, but its stamp still counts as sim time.
 - A sample is kept when some drive moved at least ``min_step`` since the last kept one
-  (``DistinctSampleFilter``).
+  and, from the encoders alone, when its readings are not those of a sample kept before
+  (``DistinctSampleFilter``; a repeated motion reads the same counts again, which would
+  only make the estimate overconfident). With a measured pose a repeat still tells
+  something new and is kept.
 - Solves are due every ``estimate_period_ns`` of sim time: the first at the first stamp plus
   one period, then on that grid. The first sample whose stamp reaches the next due time
   *closes* a batch: the samples kept since the previous batch, that one included. The
@@ -41,8 +44,8 @@ from .sampling import DistinctSampleFilter
 #: Readings or poses waiting for their partner of the same stamp (external mode), at most.
 MAX_UNMATCHED = 500
 
-COUNTERS = ("samples", "kept", "duplicates_skipped", "missing_readings", "repeated_stamps", "unmatched_dropped",
-            "ignored_after_final")
+COUNTERS = ("samples", "kept", "duplicates_skipped", "repeats_skipped", "missing_readings", "repeated_stamps",
+            "unmatched_dropped", "ignored_after_final")
 #: What ``stop_from`` counts (``fault_counters``).
 FAULT_COUNTERS = ("dropped_at_fault", "after_fault", "solved_before_stop")
 #: Closed batches whose stamps ``stop_from`` still looks at (the newest ones).
@@ -83,7 +86,8 @@ class SampleCollector:
         num_drives, pose_size: readings and measured pose per sample (the Crosshead's 4, 3).
 
     Attributes:
-        counters: samples (completed, stamped samples), kept, duplicates_skipped,
+        counters: samples (completed, stamped samples), kept, duplicates_skipped (too
+            close to the last kept one), repeats_skipped (readings kept before),
             missing_readings, repeated_stamps, unmatched_dropped, ignored_after_final.
         fault_counters: dropped_at_fault, after_fault, solved_before_stop (``stop_from``).
         finished: the final batch was made; further input is ignored.
@@ -100,7 +104,7 @@ class SampleCollector:
         self.final_time_ns = int(final_time_ns)
         self.external = bool(external)
         self.num_drives, self.pose_size = int(num_drives), int(pose_size)
-        self.filter = DistinctSampleFilter(min_step)
+        self.filter = DistinctSampleFilter(min_step, drop_repeats=not self.external)
         self.state_clock = StampClock("joint_states", max_stamp_jump_ns)
         self.pose_clock = StampClock("ground_truth/pose", max_stamp_jump_ns)
         self.counters = dict.fromkeys(COUNTERS, 0)
@@ -231,14 +235,12 @@ class SampleCollector:
             self.fault_counters["after_fault"] += 1
         elif np.isnan(angles).any():
             self.counters["missing_readings"] += 1
-        elif self.filter.accept(angles):
+        elif self._keep(angles):
             self.counters["kept"] += 1
             self._angles.append(np.asarray(angles, dtype=float))
             self._stamps.append(t_ns)
             if pose is not None:
                 self._poses.append(np.asarray(pose, dtype=float))
-        else:
-            self.counters["duplicates_skipped"] += 1
         if self.final_time_ns > 0 and t_ns >= self.final_time_ns:
             return self._close(t_ns, final=True)
         if self._next_due_ns is None:
@@ -250,6 +252,14 @@ class SampleCollector:
         periods = (t_ns - self._next_due_ns) // self.estimate_period_ns + 1
         self._next_due_ns += periods * self.estimate_period_ns
         return self._close(t_ns, final=False)
+
+    def _keep(self, angles: np.ndarray) -> bool:
+        """The filter's verdict on a complete sample, counted when it is skipped."""
+        repeats = self.filter.repeats
+        if self.filter.accept(angles):
+            return True
+        self.counters["repeats_skipped" if self.filter.repeats > repeats else "duplicates_skipped"] += 1
+        return False
 
     def _close(self, t_ns: int, *, final: bool) -> Batch:
         angles = np.array(self._angles, dtype=float).reshape(-1, self.num_drives)

@@ -96,6 +96,10 @@ def plant_readings(plant, poses: np.ndarray, rng: np.random.Generator | None = N
     return np.array(out).reshape(-1, mech.num_drives)
 
 
+#: Kept readings a DistinctSampleFilter remembers to tell repeats (about 100 MB at most).
+MAX_REMEMBERED = 1_000_000
+
+
 class DistinctSampleFilter:
     """Skips near-duplicate samples: keeps a reading only when some drive moved at least
     ``min_step`` [rad, or m for linear drives] since the last kept one.
@@ -103,18 +107,35 @@ class DistinctSampleFilter:
     Readings at rest (holds, stops, slow corners) repeat the same quantization error, so
     counting them as independent would make the covariance overconfident; this keeps the
     information and drops the repetition.
+
+    With ``drop_repeats`` a reading equal in every drive to one kept before is skipped as
+    well (``repeats`` counts them): a motion repeated on the same time grid reads almost
+    the same counts again, and they would add nothing but false confidence. The first
+    ``MAX_REMEMBERED`` kept readings are remembered for that.
     """
 
-    def __init__(self, min_step: float) -> None:
+    def __init__(self, min_step: float, *, drop_repeats: bool = False) -> None:
         if not (np.isfinite(min_step) and min_step >= 0.0):
             raise ValueError(f"min_step must be >= 0 [rad], got {min_step!r}")
         self.min_step = float(min_step)
+        self.drop_repeats = bool(drop_repeats)
+        self.repeats = 0
         self._last: np.ndarray | None = None
+        self._seen: set[bytes] = set()
 
     def accept(self, angles: np.ndarray) -> bool:
-        """True (and remembered) when ``angles`` (4,) is far enough from the last kept one."""
+        """True (and remembered) when ``angles`` (4,) is far enough from the last kept one
+        (and, with ``drop_repeats``, no repeat of a kept one)."""
+        angles = np.asarray(angles, dtype=float)
         if self._last is not None and np.max(np.abs(angles - self._last)) < self.min_step:
             return False
+        if self.drop_repeats:
+            key = angles.tobytes()
+            if key in self._seen:
+                self.repeats += 1
+                return False
+            if len(self._seen) < MAX_REMEMBERED:
+                self._seen.add(key)
         self._last = np.array(angles, dtype=float)
         return True
 

@@ -512,6 +512,7 @@ class CalibrationSession:
             "samples_fit": fit,
             "samples_held_out": 0 if r is None else r.holdout_samples,
             "samples_kept": counters["kept"], "duplicates_skipped": counters["duplicates_skipped"],
+            "repeats_skipped": counters["repeats_skipped"],
             "missing_readings": counters["missing_readings"], "repeated_stamps": counters["repeated_stamps"],
             "joint_states_received": counters["joint_states"],
             "malformed_joint_states": counters["malformed_joint_states"],

@@ -164,8 +164,29 @@ def test_missing_readings_repeats_and_duplicates_are_counted_and_skipped_but_kee
     c.add_state(6 * MS, moving(0) + 1e-4)                  # moved too little
     batch = c.add_state(10 * MS, np.array([0.5, np.nan, np.nan, 0.5]))
     assert batch is not None and batch.close_ns == 10 * MS and len(batch.angles) == 1
-    assert c.counters == {"samples": 4, "kept": 1, "duplicates_skipped": 1, "missing_readings": 2,
-                          "repeated_stamps": 1, "unmatched_dropped": 0, "ignored_after_final": 0}
+    assert c.counters == {"samples": 4, "kept": 1, "duplicates_skipped": 1, "repeats_skipped": 0,
+                          "missing_readings": 2, "repeated_stamps": 1, "unmatched_dropped": 0,
+                          "ignored_after_final": 0}
+
+
+def test_readings_kept_before_are_skipped_from_the_encoders_alone_but_not_with_a_measured_pose():
+    """A motion repeated on the same time grid reads the same counts again: from the
+    encoders alone they tell nothing new and are skipped (counted apart from the samples
+    too close to the last kept one); a reading one count away is new and kept. With a
+    measured pose each repeat carries a new pose measurement and is kept."""
+    lap = [moving(t) for t in range(0, 20, 2)]
+    c = SampleCollector(estimate_period_ns=1000 * MS, min_step=5e-4)
+    for k, angles in enumerate(lap + lap):
+        c.add_state(2 * k * MS, angles)
+    c.add_state(40 * MS, lap[3] + np.array([0.0, 0.0, 2.4e-5, 0.0]))
+    # the repeat of the last kept reading is (also) too close to it
+    assert c.counters["kept"] == len(lap) + 1 and c.counters["repeats_skipped"] == len(lap) - 1
+    assert c.counters["duplicates_skipped"] == 1
+    external = SampleCollector(estimate_period_ns=1000 * MS, min_step=5e-4, external=True)
+    for k, angles in enumerate(lap + lap):
+        external.add_state(2 * k * MS, angles)
+        external.add_pose(2 * k * MS, np.array([0.0, 0.0, 1e-3 * k]))
+    assert external.counters["kept"] == 2 * len(lap) and external.counters["repeats_skipped"] == 0
 
 
 def test_the_final_batch_closes_at_final_time_and_later_input_is_ignored():

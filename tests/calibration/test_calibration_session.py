@@ -32,10 +32,10 @@ TARGETS = ("controller_node", "planner_node")
 #: The status keys, in their order on /diagnostics (``crosshead run`` waits for ``final``).
 STATUS_KEYS = (
     "state", "status", "final", "sim_time", "samples_fit", "samples_held_out", "samples_kept", "duplicates_skipped",
-    "missing_readings", "repeated_stamps", "joint_states_received", "malformed_joint_states", "malformed_poses",
-    "last_malformed", "lost_joint_states", "unmatched_dropped", "ignored_after_final", "rejected_samples", "rank",
-    "condition_number", "observability_O1", "min_singular_value", "residual_scale", "outliers",
-    "held_out_error_urad", "held_out_error_current_model_urad", "last_change_std", "converged", "solves",
+    "repeats_skipped", "missing_readings", "repeated_stamps", "joint_states_received", "malformed_joint_states",
+    "malformed_poses", "last_malformed", "lost_joint_states", "unmatched_dropped", "ignored_after_final",
+    "rejected_samples", "rank", "condition_number", "observability_O1", "min_singular_value", "residual_scale",
+    "outliers", "held_out_error_urad", "held_out_error_current_model_urad", "last_change_std", "converged", "solves",
     "solves_queued", "estimates_published", "adopted", "applied", "apply_refused", "solve_s", "solve_errors",
     "internal_errors", "last_internal_error")
 
