@@ -83,8 +83,8 @@ def test_without_an_alarm_the_torques_are_those_without_the_monitor(stadium, str
 
 
 #: Sim time the false-alarm checks run of each scenario [s]: the calibration tour's first
-#: 20 s visit every kind of its extreme poses (the whole tour lasts 51 s).
-ALARM_DURATIONS = {"calibration": 20.0}
+#: pass visits all of its extreme poses (the whole tour, four passes, lasts 51 s).
+ALARM_DURATIONS = {"calibration": 13.0}
 
 
 def _alarms(plant, trajectory, strategy, scenario=""):
