@@ -37,6 +37,16 @@ rank, condition number s_max / s_min of the free spectrum, the observability ind
 O1 = (s_1 ... s_m)^(1/m) / sqrt(n_equations) (Borm and Menq) and the minimum singular
 value O3 = s_min.
 
+Encoder eccentricity terms (``eccentricity_terms``): the 8 terms of
+``identification`` (a once-per-revolution reading error per encoder, s sin(theta) +
+c cos(theta)) are estimated with the 28, all of them free: no gauge freedom reaches them
+(a frame rotation turns each pair by its angle, a second-order change the datum fixes
+along with the rest). Their prior std is ``eccentricity_sigma`` [rad]; in the scaled units
+a term counts as an arc at the arm tip like an offset, times prior_sigma /
+eccentricity_sigma, so that its prior, like every other parameter's, is prior_sigma there
+(the defaults make that factor 1: 1 mrad x 0.3 m = 3e-4 m = prior_sigma).
+Truncation, covariance and std then cover the 36 (29 free).
+
 Robust loss: Huber on each sample's reduced residual, scale from the median absolute
 residual (re-estimated every iteration, so the large structured residuals of a wrong
 starting model are not mistaken for outliers), and hard rejection beyond
@@ -59,7 +69,15 @@ from crosshead_model.geometry import NUM_DRIVES, Geometry, datum_indices
 from crosshead_model.kinematics import forward_kinematics
 from crosshead_model.mechanism import mechanism_of
 
-from .identification import ReducedSystem, parameter_scale, reduced_system
+from .identification import (
+    ECCENTRICITY_INDICES,
+    NUM_ECCENTRICITY,
+    NUM_PARAMETERS,
+    NUM_PARAMETERS_ECCENTRIC,
+    ReducedSystem,
+    parameter_scale,
+    reduced_system,
+)
 from .mechanism_identification import LegIdentification, Linearisation
 
 #: Move of the estimate [m, scaled units] beyond which MechanismEstimator recomputes the
@@ -95,6 +113,8 @@ class EstimatorSettings:
             accumulated information term.
         pose_sigma: std of external pose measurements, one per task coordinate (the
             Crosshead's x, y, psi [m, m, rad]; the Delta's x, y, z [m]).
+        eccentricity_sigma: prior std of an encoder eccentricity term [rad] (used only with
+            the terms).
     """
 
     encoder_sigma: float | None = None
@@ -107,6 +127,7 @@ class EstimatorSettings:
     holdout_every: int = 5
     max_samples: int = 20000
     pose_sigma: tuple[float, ...] = (1e-5, 1e-5, 1e-4)
+    eccentricity_sigma: float = 1e-3
 
     def validate(self) -> None:
         """Raise CalibrationError naming the first bad field."""
@@ -119,6 +140,7 @@ class EstimatorSettings:
             ("step_tolerance", self.step_tolerance, self.step_tolerance > 0),
             ("holdout_every", self.holdout_every, self.holdout_every == 0 or self.holdout_every >= 2),
             ("max_samples", self.max_samples, self.max_samples >= 100),
+            ("eccentricity_sigma", self.eccentricity_sigma, self.eccentricity_sigma > 0),
         ]
         if self.encoder_sigma is not None:
             checks.append(("encoder_sigma", self.encoder_sigma, self.encoder_sigma > 0))
@@ -135,13 +157,14 @@ class EstimatorSettings:
 class CalibrationResult:
     """One solve of the estimator.
 
-    Sizes are the Crosshead's (28 parameters, 21 free); another mechanism's are its own
-    (the Delta 3-PRS: 18 and 12).
+    Sizes are the Crosshead's (28 parameters, 21 free; with the eccentricity terms 36 and
+    29); another mechanism's are its own (the Delta 3-PRS: 18 and 12).
 
     Attributes:
-        parameters: the estimate, (28,) in DESIGN §3 order [m, rad].
-        std: standard deviations (28,) (datum entries 0: held exact).
-        covariance: (28, 28).
+        parameters: the estimate, (28,) in DESIGN §3 order [m, rad]; with the eccentricity
+            terms (36,), ``eccentricity_sin[1..4]``, ``eccentricity_cos[1..4]`` [rad] last.
+        std: standard deviations, one per parameter (datum entries 0: held exact).
+        covariance: (P, P).
         rank: identified directions (of ``free_count``).
         free_count: parameters not fixed by the datum (21).
         singular_values: whitened identification Jacobian, free spectrum (free_count,)
@@ -176,8 +199,13 @@ class CalibrationResult:
     message: str
 
     def geometry(self, elbow) -> Geometry:
-        """The Crosshead geometry of the estimate."""
-        return Geometry.from_vector(self.parameters, elbow=elbow)
+        """The Crosshead geometry of the estimate (its first 28 parameters)."""
+        return Geometry.from_vector(self.parameters[:NUM_PARAMETERS], elbow=elbow)
+
+    @property
+    def eccentricity(self) -> np.ndarray:
+        """The estimated eccentricity terms (8,) [rad] (s[1..4], c[1..4]); empty without them."""
+        return self.parameters[NUM_PARAMETERS:NUM_PARAMETERS_ECCENTRIC]
 
 
 @dataclass
@@ -250,6 +278,7 @@ class CalibrationEstimator:
         encoder_resolution: one encoder count [rad].
         settings: EstimatorSettings.
         external: samples carry a measured pose (external-measurement mode).
+        eccentricity_terms: estimate the 8 encoder eccentricity terms too (36 parameters).
 
     Attributes:
         num_drives, pose_size, num_parameters: the sizes of a sample and of the estimate.
@@ -259,12 +288,21 @@ class CalibrationEstimator:
     """
 
     def __init__(self, nominal: Geometry, *, encoder_resolution: float,
-                 settings: EstimatorSettings | None = None, external: bool = False) -> None:
+                 settings: EstimatorSettings | None = None, external: bool = False,
+                 eccentricity_terms: bool = False) -> None:
         self.nominal = nominal
         self.elbow = nominal.elbow
+        self.eccentricity_terms = bool(eccentricity_terms)
         # Scaled units: offsets become arc lengths (x nominal outer arm length).
-        self._setup(nominal.to_vector(), datum_indices(), parameter_scale(nominal), num_drives=NUM_DRIVES, pose_size=3,
+        vector, scale = nominal.to_vector(), parameter_scale(nominal)
+        if self.eccentricity_terms:
+            vector = np.concatenate([vector, np.zeros(NUM_ECCENTRICITY)])
+            scale = parameter_scale(nominal, eccentricity=True)
+        self._setup(vector, datum_indices(), scale, num_drives=NUM_DRIVES, pose_size=3,
                     encoder_resolution=encoder_resolution, settings=settings, external=external)
+        if self.eccentricity_terms:
+            # a term's prior eccentricity_sigma [rad] becomes prior_sigma in the scaled units
+            self.scale[ECCENTRICITY_INDICES] *= self.settings.prior_sigma / self.settings.eccentricity_sigma
         self._last_pose: np.ndarray | None = None
 
     def _setup(self, nominal_vector: np.ndarray, datum: np.ndarray, scale: np.ndarray, *, num_drives: int,
@@ -349,7 +387,8 @@ class CalibrationEstimator:
     def _admit(self, phi: np.ndarray, meas: np.ndarray) -> tuple[list[int], list[np.ndarray]]:
         """The rows to keep and their starting poses: those whose pose solves under the
         current estimate (the others are counted in ``rejected_input``)."""
-        geometry = Geometry.from_vector(self.estimate, elbow=self.elbow)
+        # the start pose only (the solves take the eccentricity terms into account)
+        geometry = Geometry.from_vector(self.estimate[:NUM_PARAMETERS], elbow=self.elbow)
         keep, guesses = [], []
         previous = self._last_pose
         for k in range(len(phi)):

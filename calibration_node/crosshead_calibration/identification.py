@@ -13,6 +13,15 @@ f = |B - C|^2 - l^2: d theta / dz = (df/dz) / (2 a w . u') with w = B - C and
 u' = (-sin theta, cos theta). All of it is vectorised numpy over samples; nothing here
 imports rclpy.
 
+Optional encoder eccentricity terms: a reading error once per revolution of the arm,
+e sin(theta + ph) = s sin(theta) + c cos(theta), linear in (s, c) = e (cos ph, sin ph). With
+them the parameter vector is the 36-vector: the 28 above, then ``eccentricity_sin[1..4]``
+and ``eccentricity_cos[1..4]`` [rad], and the reading is
+phi_i = theta_i + o_i + s_i sin(theta_i) + c_i cos(theta_i). Every derivative through the
+arm angle then carries d phi / d theta = 1 + s cos(theta) - c sin(theta); d phi / d s =
+sin(theta), d phi / d c = cos(theta). Which model applies follows from the vector's length
+(28 or 36); the 28-vector takes exactly the path it takes without the terms.
+
 Residuals are in encoder space: r = wrap(phi_measured - phi_predicted) [rad], the space in
 which the measurement noise (quantization) is independent and identical per drive.
 """
@@ -31,6 +40,14 @@ LEG_COLUMNS = np.array([[k * NUM_DRIVES + i for k in range(len(GEOMETRY_FIELDS))
 _BX, _BY, _A, _L, _PX, _PY, _OFF = range(7)
 #: Parameter indices that are encoder offsets [rad] (the others are lengths [m]).
 OFFSET_INDICES = np.arange(24, 28)
+#: The eccentricity terms: 8 entries after the 28, sine terms then cosine terms [rad].
+NUM_ECCENTRICITY = 2 * NUM_DRIVES
+NUM_PARAMETERS_ECCENTRIC = NUM_PARAMETERS + NUM_ECCENTRICITY   # 36
+ECCENTRICITY_INDICES = np.arange(NUM_PARAMETERS, NUM_PARAMETERS_ECCENTRIC)
+ECCENTRICITY_FIELDS = ("eccentricity_sin", "eccentricity_cos")
+#: LEG_COLUMNS with each leg's two eccentricity terms appended, (4, 9): columns of the 36-vector.
+LEG_COLUMNS_ECCENTRIC = np.array([[*LEG_COLUMNS[i], NUM_PARAMETERS + i, NUM_PARAMETERS + NUM_DRIVES + i]
+                                  for i in range(NUM_DRIVES)])
 
 
 def wrap(angle: np.ndarray) -> np.ndarray:
@@ -38,17 +55,29 @@ def wrap(angle: np.ndarray) -> np.ndarray:
     return np.arctan2(np.sin(angle), np.cos(angle))
 
 
-def parameter_scale(geometry: Geometry) -> np.ndarray:
+def parameter_scale(geometry: Geometry, *, eccentricity: bool = False) -> np.ndarray:
     """The length [m] one unit of each of the 28 parameters stands for: 1 for the lengths,
-    the outer arm's length for an encoder offset (its arc at the arm tip)."""
-    scale = np.ones(NUM_PARAMETERS)
+    the outer arm's length for an encoder offset (its arc at the arm tip); with
+    ``eccentricity`` the 36, an eccentricity term scaled like its drive's offset."""
+    scale = np.ones(NUM_PARAMETERS_ECCENTRIC if eccentricity else NUM_PARAMETERS)
     scale[OFFSET_INDICES] = geometry.outer_length
+    if eccentricity:
+        scale[ECCENTRICITY_INDICES] = np.tile(geometry.outer_length, 2)
     return scale
 
 
-def parameter_names() -> list[str]:
-    """Names of the 28 parameters, e.g. ``base_x[1]`` (drive 1 is index 1, 1-based)."""
-    return [f"{f}[{i + 1}]" for f in GEOMETRY_FIELDS for i in range(NUM_DRIVES)]
+def parameter_names(*, eccentricity: bool = False) -> list[str]:
+    """Names of the 28 parameters, e.g. ``base_x[1]`` (drive 1 is index 1, 1-based); with
+    ``eccentricity`` the 36, ending ``eccentricity_sin[1..4]``, ``eccentricity_cos[1..4]``."""
+    fields = GEOMETRY_FIELDS + (ECCENTRICITY_FIELDS if eccentricity else ())
+    return [f"{f}[{i + 1}]" for f in fields for i in range(NUM_DRIVES)]
+
+
+def eccentricity_terms(amplitude: np.ndarray, phase: np.ndarray) -> np.ndarray:
+    """The 8 terms (s[1..4], c[1..4]) of errors amplitude x sin(theta + phase), each (4,)
+    [rad]: s = amplitude cos(phase), c = amplitude sin(phase)."""
+    e, ph = np.asarray(amplitude, dtype=float), np.asarray(phase, dtype=float)
+    return np.concatenate([e * np.cos(ph), e * np.sin(ph)])
 
 
 @dataclass(frozen=True)
@@ -60,6 +89,8 @@ class LegEvaluation:
         pose_jacobian: d phi / d q, (N, 4, 3) (the kinematic Jacobian J per sample).
         parameter_jacobian: d phi / d p for each leg's own seven parameters, (N, 4, 7),
             local order ``GEOMETRY_FIELDS``; columns in the 28-vector: ``LEG_COLUMNS``.
+            With the eccentricity terms (a 36-vector) (N, 4, 9), the leg's sine and cosine
+            terms last; columns: ``LEG_COLUMNS_ECCENTRIC``.
         reachable: the leg closes and is away from stretched/folded, (N, 4) bool.
     """
 
@@ -74,7 +105,7 @@ def evaluate_legs(parameters: np.ndarray, elbow: np.ndarray, poses: np.ndarray, 
     """Predicted encoder readings and their derivatives for poses (N, 3).
 
     Args:
-        parameters: the 28-vector (28,).
+        parameters: the 28-vector (28,), or the 36-vector with the eccentricity terms.
         elbow: assembly mode per leg (4,), +1 or -1 (``Geometry.elbow``).
         poses: platform poses (N, 3) [m, m, rad].
         want_parameter_jacobian: skip d phi / d p when only FK is needed.
@@ -112,14 +143,39 @@ def evaluate_legs(parameters: np.ndarray, elbow: np.ndarray, poses: np.ndarray, 
         dp[..., _PX] = (wx * c + wy * s) / den
         dp[..., _PY] = (-wx * s + wy * c) / den
         dp[..., _OFF] = 1.0
-    return LegEvaluation(theta + off, jac, dp, reachable)
+    if p.shape[0] == NUM_PARAMETERS:
+        return LegEvaluation(theta + off, jac, dp, reachable)
+    return _with_eccentricity(p, theta + off, theta, jac, dp, reachable)
+
+
+def _with_eccentricity(p: np.ndarray, angles: np.ndarray, theta: np.ndarray, jac: np.ndarray,
+                       dp: np.ndarray, reachable: np.ndarray) -> LegEvaluation:
+    """The evaluation of the 28 with the eccentricity terms p[28:36] added (module docstring)."""
+    if p.shape[0] != NUM_PARAMETERS_ECCENTRIC:
+        raise ValueError(f"parameter vector must have {NUM_PARAMETERS} or {NUM_PARAMETERS_ECCENTRIC} entries, "
+                         f"got {p.shape[0]}")
+    s, c = p[NUM_PARAMETERS:NUM_PARAMETERS + NUM_DRIVES], p[NUM_PARAMETERS + NUM_DRIVES:]
+    st, ct = np.sin(theta), np.cos(theta)
+    gain = 1.0 + s * ct - c * st                                   # d phi / d theta, (N, 4)
+    jac = jac * gain[..., None]
+    if dp.size:
+        full = np.empty(dp.shape[:-1] + (9,))
+        full[..., :_OFF] = dp[..., :_OFF] * gain[..., None]
+        full[..., _OFF] = 1.0
+        full[..., 7] = st
+        full[..., 8] = ct
+        dp = full
+    return LegEvaluation(angles + s * st + c * ct, jac, dp, reachable)
 
 
 def scatter_rows(compact: np.ndarray) -> np.ndarray:
-    """Expand per-leg compact rows (..., 4, 7) into full rows (..., 4, 28)."""
-    full = np.zeros(compact.shape[:-1] + (NUM_PARAMETERS,))
+    """Expand per-leg compact rows (..., 4, 7) into full rows (..., 4, 28); with the
+    eccentricity terms (..., 4, 9) into (..., 4, 36)."""
+    eccentric = compact.shape[-1] == 9
+    columns = LEG_COLUMNS_ECCENTRIC if eccentric else LEG_COLUMNS
+    full = np.zeros(compact.shape[:-1] + (NUM_PARAMETERS_ECCENTRIC if eccentric else NUM_PARAMETERS,))
     for i in range(NUM_DRIVES):
-        full[..., i, LEG_COLUMNS[i]] = compact[..., i, :]
+        full[..., i, columns[i]] = compact[..., i, :]
     return full
 
 
@@ -201,7 +257,8 @@ class ReducedSystem:
 
     Attributes:
         residual: (N, m) reduced residuals in units of encoder_sigma (dimensionless).
-        jacobian: (N, m, 28) d residual / d p [1 / parameter unit].
+        jacobian: (N, m, P) d residual / d p [1 / parameter unit] (P = 28, or 36 with the
+            eccentricity terms).
         valid: (N,) bool: FK converged and every leg reachable.
         poses: (N, 3) the eliminated poses.
     """
@@ -228,7 +285,7 @@ def reduced_system(parameters: np.ndarray, elbow: np.ndarray, encoder_angles: np
         w = np.asarray(pose_weight, dtype=float)
         rho = np.concatenate([rho, w * (measured_poses - sol.poses)], axis=1)
         g_q = np.concatenate([g_q, np.broadcast_to(-np.diag(w), (n, 3, 3))], axis=1)
-        g_p = np.concatenate([g_p, np.zeros((n, 3, NUM_PARAMETERS))], axis=1)
+        g_p = np.concatenate([g_p, np.zeros((n, 3, g_p.shape[-1]))], axis=1)
     finite = np.all(np.isfinite(g_q), axis=(1, 2))
     g_q = np.where(finite[:, None, None], g_q, 0.0)
     if g_q.shape[1] == NUM_DRIVES:
@@ -259,5 +316,5 @@ def left_null_vector(jac: np.ndarray) -> np.ndarray:
 
 
 def geometry_from_parameters(parameters: np.ndarray, elbow: np.ndarray) -> Geometry:
-    """The Geometry of a 28-vector."""
-    return Geometry.from_vector(parameters, elbow=elbow)
+    """The Geometry of a 28-vector (of a 36-vector: its first 28, the terms left out)."""
+    return Geometry.from_vector(np.asarray(parameters, dtype=float)[:NUM_PARAMETERS], elbow=elbow)

@@ -16,6 +16,14 @@ alignment leaves free (the aligned error vector lives in a 21-dimensional space)
 figure is per identifiable parameter. The absolute error (no alignment, over all 28) is
 reported apart: it needs an external reference to be small.
 
+An estimate with the encoder eccentricity terms (the 36-vector) is scored on its 28
+geometry parameters the same way (N is a figure of the geometry the controller runs); its
+8 terms are compared with the plant's (s, c) = e (cos ph, sin ph) apart
+(:func:`eccentricity_report`, in urad). A frame rotation alpha turns each pair (s, c) by
+-alpha (``gauge_transform`` of a 36-vector), a change of about alpha e, a fraction of a
+urad for the gauge freedoms an estimate needs; the terms are compared as estimated, in the
+datum's gauge, which is the plant's (its datum quantities are exact).
+
 Other mechanisms (calibrated in external mode, ``estimator.MechanismEstimator``): the
 tracker fixes the frame, so only the mechanism's own unobservable directions remain (found
 numerically, ``mechanism_identification.gauge_directions``: for the Delta 3-PRS a column
@@ -39,7 +47,7 @@ from crosshead_model.geometry import Geometry
 from crosshead_model.kinematics import forward_kinematics, inverse_kinematics
 from crosshead_model.mechanism import Mechanism, mechanism_of
 
-from .identification import NUM_PARAMETERS, parameter_scale
+from .identification import NUM_PARAMETERS, eccentricity_terms, parameter_scale
 from .mechanism_identification import LegIdentification, gauge_directions
 from .sampling import plant_readings
 
@@ -47,20 +55,26 @@ GAUGE_FREEDOMS = 7
 
 
 def gauge_transform(parameters: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """Apply the gauge transform theta (7,) to a 28-vector (see module docstring)."""
+    """Apply the gauge transform theta (7,) to a 28-vector, or to a 36-vector with the
+    eccentricity terms (see module docstring)."""
     p = np.asarray(parameters, dtype=float)
     tx, ty, alpha, sigma, cx, cy, beta = np.asarray(theta, dtype=float)
     k = np.exp(sigma)
     ca, sa, cb, sb = np.cos(alpha), np.sin(alpha), np.cos(beta), np.sin(beta)
     bx, by = p[0:4], p[4:8]
     px, py = p[16:20] - cx, p[20:24] - cy
-    out = np.empty(NUM_PARAMETERS)
+    out = np.empty(len(p))
     out[0:4] = k * (ca * bx - sa * by) + tx
     out[4:8] = k * (sa * bx + ca * by) + ty
     out[8:16] = k * p[8:16]
     out[16:20] = k * (cb * px + sb * py)
     out[20:24] = k * (-sb * px + cb * py)
     out[24:28] = p[24:28] - alpha
+    if len(p) > NUM_PARAMETERS:
+        # s sin(theta) + c cos(theta) = s' sin(theta + alpha) + c' cos(theta + alpha)
+        sin_terms, cos_terms = p[28:32], p[32:36]
+        out[28:32] = ca * sin_terms + sa * cos_terms
+        out[32:36] = -sa * sin_terms + ca * cos_terms
     return out
 
 
@@ -82,9 +96,11 @@ class Alignment:
 
 
 def align(estimate: np.ndarray, truth: np.ndarray, nominal: Geometry) -> Alignment:
-    """Align ``estimate`` to ``truth`` over the 7 gauge freedoms, least squares in metres."""
+    """Align ``estimate`` to ``truth`` over the 7 gauge freedoms, least squares in metres
+    (their 28 geometry parameters: eccentricity terms after them are left out)."""
     w = parameter_scale(nominal)
-    est, tru = np.asarray(estimate, dtype=float), np.asarray(truth, dtype=float)
+    est = np.asarray(estimate, dtype=float)[:NUM_PARAMETERS]
+    tru = np.asarray(truth, dtype=float)[:NUM_PARAMETERS]
 
     def resid(theta):
         return w * (gauge_transform(est, theta) - tru)
@@ -144,6 +160,8 @@ def parameter_report(estimate: np.ndarray, truth: np.ndarray, nominal: Geometry,
                      encoder_resolution: float) -> dict:
     """Aligned and absolute RMS before (nominal) and after (estimate), and the ratio N.
 
+    The geometry parameters only: the first 28 of a vector with eccentricity terms.
+
     Returns:
         dict with param_rms_um_before, param_rms_um_after, param_abs_rms_um_before,
         param_abs_rms_um_after, accuracy_ratio.
@@ -160,6 +178,38 @@ def parameter_report(estimate: np.ndarray, truth: np.ndarray, nominal: Geometry,
     }
 
 
+def plant_eccentricity_terms(plant) -> np.ndarray:
+    """The plant's encoder eccentricity as the 8 terms of the estimate (s[1..4], c[1..4]) [rad]."""
+    return eccentricity_terms(plant.eccentricity, plant.eccentricity_phase)
+
+
+def eccentricity_report(estimate: np.ndarray, plant, std: np.ndarray | None = None) -> dict:
+    """Error of the eccentricity terms of a 36-vector against the plant's.
+
+    Args:
+        estimate: the 36-vector (its last 8 are the terms).
+        plant: a Crosshead PlantSpec.
+        std: the reported std (36,), or None.
+
+    Returns:
+        dict with eccentricity_rms_urad_before (the terms at zero), eccentricity_rms_urad_after
+        (RMS over the 8 terms), eccentricity_max_urad and, with ``std``, eccentricity_max_std
+        (largest error in reported stds).
+    """
+    est = np.asarray(estimate, dtype=float)
+    if est.shape != (NUM_PARAMETERS + 8,):
+        raise ValueError(f"expected a 36-vector with eccentricity terms, got shape {est.shape}")
+    truth = plant_eccentricity_terms(plant)
+    err = est[NUM_PARAMETERS:] - truth
+    out = {"eccentricity_rms_urad_before": float(np.sqrt(np.mean(truth ** 2))) * 1e6,
+           "eccentricity_rms_urad_after": float(np.sqrt(np.mean(err ** 2))) * 1e6,
+           "eccentricity_max_urad": float(np.max(np.abs(err))) * 1e6}
+    if std is not None:
+        s = np.asarray(std, dtype=float)[NUM_PARAMETERS:]
+        out["eccentricity_max_std"] = float(np.max(np.abs(err) / np.where(s > 0, s, np.inf)))
+    return out
+
+
 def held_out_poses(count: int = 150, *, seed: int = 99) -> np.ndarray:
     """Random poses (count, 3) in the calibration box (|x|, |y| <= 0.1 m, |psi| <= 0.5 rad),
     reproducible by seed: the FK test set of the DESIGN §7 figures."""
@@ -170,7 +220,8 @@ def report_section(estimate: np.ndarray, plant, *, converged: bool, poses: np.nd
     """The ``calibration`` section of report.json (DESIGN §7) for an estimate on a plant.
 
     Args:
-        estimate: the 28-vector (another mechanism's: its geometry vector).
+        estimate: the 28-vector (another mechanism's: its geometry vector); a 36-vector with
+            the eccentricity terms adds the :func:`eccentricity_report` keys.
         plant: the PlantSpec the samples came from (truth and sensor), of any mechanism.
         converged: what the estimator decided.
         poses: FK test poses (N, 3); default ``held_out_poses()`` (another mechanism's:
@@ -187,13 +238,17 @@ def report_section(estimate: np.ndarray, plant, *, converged: bool, poses: np.nd
     nominal = plant.nominal.geometry
     rep = parameter_report(estimate, plant.model.geometry.to_vector(), nominal, plant.model.encoder_resolution)
     test = held_out_poses() if poses is None else np.asarray(poses, dtype=float)
+    vector = np.asarray(estimate, dtype=float)
     before = fk_pose_errors(nominal, plant, test)
-    after = fk_pose_errors(Geometry.from_vector(estimate, elbow=nominal.elbow), plant, test)
-    return {"converged": bool(converged), "param_rms_um_before": rep["param_rms_um_before"],
-            "param_rms_um_after": rep["param_rms_um_after"], "fk_err_um_before": before.position_rms * 1e6,
-            "fk_err_um_after": after.position_rms * 1e6, "accuracy_ratio": rep["accuracy_ratio"],
-            "param_abs_rms_um_before": rep["param_abs_rms_um_before"],
-            "param_abs_rms_um_after": rep["param_abs_rms_um_after"]}
+    after = fk_pose_errors(Geometry.from_vector(vector[:NUM_PARAMETERS], elbow=nominal.elbow), plant, test)
+    section = {"converged": bool(converged), "param_rms_um_before": rep["param_rms_um_before"],
+               "param_rms_um_after": rep["param_rms_um_after"], "fk_err_um_before": before.position_rms * 1e6,
+               "fk_err_um_after": after.position_rms * 1e6, "accuracy_ratio": rep["accuracy_ratio"],
+               "param_abs_rms_um_before": rep["param_abs_rms_um_before"],
+               "param_abs_rms_um_after": rep["param_abs_rms_um_after"]}
+    if len(vector) > NUM_PARAMETERS:
+        section.update(eccentricity_report(vector, plant))
+    return section
 
 
 # -- any mechanism (external mode) -----------------------------------------------------------------------
@@ -278,6 +333,7 @@ def _mechanism_report_section(mech: Mechanism, estimate: np.ndarray, plant, *, c
             "param_abs_rms_um_after": rep["param_abs_rms_um_after"]}
 
 
-__all__ = ["GAUGE_FREEDOMS", "Alignment", "PoseErrors", "accuracy_ratio", "align", "fk_pose_errors",
-           "gauge_transform", "held_out_poses", "mechanism_fk_errors", "mechanism_parameter_report",
-           "parameter_report", "report_section", "workspace_poses"]
+__all__ = ["GAUGE_FREEDOMS", "Alignment", "PoseErrors", "accuracy_ratio", "align", "eccentricity_report",
+           "fk_pose_errors", "gauge_transform", "held_out_poses", "mechanism_fk_errors",
+           "mechanism_parameter_report", "parameter_report", "plant_eccentricity_terms", "report_section",
+           "workspace_poses"]
