@@ -23,7 +23,8 @@ messages and the session's plain values:
   a drive commanded zero is reported and changes nothing;
 - publishes every estimate on ``calibration/estimate`` (std_msgs/Float64MultiArray: the P
   parameters of the geometry vector, then their P standard deviations; the Crosshead's 28
-  of DESIGN §3, the Delta's 18), the session's status on /diagnostics ("calibration_node:
+  of DESIGN §3, with ``eccentricity_terms`` 36: the 28, then ``eccentricity_sin[1..4]``,
+  ``eccentricity_cos[1..4]`` [rad]; the Delta's 18), the session's status on /diagnostics ("calibration_node:
   calibration", the mode in force in its message) and its horizon on ``lockstep/horizon``
   (std_msgs/Header, latched);
 - sends the session's apply calls: one ``set_parameters_atomically`` per target with the
@@ -143,6 +144,7 @@ class CalibrationNode(NamedRefusals, Node):
             f"calibrating {self.mechanism.name} in {self.session.mode} mode from "
             f"{v['robot_file'] or 'the default robot'}; solves every {v['estimate_period']} s of sim time"
             + (f", final solve at {v['final_time']} s" if v["final_time"] > 0 else "")
+            + ("; with encoder eccentricity terms (36 parameters)" if self.session.eccentricity_terms else "")
             + f"; {self.session.datum_text()}")
 
     # -- parameters ------------------------------------------------------------------------------
@@ -220,7 +222,7 @@ class CalibrationNode(NamedRefusals, Node):
 
     # -- what the session decided --------------------------------------------------------------------
     def _act(self, actions: Actions) -> None:
-        size = self.mechanism.num_parameters
+        size = self.session.num_parameters
         for values in actions.estimates:
             msg = Float64MultiArray()
             msg.layout.dim = [MultiArrayDimension(label="value_then_std", size=2, stride=2 * size),

@@ -31,7 +31,10 @@ send, lockstep horizons to publish, whether to publish the status now). It owns:
   learns nothing more, so collection stops there for the rest of the session; the
   estimates from the samples before go on as they would (solves, adoption, the final solve
   and the YAML). A drive fault (the drive commanded zero) leaves its encoder good: counted
-  and reported, the calibration goes on.
+  and reported, the calibration goes on;
+- the encoder eccentricity terms (``eccentricity_terms``, the Crosshead only): the estimate
+  is then the 36-vector (:attr:`CalibrationSession.parameter_names`), published whole; the
+  targets get its 28 geometry parameters, and the YAML the terms in a section of their own.
 
 Threads: only ``submit`` of the runner and the ``on_solved`` callback run in the worker;
 every method of the session is called from one thread (the node's executor).
@@ -65,6 +68,8 @@ from .estimator import (
     EstimatorSettings,
     MechanismEstimator,
 )
+from .identification import NUM_PARAMETERS
+from .identification import parameter_names as crosshead_parameter_names
 from .inputs import tracker_noise
 from .mechanism_identification import parameter_names
 from .pipeline import CalibrationPipeline, SolveOutcome
@@ -135,7 +140,8 @@ class Actions:
 
     Attributes:
         estimates: (2 P,) arrays to publish on calibration/estimate: the P parameters (the
-            Crosshead's 28, the Delta's 18), then their P standard deviations.
+            Crosshead's 28, or 36 with the eccentricity terms; the Delta's 18), then their P
+            standard deviations.
         calls: apply calls to send now.
         horizons: lockstep horizons to publish [ns], in order (each differs from the last).
         publish_status: publish the status now (after the final solve).
@@ -196,7 +202,8 @@ class CalibrationSession:
 
     Raises:
         SettingsError: a mode the mechanism cannot be calibrated in (self mode on a
-            redundant robot other than the Crosshead).
+            redundant robot other than the Crosshead), or eccentricity terms for another
+            mechanism than the Crosshead.
     """
 
     def __init__(self, values: Mapping[str, Any], model: Any, *, runner: SolveRunner | None = None,
@@ -214,16 +221,21 @@ class CalibrationSession:
         self._is_available = is_available
         self._on_solved = on_solved
         self.pose_sigma = cfg.pose_sigma(v, mech)
+        self.eccentricity_terms = cfg.eccentricity_terms(v, mech)
         settings = EstimatorSettings(
             prior_sigma=v["prior_sigma"], truncation_ratio=v["truncation_ratio"],
             huber_threshold=v["huber_threshold"], reject_threshold=v["reject_threshold"],
-            holdout_every=v["holdout_every"], max_samples=v["max_samples"], pose_sigma=tuple(self.pose_sigma))
+            holdout_every=v["holdout_every"], max_samples=v["max_samples"], pose_sigma=tuple(self.pose_sigma),
+            eccentricity_sigma=v["eccentricity_sigma"])
         self.estimator: CalibrationEstimator
         if mech.name == "crosshead":
             self.estimator = CalibrationEstimator(model.geometry, encoder_resolution=model.encoder_resolution,
-                                                  external=self.mode == "external", settings=settings)
+                                                  external=self.mode == "external", settings=settings,
+                                                  eccentricity_terms=self.eccentricity_terms)
         else:
             self.estimator = MechanismEstimator(model, settings=settings)
+        #: (P,) the start model: the geometry vector, and zero eccentricity terms with them.
+        start = self.estimator.nominal_vector.copy()
         self.monitor = ConvergenceMonitor(
             min_samples=v["min_samples"], change_threshold=v["convergence.change_threshold"],
             holdout_tolerance=v["convergence.holdout_tolerance"], required=v["convergence.required"])
@@ -231,7 +243,7 @@ class CalibrationSession:
             estimate_period_ns=seconds_to_ns(v["estimate_period"]), min_step=v["sample.min_step"],
             external=self.mode == "external", max_stamp_jump_ns=seconds_to_ns(v["max_stamp_jump"]),
             final_time_ns=seconds_to_ns(v["final_time"]), num_drives=mech.num_drives, pose_size=mech.num_task)
-        self.pipeline = CalibrationPipeline(self.estimator, self.monitor, mech.geometry_vector(model),
+        self.pipeline = CalibrationPipeline(self.estimator, self.monitor, start,
                                             apply_min_improvement=v["apply_min_improvement"])
         if v.get("solver_process"):
             # the thread below only waits for the child, without the interpreter lock
@@ -244,8 +256,8 @@ class CalibrationSession:
 
         self._counts = dict.fromkeys(COUNTERS, 0)
         self.last_malformed = ""
-        #: (P,) the model the targets run: the last adopted estimate, or the start model.
-        self.current_parameters = mech.geometry_vector(model)
+        #: (P,) the last adopted estimate, or the start model (the targets run its geometry).
+        self.current_parameters = start.copy()
         self.result: CalibrationResult | None = None
         self.holdout = (float("nan"), float("nan"))      # held-out error of (estimate, current model) [rad]
         self.converged = False
@@ -271,6 +283,19 @@ class CalibrationSession:
         self.drive_faults: dict[int, tuple[str, float]] = {}
 
     # -- what the node reads ---------------------------------------------------------------------
+    @property
+    def parameter_names(self) -> list[str]:
+        """Names of the P estimated parameters, in the order of an estimate (its values, then
+        their stds): the geometry vector's, then the eccentricity terms' when estimated."""
+        if self.eccentricity_terms:
+            return crosshead_parameter_names(eccentricity=True)
+        return parameter_names(self.mechanism)
+
+    @property
+    def num_parameters(self) -> int:
+        """P, the size of an estimate (half the length of what calibration/estimate carries)."""
+        return len(self.parameter_names)
+
     @property
     def counters(self) -> dict[str, int]:
         """Every counter of the session and its collector, by name."""
@@ -536,6 +561,12 @@ class CalibrationSession:
             "solve_s": f"{self.last_solve_s:.3f}", "solve_errors": counters["solve_errors"],
             "internal_errors": internal_errors, "last_internal_error": last_internal_error,
         }
+        if self.eccentricity_terms:
+            # each drive's estimated amplitude sqrt(s^2 + c^2) [urad]
+            n = self.mechanism.num_drives
+            terms = None if r is None else r.parameters[NUM_PARAMETERS:]
+            values["eccentricity_urad"] = ("" if terms is None else
+                                           ", ".join(f"{a * 1e6:.1f}" for a in np.hypot(terms[:n], terms[n:])))
         if self.encoder_faults or self.drive_faults:       # the keys of the controller's faults, once there are any
             faults = self.collector.fault_counters
             values.update({
@@ -554,12 +585,17 @@ class CalibrationSession:
 
     def write_calibration(self, path: Path, result: CalibrationResult, holdout: tuple[float, float]) -> None:
         """Write the calibrated robot YAML: ``load_robot_file`` reads it; its ``calibration``
-        section holds the datum, std, covariance (P x P), samples, rank, condition and the
-        held-out errors [rad, or m for linear drives]."""
+        section holds the datum, std, covariance (P x P, in ``parameter_order``), samples,
+        rank, condition and the held-out errors [rad, or m for linear drives]. With the
+        eccentricity terms P is 36, the robot's geometry is the first 28 and its entry
+        ``encoder_eccentricity`` holds the terms (sin, cos [rad], one per drive), their std
+        and the amplitude sqrt(s^2 + c^2) and phase atan2(c, s) of each drive's error
+        amplitude x sin(arm + phase)."""
         mech = self.mechanism
-        model = mech.with_geometry_vector(self.model, result.parameters)
-        names, start = parameter_names(mech), mech.geometry_vector(self.model)
-        extra = {"calibration": {
+        geometry = result.parameters[:NUM_PARAMETERS] if self.eccentricity_terms else result.parameters
+        model = mech.with_geometry_vector(self.model, geometry)
+        names, start = self.parameter_names, mech.geometry_vector(self.model)
+        extra: dict[str, Any] = {"calibration": {
             "written": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "mode": self.mode,
             "datum": {names[i]: float(start[i]) for i in mech.datum_indices()},
@@ -574,6 +610,15 @@ class CalibrationSession:
             "residual_scale": float(result.residual_scale),
             f"held_out_error_{self.unit}": {"calibrated": float(holdout[0]), "previous": float(holdout[1])},
         }}
+        if self.eccentricity_terms:
+            n = mech.num_drives
+            sin, cos = result.parameters[NUM_PARAMETERS:NUM_PARAMETERS + n], result.parameters[NUM_PARAMETERS + n:]
+            std = result.std[NUM_PARAMETERS:]
+            extra["calibration"]["encoder_eccentricity"] = {
+                "sin": [float(x) for x in sin], "cos": [float(x) for x in cos],
+                "std_sin": [float(x) for x in std[:n]], "std_cos": [float(x) for x in std[n:]],
+                "amplitude": [float(x) for x in np.hypot(sin, cos)],
+                "phase": [float(x) for x in np.arctan2(cos, sin)]}
         save_robot(model, path, extra=extra)      # any model with to_dict()
 
     # -- internals: input ------------------------------------------------------------------------
@@ -689,7 +734,9 @@ class CalibrationSession:
                 self.apply_status[target] = "waiting for the node"
                 continue
             entry = queue[0]
-            model = self.mechanism.with_geometry_vector(self.model, entry.parameters)
+            # the geometry only: the eccentricity terms are the calibration's, no target's
+            geometry = entry.parameters[:NUM_PARAMETERS] if self.eccentricity_terms else entry.parameters
+            model = self.mechanism.with_geometry_vector(self.model, geometry)
             calls.append(ApplyCall(target, entry.close_ns, entry.apply_time,
                                    self.mechanism.geometry_parameters(model)))
             self._in_flight[target] = entry.close_ns

@@ -60,6 +60,11 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("holdout_every", 5, "every n-th kept sample is held out for validation", 2, 1000, True),
     ParameterSpec("prior_sigma", 3e-4, "manufacturing tolerance of every parameter [m] (angular offsets as arc "
                   "lengths)", 1e-7, 1e-1, True),
+    ParameterSpec("eccentricity_terms", False, "estimate an eccentricity error per encoder, s sin(arm) + c cos(arm), "
+                  "with the geometry (the Crosshead only): 36 parameters, the 28 then eccentricity_sin[1..4], "
+                  "eccentricity_cos[1..4] [rad]; only the 28 are applied", read_only=True),
+    ParameterSpec("eccentricity_sigma", 1e-3, "prior std of an eccentricity term [rad] (with eccentricity_terms)",
+                  1e-6, 1e-1, True),
     ParameterSpec("truncation_ratio", 1.0, "a direction is identified when its std is below this times prior_sigma",
                   1e-3, 1e3, True),
     ParameterSpec("huber_threshold", 2.5, "Huber corner [robust scales]", 0.5, 100.0, True),
@@ -181,6 +186,18 @@ def effective_mode(requested: str, mechanism: Mechanism) -> tuple[str, str]:
         raise SettingsError("mode", f"expected 'external' for mechanism {mechanism.name} (self-calibration is "
                             "implemented for the crosshead only), got 'self'")
     return requested, ""
+
+
+def eccentricity_terms(values: Mapping[str, Any], mechanism: Mechanism) -> bool:
+    """Whether the encoder eccentricity terms are estimated.
+
+    Raises:
+        SettingsError: the terms asked for another mechanism than the Crosshead.
+    """
+    if values["eccentricity_terms"] and mechanism.name != "crosshead":
+        raise SettingsError("eccentricity_terms", f"expected false for mechanism {mechanism.name} (eccentricity "
+                            "terms are implemented for the crosshead only), got true")
+    return bool(values["eccentricity_terms"])
 
 
 def pose_sigma(values: Mapping[str, Any], mechanism: Mechanism) -> np.ndarray:

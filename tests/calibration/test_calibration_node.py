@@ -125,6 +125,26 @@ def test_low_excitation_is_reported_and_never_applied(ros_context, tmp_path):
     assert np.max(std) >= 1.5e-4
 
 
+@pytest.mark.timeout(120)
+def test_with_eccentricity_terms_each_estimate_is_36_values_then_36_stds(ros_context, scenario_poses):
+    readings = encoder_samples(load_plant(), scenario_poses[:1500])
+    node = CalibrationNode(context=ros_context, parameter_overrides=[
+        Parameter("eccentricity_terms", value=True), Parameter("estimate_period", value=1.0),
+        Parameter("final_time", value=(len(readings) - 1) * TS_NS * 1e-9), Parameter("apply", value=False)])
+    probe = Probe(ros_context)
+    with ros_helpers.executor_for(ros_context, node, probe.node) as executor:
+        assert ros_helpers.spin_until(executor, lambda: probe.pub.get_subscription_count() > 0, 10.0)
+        assert feed(executor, node, probe.pub, scenario_messages(readings))
+        assert ros_helpers.spin_until(executor, lambda: node.session.final_done and probe.estimates, timeout_sec=60.0)
+        ros_helpers.spin_until(executor, lambda: False, timeout_sec=0.3)
+    assert len(probe.estimates) == node.session.counters["estimates_published"]
+    assert all(len(m.data) == 72 for m in probe.estimates)
+    dims = probe.estimates[-1].layout.dim
+    assert [(d.label, d.size, d.stride) for d in dims] == [("value_then_std", 2, 72), ("parameter", 36, 36)]
+    np.testing.assert_array_equal(probe.estimates[-1].data[:36], node.session.result.parameters)
+    assert node.session.parameter_names[28] == "eccentricity_sin[1]"
+
+
 @pytest.mark.timeout(180)
 def test_external_mode_pairs_poses_by_stamp_in_either_order_and_counts_glitches(ros_context, scenario_poses):
     plant = load_plant()
@@ -245,6 +265,8 @@ def test_sigint_makes_the_final_solve_with_every_sample_and_a_recorder_gets_it(r
     ("reject_threshold", 2.0, "parameter 'reject_threshold': expected more than huber_threshold"),
     ("target_nodes", ["controller node"], "parameter 'target_nodes'"),
     ("output_file", "/nonexistent/folder/out.yaml", "parameter 'output_file'.*does not exist"),
+    ("eccentricity_terms", "yes", "parameter 'eccentricity_terms': expected a bool, got 'yes'"),
+    ("eccentricity_sigma", 0.0, "parameter 'eccentricity_sigma': expected a double in 1e-06 .. 0.1, got 0.0"),
 ])
 def test_bad_start_configuration_is_refused_with_the_parameter_named(ros_context, name, value, match):
     with pytest.raises(StartupError, match=match):
