@@ -19,6 +19,7 @@ without the terms (28 parameters) and with them (36).
    the 29 free parameters of each seed (21 geometry, 8 terms); a Gaussian gives 68 %.
 
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_eccentricity.py [--seeds 201-210] [--seconds S]
+[--laps L] [--amplitudes 0,0.2]
 """
 from __future__ import annotations
 
@@ -52,9 +53,9 @@ def _seeds(text: str) -> list[int]:
     return list(range(int(a), int(b or a) + 1))
 
 
-def tour_poses(seconds: float | None) -> np.ndarray:
-    """Poses (N, 3) at 500 Hz along one lap of the tour (its first ``seconds`` when given)."""
-    trajectory = plan_scenario(SCENARIO, period=PERIOD, start_time=0.0, laps=1).trajectory
+def tour_poses(seconds: float | None, laps: int = 1) -> np.ndarray:
+    """Poses (N, 3) at 500 Hz along ``laps`` laps of the tour (their first ``seconds`` when given)."""
+    trajectory = plan_scenario(SCENARIO, period=PERIOD, start_time=0.0, laps=laps).trajectory
     duration = trajectory.duration if seconds is None else min(seconds, trajectory.duration)
     times = np.arange(int(round(duration / PERIOD)) + 1) * PERIOD
     return np.asarray(trajectory.sample_many(times)[0])
@@ -71,15 +72,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="201-210", help="plant seeds A-B (default 201-210)")
     parser.add_argument("--seconds", type=float, default=None, help="use the tour's first S seconds (default all)")
+    parser.add_argument("--laps", type=int, default=1, help="laps of the tour (default 1)")
+    parser.add_argument("--amplitudes", default=",".join(f"{a * 1e3:g}" for a in AMPLITUDES),
+                        help="eccentricity amplitudes [mrad], comma separated (default 0,0.05,0.1,0.2,0.5)")
     args = parser.parse_args()
     seeds = _seeds(args.seeds)
-    poses = tour_poses(args.seconds)
-    print(f"## Encoder eccentricity, `{SCENARIO}` ({len(poses) * PERIOD:.1f} s at 500 Hz), plant seeds "
-          f"{args.seeds}\n")
+    amplitudes = [float(a) * 1e-3 for a in args.amplitudes.split(",")]
+    poses = tour_poses(args.seconds, args.laps)
+    print(f"## Encoder eccentricity, `{SCENARIO}` ({args.laps} lap{'s' if args.laps > 1 else ''}, "
+          f"{len(poses) * PERIOD:.1f} s at 500 Hz), plant seeds {args.seeds}\n")
     rows = []
     coverage: dict[float, dict[str, list[bool]]] = {}
     samples, cost = [], {False: [], True: []}
-    for amplitude in AMPLITUDES:
+    for amplitude in amplitudes:
         n_off, n_on, ecc_rms, ecc_std = [], [], [], []
         cover = {"geometry": [], "terms": [], "geometry_off": []}
         for seed in seeds:

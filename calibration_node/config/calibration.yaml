@@ -22,6 +22,8 @@ calibration_node:
     max_samples: 20000           # raw samples kept; older ones are folded into the information
     holdout_every: 5             # every 5th kept sample is held out
     prior_sigma: 3.0e-4          # manufacturing tolerance [m] (offsets as arc lengths)
+    eccentricity_terms: false    # also estimate each encoder's eccentricity (36 parameters; the Crosshead; read-only)
+    eccentricity_sigma: 1.0e-3   # prior std of an eccentricity term [rad]
     truncation_ratio: 1.0        # identified when std < ratio x prior_sigma
     huber_threshold: 2.5         # [robust scales]
     reject_threshold: 8.0        # outliers beyond [robust scales]
