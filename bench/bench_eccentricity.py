@@ -5,8 +5,9 @@ Samples: the plants' quantized encoder readings at 500 Hz along one lap of the p
 ``calibration_designed`` tour (open loop, as planned for the nominal robot), near-duplicates
 skipped as the node does (0.5 mrad); plant seeds the tests do not use (default 201-210),
 eccentricity amplitudes 0 / 0.05 / 0.1 / 0.2 / 0.5 mrad with the plant's random phases.
-Each plant is estimated twice by ``CalibrationEstimator`` with the node's default settings:
-without the terms (28 parameters) and with them (36).
+Each plant is estimated twice by ``CalibrationEstimator`` with the node's default settings
+(``max_samples`` raised to the sample count, so that every sample stays raw): without the
+terms (28 parameters) and with them (36).
 
 1. N (DESIGN §7, on the 28 geometry parameters, aligned over the 7 gauge freedoms): median
    and worst over the seeds, terms off and on; the error of the estimated terms (RMS over
@@ -36,7 +37,7 @@ for folder in ("crosshead_model", "calibration_node", "planner_node"):
 
 import numpy as np  # noqa: E402
 
-from crosshead_calibration.estimator import CalibrationEstimator  # noqa: E402
+from crosshead_calibration.estimator import CalibrationEstimator, EstimatorSettings  # noqa: E402
 from crosshead_calibration.identification import NUM_PARAMETERS  # noqa: E402
 from crosshead_calibration.sampling import DistinctSampleFilter, encoder_samples  # noqa: E402
 from crosshead_calibration.scoring import eccentricity_report, parameter_report, plant_eccentricity_terms  # noqa: E402
@@ -62,8 +63,11 @@ def tour_poses(seconds: float | None, laps: int = 1) -> np.ndarray:
 
 
 def estimate(plant, readings, terms: bool):
+    # every sample kept raw: added in one go before any solve, samples past max_samples would
+    # be folded in linearised at the nominal model (the node solves between its batches)
+    settings = EstimatorSettings(max_samples=max(len(readings), EstimatorSettings().max_samples))
     est = CalibrationEstimator(plant.nominal.geometry, encoder_resolution=plant.model.encoder_resolution,
-                               eccentricity_terms=terms)
+                               eccentricity_terms=terms, settings=settings)
     est.add_samples(readings)
     return est.solve()
 

@@ -2,8 +2,9 @@
 
 A plant is the nominal robot plus seeded deviations (DESIGN §4): geometric errors on every
 length and position, encoder offsets, optionally different friction, encoder quantization and
-noise, and optionally an error the model does not contain (encoder eccentricity: a reading
-error that varies once per revolution of the arm). The deviations respect the calibration
+noise, and optionally an error the robot model does not contain (encoder eccentricity: a
+reading error that varies once per revolution of the arm; the calibration estimates it only
+with its optional eccentricity terms). The deviations respect the calibration
 datum (``geometry.DATUM``): those quantities are exact, as if measured.
 
 A plant may also have faults (DESIGN §10), :class:`DriveFault`: a drive that loses its torque,

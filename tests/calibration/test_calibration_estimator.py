@@ -112,8 +112,9 @@ def test_unmodelled_eccentricity_still_gives_a_useful_estimate(scenario_poses, e
     print(f"\neccentricity {eccentricity * 1e3:.1f} mrad: {report}, residual scale {result.residual_scale:.2f}, "
           f"FK rms {before.position_rms * 1e6:.1f} -> {after.position_rms * 1e6:.1f} um "
           f"(true geometry with the eccentric encoders: {floor.position_rms * 1e6:.1f} um)")
-    # The model cannot represent it; most of it is absorbed into the geometry (a bias the
-    # residuals hardly show), so the bound is looser than without it, but it still helps.
+    # The model without its eccentricity terms (the default) cannot represent it; most of it is
+    # absorbed into the geometry (a bias the residuals hardly show), so the bound is looser
+    # than without it, but it still helps.
     assert report["param_rms_um_after"] < 0.6 * report["param_rms_um_before"]
     assert report["accuracy_ratio"] <= max_ratio
     assert after.position_rms < fk_gain * before.position_rms
