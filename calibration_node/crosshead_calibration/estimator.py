@@ -335,6 +335,7 @@ class CalibrationEstimator:
         self._info_h = np.zeros((self.num_parameters, self.num_parameters))
         self._info_c = np.zeros(self.num_parameters)
         self._info_equations = 0
+        self._info_chi2 = 0.0
         self._folded_samples = 0
 
     def _new_buffer(self) -> _Buffer:
@@ -425,8 +426,21 @@ class CalibrationEstimator:
         # Quadratic model of their cost: gradient(p) = h (p - p_lin) + g = h p + c.
         self._info_h += h
         self._info_c += g - h @ self.estimate
+        # and its value in deviations d = p - nominal (no cancellation of large terms):
+        # chi2(p) = chi2_lin + 2 g.(d - d_lin) + (d - d_lin)' h (d - d_lin)
+        #         = d' H d + 2 (H nominal + c).d + [sum of chi2_lin - 2 g.d_lin + d_lin' h d_lin]
+        d_lin = self.estimate - self.nominal_vector
+        self._info_chi2 += float(np.sum(w * np.sum(e * e, axis=1))) - 2.0 * g @ d_lin + d_lin @ h @ d_lin
         self._info_equations += int(np.count_nonzero(w)) * e.shape[1]
         self._folded_samples += n
+
+    def _folded_chi2(self, p: np.ndarray) -> float:
+        """The folded samples' weighted chi^2 at ``p`` from their quadratic model."""
+        if not self._folded_samples:
+            return 0.0
+        d = p - self.nominal_vector
+        linear = self._info_h @ self.nominal_vector + self._info_c
+        return max(float(d @ self._info_h @ d + 2.0 * linear @ d + self._info_chi2), 0.0)
 
     # -- robust loss ------------------------------------------------------------------------
     @staticmethod
@@ -474,7 +488,8 @@ class CalibrationEstimator:
             n_eq = int(np.count_nonzero(w)) * (e.shape[1] if e.ndim == 2 else 1) + self._info_equations
             # A posteriori std of a residual (Huber-weighted chi^2 per degree of freedom).
             dof = max(n_eq - len(free), 1)
-            chi2 = float(np.sum(w * np.sum(e * e, axis=1)))
+            # the folded samples count with their equations in n_eq, so with their chi^2 too
+            chi2 = float(np.sum(w * np.sum(e * e, axis=1))) + self._folded_chi2(p)
             sigma_hat = max(np.sqrt(chi2 / dof), 1e-6) if n_eq > len(free) else 1.0
             # Scaled unknowns z = p x scale (offsets as arc lengths): d/dz = d/dp / scale.
             hs = h[np.ix_(free, free)] / np.outer(scale, scale)

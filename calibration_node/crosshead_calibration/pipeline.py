@@ -3,8 +3,14 @@
 ``CalibrationPipeline.process`` is everything a solve decides: add the batch's samples,
 re-estimate warm-started from the last estimate, compare estimate and current model on the
 held-out samples, update the convergence monitor and decide whether the estimate is
-adopted (converged, and its held-out error at least ``apply_min_improvement`` below the
-current model's; the adopted estimate becomes the current model of later comparisons). It
+adopted, and becomes the current model of later comparisons. It is when it is converged and
+better than the current model: its held-out error at least ``apply_min_improvement`` below
+the current model's, or, no worse there, its stds at least ``apply_min_improvement`` smaller
+(RMS over the free parameters in the estimator's scaled units; the start model's is the
+prior, the manufacturing tolerance). The second way keeps a long calibration improving the
+robot: once the held-out error is down to the encoders' quantization, more samples still
+halve the error for four times the information, which the held-out error no longer shows.
+It
 depends only on the batches processed before, in order, so the node may run it in a worker
 thread or a child process (``solver_process``): the results are the same however long a
 solve takes.
@@ -41,6 +47,7 @@ class SolveOutcome:
         state: INSUFFICIENT, ESTIMATING or CONVERGED.
         adopted: the estimate became the current model.
         added: samples of the batch the estimator accepted.
+        spread: the estimate's RMS std over the free parameters, scaled units [m].
         solve_s: wall time the solve took [s] (reporting only).
         rejected: input samples the estimator has rejected so far.
         last_change: the monitor's RMS parameter change of this solve [stds].
@@ -56,6 +63,7 @@ class SolveOutcome:
     solve_s: float
     rejected: int = 0
     last_change: float = float("nan")
+    spread: float = float("nan")
 
 
 class CalibrationPipeline:
@@ -69,6 +77,8 @@ class CalibrationPipeline:
 
     Attributes:
         current_parameters: (28,) the last adopted estimate (or the start model).
+        current_spread: its RMS std over the free parameters, scaled units [m] (the start
+            model's: the prior).
         converged: the monitor's verdict after the last solve.
     """
 
@@ -77,6 +87,7 @@ class CalibrationPipeline:
         self.estimator = estimator
         self.monitor = monitor
         self.current_parameters = np.array(current_parameters, dtype=float)
+        self.current_spread = float(estimator.settings.prior_sigma)
         self.apply_min_improvement = float(apply_min_improvement)
         self.converged = False
         self._idle_solves = 0
@@ -124,10 +135,20 @@ class CalibrationPipeline:
             state = ESTIMATING
         else:
             state = CONVERGED
+        spread = self._spread(result)
+        keep = 1.0 - self.apply_min_improvement
         adopted = (state == CONVERGED and np.isfinite(holdout[0]) and np.isfinite(holdout[1])
-                   and holdout[0] < (1.0 - self.apply_min_improvement) * holdout[1])
+                   and (holdout[0] < keep * holdout[1]
+                        or (holdout[0] <= holdout[1] and spread < keep * self.current_spread)))
         if adopted:
             self.current_parameters = result.parameters.copy()
+            self.current_spread = spread
         return SolveOutcome(batch=batch, result=result, holdout=holdout, converged=self.converged, state=state,
                             adopted=bool(adopted), added=int(added), solve_s=time.perf_counter() - start,
-                            rejected=int(self.estimator.rejected_input), last_change=float(self.monitor.last_change))
+                            rejected=int(self.estimator.rejected_input), last_change=float(self.monitor.last_change),
+                            spread=spread)
+
+    def _spread(self, result: CalibrationResult) -> float:
+        """RMS std of the free parameters in the estimator's scaled units [m]."""
+        free = self.estimator.free
+        return float(np.sqrt(np.mean((result.std[free] * self.estimator.scale[free]) ** 2)))

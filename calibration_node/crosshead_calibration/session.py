@@ -708,8 +708,9 @@ class CalibrationSession:
                 else "adopting calibrated geometry (apply is false)")
         unit = f"u{self.unit}"
         self.log.info(f"{what}, batch closed at t = {close_ns * 1e-9:.3f} s: held-out error "
-                      f"{holdout[0] * 1e6:.2f} {unit} vs {holdout[1] * 1e6:.2f} {unit}, rank "
-                      f"{result.rank}/{result.free_count}, {result.fit_samples} samples")
+                      f"{holdout[0] * 1e6:.2f} {unit} vs {holdout[1] * 1e6:.2f} {unit}, std "
+                      f"{outcome.spread * 1e6:.2f} um, rank {result.rank}/{result.free_count}, "
+                      f"{result.fit_samples} samples")
         path = self.values["output_file"]
         if path:
             try:

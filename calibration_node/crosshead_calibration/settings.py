@@ -78,8 +78,8 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("apply", True, "apply a converged, better estimate to the target nodes"),
     ParameterSpec("target_nodes", ["controller_node", "planner_node"], "nodes whose geometry.* parameters are set "
                   "(one atomic call each; names relative to this node's namespace)"),
-    ParameterSpec("apply_min_improvement", 0.05, "held-out error must be this fraction below the current model's "
-                  "to apply", 0.0, 1.0),
+    ParameterSpec("apply_min_improvement", 0.05, "an estimate is applied when its held-out error is this fraction "
+                  "below the current model's, or, no worse there, its stds (RMS) this fraction smaller", 0.0, 1.0),
     ParameterSpec("output_file", "", "calibrated robot YAML written when a converged, better estimate is adopted "
                   "('' = none)"),
     ParameterSpec("diagnostics_period", 1.0, "period of the /diagnostics status [s wall]", 0.05, 60.0, True),

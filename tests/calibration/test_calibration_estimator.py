@@ -191,6 +191,11 @@ def test_information_beyond_max_samples_is_folded_not_dropped(scenario_poses):
     small = calibrate(plant, poses[pick], readings=readings[pick])[2]
     assert report["accuracy_ratio"] < small["accuracy_ratio"]
     assert report["accuracy_ratio"] <= 10.0
+    # the folded samples' misfit counts in the residual scale as their equations do (left
+    # out, the scale would come out about sqrt(400 / 3900) = 0.3 of itself)
+    raw = CalibrationEstimator(plant.nominal.geometry, encoder_resolution=plant.model.encoder_resolution)
+    raw.add_samples(readings)
+    assert result.residual_scale == pytest.approx(raw.solve().residual_scale, rel=0.03)
 
 
 def test_convergence_needs_stable_estimates(default_run):

@@ -271,7 +271,7 @@ def test_an_adopted_estimate_becomes_the_model_later_solves_are_compared_with(sc
     readings = encoder_samples(load_plant(), scenario_poses)
     pipeline, c = make_pipeline(), SampleCollector(estimate_period_ns=500 * MS, min_step=5e-4)
     nominal = pipeline.current_parameters.copy()
-    adopted, compared = None, []
+    adopted, compared, spread = None, [], pipeline.current_spread
     for k, r in enumerate(readings):
         batch = c.add_state(k * 2 * MS, r)
         outcome = pipeline.process(batch) if batch is not None else None
@@ -281,8 +281,10 @@ def test_an_adopted_estimate_becomes_the_model_later_solves_are_compared_with(sc
         # the current model of each comparison: nominal until an estimate is adopted, then that one
         compared.append(outcome.holdout[1] == pipeline.estimator.holdout_error(reference)[0])
         if outcome.adopted:
-            assert outcome.state == "converged" and outcome.holdout[0] < 0.95 * outcome.holdout[1]
-            adopted = outcome.result.parameters.copy()
+            # better on the held-out samples, or no worse there with stds 5 % smaller
+            assert outcome.state == "converged" and outcome.holdout[0] <= outcome.holdout[1]
+            assert outcome.holdout[0] < 0.95 * outcome.holdout[1] or outcome.spread < 0.95 * spread
+            adopted, spread = outcome.result.parameters.copy(), outcome.spread
             np.testing.assert_array_equal(pipeline.current_parameters, adopted)
     assert adopted is not None and all(compared) and len(compared) >= 10
 

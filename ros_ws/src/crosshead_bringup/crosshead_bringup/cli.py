@@ -34,7 +34,8 @@ def _add_run(sub) -> None:
                    help="control strategy (default: the scenario's: idc; gpc for paper, pd_computed_torque on the "
                         "Delta)")
     p.add_argument("--duration", type=float, default=None,
-                   help="sim time to run [s] (default: the planned trajectory plus its hold)")
+                   help="sim time to run [s] (default: the planned trajectory plus its hold); a longer run "
+                        "repeats the scenario's lap until it ends (unless --laps is given)")
     p.add_argument("--laps", type=int, default=None,
                    help="laps of the scenario's path (default: the scenario's; --duration follows)")
     p.add_argument("--seed", type=int, default=1, help="seed of the plant's deviations (default 1)")

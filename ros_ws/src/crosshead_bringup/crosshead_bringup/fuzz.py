@@ -486,6 +486,8 @@ def run_fuzzed_suite(out, *, duration: float = 80.0, bursts: int = 3, seed: int 
     exe = Path(sys.executable).parent / "crosshead"
     cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "crosshead_bringup.cli"])
     cmd += ["run", "--duration", str(duration), "--out", str(out), "--domain-id", str(domain), *extra_args]
+    if not {"--laps", "--scenario"} & set(extra_args):
+        cmd += ["--laps", "2"]      # the stadium's own two laps, then at rest: no repeats for the duration
     env = dict(os.environ)
     env.setdefault("AMENT_PREFIX_PATH", sys.prefix)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)

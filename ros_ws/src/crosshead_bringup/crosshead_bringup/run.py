@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import math
 import os
 import signal
 import sys
@@ -60,6 +61,29 @@ def planned_duration(settings: ScenarioSettings, mode: str = "lockstep") -> floa
     plan = plan_scenario(settings.planner_scenario, period=settings.period, start_time=start_time(settings, mode),
                          **settings.planner)
     return round(plan.trajectory.end_time + 0.1, 6)
+
+
+def laps_for_duration(settings: ScenarioSettings, duration: float, mode: str = "lockstep") -> int | None:
+    """The laps of the scenario's path that fill ``duration`` of sim time: the fewest whose
+    planned run lasts at least that long; None when the run's own laps do (or the scenario
+    has no lap)."""
+    from crosshead_planner.scenarios import get_scenario
+    scenario = get_scenario(settings.planner_scenario)
+    if not scenario.segments:
+        return None
+    laps = int(settings.planner.get("laps") or scenario.laps)
+
+    def lasts(n: int) -> float:
+        return planned_duration(dataclasses.replace(settings, planner={**settings.planner, "laps": n}), mode)
+
+    one = lasts(laps)
+    if one >= duration:
+        return None
+    per_lap = lasts(laps + 1) - one
+    laps += max(1, math.ceil((duration - one) / per_lap - 1e-9))
+    while lasts(laps) < duration:        # the laps of a varied path differ a little in length
+        laps += 1
+    return laps
 
 
 def faulted_duration(settings: ScenarioSettings, faults: list, mode: str = "lockstep") -> float:
@@ -318,6 +342,11 @@ def run_suite(args) -> int:
     if duration <= 0:
         print("crosshead run: --duration must be positive", file=sys.stderr)
         return EXIT_USAGE
+    if args.duration is not None and args.laps is None:
+        # a run longer than the scenario's repeats its lap until the end
+        laps = laps_for_duration(settings, duration, args.mode)
+        if laps is not None:
+            settings = dataclasses.replace(settings, planner={**settings.planner, "laps": laps})
     fault_options = list(getattr(args, "fault", None) or [])
     try:
         injected = parse_fault_options(fault_options, settings.mechanism)
