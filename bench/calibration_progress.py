@@ -26,8 +26,8 @@ Writes ``docs/calibration_progress.png`` (N against time, log scale: a thin line
 the designed tour, their median thick, the legacy motion's median dashed; N = 10 and N = 1
 marked). ``--no-figure`` leaves it alone.
 
-About 130 s per seed for both 5-minute motions (one core), so about 11 min wall for 10
-seeds on two worker processes; ``--minutes M`` runs a shorter motion (``round(60 M / 50.4)``
+About 130 s per seed for both 5-minute motions on an idle core (100 .. 180 s on a shared
+one), so 11 .. 13 min wall for 10 seeds on two worker processes; ``--minutes M`` runs a shorter motion (``round(60 M / 50.4)``
 laps of the tour, at least one).
 
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/calibration_progress.py [--seeds 111-120]
@@ -219,7 +219,7 @@ def main() -> None:
     print("\n## 2. Per seed, the designed tour (`calibration`)\n")
     print("| seed | N at 20 s | N final | stays < 10 from | stays < 1 from | solves | adopted | N adopted (at) | "
           "final held-out: estimate / adopted [urad] | fit samples | kept | repeats_skipped | legacy N final | "
-          "legacy repeats_skipped | CPU [s] |")
+          "legacy repeats_skipped | seed wall [s] |")
     print("| --- |" + " --- |" * 14)
     below10, below1 = [], []
     for seed, r in results.items():
@@ -249,8 +249,8 @@ def main() -> None:
     if not args.no_figure:
         _figure(results, seconds, FIGURE)
         print(f"\nFigure: {FIGURE.relative_to(ROOT)} ({FIGURE.stat().st_size / 1e3:.0f} kB)")
-    print(f"\nWall time {time.perf_counter() - wall:.0f} s with {args.workers} workers; CPU per seed "
-          f"{min(seed_s.values()):.0f} .. {max(seed_s.values()):.0f} s (both motions).")
+    print(f"\nWall time {time.perf_counter() - wall:.0f} s with {args.workers} workers; wall time of one "
+          f"seed (both motions) {min(seed_s.values()):.0f} .. {max(seed_s.values()):.0f} s.")
 
 
 if __name__ == "__main__":
