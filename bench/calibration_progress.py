@@ -27,8 +27,8 @@ the designed tour, their median thick, the legacy motion's median dashed; N = 10
 marked). ``--no-figure`` leaves it alone.
 
 About 130 s per seed for both 5-minute motions on an idle core (100 .. 180 s on a shared
-one), so 11 .. 13 min wall for 10 seeds on two worker processes; ``--minutes M`` runs a shorter motion (``round(60 M / 50.4)``
-laps of the tour, at least one).
+one), so 11 .. 13 min wall for 10 seeds on two worker processes; ``--minutes M`` runs a
+shorter motion (``round(60 M / 50.4)`` laps of the tour, at least one).
 
 Run: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/calibration_progress.py [--seeds 111-120]
      [--minutes 5] [--workers 2] [--no-figure]
@@ -154,7 +154,7 @@ def _figure(results: dict[int, dict[str, dict]], seconds: float, path: Path) -> 
         curves = np.array([[_at(r[name]["rows"], t) for t in grid] for r in results.values()])
         medians[name] = np.nanmedian(curves, axis=0) if np.isfinite(curves).any() else curves[0]
         if name == "calibration":
-            for seed, curve in zip(results, curves):
+            for curve in curves:
                 ax.step(grid, curve, where="post", color="tab:blue", lw=0.6, alpha=0.45)
             adopted = np.array([row[:2] for r in results.values() for row in r[name]["rows"] if row[4]])
             if adopted.size:
@@ -236,11 +236,11 @@ def main() -> None:
               f"{rows[-1][5]} | {d['kept']} | {d['repeats_skipped']} | "
               f"{g['rows'][-1][1]:.2f} | {g['repeats_skipped']} | {seed_s[seed]:.0f} |")
     converged = [next((row[0] for row in r["calibration"]["rows"] if row[3]), math.inf) for r in results.values()]
+    adopted = {name: sum(sum(row[4] for row in r[name]["rows"]) for r in results.values()) for name in NAMES}
     print(f"\nEvery seed stays below N = 10 from {_fmt_time(max(below10))} and below N = 1 from "
           f"{_fmt_time(max(below1))} on (`calibration`); first converged by {_fmt_time(max(converged))} on every "
-          f"seed. Adopted solves in total: {sum(sum(row[4] for row in r['calibration']['rows']) for r in results.values())}"
-          f" (`calibration`), {sum(sum(row[4] for row in r['calibration_legacy']['rows']) for r in results.values())}"
-          f" (`calibration_legacy`).")
+          f"seed. Adopted solves in total: {adopted['calibration']} (`calibration`), "
+          f"{adopted['calibration_legacy']} (`calibration_legacy`).")
     n20 = [_at(r["calibration"]["rows"], 20.0) for r in results.values()]
     nend = [r["calibration"]["rows"][-1][1] for r in results.values()]
     print(f"N <= 10 at 20 s on every seed: {'yes' if max(n20) <= 10 else 'no'} (worst {max(n20):.2f}); "
