@@ -33,7 +33,7 @@ calibration_node:
       required: 2                # consecutive stable solves
     apply: true                  # set a converged, better estimate on the target nodes
     target_nodes: [controller_node, planner_node]
-    apply_min_improvement: 0.05  # held-out error at least 5 % below the current model's
+    apply_min_improvement: 0.05  # held-out error 5 % below the current model's, or no higher with stds 5 % smaller
     output_file: ""              # calibrated robot YAML ('' = none)
     diagnostics_period: 1.0      # [s wall]
     solver_process: false        # solves in a child process (crosshead run --single-process sets it); read-only
