@@ -265,6 +265,7 @@ class CalibrationSession:
         self.last_solve_s = float("nan")
         self.final_done = False
         self.final_time_s = float("nan")                 # closing stamp of the final batch [s]
+        self.unapplied_final = False                     # the last adoption came too late to apply
 
         # solves in submission order; results are taken from the front only
         self._jobs: collections.deque[tuple[Batch, concurrent.futures.Future]] = collections.deque()
@@ -517,8 +518,11 @@ class CalibrationSession:
             message = f"final estimate at t = {self.final_time_s:.3f} s: {message}"
         # what happened to the last adopted estimate stays visible while estimation goes on
         if self.apply_status:
-            message += "; last estimate adopted: " + ", ".join(f"{k} {v}" for k, v in self.apply_status.items())
-        elif counters["adopted"]:
+            message += "; last estimate applied: " if self.unapplied_final else "; last estimate adopted: "
+            message += ", ".join(f"{k} {v}" for k, v in self.apply_status.items())
+        if self.unapplied_final:
+            message += "; last estimate adopted too late to apply (the run ends before its apply time)"
+        elif counters["adopted"] and not self.apply_status:
             message += "; last estimate adopted (apply is false)"
         message += f"; {self.mode} mode" + (" (no redundant drive)" if self.mode_reason else "")
         if self.encoder_faults:
@@ -703,9 +707,19 @@ class CalibrationSession:
         self._counts["adopted"] += 1
         # correctly rounded: the nearest double to the sim time in whole nanoseconds
         apply_time = (close_ns + seconds_to_ns(self.values["apply_delay"])) / 1e9
-        apply = self.values["apply"]
-        what = (f"applying calibrated geometry from t = {apply_time:.3f} s" if apply
-                else "adopting calibrated geometry (apply is false)")
+        final_ns = self.collector.final_time_ns
+        # the run ends before such an estimate would take effect: sending it would only race
+        # the end of the run (whether its answer comes in time depends on the machine)
+        after_end = final_ns > 0 and close_ns + seconds_to_ns(self.values["apply_delay"]) >= final_ns
+        apply = self.values["apply"] and not after_end
+        self.unapplied_final = self.values["apply"] and after_end
+        if apply:
+            what = f"applying calibrated geometry from t = {apply_time:.3f} s"
+        elif after_end:
+            what = (f"adopting calibrated geometry, not applied (its apply time t = {apply_time:.3f} s is not "
+                    f"before the final time t = {final_ns * 1e-9:.3f} s)")
+        else:
+            what = "adopting calibrated geometry (apply is false)"
         unit = f"u{self.unit}"
         self.log.info(f"{what}, batch closed at t = {close_ns * 1e-9:.3f} s: held-out error "
                       f"{holdout[0] * 1e6:.2f} {unit} vs {holdout[1] * 1e6:.2f} {unit}, std "

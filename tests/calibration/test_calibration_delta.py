@@ -242,7 +242,7 @@ def test_a_session_on_the_delta_in_self_mode_runs_external_and_applies_its_geome
     output = tmp_path / "delta_calibrated.yaml"
     values = {**cfg.defaults(), "estimate_period": 0.5, "min_samples": 1000, "sample.min_step": 0.0,
               "external.add_noise": True, "external.noise_seed": 4, "output_file": str(output),
-              "final_time": (len(readings) - 1) * TS_NS * 1e-9}
+              "final_time": (len(readings) - 1) * TS_NS * 1e-9, "apply_delay": 0.1}
     log = Log()
     session = CalibrationSession(values, plant.nominal, runner=InlineRunner(), log=log)
     assert session.mode == "external" and session.mode_reason == REASON

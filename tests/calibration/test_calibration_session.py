@@ -396,3 +396,27 @@ def test_the_child_reports_a_solver_exception_as_the_solve_failing_and_takes_the
     finally:
         child.close()
     assert child._process.returncode == 0
+
+
+def test_an_estimate_adopted_too_late_to_take_effect_before_the_end_is_not_sent(readings):
+    """With the final time set, an estimate whose apply time is not before it would only race
+    the end of the run: it is adopted (and written) but sent to no target, and the status
+    says so; the estimates adopted in time are sent as always."""
+    delay = 2.0
+    session = make_session(readings, apply_delay=delay)
+    calls, solved = [], []
+    for k, r in enumerate(readings):
+        actions = session.joint_state(k * TS_NS, r)
+        calls += actions.calls
+        solved += [o for o in actions.solved if o is not None]
+        for call in actions.calls:
+            session.answered(call.target, call.close_ns, True)
+    adopted = [o.batch.close_ns for o in solved if o.adopted]
+    in_time = [t for t in adopted if t + delay * S < final_ns(readings)]
+    print("\nadopted at", [t / S for t in adopted], "sent", sorted({c.close_ns / S for c in calls}))
+    assert in_time and len(in_time) < len(adopted)
+    for target in TARGETS:
+        assert [c.close_ns for c in calls if c.target == target] == in_time
+    assert session.counters["applied"] == len(in_time) < session.counters["adopted"]
+    assert "adopted too late to apply" in session.status().message
+    assert all(v.startswith("applied (from t = ") for v in session.apply_status.values())
