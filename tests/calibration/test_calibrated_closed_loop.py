@@ -49,8 +49,11 @@ def test_calibrated_geometry_cuts_tracking_error_and_kinematic_floor_on_the_stad
     calibrated = nominal.with_geometry(result.geometry(nominal.geometry.elbow))
     rows = {}
     exact = nominal.with_geometry(plant.model.geometry)
-    for label, model in (("nominal", nominal), ("calibrated", calibrated), ("true geometry", exact)):
-        run = harness.run(plant, plan("stadium", model), ControllerSettings(strategy="idc"), nominal=model)
+    default, stiff = ControllerSettings(strategy="idc"), stiff_idc()
+    for label, model, settings in (("nominal", nominal, default), ("calibrated", calibrated, default),
+                                   ("true geometry", exact, default), ("calibrated, stiff idc", calibrated, stiff),
+                                   ("true geometry, stiff idc", exact, stiff)):
+        run = harness.run(plant, plan("stadium", model), settings, nominal=model)
         assert run.error is None
         rows[label] = metrics(run, model)["tracking"]
     print(f"\ncalibrated from {result.fit_samples} closed-loop samples: N = {report['accuracy_ratio']:.2f}, "
@@ -68,6 +71,18 @@ def test_calibrated_geometry_cuts_tracking_error_and_kinematic_floor_on_the_stad
     assert cal["e_xy_max_mm"] < best["e_xy_max_mm"] + 0.005
     assert cal["kinematic_floor_mm"] < 0.02
     assert np.isfinite(cal["e_xy_rms_mm"])
+    # idc with the default gains tracks to about 0.02 mm even with the exact geometry; with a
+    # stiffer loop the calibrated robot is within 0.02 mm, still a few um from the exact one
+    stiff_cal, stiff_best = rows["calibrated, stiff idc"], rows["true geometry, stiff idc"]
+    assert stiff_cal["e_xy_max_mm"] <= 0.02 and stiff_best["e_xy_max_mm"] < best["e_xy_max_mm"]
+    assert stiff_cal["e_xy_max_mm"] < stiff_best["e_xy_max_mm"] + 0.005
+
+
+def stiff_idc() -> ControllerSettings:
+    """idc with omega 100 rad/s, critically damped (the default: 60 rad/s)."""
+    base = ControllerSettings(strategy="idc")
+    return base.replace(gains={**base.gains, "idc": {**base.gains.get("idc", {}), "kp": (1e4,) * 3,
+                                                     "kd": (200.0,) * 3}})
 
 
 def _report(plant, result):
