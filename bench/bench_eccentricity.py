@@ -32,11 +32,12 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
-for folder in ("crosshead_model", "calibration_node", "planner_node"):
+for folder in ("crosshead_model", "calibration_node", "planner_node", "ros_ws/src/crosshead_bringup"):
     sys.path.append(str(ROOT / folder))
 
 import numpy as np  # noqa: E402
 
+from crosshead_bringup.sweep import parse_seeds  # noqa: E402
 from crosshead_calibration.estimator import CalibrationEstimator, EstimatorSettings  # noqa: E402
 from crosshead_calibration.identification import NUM_PARAMETERS  # noqa: E402
 from crosshead_calibration.sampling import DistinctSampleFilter, encoder_samples  # noqa: E402
@@ -48,10 +49,6 @@ PERIOD, MIN_STEP = 0.002, 5e-4
 SCENARIO = "calibration"
 AMPLITUDES = (0.0, 5e-5, 1e-4, 2e-4, 5e-4)
 
-
-def _seeds(text: str) -> list[int]:
-    a, _, b = text.partition("-")
-    return list(range(int(a), int(b or a) + 1))
 
 
 def tour_poses(seconds: float | None, laps: int = 1) -> np.ndarray:
@@ -80,7 +77,7 @@ def main() -> None:
     parser.add_argument("--amplitudes", default=",".join(f"{a * 1e3:g}" for a in AMPLITUDES),
                         help="eccentricity amplitudes [mrad], comma separated (default 0,0.05,0.1,0.2,0.5)")
     args = parser.parse_args()
-    seeds = _seeds(args.seeds)
+    seeds = parse_seeds([args.seeds])
     amplitudes = [float(a) * 1e-3 for a in args.amplitudes.split(",")]
     poses = tour_poses(args.seconds, args.laps)
     print(f"## Encoder eccentricity, `{SCENARIO}` ({args.laps} lap{'s' if args.laps > 1 else ''}, "

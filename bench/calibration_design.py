@@ -21,11 +21,12 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
-for folder in ("crosshead_model", "calibration_node", "planner_node"):
+for folder in ("crosshead_model", "calibration_node", "planner_node", "ros_ws/src/crosshead_bringup"):
     sys.path.append(str(ROOT / folder))
 
 import numpy as np  # noqa: E402
 
+from crosshead_bringup.sweep import parse_seeds  # noqa: E402
 from crosshead_calibration import design  # noqa: E402
 from crosshead_calibration import settings as node_settings  # noqa: E402
 from crosshead_calibration.sampling import encoder_samples  # noqa: E402
@@ -41,10 +42,6 @@ PERIOD, SECONDS = 0.002, 20.0
 LAPS = {"calibration": 1, "calibration_legacy": 2}
 
 
-def _seeds(text: str) -> list[int]:
-    a, _, b = text.partition("-")
-    return list(range(int(a), int(b or a) + 1))
-
 
 def _poses(name: str) -> np.ndarray:
     trajectory = plan_scenario(name, period=PERIOD, start_time=0.2, laps=LAPS[name]).trajectory
@@ -52,16 +49,22 @@ def _poses(name: str) -> np.ndarray:
     return np.asarray(trajectory.sample_many(times)[0])
 
 
-def _accuracy(plant, poses: np.ndarray) -> dict:
-    """The node's session over the readings of 20 s; the report of its last estimate."""
-    settings = {**node_settings.defaults(), "final_time": SECONDS, "apply": False}
+def session_over(plant, poses: np.ndarray, seconds: float) -> tuple[list, CalibrationSession]:
+    """The node's session (its default settings, nothing applied, the final solve at
+    ``seconds``) over the plant's readings at poses stamped every 2 ms: every solve's
+    outcome, and the session."""
+    settings = {**node_settings.defaults(), "final_time": seconds, "apply": False}
     session = CalibrationSession(settings, plant.nominal, runner=InlineRunner())
-    readings = encoder_samples(plant, poses)
     solved = []
-    for k, angles in enumerate(readings):
+    for k, angles in enumerate(encoder_samples(plant, poses)):
         solved += [o for o in session.joint_state(int(round(k * PERIOD * 1e9)), angles).solved if o is not None]
     solved += [o for o in session.close().solved if o is not None]
-    last = solved[-1]
+    return solved, session
+
+
+def _accuracy(plant, poses: np.ndarray) -> dict:
+    """The report of the session's last estimate over the readings of 20 s."""
+    last = session_over(plant, poses, SECONDS)[0][-1]
     return report_section(last.result.parameters, plant, converged=last.converged)
 
 
@@ -96,7 +99,7 @@ def main() -> None:
         f = design.information_figures(design.pose_rows(model, q, sigma))
         print(f"| {name} | {f.smallest_singular_value:.0f} | {f.log_det:.1f} |")
 
-    seeds = _seeds(args.seeds)
+    seeds = parse_seeds([args.seeds])
     print(f"\n## 3. Accuracy after {SECONDS:g} s, plant seeds {args.seeds} (open loop, the node's session)\n")
     print("| seed | scenario | parameter RMS before -> after [um] | FK error before -> after [um] | 1:N |")
     print("| --- | --- | --- | --- | --- |")

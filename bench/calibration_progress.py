@@ -45,19 +45,18 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
-for folder in ("crosshead_model", "calibration_node", "planner_node"):
+for folder in ("crosshead_model", "calibration_node", "planner_node", "ros_ws/src/crosshead_bringup"):
     sys.path.append(str(ROOT / folder))
 
 import numpy as np  # noqa: E402
+from calibration_design import PERIOD, session_over  # noqa: E402
 
-from crosshead_calibration import settings as node_settings  # noqa: E402
-from crosshead_calibration.sampling import encoder_samples  # noqa: E402
+from crosshead_bringup.sweep import parse_seeds  # noqa: E402
 from crosshead_calibration.scoring import report_section  # noqa: E402
-from crosshead_calibration.session import CalibrationSession, InlineRunner  # noqa: E402
 from crosshead_model.plant import generate_plant  # noqa: E402
 from crosshead_planner.scenarios import plan_scenario  # noqa: E402
 
-PERIOD, START = 0.002, 0.2
+START = 0.2
 #: Sim time of one lap of the designed tour [s] (about; for choosing the laps).
 TOUR_LAP = 50.4
 CHECK_TIMES = (10, 20, 30, 60, 120, 180, 240, 300)
@@ -67,10 +66,6 @@ FIGURE = ROOT / "docs" / "calibration_progress.png"
 _POSES: dict[str, np.ndarray] = {}
 _SECONDS = 0.0
 
-
-def _seeds(text: str) -> list[int]:
-    a, _, b = text.partition("-")
-    return list(range(int(a), int(b or a) + 1))
 
 
 def _plans(minutes: float) -> tuple[dict[str, np.ndarray], float, dict[str, int]]:
@@ -98,13 +93,7 @@ def _init(poses: dict[str, np.ndarray], seconds: float) -> None:
 
 def _progress(plant, poses: np.ndarray, seconds: float) -> dict:
     """The node's session over the readings; one record per solve, and the counters at the end."""
-    settings = {**node_settings.defaults(), "final_time": seconds, "apply": False}
-    session = CalibrationSession(settings, plant.nominal, runner=InlineRunner())
-    readings = encoder_samples(plant, poses)
-    outcomes = []
-    for k, angles in enumerate(readings):
-        outcomes += [o for o in session.joint_state(int(round(k * PERIOD * 1e9)), angles).solved if o is not None]
-    outcomes += [o for o in session.close().solved if o is not None]
+    outcomes, session = session_over(plant, poses, seconds)
     rows = []
     for o in outcomes:
         r = report_section(o.result.parameters, plant, converged=o.converged)
@@ -189,7 +178,7 @@ def main() -> None:
     parser.add_argument("--no-figure", action="store_true", help="do not write docs/calibration_progress.png")
     args = parser.parse_args()
     wall = time.perf_counter()
-    seeds = _seeds(args.seeds)
+    seeds = parse_seeds([args.seeds])
     poses, seconds, laps = _plans(args.minutes)
     print(f"# Self-calibration accuracy against time, plant seeds {args.seeds}\n")
     print(f"Open loop, {seconds:.1f} s of motion every {PERIOD * 1e3:g} ms: `calibration` with {laps['calibration']} "
